@@ -1,0 +1,52 @@
+# ccw-trail: causal concept explanations of an extended-trail F-16 policy on JSBSim.
+SHELL := bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DELETE_ON_ERROR:
+.DEFAULT_GOAL := help
+MAKEFLAGS += --warn-undefined-variables --no-builtin-rules
+
+PYTHON_BOOT ?= python3
+## Variables: PROFILE (smoke|default|paper), TORCH_SPEC (the CPU torch wheel installed first)
+PROFILE ?= default
+TORCH_SPEC ?= torch==2.13.0
+VENV := .venv
+PY := $(VENV)/bin/python
+DATA := data/$(PROFILE)
+
+.PHONY: help all test test-unit lint bench teacher-eval clean venv
+
+help: ## Show this help
+	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
+	@grep -hE '^## ' $(MAKEFILE_LIST) | sed 's/^## /  /'
+
+venv: $(VENV)/.installed ## Create .venv: pinned CPU torch first, then the project with [dev]
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON_BOOT) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --upgrade pip
+	$(VENV)/bin/pip install --quiet "$(TORCH_SPEC)"
+	$(VENV)/bin/pip install --quiet -e ".[dev]"
+	touch $@
+
+all: $(VENV)/.installed ## Run every pipeline stage that exists on PROFILE (none yet: see README)
+	@echo "No pipeline stage exists yet (expert, rollouts, labels, ccwnet, evaluate, report are"
+	@echo "open issues). Nothing was run for profile '$(PROFILE)'. The environment is ready:"
+	@$(PY) -c "import gymnasium, aircraft; e = gymnasium.make(aircraft.ENV_ID); e.reset(seed=0); print('  ', aircraft.ENV_ID, 'resets and flies.')"
+
+test: $(VENV)/.installed ## Run the whole test suite
+	$(PY) -m pytest -q
+
+test-unit: $(VENV)/.installed ## Run the fast tests only (no slow flights)
+	$(PY) -m pytest -q -m "not slow"
+
+lint: $(VENV)/.installed ## ruff
+	$(VENV)/bin/ruff check .
+
+bench: $(VENV)/.installed ## Env steps/s and its ratio to bare JSBSim, measured in one process
+	$(PY) -m bench.env_speed
+
+teacher-eval: $(VENV)/.installed ## Teacher's in-cone fraction over 20 seeded 2-minute flights
+	$(PY) -m aircraft.teacher_eval --episodes 20
+
+clean: ## Remove the artifacts of PROFILE
+	rm -rf $(DATA)

@@ -1,0 +1,142 @@
+"""Trail geometry as pure, vectorised functions shared by the reward, the labeler and evaluation.
+
+Every vector argument is an array of shape (..., 3) in one local north-east-down (NED) frame:
+positions in ft, velocities in ft/s. Leading dimensions broadcast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "Cone",
+    "aspect_deg",
+    "cone_excursion",
+    "flight_path_deg",
+    "in_cone",
+    "nose_vector",
+    "pursuit_angle_deg",
+    "range_ft",
+]
+
+_TINY = 1e-9
+
+
+@dataclass(frozen=True)
+class Cone:
+    """The extended-trail cone (paper appendix C.1.1): a band of aspect and range off the tail."""
+
+    min_aspect_deg: float = 30.0
+    """Smallest aspect off the lead's tail, deg."""
+    max_aspect_deg: float = 45.0
+    """Largest aspect off the lead's tail, deg."""
+    min_range_ft: float = 500.0
+    """Smallest range, ft."""
+    max_range_ft: float = 1500.0
+    """Largest range, ft."""
+
+    @property
+    def center_aspect_deg(self) -> float:
+        """Aspect at the middle of the band."""
+        return 0.5 * (self.min_aspect_deg + self.max_aspect_deg)
+
+    @property
+    def center_range_ft(self) -> float:
+        """Range at the middle of the band."""
+        return 0.5 * (self.min_range_ft + self.max_range_ft)
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.sum(v * v, axis=-1))
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.sum(a * b, axis=-1)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(_norm(v), _TINY)[..., None]
+
+
+def range_ft(lead_pos: np.ndarray, chase_pos: np.ndarray) -> np.ndarray:
+    """Distance between the aircraft, ft."""
+    return _norm(np.asarray(chase_pos) - np.asarray(lead_pos))
+
+
+def aspect_deg(lead_pos: np.ndarray, lead_vel: np.ndarray, chase_pos: np.ndarray) -> np.ndarray:
+    """Angle off the lead's tail, deg in [0, 180]: 0 directly behind, 90 abeam, 180 ahead.
+
+    The angle between the lead-to-chase vector and -lead_vel. Ties: coincident aircraft or a
+    lead at rest give 90 (no defined tail).
+    """
+    rel = np.asarray(chase_pos) - np.asarray(lead_pos)
+    tail = -np.asarray(lead_vel, dtype=float)
+    denom = _norm(rel) * _norm(tail)
+    cos = np.where(denom > _TINY, _dot(rel, tail) / np.maximum(denom, _TINY), 0.0)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def in_cone(
+    lead_pos: np.ndarray, lead_vel: np.ndarray, chase_pos: np.ndarray, cone: Cone = Cone()
+) -> np.ndarray:
+    """True where the chase is inside the cone; the bounds themselves count as inside."""
+    return cone_excursion(lead_pos, lead_vel, chase_pos, cone) == 0.0
+
+
+def cone_excursion(
+    lead_pos: np.ndarray, lead_vel: np.ndarray, chase_pos: np.ndarray, cone: Cone = Cone()
+) -> np.ndarray:
+    """How far outside the cone the chase is, as a fraction of the band: 0 inside.
+
+    max(aspect overshoot / aspect band width, range overshoot / range band width), so that an
+    excursion of 1 is one band width outside in the worse of the two coordinates.
+    """
+    asp = aspect_deg(lead_pos, lead_vel, chase_pos)
+    rng = range_ft(lead_pos, chase_pos)
+    asp_out = np.maximum(cone.min_aspect_deg - asp, asp - cone.max_aspect_deg)
+    rng_out = np.maximum(cone.min_range_ft - rng, rng - cone.max_range_ft)
+    width_a = cone.max_aspect_deg - cone.min_aspect_deg
+    width_r = cone.max_range_ft - cone.min_range_ft
+    return np.maximum(0.0, np.maximum(asp_out / width_a, rng_out / width_r))
+
+
+def nose_vector(phi: np.ndarray, theta: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """Unit body x-axis in NED from 3-2-1 Euler angles (rad): (cos t cos p, cos t sin p, -sin t).
+
+    Roll does not move the nose; phi is accepted so that callers pass the full attitude.
+    """
+    theta = np.asarray(theta, dtype=float)
+    psi = np.asarray(psi, dtype=float)
+    phi = np.asarray(phi, dtype=float)
+    ct = np.cos(theta) + 0.0 * phi
+    return np.stack((ct * np.cos(psi), ct * np.sin(psi), -np.sin(theta) + 0.0 * phi), axis=-1)
+
+
+def pursuit_angle_deg(
+    lead_pos: np.ndarray, lead_vel: np.ndarray, chase_pos: np.ndarray, chase_nose: np.ndarray
+) -> np.ndarray:
+    """Signed pursuit angle, deg in (-180, 180]: > 0 Lead pursuit, < 0 Lag, 0 pure pursuit.
+
+    With l = unit(lead_pos - chase_pos) the line of sight and e = unit(v_L - (v_L . l) l) the
+    lead's direction of motion across it, the angle is atan2(nose . e, nose . l): the nose's
+    bearing from the line of sight, measured in the plane of l and e, positive towards where the
+    lead is going. Ties: exactly 0 counts as Lag downstream (`concept_lead` is angle > 0); when
+    the lead flies along the line of sight (e undefined) the angle is 0.
+    """
+    los = _unit(np.asarray(lead_pos) - np.asarray(chase_pos))
+    vhat = _unit(np.asarray(lead_vel, dtype=float))
+    across = vhat - _dot(vhat, los)[..., None] * los
+    across_norm = _norm(across)
+    e = across / np.maximum(across_norm, _TINY)[..., None]
+    nose = np.asarray(chase_nose, dtype=float)
+    angle = np.degrees(np.arctan2(_dot(nose, e), _dot(nose, los)))
+    return np.where(across_norm > 1e-6, angle, 0.0)
+
+
+def flight_path_deg(vel: np.ndarray) -> np.ndarray:
+    """Flight-path angle asin(-v_down / |v|), deg: > 0 climbing; 0 (Dive downstream) at rest."""
+    vel = np.asarray(vel, dtype=float)
+    speed = _norm(vel)
+    return np.degrees(np.arcsin(np.clip(-vel[..., 2] / np.maximum(speed, _TINY), -1.0, 1.0)))

@@ -1,0 +1,234 @@
+"""The scripted lead: maneuver plans as plain data, a seeded plan generator, and the autopilot."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+__all__ = ["KINDS", "LeadAutopilot", "PlanConfig", "Segment", "parse_plan", "random_plan"]
+
+KINDS = (
+    "straight",  # wings level, altitude held
+    "turn",  # level turn at bank_deg towards direction
+    "climb",  # wings level at +gamma_deg, until alt_change_ft if given
+    "descent",  # wings level at -gamma_deg, until alt_change_ft if given
+    "climbing_turn",  # turn and climb together
+    "descending_turn",  # turn and descend together
+    "reversal",  # the previous turn at the same bank, the other way
+)
+_TURNING = {"turn", "climbing_turn", "descending_turn", "reversal"}
+_CLIMBING = {"climb": 1.0, "climbing_turn": 1.0, "descent": -1.0, "descending_turn": -1.0}
+MAX_BANK_DEG = 75.0
+MAX_GAMMA_DEG = 20.0
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One maneuver of the lead's plan. A plan is a list of these (or of equivalent dicts)."""
+
+    kind: str
+    """One of KINDS."""
+    duration_s: float
+    """How long the maneuver lasts, s (> 0)."""
+    bank_deg: float = 0.0
+    """Bank magnitude of a turn, deg in [0, 75]; a reversal takes the previous turn's."""
+    direction: str = "right"
+    """Turn direction, "left" or "right"; a reversal takes the opposite of the previous turn's."""
+    gamma_deg: float = 0.0
+    """Flight-path angle magnitude of a climb or descent, deg in [0, 20]."""
+    alt_change_ft: float | None = None
+    """Altitude change magnitude at which a climb or descent levels off; None: fly the duration."""
+
+    def signed_bank_rad(self) -> float:
+        """Bank target, rad: positive right."""
+        sign = 1.0 if self.direction == "right" else -1.0
+        return sign * math.radians(self.bank_deg) if self.kind in _TURNING else 0.0
+
+    def climb_sign(self) -> float:
+        """+1 climbing, -1 descending, 0 level."""
+        return _CLIMBING.get(self.kind, 0.0)
+
+
+def _check(cond: bool, index: int, message: str) -> None:
+    if not cond:
+        raise ValueError(f"lead_plan[{index}]: {message}")
+
+
+def parse_plan(plan: Iterable[Segment | Mapping]) -> tuple[Segment, ...]:
+    """Validate a plan and resolve reversals; ValueError names the bad segment and why."""
+    segments: list[Segment] = []
+    for i, item in enumerate(plan):
+        if isinstance(item, Segment):
+            seg = item
+        elif isinstance(item, Mapping):
+            unknown = set(item) - set(Segment.__dataclass_fields__)
+            _check(not unknown, i, f"unknown field(s) {sorted(unknown)}")
+            _check("kind" in item and "duration_s" in item, i, "needs 'kind' and 'duration_s'")
+            seg = Segment(**item)
+        else:
+            raise ValueError(
+                f"lead_plan[{i}]: expected a Segment or a dict, got {type(item).__name__}"
+            )
+        _check(seg.kind in KINDS, i, f"unknown maneuver {seg.kind!r}; known: {', '.join(KINDS)}")
+        _check(
+            isinstance(seg.duration_s, int | float) and math.isfinite(seg.duration_s)
+            and seg.duration_s > 0, i, f"duration_s must be a positive number, got {seg.duration_s!r}",
+        )  # fmt: skip
+        _check(0.0 <= seg.bank_deg <= MAX_BANK_DEG, i, f"bank_deg must be in [0, {MAX_BANK_DEG}]")
+        _check(
+            0.0 <= seg.gamma_deg <= MAX_GAMMA_DEG, i, f"gamma_deg must be in [0, {MAX_GAMMA_DEG}]"
+        )
+        _check(seg.direction in ("left", "right"), i, "direction must be 'left' or 'right'")
+        _check(seg.alt_change_ft is None or seg.alt_change_ft > 0, i, "alt_change_ft must be > 0")
+        if seg.kind == "reversal":
+            previous = next((s for s in reversed(segments) if s.kind in _TURNING), None)
+            _check(previous is not None, i, "a reversal needs an earlier turn to reverse")
+            assert previous is not None
+            flipped = "left" if previous.direction == "right" else "right"
+            seg = replace(seg, bank_deg=previous.bank_deg, direction=flipped)
+        segments.append(seg)
+    if not segments:
+        raise ValueError("lead_plan is empty")
+    return tuple(segments)
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Ranges of the random plan generator."""
+
+    duration_s: float = 130.0
+    """Total plan length, s (a little over an episode)."""
+    lead_in_s: tuple[float, float] = (3.0, 8.0)
+    """Straight flight before the first maneuver, s."""
+    segment_s: tuple[float, float] = (8.0, 25.0)
+    """Duration of each later maneuver, s."""
+    bank_deg: tuple[float, float] = (20.0, 60.0)
+    """Turn bank magnitudes, deg."""
+    gamma_deg: tuple[float, float] = (3.0, 8.0)
+    """Climb and descent flight-path magnitudes, deg."""
+    alt_band_ft: tuple[float, float] = (9_000.0, 22_000.0)
+    """Altitudes a generated plan stays between, ft."""
+    weights: tuple[float, ...] = (0.15, 0.25, 0.1, 0.1, 0.15, 0.15, 0.1)
+    """Probability of each of KINDS, in order."""
+
+
+def random_plan(
+    rng: np.random.Generator, start_alt_ft: float, config: PlanConfig = PlanConfig()
+) -> tuple[Segment, ...]:
+    """A seeded plan that stays inside config.alt_band_ft starting from start_alt_ft."""
+    lo, hi = config.alt_band_ft
+    probs = np.asarray(config.weights, dtype=float)
+    probs = probs / probs.sum()
+    plan = [Segment("straight", float(rng.uniform(*config.lead_in_s)))]
+    total, alt, last_turn = plan[0].duration_s, start_alt_ft, None
+    while total < config.duration_s:
+        kind = str(rng.choice(KINDS, p=probs))
+        duration = float(rng.uniform(*config.segment_s))
+        if kind == "reversal" and last_turn is None:
+            kind = "turn"
+        seg = Segment(kind, duration)
+        if kind in _TURNING and kind != "reversal":
+            seg = replace(
+                seg,
+                bank_deg=float(rng.uniform(*config.bank_deg)),
+                direction=str(rng.choice(("left", "right"))),
+            )
+        sign = _CLIMBING.get(kind, 0.0)
+        if sign:
+            gamma = float(rng.uniform(*config.gamma_deg))
+            room = (hi - alt) if sign > 0 else (alt - lo)
+            # The plan's own altitude change, capped to the room left in the band.
+            change = min(room, duration * 600.0 * math.sin(math.radians(gamma)))
+            if change < 300.0:  # no room this way: fly the other way
+                kind = {"climb": "descent", "descent": "climb",
+                        "climbing_turn": "descending_turn",
+                        "descending_turn": "climbing_turn"}[kind]  # fmt: skip
+                sign = -sign
+                room = (hi - alt) if sign > 0 else (alt - lo)
+                change = min(room, duration * 600.0 * math.sin(math.radians(gamma)))
+            seg = replace(seg, kind=kind, gamma_deg=gamma, alt_change_ft=max(change, 1.0))
+            alt += sign * seg.alt_change_ft
+        plan.append(seg)
+        if kind in _TURNING:
+            last_turn = seg
+        total += duration
+    return parse_plan(plan)
+
+
+def plan_to_dicts(plan: Iterable[Segment]) -> list[dict]:
+    """A plan as plain dicts (JSON-ready)."""
+    return [asdict(s) for s in plan]
+
+
+@dataclass(frozen=True)
+class LeadAutopilotGains:
+    """Outer loops of the lead, run at the agent rate."""
+
+    k_alt: float = 0.08
+    """Altitude hold: climb rate per ft of altitude error, 1/s."""
+    max_hold_gamma_deg: float = 5.0
+    """Altitude hold: steepest correction, deg."""
+    bank_slew_dps: float = 20.0
+    """Bank target slew rate, deg/s."""
+    gamma_slew_dps: float = 3.0
+    """Flight-path target slew rate, deg/s."""
+
+
+class LeadAutopilot:
+    """Turns the plan into bank and flight-path targets for the lead's native attitude hold."""
+
+    def __init__(self, plan: tuple[Segment, ...], gains: LeadAutopilotGains = LeadAutopilotGains()):
+        self.plan = plan
+        self.gains = gains
+        self._ends = np.cumsum([s.duration_s for s in plan])
+        self.reset(float("nan"))
+
+    def reset(self, alt_ft: float) -> None:
+        """Start the plan at altitude alt_ft, wings level."""
+        self._index = -1
+        self._hold_alt = alt_ft
+        self._seg_start_alt = alt_ft
+        self._phi = 0.0
+        self._gamma = 0.0
+
+    def segment_at(self, t_s: float) -> int:
+        """Index of the segment flown at time t_s (the last one holds after the plan ends)."""
+        return int(min(np.searchsorted(self._ends, t_s, side="right"), len(self.plan) - 1))
+
+    def targets(self, t_s: float, alt_ft: float, vt_fps: float, dt_s: float) -> tuple[float, float]:
+        """(bank, flight-path) targets in rad for time t_s, slewed over dt_s."""
+        index = self.segment_at(t_s)
+        seg = self.plan[index]
+        if index != self._index:
+            self._index = index
+            self._seg_start_alt = alt_ft
+            if seg.climb_sign() == 0.0:
+                self._hold_alt = alt_ft if math.isnan(self._hold_alt) else self._hold_alt
+        g = self.gains
+        sign = seg.climb_sign()
+        level = True
+        if sign:
+            done = (
+                seg.alt_change_ft is not None
+                and sign * (alt_ft - self._seg_start_alt) >= seg.alt_change_ft
+            )
+            if done:
+                self._hold_alt = self._seg_start_alt + sign * seg.alt_change_ft
+            else:
+                level = False
+                gamma_cmd = sign * math.radians(seg.gamma_deg)
+                self._hold_alt = alt_ft
+        if level:
+            climb_rate = g.k_alt * (self._hold_alt - alt_ft)
+            limit = math.radians(g.max_hold_gamma_deg)
+            gamma_cmd = max(-limit, min(limit, math.asin(max(-1, min(1, climb_rate / vt_fps)))))
+        self._phi = _slew(self._phi, seg.signed_bank_rad(), math.radians(g.bank_slew_dps) * dt_s)
+        self._gamma = _slew(self._gamma, gamma_cmd, math.radians(g.gamma_slew_dps) * dt_s)
+        return self._phi, self._gamma
+
+
+def _slew(current: float, target: float, step: float) -> float:
+    return current + max(-step, min(step, target - current))

@@ -1,0 +1,360 @@
+"""The two-ship extended-trail environment: a scripted lead F-16 and an agent-flown chase F-16."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from aircraft.f16 import F16, AircraftState, ControlGains, InitialCondition
+from aircraft.frames import euler_to_dcm
+from aircraft.geometry import Cone, aspect_deg, cone_excursion, range_ft
+from aircraft.lead import LeadAutopilot, PlanConfig, Segment, parse_plan, random_plan
+
+__all__ = ["OBSERVATION_NAMES", "SAFETY_NAMES", "STATE_NAMES", "TrailConfig", "TrailEnv"]
+
+G_FPS2 = 32.174
+FT_PER_RAD_LAT = 20_925_646.0  # WGS84 equatorial radius, ft: placement only, measured after
+
+OBSERVATION_NAMES = (
+    "rel_pos_x", "rel_pos_y", "rel_pos_z",  # lead minus chase, chase body axes, /1000 ft
+    "rel_vel_x", "rel_vel_y", "rel_vel_z",  # lead minus chase, chase body axes, /100 ft/s
+    "range", "aspect", "range_rate", "aspect_rate",
+    "sin_bank", "cos_bank", "load_factor", "roll_rate", "alpha", "speed", "flight_path",
+    "altitude", "energy_diff", "speed_diff",
+    "lead_bank", "lead_load_factor", "cmd_load_factor", "cmd_roll_rate",
+)  # fmt: skip
+SAFETY_NAMES = ("altitude_floor", "separation", "load_factor", "alpha")
+STATE_NAMES = (
+    "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "phi", "theta", "psi",
+    "alt_ft", "vt_fps", "nz",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TrailConfig:
+    """Everything that defines the extended-trail task."""
+
+    sim_hz: int = 120
+    """JSBSim frame rate, Hz (60 or 120)."""
+    agent_hz: int = 10
+    """Agent decision rate, Hz; must divide sim_hz."""
+    episode_s: float = 120.0
+    """Episode length before truncation, s."""
+    cone: Cone = field(default_factory=Cone)
+    """The extended-trail cone."""
+    # Initial conditions, drawn uniformly from these ranges at reset.
+    lead_alt_ft: tuple[float, float] = (12_000.0, 18_000.0)
+    """Lead altitude at reset, ft."""
+    lead_speed_fps: tuple[float, float] = (560.0, 640.0)
+    """Lead true airspeed at reset, ft/s."""
+    range_ft: tuple[float, float] = (800.0, 1200.0)
+    """Initial range, ft."""
+    aspect_deg: tuple[float, float] = (33.0, 42.0)
+    """Initial aspect off the lead's tail, deg."""
+    azimuth_deg: tuple[float, float] = (0.0, 360.0)
+    """Initial position around the tail, deg: 0 right of the lead, 90 below."""
+    speed_offset_fps: tuple[float, float] = (-20.0, 20.0)
+    """Chase speed minus lead speed at reset, ft/s."""
+    plan: PlanConfig = field(default_factory=PlanConfig)
+    """Random lead plans."""
+    # Chase controls.
+    chase_throttle_margin: float = 0.0
+    """Chase throttle (fixed) above its trim value."""
+    lead_autothrottle: bool = False
+    """Whether the lead holds its initial airspeed; off, its throttle stays at trim like the chase's."""
+    max_delta_nz: float = 0.4
+    """Load-factor target change at action +-1, g per agent step."""
+    max_delta_p_rps: float = 0.25
+    """Roll-rate target change at action +-1, rad/s per agent step."""
+    nz_cmd_range: tuple[float, float] = (-1.0, 7.0)
+    """Limits of the load-factor target, g."""
+    p_cmd_max_rps: float = 1.5
+    """Limit of the roll-rate target magnitude, rad/s."""
+    # Safety: soft limits enter the constraint vector, hard limits end the episode.
+    altitude_floor_ft: float = 5_000.0
+    """Soft altitude floor, ft."""
+    ground_ft: float = 200.0
+    """Height above ground that counts as ground impact, ft."""
+    min_separation_ft: float = 300.0
+    """Soft minimum range, ft."""
+    collision_ft: float = 100.0
+    """Range that counts as a collision, ft."""
+    lost_lead_ft: float = 6_000.0
+    """Range at which the lead counts as lost, ft."""
+    nz_soft: tuple[float, float] = (-2.0, 8.0)
+    """Soft load-factor limits, g."""
+    nz_hard: tuple[float, float] = (-4.0, 10.0)
+    """Hard load-factor limits, g."""
+    alpha_soft_deg: float = 25.0
+    """Soft angle-of-attack limit, deg."""
+    alpha_hard_deg: float = 40.0
+    """Hard angle-of-attack limit, deg."""
+    # Reward.
+    w_in_cone: float = 1.0
+    """Reward per step inside the cone."""
+    w_center: float = 0.5
+    """Reward per step at the cone's centre, falling off as a Gaussian."""
+    w_action: float = 0.02
+    """Penalty per unit squared action."""
+    w_safety: float = 1.0
+    """Penalty per unit of soft-constraint violation."""
+    termination_penalty: float = 20.0
+    """Penalty on a hard-limit termination."""
+
+    def __post_init__(self) -> None:
+        if self.sim_hz not in (60, 120) or self.sim_hz % self.agent_hz:
+            raise ValueError(
+                f"sim_hz must be 60 or 120 and a multiple of agent_hz ({self.agent_hz})"
+            )
+
+    @property
+    def substeps(self) -> int:
+        """JSBSim frames per agent step."""
+        return self.sim_hz // self.agent_hz
+
+    @property
+    def max_steps(self) -> int:
+        """Agent steps per episode."""
+        return round(self.episode_s * self.agent_hz)
+
+
+LEAD_GAINS = ControlGains(k_phi=1.0, p_max_rps=0.5, nz_min=-0.5, nz_max=5.0)
+
+
+class TrailEnv(gym.Env):
+    """Fly the chase F-16 in the lead's extended-trail cone for one episode.
+
+    Action: increments of the chase's load-factor and roll-rate targets, in [-1, 1]^2 (scaled by
+    max_delta_nz, max_delta_p_rps), tracked by JSBSim-native loops every frame. Observation:
+    OBSERVATION_NAMES, roughly unit scale. Info: geometry, the safety vector (SAFETY_NAMES,
+    > 0 = violated), both aircraft's states (STATE_NAMES) and, at the end, "termination".
+    """
+
+    metadata = {"render_modes": []}  # noqa: RUF012
+
+    def __init__(
+        self,
+        config: TrailConfig | None = None,
+        lead_plan: Iterable[Segment | Mapping] | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        self.config = config or TrailConfig()
+        self.sim_hz = self.config.sim_hz
+        self.agent_hz = self.config.agent_hz
+        self.user_plan = None if lead_plan is None else parse_plan(lead_plan)
+        self.observation_names = OBSERVATION_NAMES
+        self.safety_names = SAFETY_NAMES
+        self.render_mode = render_mode
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.observation_space = gym.spaces.Box(
+            -np.inf, np.inf, (len(OBSERVATION_NAMES),), np.float32
+        )
+        self.lead = F16(self.config.sim_hz, LEAD_GAINS)
+        self.chase = F16(self.config.sim_hz)
+        self.plan: tuple[Segment, ...] = ()
+        self.autopilot: LeadAutopilot | None = None
+
+    # ---------------------------------------------------------------- reset
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        cfg, rng = self.config, self.np_random
+        u = lambda bounds: float(rng.uniform(*bounds))  # noqa: E731
+        lead_ic = InitialCondition(
+            lat_deg=37.0, lon_deg=-117.0, alt_ft=u(cfg.lead_alt_ft),
+            psi_deg=u((0.0, 360.0)), vt_fps=u(cfg.lead_speed_fps),
+        )  # fmt: skip
+        rng_ft, asp, az = (
+            u(cfg.range_ft),
+            math.radians(u(cfg.aspect_deg)),
+            math.radians(u(cfg.azimuth_deg)),
+        )
+        psi = math.radians(lead_ic.psi_deg)
+        fwd = np.array((math.cos(psi), math.sin(psi), 0.0))
+        right = np.array((-math.sin(psi), math.cos(psi), 0.0))
+        down = np.array((0.0, 0.0, 1.0))
+        offset = rng_ft * (
+            -math.cos(asp) * fwd + math.sin(asp) * (math.cos(az) * right + math.sin(az) * down)
+        )
+        lat = math.radians(lead_ic.lat_deg)
+        chase_ic = InitialCondition(
+            lat_deg=lead_ic.lat_deg + math.degrees(offset[0] / FT_PER_RAD_LAT),
+            lon_deg=lead_ic.lon_deg + math.degrees(offset[1] / (FT_PER_RAD_LAT * math.cos(lat))),
+            alt_ft=lead_ic.alt_ft - offset[2],
+            psi_deg=lead_ic.psi_deg,
+            vt_fps=lead_ic.vt_fps + u(cfg.speed_offset_fps),
+        )
+        self.plan = self.user_plan or random_plan(rng, lead_ic.alt_ft, cfg.plan)
+        self.autopilot = LeadAutopilot(self.plan)
+        self.lead.reset(lead_ic, autothrottle=cfg.lead_autothrottle)
+        self.chase.reset(chase_ic, throttle_margin=cfg.chase_throttle_margin)
+        self.autopilot.reset(lead_ic.alt_ft)
+        self.frame = self.lead.local_frame()
+        self.steps = 0
+        self.nz_cmd, self.p_cmd = 1.0, 0.0
+        self.chase.set_rate_targets(self.nz_cmd, self.p_cmd)
+        self._set_lead_targets()
+        self._read()
+        self._prev_aspect = self._aspect
+        return self._observation(), self._info()
+
+    # ----------------------------------------------------------------- step
+    def step(self, action):
+        cfg = self.config
+        a = np.clip(np.asarray(action, dtype=float).reshape(2), -1.0, 1.0)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {action!r}")
+        self.nz_cmd = min(
+            max(self.nz_cmd + a[0] * cfg.max_delta_nz, cfg.nz_cmd_range[0]), cfg.nz_cmd_range[1]
+        )
+        self.p_cmd = min(
+            max(self.p_cmd + a[1] * cfg.max_delta_p_rps, -cfg.p_cmd_max_rps), cfg.p_cmd_max_rps
+        )
+        self.chase.set_rate_targets(self.nz_cmd, self.p_cmd)
+        self._set_lead_targets()
+        ran = self.lead.run(cfg.substeps) and self.chase.run(cfg.substeps)
+        self.steps += 1
+        self._prev_aspect = self._aspect
+        self._read()
+        termination = "sim_stopped" if not ran else self._termination()
+        obs = self._observation()
+        if termination == "nonfinite" or not np.all(np.isfinite(obs)):
+            termination = "nonfinite"
+            obs = np.zeros_like(obs)
+        if termination == "nonfinite":
+            reward = -cfg.termination_penalty
+        else:
+            reward = self._reward(a) - (cfg.termination_penalty if termination else 0.0)
+        truncated = termination is None and self.steps >= cfg.max_steps
+        info = self._info()
+        if termination is not None:
+            info["termination"] = termination
+        elif truncated:
+            info["termination"] = "time_limit"
+        return obs, _f32(reward), termination is not None, truncated, info
+
+    # -------------------------------------------------------------- helpers
+    @property
+    def t_s(self) -> float:
+        """Seconds since reset."""
+        return self.steps / self.agent_hz
+
+    def _set_lead_targets(self) -> None:
+        assert self.autopilot is not None
+        phi, gamma = self.autopilot.targets(
+            self.t_s, self.lead.value("position/h-sl-ft"), self.lead.value("velocities/vt-fps"),
+            1.0 / self.agent_hz,
+        )  # fmt: skip
+        self.lead.set_attitude_targets(phi, gamma)
+
+    def _read(self) -> None:
+        self.lead_state: AircraftState = self.lead.state(self.frame)
+        self.chase_state: AircraftState = self.chase.state(self.frame)
+        L, C = self.lead_state, self.chase_state
+        self._range = float(range_ft(L.pos, C.pos))
+        self._aspect = float(aspect_deg(L.pos, L.vel, C.pos))
+        self._excursion = float(cone_excursion(L.pos, L.vel, C.pos, self.config.cone))
+
+    def _observation(self) -> np.ndarray:
+        L, C = self.lead_state, self.chase_state
+        body_from_ned = euler_to_dcm(*C.euler).T
+        rel_pos = body_from_ned @ (L.pos - C.pos)
+        rel_vel = body_from_ned @ (L.vel - C.vel)
+        rng = max(self._range, 1e-6)
+        range_rate = float((L.pos - C.pos) @ (L.vel - C.vel)) / rng
+        aspect_rate = (self._aspect - self._prev_aspect) * self.agent_hz
+        e_lead = L.alt_ft + L.vt_fps**2 / (2 * G_FPS2)
+        e_chase = C.alt_ft + C.vt_fps**2 / (2 * G_FPS2)
+        gamma = math.asin(max(-1.0, min(1.0, -C.vel[2] / max(C.vt_fps, 1e-6))))
+        cone = self.config.cone
+        obs = (
+            rel_pos[0] / 1000.0, rel_pos[1] / 1000.0, rel_pos[2] / 1000.0,
+            rel_vel[0] / 100.0, rel_vel[1] / 100.0, rel_vel[2] / 100.0,
+            (rng - cone.center_range_ft) / 500.0,
+            (self._aspect - cone.center_aspect_deg) / 15.0,
+            range_rate / 100.0, aspect_rate / 10.0,
+            math.sin(C.euler[0]), math.cos(C.euler[0]), (C.nz - 1.0) / 3.0, C.p_rps,
+            C.alpha_rad / 0.2, (C.vt_fps - 600.0) / 100.0, gamma / 0.2,
+            (C.alt_ft - 15_000.0) / 5_000.0, (e_lead - e_chase) / 1_000.0,
+            (L.vt_fps - C.vt_fps) / 100.0,
+            L.euler[0], (L.nz - 1.0) / 3.0, (self.nz_cmd - 1.0) / 3.0, self.p_cmd,
+        )  # fmt: skip
+        return np.array(obs, dtype=np.float32)
+
+    def _safety(self) -> np.ndarray:
+        cfg, C = self.config, self.chase_state
+        alpha_deg = math.degrees(C.alpha_rad)
+        return np.array((
+            (cfg.altitude_floor_ft - C.alt_ft) / 1000.0,
+            (cfg.min_separation_ft - self._range) / cfg.min_separation_ft,
+            max(C.nz - cfg.nz_soft[1], cfg.nz_soft[0] - C.nz),
+            (alpha_deg - cfg.alpha_soft_deg) / 10.0,
+        ))  # fmt: skip
+
+    def _termination(self) -> str | None:
+        cfg, L, C = self.config, self.lead_state, self.chase_state
+        values = (*L.pos, *L.vel, *C.pos, *C.vel, C.nz, C.alpha_rad, L.nz)
+        if not all(math.isfinite(v) for v in values):
+            return "nonfinite"
+        if min(C.alt_ft - self.chase.value("position/terrain-elevation-asl-ft"),
+               L.alt_ft - self.lead.value("position/terrain-elevation-asl-ft")) < cfg.ground_ft:  # fmt: skip
+            return "ground"
+        if self._range < cfg.collision_ft:
+            return "collision"
+        if self._range > cfg.lost_lead_ft:
+            return "lost_lead"
+        if not cfg.nz_hard[0] <= C.nz <= cfg.nz_hard[1]:
+            return "over_g"
+        if math.degrees(C.alpha_rad) > cfg.alpha_hard_deg:
+            return "alpha"
+        if C.fuel_lbs <= 0.0:
+            return "fuel"
+        return None
+
+    def _reward(self, action: np.ndarray) -> float:
+        cfg, cone = self.config, self.config.cone
+        da = (self._aspect - cone.center_aspect_deg) / (
+            0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
+        )
+        dr = (self._range - cone.center_range_ft) / (0.5 * (cone.max_range_ft - cone.min_range_ft))
+        in_cone = self._excursion == 0.0
+        safety = self._safety()
+        safety_cost = float(np.sum(np.maximum(safety, 0.0)))
+        return (
+            cfg.w_in_cone * in_cone
+            + cfg.w_center * math.exp(-0.5 * (da * da + dr * dr))
+            - cfg.w_action * float(action @ action)
+            - cfg.w_safety * safety_cost
+        )
+
+    def _info(self) -> dict[str, Any]:
+        L, C = self.lead_state, self.chase_state
+        return {
+            "t_s": self.t_s,
+            "range_ft": _f32(self._range),
+            "aspect_deg": _f32(self._aspect),
+            "in_cone": self._excursion == 0.0,
+            "cone_excursion": _f32(self._excursion),
+            "safety": self._safety(),
+            "lead": _state_vector(L),
+            "chase": _state_vector(C),
+            "cmd": (self.nz_cmd, self.p_cmd),
+        }
+
+
+def _f32(x: float) -> float:
+    """A scalar at float32 precision, like the observations.
+
+    A reused FDM's trim can land one float64 ulp away from a fresh one's (JSBSim keeps some
+    internal state across resets); reported scalars carry no such noise.
+    """
+    return float(np.float32(x))
+
+
+def _state_vector(s: AircraftState) -> np.ndarray:
+    """An aircraft's state as one vector, in STATE_NAMES order."""
+    return np.concatenate((s.pos, s.vel, s.euler, (s.alt_ft, s.vt_fps, s.nz)))

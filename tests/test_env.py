@@ -1,0 +1,118 @@
+"""The extended-trail env: API conformance, determinism, reset reuse, safety terminations."""
+
+import math
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import aircraft
+from aircraft import OBSERVATION_NAMES, SAFETY_NAMES, TrailConfig, TrailEnv
+
+
+def _fly(env, actions, seed):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for a in actions:
+        obs, *_ = env.step(a)
+        out.append(obs)
+    return np.array(out)
+
+
+def test_check_env_and_registration():
+    env = gymnasium.make(aircraft.ENV_ID)
+    check_env(env.unwrapped, skip_render_check=True)
+    u = env.unwrapped
+    assert (u.sim_hz, u.agent_hz) == (120, 10)
+    assert len(u.observation_names) == env.observation_space.shape[0] == len(OBSERVATION_NAMES)
+
+
+def test_same_seed_same_actions_identical():
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 2)).astype(np.float32)
+    a = _fly(TrailEnv(), actions, seed=5)
+    b = _fly(TrailEnv(), actions, seed=5)
+    np.testing.assert_array_equal(a, b)
+    c = _fly(TrailEnv(), actions, seed=6)
+    assert not np.array_equal(a, c)
+
+
+def test_reset_reuse_equals_fresh_env():
+    actions = np.random.default_rng(1).uniform(-1, 1, (40, 2)).astype(np.float32)
+    used = TrailEnv()
+    _fly(used, actions[::-1], seed=11)  # a different history first
+    np.testing.assert_array_equal(_fly(used, actions, seed=3), _fly(TrailEnv(), actions, seed=3))
+
+
+def test_reset_starts_inside_the_cone_and_info_is_complete():
+    env = TrailEnv()
+    for seed in range(5):
+        obs, info = env.reset(seed=seed)
+        assert info["in_cone"], (seed, info["range_ft"], info["aspect_deg"])
+        assert np.all(np.isfinite(obs)) and obs.dtype == np.float32
+        assert np.all(np.abs(obs) < 5), dict(zip(OBSERVATION_NAMES, obs, strict=False))
+    _, reward, terminated, truncated, info = env.step(np.zeros(2))
+    assert {"range_ft", "aspect_deg", "in_cone", "safety", "lead", "chase", "cmd"} <= set(info)
+    assert info["safety"].shape == (len(SAFETY_NAMES),)
+    assert info["lead"].shape == info["chase"].shape == (len(aircraft.STATE_NAMES),)
+    assert np.isfinite(reward) and not terminated and not truncated
+
+
+def test_state_readout_matches_jsbsim_ned_velocity():
+    env = TrailEnv()
+    env.reset(seed=2)
+    for _ in range(30):
+        env.step(np.array([0.3, 0.2]))
+    # At the frame's origin the episode frame is JSBSim's local NED.
+    chase = env.chase
+    state = chase.state(chase.local_frame())
+    jsb = [chase.fdm[f"velocities/v-{d}-fps"] for d in ("north", "east", "down")]
+    np.testing.assert_allclose(state.vel, jsb, atol=1e-6)
+    euler = [chase.fdm[f"attitude/{a}-rad"] for a in ("phi", "theta", "psi")]
+    np.testing.assert_allclose(state.euler, euler, atol=1e-9)
+    # Position differences over one agent step agree with the velocity.
+    p0, v0 = env.chase_state.pos, env.chase_state.vel
+    env.step(np.zeros(2))
+    v1 = env.chase_state.vel
+    np.testing.assert_allclose((env.chase_state.pos - p0) * env.agent_hz, (v0 + v1) / 2, atol=2.0)
+
+
+def test_truncation_after_the_episode():
+    env = TrailEnv(TrailConfig(episode_s=2.0))
+    env.reset(seed=0)
+    for _ in range(19):
+        assert not env.step(np.zeros(2))[3]
+    _, _, terminated, truncated, info = env.step(np.zeros(2))
+    assert truncated and not terminated and info["termination"] == "time_limit"
+
+
+def test_ground_impact_ends_episode_with_reason():
+    cfg = TrailConfig(lead_alt_ft=(2_000.0, 2_000.0), altitude_floor_ft=5_000.0)
+    env = TrailEnv(cfg)
+    env.reset(seed=0)
+    for _ in range(cfg.max_steps):
+        obs, reward, terminated, truncated, info = env.step(np.array([-1.0, 0.0]))  # push over
+        if terminated or truncated:
+            break
+    assert terminated and info["termination"] == "ground"
+    assert np.all(np.isfinite(obs)) and math.isfinite(reward)
+
+
+def test_nonfinite_state_ends_episode_instead_of_raising():
+    env = TrailEnv()
+    env.reset(seed=0)
+    env.chase.fdm["ap/nz-target-set"] = float("nan")
+    env.chase.fdm["ap/k-nz"] = float("nan")
+    env.step(np.zeros(2))
+    env.nz_cmd = float("nan")  # what a diverged inner loop would leave behind
+    for _ in range(50):
+        obs, reward, terminated, _, info = env.step(np.zeros(2))
+        if terminated:
+            break
+    assert terminated and info["termination"] == "nonfinite"
+    assert np.all(np.isfinite(obs)) and math.isfinite(reward)
+
+
+def test_bad_config_rejected():
+    with pytest.raises(ValueError, match="sim_hz"):
+        TrailConfig(sim_hz=100)
