@@ -1,0 +1,1 @@
+"""The CCW-Net method, domain-free: concept module, heads, attribution, mediation, trainer."""
