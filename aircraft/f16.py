@@ -192,12 +192,11 @@ class F16:
         `autothrottle`, which then holds the initial airspeed.
         """
         fdm = self.fdm
-        # JSBSim converts each IC setting using the others already set, so the last episode's
-        # values would leak into this one's rounding (one ulp of ECEF position, enough to break
-        # reset-equals-fresh): pass twice through a fixed IC first, which lands exactly on it.
-        self._set_ic(InitialCondition())
-        self._set_ic(InitialCondition())
-        self._set_ic(ic)
+        # JSBSim converts each IC setting through the others already held (and its trim writes
+        # its solution back into them), so the last episode leaks into this one's rounding:
+        # two passes through a fixed IC land on exactly the same IC whatever came before.
+        for step in (InitialCondition(), InitialCondition(), ic):
+            self._set_ic(step)
         fdm.reset_to_initial_conditions(0)
 
         # After the reset: JSBSim's reset restores every <property value=...> to its XML default.
@@ -254,6 +253,18 @@ class F16:
 
     def _set_ic(self, ic: InitialCondition) -> None:
         fdm = self.fdm
+        # Clear what the last trim left (alpha, beta, rates) and the spurious ~1e-13 ft/s "wind"
+        # the IC's velocity conversions accumulate.
+        for name in (
+            "ic/alpha-deg",
+            "ic/beta-deg",
+            "ic/p-rad_sec",
+            "ic/q-rad_sec",
+            "ic/r-rad_sec",
+            "ic/terrain-elevation-ft",
+            "ic/vw-mag-fps",
+        ):
+            fdm[name] = 0.0
         fdm["ic/lat-geod-deg"] = ic.lat_deg
         fdm["ic/long-gc-deg"] = ic.lon_deg
         fdm["ic/h-sl-ft"] = ic.alt_ft

@@ -235,7 +235,7 @@ class TrailEnv(gym.Env):
             info["termination"] = termination
         elif truncated:
             info["termination"] = "time_limit"
-        return obs, _f32(reward), termination is not None, truncated, info
+        return obs, float(reward), termination is not None, truncated, info
 
     # -------------------------------------------------------------- helpers
     @property
@@ -335,24 +335,15 @@ class TrailEnv(gym.Env):
         L, C = self.lead_state, self.chase_state
         return {
             "t_s": self.t_s,
-            "range_ft": _f32(self._range),
-            "aspect_deg": _f32(self._aspect),
+            "range_ft": self._range,
+            "aspect_deg": self._aspect,
             "in_cone": self._excursion == 0.0,
-            "cone_excursion": _f32(self._excursion),
+            "cone_excursion": self._excursion,
             "safety": self._safety(),
             "lead": _state_vector(L),
             "chase": _state_vector(C),
             "cmd": (self.nz_cmd, self.p_cmd),
         }
-
-
-def _f32(x: float) -> float:
-    """A scalar at float32 precision, like the observations.
-
-    A reused FDM's trim can land one float64 ulp away from a fresh one's (JSBSim keeps some
-    internal state across resets); reported scalars carry no such noise.
-    """
-    return float(np.float32(x))
 
 
 def _state_vector(s: AircraftState) -> np.ndarray:

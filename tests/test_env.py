@@ -37,11 +37,22 @@ def test_same_seed_same_actions_identical():
     assert not np.array_equal(a, c)
 
 
+def _fly_logged(env, actions, seed):
+    """Observations, rewards and reported geometry of one seeded flight."""
+    obs, info = env.reset(seed=seed)
+    log = [(obs.tolist(), 0.0, info["range_ft"], info["aspect_deg"])]
+    for a in actions:
+        obs, reward, _, _, info = env.step(a)
+        log.append((obs.tolist(), reward, info["range_ft"], info["aspect_deg"]))
+    return log
+
+
 def test_reset_reuse_equals_fresh_env():
     actions = np.random.default_rng(1).uniform(-1, 1, (40, 2)).astype(np.float32)
     used = TrailEnv()
-    _fly(used, actions[::-1], seed=11)  # a different history first
-    np.testing.assert_array_equal(_fly(used, actions, seed=3), _fly(TrailEnv(), actions, seed=3))
+    for seed in (11, None, 7):  # a different, hard-flown history first
+        _fly(used, np.ones((30, 2), dtype=np.float32), seed=seed)
+    assert _fly_logged(used, actions, seed=3) == _fly_logged(TrailEnv(), actions, seed=3)
 
 
 def test_reset_starts_inside_the_cone_and_info_is_complete():
