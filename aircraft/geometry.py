@@ -107,11 +107,11 @@ def nose_vector(phi: np.ndarray, theta: np.ndarray, psi: np.ndarray) -> np.ndarr
 
     Roll does not move the nose; phi is accepted so that callers pass the full attitude.
     """
-    theta = np.asarray(theta, dtype=float)
-    psi = np.asarray(psi, dtype=float)
-    phi = np.asarray(phi, dtype=float)
-    ct = np.cos(theta) + 0.0 * phi
-    return np.stack((ct * np.cos(psi), ct * np.sin(psi), -np.sin(theta) + 0.0 * phi), axis=-1)
+    _, theta, psi = np.broadcast_arrays(
+        np.asarray(phi, dtype=float), np.asarray(theta, dtype=float), np.asarray(psi, dtype=float)
+    )
+    ct = np.cos(theta)
+    return np.stack((ct * np.cos(psi), ct * np.sin(psi), -np.sin(theta)), axis=-1)
 
 
 def pursuit_angle_deg(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -156,11 +156,6 @@ def random_plan(
             last_turn = seg
         total += duration
     return parse_plan(plan)
-
-
-def plan_to_dicts(plan: Iterable[Segment]) -> list[dict]:
-    """A plan as plain dicts (JSON-ready)."""
-    return [asdict(s) for s in plan]
 
 
 @dataclass(frozen=True)

@@ -258,6 +258,7 @@ class TrailEnv(gym.Env):
         self._range = float(range_ft(L.pos, C.pos))
         self._aspect = float(aspect_deg(L.pos, L.vel, C.pos))
         self._excursion = float(cone_excursion(L.pos, L.vel, C.pos, self.config.cone))
+        self._safety_values = self._safety()
 
     def _observation(self) -> np.ndarray:
         L, C = self.lead_state, self.chase_state
@@ -322,8 +323,7 @@ class TrailEnv(gym.Env):
         )
         dr = (self._range - cone.center_range_ft) / (0.5 * (cone.max_range_ft - cone.min_range_ft))
         in_cone = self._excursion == 0.0
-        safety = self._safety()
-        safety_cost = float(np.sum(np.maximum(safety, 0.0)))
+        safety_cost = float(np.sum(np.maximum(self._safety_values, 0.0)))
         return (
             cfg.w_in_cone * in_cone
             + cfg.w_center * math.exp(-0.5 * (da * da + dr * dr))
@@ -339,7 +339,7 @@ class TrailEnv(gym.Env):
             "aspect_deg": self._aspect,
             "in_cone": self._excursion == 0.0,
             "cone_excursion": self._excursion,
-            "safety": self._safety(),
+            "safety": self._safety_values.copy(),
             "lead": _state_vector(L),
             "chase": _state_vector(C),
             "cmd": (self.nz_cmd, self.p_cmd),

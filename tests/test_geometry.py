@@ -85,6 +85,7 @@ def test_nose_vector_and_flight_path(psi):
     assert flight_path_deg(600 * up) == pytest.approx(30.0)
     assert flight_path_deg(600 * fwd) == pytest.approx(0.0)
     assert flight_path_deg(np.array([600 * fwd, 600 * nose_vector(0, -0.2, 0.0)]))[1] < 0
+    assert nose_vector(np.zeros(4), 0.1, math.radians(psi)).shape == (4, 3)
 
 
 @pytest.mark.parametrize("psi", HEADINGS)
