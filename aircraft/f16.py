@@ -10,6 +10,7 @@ import re
 import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import NamedTuple
 
 import jsbsim
 import numpy as np
@@ -23,6 +24,17 @@ _MODEL = "f16ccw"
 # JSBSim prints a banner when an FDM is built unless told otherwise before that.
 os.environ.setdefault("JSBSIM_DEBUG", "0")
 _FULL_TANKS_LBS = (1500.0, 1500.0)
+
+
+# What `state` reads, in the order it unpacks them.
+_STATE_PROPERTIES = (
+    "position/ecef-x-ft", "position/ecef-y-ft", "position/ecef-z-ft",
+    "velocities/ecef-x-fps", "velocities/ecef-y-fps", "velocities/ecef-z-fps",
+    "position/lat-geod-rad", "position/long-gc-rad",
+    "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
+    "position/h-sl-ft", "velocities/vt-fps", "accelerations/Nz", "velocities/p-rad_sec",
+    "aero/alpha-rad", "propulsion/total-fuel-lbs",
+)  # fmt: skip
 
 
 class TrimError(RuntimeError):
@@ -89,8 +101,7 @@ class ControlGains:
         }
 
 
-@dataclass(frozen=True)
-class AircraftState:
+class AircraftState(NamedTuple):
     """One aircraft's state; vectors are in the episode's local NED frame (ft, ft/s, rad)."""
 
     pos: np.ndarray
@@ -111,6 +122,8 @@ class AircraftState:
     """Angle of attack, rad."""
     fuel_lbs: float
     """Fuel on board, lb."""
+    body_to_frame: np.ndarray
+    """3x3 rotation whose columns are the body axes in the frame (the DCM of `euler`)."""
 
 
 def _model_root() -> Path:
@@ -163,21 +176,17 @@ class F16:
         pm = self.fdm.get_property_manager()
         self._node = {}
         for name in (
-            "position/ecef-x-ft", "position/ecef-y-ft", "position/ecef-z-ft",
-            "velocities/ecef-x-fps", "velocities/ecef-y-fps", "velocities/ecef-z-fps",
-            "position/lat-geod-rad", "position/long-gc-rad", "position/h-sl-ft",
-            "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
-            "velocities/vt-fps", "accelerations/Nz", "velocities/p-rad_sec", "aero/alpha-rad",
-            "propulsion/total-fuel-lbs", "position/terrain-elevation-asl-ft",
-            "ap/mode", "ap/nz-target-set", "ap/p-target-set-rps",
-            "ap/phi-target-rad", "ap/gamma-target-rad", "ap/vt-target-fps", "ap/autothrottle",
-            "ap/throttle-base", "ap/engaged", "fcs/throttle-cmd-norm",
+            *_STATE_PROPERTIES,
+            "position/terrain-elevation-asl-ft", "ap/mode", "ap/nz-target-set",
+            "ap/p-target-set-rps", "ap/phi-target-rad", "ap/gamma-target-rad", "ap/vt-target-fps",
+            "ap/autothrottle", "ap/throttle-base", "ap/engaged", "fcs/throttle-cmd-norm",
         ):  # fmt: skip
             node = pm.get_node(name, False)
             if node is None:
                 raise RuntimeError(f"JSBSim property {name} is missing from the {_MODEL} model")
             self._node[name] = node
         self._get = {k: n.get_double_value for k, n in self._node.items()}
+        self._state_getters = tuple(self._get[name] for name in _STATE_PROPERTIES)
         self._set = {k: n.set_double_value for k, n in self._node.items()}
         # Every reset then takes the same path: reset_to_initial_conditions, never a first run_ic.
         self.fdm.run_ic()
@@ -288,7 +297,10 @@ class F16:
     def run(self, substeps: int) -> bool:
         """Advance `substeps` simulation frames; False if JSBSim stopped."""
         run = self.fdm.run
-        return all(run() for _ in range(substeps))
+        for _ in range(substeps):  # noqa: SIM110 - a generator costs ~0.3 us a frame here
+            if not run():
+                return False
+        return True
 
     def value(self, name: str) -> float:
         """A cached property's value."""
@@ -311,21 +323,16 @@ class F16:
 
     def state(self, frame: LocalFrame) -> AircraftState:
         """The state with vectors and Euler angles expressed in `frame`."""
-        g = self.value
-        pos, vel = self.ecef()
+        (x, y, z, vx, vy, vz, lat, lon, phi, theta, psi, alt, vt, nz, p, alpha, fuel) = [
+            get() for get in self._state_getters
+        ]
         # Body -> this aircraft's own NED -> ECEF -> the episode frame, so that positions,
         # velocities and attitude all share one frame however far the aircraft has flown.
-        here = ned_from_ecef(g("position/lat-geod-rad"), g("position/long-gc-rad"))
-        body = euler_to_dcm(g("attitude/phi-rad"), g("attitude/theta-rad"), g("attitude/psi-rad"))
-        euler = dcm_to_euler(frame.rotation @ here.T @ body)
+        rot = frame.rotation
+        body_to_frame = rot @ ned_from_ecef(lat, lon).T @ euler_to_dcm(phi, theta, psi)
         return AircraftState(
-            pos=frame.rotation @ (pos - frame.origin),
-            vel=frame.rotation @ vel,
-            euler=euler,
-            alt_ft=g("position/h-sl-ft"),
-            vt_fps=g("velocities/vt-fps"),
-            nz=g("accelerations/Nz"),
-            p_rps=g("velocities/p-rad_sec"),
-            alpha_rad=g("aero/alpha-rad"),
-            fuel_lbs=g("propulsion/total-fuel-lbs"),
-        )
+            rot @ (np.array((x, y, z)) - frame.origin),
+            rot @ np.array((vx, vy, vz)),
+            dcm_to_euler(body_to_frame),
+            alt, vt, nz, p, alpha, fuel, body_to_frame,
+        )  # fmt: skip

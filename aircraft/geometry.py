@@ -13,6 +13,7 @@ import numpy as np
 __all__ = [
     "Cone",
     "aspect_deg",
+    "band_excursion",
     "cone_excursion",
     "flight_path_deg",
     "in_cone",
@@ -48,12 +49,14 @@ class Cone:
         return 0.5 * (self.min_range_ft + self.max_range_ft)
 
 
+# Written with array methods rather than np.sum/np.clip: the env calls these on single (3,)
+# vectors every step, where numpy's function wrappers cost more than the arithmetic.
 def _norm(v: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.sum(v * v, axis=-1))
+    return np.sqrt((v * v).sum(-1))
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.sum(a * b, axis=-1)
+    return (a * b).sum(-1)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -73,9 +76,10 @@ def aspect_deg(lead_pos: np.ndarray, lead_vel: np.ndarray, chase_pos: np.ndarray
     """
     rel = np.asarray(chase_pos) - np.asarray(lead_pos)
     tail = -np.asarray(lead_vel, dtype=float)
-    denom = _norm(rel) * _norm(tail)
-    cos = np.where(denom > _TINY, _dot(rel, tail) / np.maximum(denom, _TINY), 0.0)
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    # |rel . tail| <= |rel| |tail|, so the dot is exactly 0 wherever the denominator is.
+    denom = np.sqrt(_dot(rel, rel) * _dot(tail, tail))
+    cos = _dot(rel, tail) / np.maximum(denom, _TINY)
+    return np.degrees(np.arccos(cos.clip(-1.0, 1.0)))
 
 
 def in_cone(
@@ -93,8 +97,13 @@ def cone_excursion(
     max(aspect overshoot / aspect band width, range overshoot / range band width), so that an
     excursion of 1 is one band width outside in the worse of the two coordinates.
     """
-    asp = aspect_deg(lead_pos, lead_vel, chase_pos)
-    rng = range_ft(lead_pos, chase_pos)
+    return band_excursion(
+        aspect_deg(lead_pos, lead_vel, chase_pos), range_ft(lead_pos, chase_pos), cone
+    )
+
+
+def band_excursion(asp: np.ndarray, rng: np.ndarray, cone: Cone = Cone()) -> np.ndarray:
+    """`cone_excursion` from an aspect (deg) and a range (ft) already computed."""
     asp_out = np.maximum(cone.min_aspect_deg - asp, asp - cone.max_aspect_deg)
     rng_out = np.maximum(cone.min_range_ft - rng, rng - cone.max_range_ft)
     width_a = cone.max_aspect_deg - cone.min_aspect_deg
@@ -139,4 +148,4 @@ def flight_path_deg(vel: np.ndarray) -> np.ndarray:
     """Flight-path angle asin(-v_down / |v|), deg: > 0 climbing; 0 (Dive downstream) at rest."""
     vel = np.asarray(vel, dtype=float)
     speed = _norm(vel)
-    return np.degrees(np.arcsin(np.clip(-vel[..., 2] / np.maximum(speed, _TINY), -1.0, 1.0)))
+    return np.degrees(np.arcsin((-vel[..., 2] / np.maximum(speed, _TINY)).clip(-1.0, 1.0)))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import bisect
+import itertools
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
@@ -178,7 +180,7 @@ class LeadAutopilot:
     def __init__(self, plan: tuple[Segment, ...], gains: LeadAutopilotGains = LeadAutopilotGains()):
         self.plan = plan
         self.gains = gains
-        self._ends = np.cumsum([s.duration_s for s in plan])
+        self._ends = list(itertools.accumulate(s.duration_s for s in plan))
         self.reset(float("nan"))
 
     def reset(self, alt_ft: float) -> None:
@@ -191,7 +193,7 @@ class LeadAutopilot:
 
     def segment_at(self, t_s: float) -> int:
         """Index of the segment flown at time t_s (the last one holds after the plan ends)."""
-        return int(min(np.searchsorted(self._ends, t_s, side="right"), len(self.plan) - 1))
+        return min(bisect.bisect_right(self._ends, t_s), len(self.plan) - 1)
 
     def targets(self, t_s: float, alt_ft: float, vt_fps: float, dt_s: float) -> tuple[float, float]:
         """(bank, flight-path) targets in rad for time t_s, slewed over dt_s."""

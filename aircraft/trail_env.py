@@ -11,8 +11,7 @@ import gymnasium as gym
 import numpy as np
 
 from aircraft.f16 import F16, AircraftState, ControlGains, InitialCondition
-from aircraft.frames import euler_to_dcm
-from aircraft.geometry import Cone, aspect_deg, cone_excursion, range_ft
+from aircraft.geometry import Cone, aspect_deg, band_excursion, range_ft
 from aircraft.lead import LeadAutopilot, PlanConfig, Segment, parse_plan, random_plan
 
 __all__ = ["OBSERVATION_NAMES", "SAFETY_NAMES", "STATE_NAMES", "TrailConfig", "TrailEnv"]
@@ -205,14 +204,14 @@ class TrailEnv(gym.Env):
     # ----------------------------------------------------------------- step
     def step(self, action):
         cfg = self.config
-        a = np.clip(np.asarray(action, dtype=float).reshape(2), -1.0, 1.0)
-        if not np.all(np.isfinite(a)):
+        a_nz, a_p = np.asarray(action, dtype=float).reshape(2).tolist()
+        if not (math.isfinite(a_nz) and math.isfinite(a_p)):
             raise ValueError(f"action must be finite, got {action!r}")
-        self.nz_cmd = min(
-            max(self.nz_cmd + a[0] * cfg.max_delta_nz, cfg.nz_cmd_range[0]), cfg.nz_cmd_range[1]
-        )
-        self.p_cmd = min(
-            max(self.p_cmd + a[1] * cfg.max_delta_p_rps, -cfg.p_cmd_max_rps), cfg.p_cmd_max_rps
+        a_nz, a_p = _clip(a_nz, -1.0, 1.0), _clip(a_p, -1.0, 1.0)
+        lo, hi = cfg.nz_cmd_range
+        self.nz_cmd = _clip(self.nz_cmd + a_nz * cfg.max_delta_nz, lo, hi)
+        self.p_cmd = _clip(
+            self.p_cmd + a_p * cfg.max_delta_p_rps, -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps
         )
         self.chase.set_rate_targets(self.nz_cmd, self.p_cmd)
         self._set_lead_targets()
@@ -222,13 +221,14 @@ class TrailEnv(gym.Env):
         self._read()
         termination = "sim_stopped" if not ran else self._termination()
         obs = self._observation()
-        if termination == "nonfinite" or not np.all(np.isfinite(obs)):
+        if termination == "nonfinite" or not math.isfinite(float(obs.sum())):
             termination = "nonfinite"
             obs = np.zeros_like(obs)
         if termination == "nonfinite":
             reward = -cfg.termination_penalty
         else:
-            reward = self._reward(a) - (cfg.termination_penalty if termination else 0.0)
+            penalty = cfg.termination_penalty if termination else 0.0
+            reward = self._reward(a_nz * a_nz + a_p * a_p) - penalty
         truncated = termination is None and self.steps >= cfg.max_steps
         info = self._info()
         if termination is not None:
@@ -257,12 +257,12 @@ class TrailEnv(gym.Env):
         L, C = self.lead_state, self.chase_state
         self._range = float(range_ft(L.pos, C.pos))
         self._aspect = float(aspect_deg(L.pos, L.vel, C.pos))
-        self._excursion = float(cone_excursion(L.pos, L.vel, C.pos, self.config.cone))
+        self._excursion = float(band_excursion(self._aspect, self._range, self.config.cone))
         self._safety_values = self._safety()
 
     def _observation(self) -> np.ndarray:
         L, C = self.lead_state, self.chase_state
-        body_from_ned = euler_to_dcm(*C.euler).T
+        body_from_ned = C.body_to_frame.T
         rel_pos = body_from_ned @ (L.pos - C.pos)
         rel_vel = body_from_ned @ (L.vel - C.vel)
         rng = max(self._range, 1e-6)
@@ -298,8 +298,9 @@ class TrailEnv(gym.Env):
 
     def _termination(self) -> str | None:
         cfg, L, C = self.config, self.lead_state, self.chase_state
-        values = (*L.pos, *L.vel, *C.pos, *C.vel, C.nz, C.alpha_rad, L.nz)
-        if not all(math.isfinite(v) for v in values):
+        # A sum is finite only if every term is (NaN and inf propagate).
+        total = L.pos.sum() + L.vel.sum() + C.pos.sum() + C.vel.sum() + C.nz + C.alpha_rad + L.nz
+        if not math.isfinite(float(total)):
             return "nonfinite"
         if min(C.alt_ft - self.chase.value("position/terrain-elevation-asl-ft"),
                L.alt_ft - self.lead.value("position/terrain-elevation-asl-ft")) < cfg.ground_ft:  # fmt: skip
@@ -316,7 +317,7 @@ class TrailEnv(gym.Env):
             return "fuel"
         return None
 
-    def _reward(self, action: np.ndarray) -> float:
+    def _reward(self, action_sq: float) -> float:
         cfg, cone = self.config, self.config.cone
         da = (self._aspect - cone.center_aspect_deg) / (
             0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
@@ -327,7 +328,7 @@ class TrailEnv(gym.Env):
         return (
             cfg.w_in_cone * in_cone
             + cfg.w_center * math.exp(-0.5 * (da * da + dr * dr))
-            - cfg.w_action * float(action @ action)
+            - cfg.w_action * action_sq
             - cfg.w_safety * safety_cost
         )
 
@@ -344,6 +345,10 @@ class TrailEnv(gym.Env):
             "chase": _state_vector(C),
             "cmd": (self.nz_cmd, self.p_cmd),
         }
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
 
 
 def _state_vector(s: AircraftState) -> np.ndarray:
