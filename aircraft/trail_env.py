@@ -62,8 +62,11 @@ class TrailConfig:
     plan: PlanConfig = field(default_factory=PlanConfig)
     """Random lead plans."""
     # Chase controls.
-    chase_throttle_margin: float = 0.0
+    chase_throttle_margin: float = 0.03
     """Chase throttle (fixed) above its trim value."""
+    lead_throttle_margin: float = 0.03
+    """Lead throttle above its trim value, when it has no autothrottle. Equal margins give both
+    aircraft the same excess power, so neither out-runs the other by energy alone."""
     lead_autothrottle: bool = False
     """Whether the lead holds its initial airspeed; off, its throttle stays at trim like the chase's."""
     max_delta_nz: float = 0.4
@@ -189,7 +192,9 @@ class TrailEnv(gym.Env):
         )
         self.plan = self.user_plan or random_plan(rng, lead_ic.alt_ft, cfg.plan)
         self.autopilot = LeadAutopilot(self.plan)
-        self.lead.reset(lead_ic, autothrottle=cfg.lead_autothrottle)
+        self.lead.reset(
+            lead_ic, throttle_margin=cfg.lead_throttle_margin, autothrottle=cfg.lead_autothrottle
+        )
         self.chase.reset(chase_ic, throttle_margin=cfg.chase_throttle_margin)
         self.autopilot.reset(lead_ic.alt_ft)
         self.frame = self.lead.local_frame()

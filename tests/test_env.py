@@ -9,6 +9,7 @@ from gymnasium.utils.env_checker import check_env
 
 import aircraft
 from aircraft import OBSERVATION_NAMES, SAFETY_NAMES, TrailConfig, TrailEnv
+from aircraft.f16 import F16, InitialCondition, TrimError
 
 
 def _fly(env, actions, seed):
@@ -127,3 +128,8 @@ def test_nonfinite_state_ends_episode_instead_of_raising():
 def test_bad_config_rejected():
     with pytest.raises(ValueError, match="sim_hz"):
         TrailConfig(sim_hz=100)
+
+
+def test_untrimmable_condition_raises_trim_error():
+    with pytest.raises(TrimError, match="trim failed at 45000 ft, 150 ft/s"):
+        F16().reset(InitialCondition(alt_ft=45_000.0, vt_fps=150.0))

@@ -55,12 +55,17 @@ def test_random_plan_is_seeded_and_covers_the_episode():
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_lead_flies_generated_plans_stably(seed):
-    env = aircraft.TrailEnv()
+    env = aircraft.TrailEnv(aircraft.TrailConfig(lost_lead_ft=1e12))  # the chase flies on too
     env.reset(seed=seed)
-    lo, hi = env.config.plan.alt_band_ft
+    # The altitudes the plan levels off at, from its own climbs and descents.
+    levels = [env.lead_state.alt_ft]
+    for seg in env.plan:
+        if seg.climb_sign():
+            levels.append(levels[-1] + seg.climb_sign() * seg.alt_change_ft)
     bank_errors, alts, steady = [], [], 0
     for _ in range(env.config.max_steps):
-        env.step(np.zeros(2))  # the chase may get lost; the lead flies on
+        _, _, terminated, _, _ = env.step(np.zeros(2))
+        assert not terminated
         lead = env.lead_state
         assert np.all(np.isfinite(lead.pos)) and np.all(np.isfinite(lead.vel))
         phi_target = env.lead.value("ap/phi-target-rad")
@@ -69,8 +74,13 @@ def test_lead_flies_generated_plans_stably(seed):
         if steady > 20:  # 2 s past the end of the bank slew
             bank_errors.append(abs(lead.euler[0] - phi_target))
         alts.append(lead.alt_ft)
+    assert len(bank_errors) > 300
     assert np.percentile(np.degrees(bank_errors), 95) < 5.0
-    assert lo - 1500 < min(alts) and max(alts) < hi + 1500
+    assert min(levels) - 400 < min(alts) and max(alts) < max(levels) + 400, (
+        levels,
+        min(alts),
+        max(alts),
+    )
 
 
 def test_user_plan_is_flown():
