@@ -1,8 +1,11 @@
 """Env steps per second against the bare JSBSim bound, measured in the same process.
 
 The bound is two FDMs stepping run() for the same number of frames as the env: once with the
-stock bundled f16 and once with the project's model (the f16 plus its native control laws).
-The ratios say how much of the env's time is JSBSim itself.
+stock bundled f16, and once with the env's own FDMs as it flies them (the f16 plus the native
+control laws, the lead in attitude hold).
+The ratios say how much of the env's time is JSBSim itself. The env is flown by the teacher
+(whole episodes, as training does); its actions are computed outside the timed calls, and
+resets are timed apart and then charged once per full episode.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import jsbsim
 import numpy as np
 
 import aircraft
-from aircraft.f16 import F16, InitialCondition
+from aircraft.teacher import Teacher
 
 
 def _bare_seconds(fdms: list, frames: int) -> float:
@@ -42,22 +45,30 @@ def _stock_fdms(sim_hz: int) -> list:
     return fdms
 
 
-def _project_fdms(sim_hz: int) -> list:
-    planes = [F16(sim_hz) for _ in range(2)]
-    for plane in planes:
-        plane.reset(InitialCondition())
-    return [plane.fdm for plane in planes]
-
-
-def _env_seconds(env, steps: int, rng: np.random.Generator) -> float:
+def _project_fdms() -> list:
+    """The env's own two FDMs, configured as the env flies them (the lead in attitude hold)."""
+    env = aircraft.TrailEnv()
     env.reset(seed=0)
-    actions = rng.uniform(-0.1, 0.1, size=(steps, 2)).astype(np.float32)
-    start = time.perf_counter()
+    env.lead.set_attitude_targets(0.0, 0.0)
+    env.chase.set_rate_targets(1.0, 0.0)
+    return [env.lead.fdm, env.chase.fdm]
+
+
+def _env_seconds(env, steps: int) -> tuple[float, list[float]]:
+    """Seconds inside env.step over `steps` teacher-flown steps, and each reset's seconds."""
+    teacher = Teacher(env.unwrapped.config)
+    _, info = env.reset(seed=0)
+    stepping, resets = 0.0, []
     for i in range(steps):
-        _, _, terminated, truncated, _ = env.step(actions[i])
+        action = teacher.act(info)  # outside the timing: the policy is not the env
+        start = time.perf_counter()
+        _, _, terminated, truncated, info = env.step(action)
+        stepping += time.perf_counter() - start
         if terminated or truncated:
-            env.reset()
-    return time.perf_counter() - start
+            start = time.perf_counter()
+            _, info = env.reset(seed=i)
+            resets.append(time.perf_counter() - start)
+    return stepping, resets
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -68,19 +79,38 @@ def main(argv: list[str] | None = None) -> None:
     env = gymnasium.make(aircraft.ENV_ID)
     cfg = env.unwrapped.config
     frames = args.steps * cfg.substeps
-    stock, project = _stock_fdms(cfg.sim_hz), _project_fdms(cfg.sim_hz)
-    rng = np.random.default_rng(0)
-    t_env = min(_env_seconds(env, args.steps, rng) for _ in range(args.repeats))
+    stock, project = _stock_fdms(cfg.sim_hz), _project_fdms()
+    runs = [_env_seconds(env, args.steps) for _ in range(args.repeats)]
+    t_env = min(r[0] for r in runs)
+    resets = [t for r in runs for t in r[1]] or [_time_reset(env) for _ in range(args.repeats)]
+    t_reset = float(np.median(resets))
     t_stock = min(_bare_seconds(stock, frames) for _ in range(args.repeats))
     t_project = min(_bare_seconds(project, frames) for _ in range(args.repeats))
-    print(f"agent steps: {args.steps} x {cfg.substeps} frames x 2 aircraft, best of {args.repeats}")
-    print(f"env (gymnasium.make)       : {args.steps / t_env:8.0f} steps/s")
+    # One reset per full episode, spread over its steps.
+    t_episode = t_env + t_reset * args.steps / cfg.max_steps
     print(
-        f"bare JSBSim, project model : {args.steps / t_project:8.0f} steps/s  ratio {t_project / t_env:.3f}"
+        f"agent steps: {args.steps} x {cfg.substeps} frames x 2 aircraft, teacher-flown, "
+        f"best of {args.repeats}"
+    )
+    print(f"env.step (gymnasium.make)      : {args.steps / t_env:8.0f} steps/s")
+    print(
+        f"  with a reset every episode   : {args.steps / t_episode:8.0f} steps/s "
+        f"(reset {1e3 * t_reset:.1f} ms)"
     )
     print(
-        f"bare JSBSim, stock f16     : {args.steps / t_stock:8.0f} steps/s  ratio {t_stock / t_env:.3f}"
+        f"bare JSBSim, project model     : {args.steps / t_project:8.0f} steps/s  "
+        f"ratio {t_project / t_env:.3f} (with resets {t_project / t_episode:.3f})"
     )
+    print(
+        f"bare JSBSim, stock f16         : {args.steps / t_stock:8.0f} steps/s  "
+        f"ratio {t_stock / t_env:.3f} (with resets {t_stock / t_episode:.3f})"
+    )
+
+
+def _time_reset(env) -> float:
+    start = time.perf_counter()
+    env.reset(seed=1)
+    return time.perf_counter() - start
 
 
 if __name__ == "__main__":
