@@ -68,7 +68,7 @@ class TrailConfig:
     """Lead throttle above its trim value, when it has no autothrottle. Equal margins give both
     aircraft the same excess power, so neither out-runs the other by energy alone."""
     lead_autothrottle: bool = False
-    """Whether the lead holds its initial airspeed; off, its throttle stays at trim like the chase's."""
+    """Whether the lead holds its initial airspeed (then the margin is only its starting point)."""
     max_delta_nz: float = 0.4
     """Load-factor target change at action +-1, g per agent step."""
     max_delta_p_rps: float = 0.25
