@@ -13,7 +13,11 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DATA := data/$(PROFILE)
 
-.PHONY: help all test test-unit lint bench teacher-eval clean venv
+EXPERT := $(DATA)/expert/policy.zip
+ROLLOUTS := $(DATA)/rollouts.parquet
+STAGE = $(PY) -m pipeline.$(1) --profile $(PROFILE) --data $(DATA)
+
+.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -28,10 +32,17 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev]"
 	touch $@
 
-all: $(VENV)/.installed ## Run every pipeline stage that exists on PROFILE (none yet: see README)
-	@echo "No pipeline stage exists yet (expert, rollouts, labels, ccwnet, evaluate, report are"
-	@echo "open issues). Nothing was run for profile '$(PROFILE)'. The environment is ready:"
-	@$(PY) -c "import gymnasium, aircraft; e = gymnasium.make(aircraft.ENV_ID); e.reset(seed=0); print('  ', aircraft.ENV_ID, 'resets and flies.')"
+all: rollouts ## The pipeline on PROFILE, as far as it is built (expert -> rollouts)
+	@echo "Built for profile '$(PROFILE)': $(EXPERT), $(ROLLOUTS)."
+	@echo "Stages labels, ccwnet, evaluate and report are open issues (see README)."
+
+expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the teacher, then PPO
+$(EXPERT): | $(VENV)/.installed
+	$(call STAGE,expert)
+
+rollouts: $(ROLLOUTS) ## Fly the frozen expert and log every step to rollouts.parquet
+$(ROLLOUTS): $(EXPERT) | $(VENV)/.installed
+	$(call STAGE,rollout)
 
 test: $(VENV)/.installed ## Run the whole test suite
 	$(PY) -m pytest -q
@@ -42,8 +53,9 @@ test-unit: $(VENV)/.installed ## Run the fast tests only (no slow flights)
 lint: $(VENV)/.installed ## ruff
 	$(VENV)/bin/ruff check .
 
-bench: $(VENV)/.installed ## Env steps/s and its ratio to bare JSBSim, measured in one process
+bench: $(VENV)/.installed ## Env steps/s vs bare JSBSim; rollout samples/s and parallel efficiency
 	$(PY) -m bench.env_speed
+	$(PY) -m bench.rollout_speed
 
 teacher-eval: $(VENV)/.installed ## Teacher's in-cone fraction over 20 seeded 2-minute flights
 	$(PY) -m aircraft.teacher_eval --episodes 20

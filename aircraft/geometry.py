@@ -13,6 +13,7 @@ import numpy as np
 __all__ = [
     "Cone",
     "aspect_deg",
+    "aspect_overshoot_deg",
     "band_excursion",
     "cone_excursion",
     "flight_path_deg",
@@ -20,6 +21,7 @@ __all__ = [
     "nose_vector",
     "pursuit_angle_deg",
     "range_ft",
+    "range_overshoot_ft",
 ]
 
 _TINY = 1e-9
@@ -102,10 +104,20 @@ def cone_excursion(
     )
 
 
+def aspect_overshoot_deg(asp: np.ndarray, cone: Cone = Cone()) -> np.ndarray:
+    """Degrees outside the cone's aspect band (negative inside: the margin to the nearer bound)."""
+    return np.maximum(cone.min_aspect_deg - asp, asp - cone.max_aspect_deg)
+
+
+def range_overshoot_ft(rng: np.ndarray, cone: Cone = Cone()) -> np.ndarray:
+    """Feet outside the cone's range band (negative inside: the margin to the nearer bound)."""
+    return np.maximum(cone.min_range_ft - rng, rng - cone.max_range_ft)
+
+
 def band_excursion(asp: np.ndarray, rng: np.ndarray, cone: Cone = Cone()) -> np.ndarray:
     """`cone_excursion` from an aspect (deg) and a range (ft) already computed."""
-    asp_out = np.maximum(cone.min_aspect_deg - asp, asp - cone.max_aspect_deg)
-    rng_out = np.maximum(cone.min_range_ft - rng, rng - cone.max_range_ft)
+    asp_out = aspect_overshoot_deg(asp, cone)
+    rng_out = range_overshoot_ft(rng, cone)
     width_a = cone.max_aspect_deg - cone.min_aspect_deg
     width_r = cone.max_range_ft - cone.min_range_ft
     return np.maximum(0.0, np.maximum(asp_out / width_a, rng_out / width_r))

@@ -1,0 +1,85 @@
+"""The frozen expert as plain numpy: `latent(x) -> z`, `head(z) -> y`, `act(x) = head(latent(x))`.
+
+The expert is a stable-baselines3 PPO MlpPolicy whose policy branch is a stack of Linear + tanh
+layers ending in the latent Z (the paper's frozen latent), followed by one linear layer to the
+action mean. SB3 clips the Gaussian's mean to the action bounds when acting deterministically;
+`head` does the same, so `act` is exactly the deterministic action the env receives.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Backbone"]
+
+
+class Backbone:
+    """Deterministic, batched, numpy in and out (float32), picklable into worker processes."""
+
+    def __init__(
+        self,
+        layers: list[tuple[np.ndarray, np.ndarray]],
+        head: tuple[np.ndarray, np.ndarray],
+        low: np.ndarray,
+        high: np.ndarray,
+    ) -> None:
+        self.layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
+        self.head_weight = np.asarray(head[0], np.float32)
+        self.head_bias = np.asarray(head[1], np.float32)
+        self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+
+    @property
+    def obs_dim(self) -> int:
+        return self.layers[0][0].shape[1]
+
+    @property
+    def latent_dim(self) -> int:
+        return self.head_weight.shape[1]
+
+    @property
+    def action_dim(self) -> int:
+        return self.head_weight.shape[0]
+
+    def latent(self, x: np.ndarray) -> np.ndarray:
+        """Z: the input of the policy's last layer, (B, latent_dim) for x of shape (B, obs_dim)."""
+        h = np.asarray(x, np.float32)
+        for w, b in self.layers:
+            h = np.tanh(h @ w.T + b)
+        return h
+
+    def head(self, z: np.ndarray) -> np.ndarray:
+        """The last layer and SB3's deterministic clipping: Z -> action Y."""
+        mean = np.asarray(z, np.float32) @ self.head_weight.T + self.head_bias
+        return np.clip(mean, self.low, self.high)
+
+    def act(self, x: np.ndarray) -> np.ndarray:
+        """The expert's deterministic action for observations x."""
+        return self.head(self.latent(x))
+
+    @classmethod
+    def from_policy(cls, policy: Any) -> Backbone:
+        """Copy the weights out of an SB3 ActorCriticPolicy (tanh MLP, separate value branch)."""
+        import torch.nn as nn
+
+        modules = list(policy.mlp_extractor.policy_net)
+        linears = [m for m in modules if isinstance(m, nn.Linear)]
+        acts = [m for m in modules if not isinstance(m, nn.Linear)]
+        if not linears or any(not isinstance(a, nn.Tanh) for a in acts) or len(acts) != len(
+            linears
+        ):
+            raise ValueError("the expert's policy branch must be Linear + Tanh layers")
+        as_np = lambda t: t.detach().cpu().numpy().copy()  # noqa: E731
+        layers = [(as_np(m.weight), as_np(m.bias)) for m in linears]
+        head = (as_np(policy.action_net.weight), as_np(policy.action_net.bias))
+        space = policy.action_space
+        return cls(layers, head, space.low, space.high)
+
+    @classmethod
+    def load(cls, path: Path | str) -> Backbone:
+        """The backbone of the expert saved at path (an SB3 PPO .zip)."""
+        from stable_baselines3 import PPO
+
+        return cls.from_policy(PPO.load(str(path), device="cpu").policy)

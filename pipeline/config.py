@@ -1,0 +1,194 @@
+"""Every setting of every stage, as frozen dataclasses, and the named profiles that bundle them.
+
+`make <stage> PROFILE=name` picks one of PROFILES; each stage writes the settings it ran with
+(`to_json`) next to its outputs, so that an artifact says how it was made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from aircraft.teacher_eval import HELD_OUT_SEED
+from aircraft.trail_env import TrailConfig
+
+__all__ = [
+    "HELD_OUT_SEED",
+    "PROFILES",
+    "ExpertConfig",
+    "PPOConfig",
+    "Profile",
+    "RolloutConfig",
+    "get_profile",
+    "to_json",
+    "write_config",
+]
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO fine-tuning of the warm-started expert (stable-baselines3 names)."""
+
+    timesteps: int = 400_000
+    """Environment steps of PPO, all processes together."""
+    n_steps: int = 1024
+    """Steps per process between updates."""
+    batch_size: int = 256
+    """Minibatch size."""
+    n_epochs: int = 5
+    """Passes over each rollout buffer."""
+    learning_rate: float = 1e-4
+    """Adam step size, constant."""
+    gamma: float = 0.98
+    """Discount per agent step (0.1 s): a horizon of ~5 s."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    clip_range: float = 0.1
+    """PPO ratio clip; small, to stay near the warm start."""
+    ent_coef: float = 0.0
+    """Entropy bonus."""
+    vf_coef: float = 0.5
+    """Value-loss weight."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip."""
+    target_kl: float | None = 0.02
+    """Stop an update's epochs early past this KL."""
+    log_std_init: float = -1.6
+    """Initial log standard deviation of the Gaussian policy (std ~0.2 of the action range)."""
+    value_warmup_updates: int = 4
+    """First updates that train only the value network, so that an untrained critic cannot
+    tear down the warm-started policy."""
+
+    def __post_init__(self) -> None:
+        if self.timesteps < 0 or self.n_steps < 1 or self.batch_size < 2:
+            raise ValueError("PPO needs timesteps >= 0, n_steps >= 1 and batch_size >= 2")
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """The expert: network shape, the teacher warm start (BC + DAgger) and PPO fine-tuning."""
+
+    seed: int = 0
+    """Seed of everything in the stage; training episodes use seeds from here up."""
+    n_envs: int = 2
+    """Simulator processes (one per core)."""
+    hidden: tuple[int, ...] = (128,)
+    """Widths of the policy's hidden layers before the latent."""
+    latent_dim: int = 64
+    """Width of the latent Z, the input of the policy's last (linear) layer."""
+    value_hidden: tuple[int, ...] = (128, 128)
+    """Widths of the value network's hidden layers (separate from the policy)."""
+    bc_episodes: int = 24
+    """Teacher-flown episodes that seed the imitation dataset."""
+    dagger_rounds: int = 3
+    """DAgger rounds: fly the current policy, label its states with the teacher, refit."""
+    dagger_episodes: int = 16
+    """Episodes flown per DAgger round."""
+    dagger_beta: float = 0.3
+    """Probability per step that the teacher, not the policy, flies during DAgger rounds."""
+    bc_epochs: int = 20
+    """Supervised epochs over the aggregated dataset after each round."""
+    bc_batch_size: int = 512
+    """Supervised minibatch size."""
+    bc_learning_rate: float = 1e-3
+    """Supervised Adam step size."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO fine-tuning."""
+    eval_episodes: int = 20
+    """Held-out evaluation flights (seeds HELD_OUT_SEED up), flown by teacher and expert."""
+
+    def __post_init__(self) -> None:
+        if self.n_envs < 1 or self.latent_dim < 1 or self.eval_episodes < 1:
+            raise ValueError("n_envs, latent_dim and eval_episodes must be positive")
+        if not 0.0 <= self.dagger_beta <= 1.0:
+            raise ValueError(f"dagger_beta must be in [0, 1], got {self.dagger_beta}")
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Logging the frozen expert's flights."""
+
+    samples: int = 100_000
+    """Agent steps to log, at least (whole episodes are kept)."""
+    seed: int = 1_000
+    """Episode e is flown with seed + e (below HELD_OUT_SEED, apart from the expert's)."""
+    n_workers: int = 2
+    """Simulator processes."""
+    action_noise: float = 0.1
+    """Std of Gaussian noise added to the flown action, for coverage; y_* logs the expert's
+    own (noise-free) action."""
+    episodes_per_batch: int = 8
+    """Episodes handed to the workers at a time (the order of rows never depends on it)."""
+
+    def __post_init__(self) -> None:
+        if self.samples < 1 or self.n_workers < 1 or self.action_noise < 0.0:
+            raise ValueError("samples and n_workers must be positive, action_noise >= 0")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """One named set of settings for the whole pipeline."""
+
+    name: str
+    """The profile's name: data go to data/<name>/."""
+    env: TrailConfig = field(default_factory=TrailConfig)
+    """The extended-trail task."""
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    """Stage `expert`."""
+    rollouts: RolloutConfig = field(default_factory=RolloutConfig)
+    """Stage `rollouts`."""
+
+
+_SMOKE = Profile(
+    name="smoke",
+    env=TrailConfig(episode_s=20.0),
+    expert=ExpertConfig(
+        hidden=(32,),
+        latent_dim=16,
+        value_hidden=(32,),
+        bc_episodes=2,
+        dagger_rounds=1,
+        dagger_episodes=2,
+        bc_epochs=3,
+        eval_episodes=2,
+        ppo=PPOConfig(
+            timesteps=1_024, n_steps=256, batch_size=128, n_epochs=2, value_warmup_updates=1
+        ),
+    ),
+    rollouts=RolloutConfig(samples=1_000, episodes_per_batch=2),
+)
+_DEFAULT = Profile(name="default")
+_PAPER = Profile(
+    name="paper",
+    expert=ExpertConfig(dagger_rounds=4, ppo=PPOConfig(timesteps=2_000_000)),
+    rollouts=RolloutConfig(samples=500_000),
+)
+PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}
+
+
+def get_profile(name: str) -> Profile:
+    """The named profile; a ValueError lists the known names."""
+    try:
+        return PROFILES[name]
+    except KeyError:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}") from None
+
+
+def to_json(config: Any) -> str:
+    """A dataclass (nested ones included) as stable, indented JSON."""
+    return json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True) + "\n"
+
+
+def write_config(config: Any, path: Path) -> None:
+    """Write to_json(config) to path atomically."""
+    from pipeline.artifacts import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(to_json(config))
+
+
+def with_overrides(profile: Profile, **stages: Any) -> Profile:
+    """A copy of profile with whole stage configs replaced (for tests and experiments)."""
+    return replace(profile, **stages)

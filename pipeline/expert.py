@@ -1,0 +1,346 @@
+"""Stage `expert`: train the RL expert that flies extended trail (`make expert`).
+
+1. Warm start from the teacher: behaviour cloning on teacher-flown episodes, then DAgger rounds
+   (fly the current policy, mixed per step with the teacher; label every visited state with the
+   teacher's action; refit on everything gathered).
+2. PPO fine-tuning (stable-baselines3) on the env's reward (in-cone bonus, cone-centre shaping,
+   action and soft-safety penalties, a penalty on hard-limit terminations), the first updates
+   fitting only the value network so that the warm-started policy is not torn down by an
+   untrained critic.
+3. Model selection on validation seeds among the warm start and PPO checkpoints, and a final
+   side-by-side evaluation of teacher and expert on held-out seeds.
+
+Outputs in <data>/expert/: policy.zip (SB3 PPO), training.parquet, eval.parquet, config.json.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+import torch.nn as nn
+from tqdm import tqdm
+
+from pipeline.artifacts import Column, Schema, atomic_path, write_table
+from pipeline.backbone import Backbone
+from pipeline.cli import parse_stage_args, run_stage
+from pipeline.config import HELD_OUT_SEED, ExpertConfig, Profile, write_config
+from pipeline.flights import Flight, FlightPool, Sortie, summary_frame
+
+__all__ = ["EVAL_SCHEMA", "TRAINING_SCHEMA", "main", "train_expert"]
+
+VALIDATION_SEED = 9_000
+"""Checkpoint selection flies seeds from here up: neither training nor held-out."""
+
+TRAINING_SCHEMA = Schema(
+    "expert/training",
+    (
+        Column("phase", "string", "bc (teacher data), dagger (round k) or ppo"),
+        Column("update", "int64", "round or PPO update index within the phase"),
+        Column("timesteps", "int64", "env steps spent so far in the stage"),
+        Column("in_cone", "float64", "in-cone fraction of the steps flown in this update"),
+        Column("mean_return", "float64", "mean return of the episodes that ended", True),
+        Column("episode_len", "float64", "mean length of the episodes that ended, steps", True),
+        Column("terminations", "int64", "episodes ended by a hard limit (not the time limit)"),
+        Column("safety_violations", "float64", "fraction of steps with a soft-limit violation"),
+        Column("loss", "float64", "BC: imitation MSE; PPO: total loss of the update", True),
+        Column("value_loss", "float64", "PPO value loss", True),
+        Column("approx_kl", "float64", "PPO approximate KL of the update", True),
+        Column("seconds", "float64", "wall-clock seconds since the stage started"),
+    ),
+    target="expert",
+)
+EVAL_SCHEMA = Schema(
+    "expert/eval",
+    (
+        Column("policy", "string", "teacher or expert"),
+        Column("seed", "int64", "held-out env seed"),
+        Column("steps", "int64", "agent steps flown"),
+        Column("in_cone", "float64", "in-cone fraction of the full flight (early end = outside)"),
+        Column("time_outside_s", "float64", "seconds outside the cone (early end = outside)"),
+        Column("worst_range_ft", "float64", "largest range excursion outside the band, ft"),
+        Column("worst_aspect_deg", "float64", "largest aspect excursion outside the band, deg"),
+        Column("safety_violations", "int64", "steps with a soft-limit violation"),
+        Column("return", "float64", "episode return"),
+        Column("termination", "string", "how the flight ended"),
+    ),
+    target="expert",
+)
+
+
+@dataclass
+class _Log:
+    """The training table as it grows, with the stage's clock and step count."""
+
+    start: float
+    rows: list[dict[str, Any]]
+    timesteps: int = 0
+
+    def add(self, **row: Any) -> None:
+        base = {c.name: np.nan for c in TRAINING_SCHEMA.columns}
+        base.update(timesteps=self.timesteps, seconds=time.perf_counter() - self.start, **row)
+        self.rows.append(base)
+
+    def frame(self) -> pd.DataFrame:
+        df = pd.DataFrame(self.rows, columns=TRAINING_SCHEMA.names)
+        for col in TRAINING_SCHEMA.columns:
+            if col.dtype == "int64":
+                df[col.name] = df[col.name].astype("int64")
+            elif col.dtype == "float64":
+                df[col.name] = df[col.name].astype("float64")
+        return df
+
+
+def _flight_stats(flights: list[Flight]) -> dict[str, Any]:
+    steps = sum(f.summary["steps"] for f in flights)
+    return {
+        "in_cone": sum(int(f.trace["in_cone"].sum()) for f in flights) / steps,
+        "mean_return": float(np.mean([f.summary["return"] for f in flights])),
+        "episode_len": float(np.mean([f.summary["steps"] for f in flights])),
+        "terminations": sum(f.summary["termination"] != "time_limit" for f in flights),
+        "safety_violations": sum(f.summary["safety_violations"] for f in flights) / steps,
+    }
+
+
+# ---------------------------------------------------------------- the model
+def _make_env(config):
+    import gymnasium
+    from stable_baselines3.common.monitor import Monitor
+
+    import aircraft
+
+    return Monitor(gymnasium.make(aircraft.ENV_ID, config=config))
+
+
+def make_vec_env(profile: Profile, n_envs: int, seed: int):
+    """SB3 vectorised envs (one process each when n_envs > 1) with episode monitors, seeded."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    factories = [partial(_make_env, profile.env)] * n_envs
+    vec_env = (
+        SubprocVecEnv(factories, start_method="spawn") if n_envs > 1 else DummyVecEnv(factories)
+    )
+    vec_env.seed(seed)
+    return vec_env
+
+
+def build_model(profile: Profile, vec_env):
+    """A PPO whose policy is hidden -> latent (tanh) -> linear action mean; separate critic."""
+    from stable_baselines3 import PPO
+
+    cfg, ppo = profile.expert, profile.expert.ppo
+    policy_kwargs = {
+        "net_arch": {"pi": [*cfg.hidden, cfg.latent_dim], "vf": list(cfg.value_hidden)},
+        "activation_fn": nn.Tanh,
+        "log_std_init": ppo.log_std_init,
+    }
+    return PPO(
+        "MlpPolicy", vec_env, learning_rate=ppo.learning_rate, n_steps=ppo.n_steps,
+        batch_size=ppo.batch_size, n_epochs=ppo.n_epochs, gamma=ppo.gamma,
+        gae_lambda=ppo.gae_lambda, clip_range=ppo.clip_range, ent_coef=ppo.ent_coef,
+        vf_coef=ppo.vf_coef, max_grad_norm=ppo.max_grad_norm, target_kl=ppo.target_kl,
+        policy_kwargs=policy_kwargs, seed=cfg.seed, device="cpu", verbose=0,
+    )  # fmt: skip
+
+
+def _actor_parameters(policy) -> list[nn.Parameter]:
+    return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+
+
+def _action_mean(policy, obs: torch.Tensor) -> torch.Tensor:
+    return policy.action_net(policy.mlp_extractor.forward_actor(obs))
+
+
+# -------------------------------------------------------------- warm start
+def _fit(policy, obs: np.ndarray, target: np.ndarray, cfg: ExpertConfig, seed: int) -> float:
+    """Supervised epochs of the actor on (obs, teacher action); the last epoch's mean MSE."""
+    params = _actor_parameters(policy)
+    opt = torch.optim.Adam(params, lr=cfg.bc_learning_rate)
+    x, y = torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(target, dtype=torch.float32)
+    gen = torch.Generator().manual_seed(seed)
+    loss_sum = 0.0
+    for _ in range(cfg.bc_epochs):
+        perm, loss_sum = torch.randperm(len(x), generator=gen), 0.0
+        for i in range(0, len(x), cfg.bc_batch_size):
+            idx = perm[i : i + cfg.bc_batch_size]
+            loss = ((_action_mean(policy, x[idx]) - y[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            loss_sum += float(loss.detach()) * len(idx)
+    return loss_sum / len(x)
+
+
+def warm_start(model, pool: FlightPool, profile: Profile, log: _Log) -> None:
+    """Behaviour cloning on teacher flights, then DAgger rounds, all into model.policy."""
+    cfg = profile.expert
+    rounds = [(None, cfg.bc_episodes)] + [("dagger", cfg.dagger_episodes)] * cfg.dagger_rounds
+    obs_all: list[np.ndarray] = []
+    act_all: list[np.ndarray] = []
+    next_seed = cfg.seed
+    bar = tqdm(total=sum(n for _, n in rounds), desc="expert: warm start", unit="episode")
+    for k, (kind, episodes) in enumerate(rounds):
+        backbone = None if kind is None else Backbone.from_policy(model.policy)
+        sorties = [
+            Sortie(seed=next_seed + i, backbone=backbone, beta=cfg.dagger_beta, label=True)
+            for i in range(episodes)
+        ]
+        next_seed += episodes
+        flights = []
+        for flight in pool.map(sorties):
+            flights.append(flight)
+            bar.update()
+        obs_all += [f.trace["obs"] for f in flights]
+        act_all += [f.trace["teacher"] for f in flights]
+        log.timesteps += sum(f.summary["steps"] for f in flights)
+        loss = _fit(model.policy, np.concatenate(obs_all), np.concatenate(act_all), cfg, cfg.seed + k)
+        log.add(phase=kind or "bc", update=k, loss=loss, **_flight_stats(flights))
+        bar.set_postfix(in_cone=f"{log.rows[-1]['in_cone']:.2f}", mse=f"{loss:.4f}")
+    bar.close()
+
+
+# ------------------------------------------------------------ fine-tuning
+def _validation_score(pool: FlightPool, backbone: Backbone, episodes: int) -> float:
+    sorties = [Sortie(seed=VALIDATION_SEED + i, backbone=backbone) for i in range(episodes)]
+    return float(np.mean([f.summary["in_cone"] for f in pool.map(sorties)]))
+
+
+def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str, Any]:
+    """PPO on the warm-started model; returns the state dict of the best validated checkpoint."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    cfg, ppo = profile.expert, profile.expert.ppo
+    episodes = max(2, cfg.eval_episodes // 2)
+    best = {"score": _validation_score(pool, Backbone.from_policy(model.policy), episodes),
+            "state": copy.deepcopy(model.policy.state_dict()), "at": 0}  # fmt: skip
+    base_steps = log.timesteps
+    updates_between_checks = max(1, (ppo.timesteps // (ppo.n_steps * cfg.n_envs)) // 6)
+    actor = [*_actor_parameters(model.policy), model.policy.log_std]
+
+    class Monitor(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=ppo.timesteps, desc="expert: PPO", unit="step")
+            self.update = 0
+            self._set_actor_trainable(ppo.value_warmup_updates == 0)
+
+        def _set_actor_trainable(self, trainable: bool) -> None:
+            for p in actor:
+                p.requires_grad_(trainable)
+
+        def _on_rollout_start(self) -> None:
+            self.steps = self.in_cone = self.unsafe = self.terms = 0
+            self.returns: list[float] = []
+            self.lengths: list[int] = []
+            if self.update > 0:
+                self._record_losses()
+
+        def _on_step(self) -> bool:
+            for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
+                self.steps += 1
+                self.in_cone += bool(info["in_cone"])
+                self.unsafe += bool((info["safety"] > 0.0).any())
+                if done:
+                    self.returns.append(info["episode"]["r"])
+                    self.lengths.append(info["episode"]["l"])
+                    self.terms += info.get("termination") != "time_limit"
+            self.bar.update(len(self.locals["dones"]))
+            return True
+
+        def _on_rollout_end(self) -> None:
+            log.timesteps = base_steps + self.model.num_timesteps
+            log.add(
+                phase="ppo", update=self.update, in_cone=self.in_cone / self.steps,
+                mean_return=np.mean(self.returns) if self.returns else np.nan,
+                episode_len=np.mean(self.lengths) if self.lengths else np.nan,
+                terminations=self.terms, safety_violations=self.unsafe / self.steps,
+            )  # fmt: skip
+            self.update += 1
+            self._set_actor_trainable(self.update > ppo.value_warmup_updates)
+            self.bar.set_postfix(in_cone=f"{self.in_cone / self.steps:.2f}")
+            if self.update > ppo.value_warmup_updates and self.update % updates_between_checks == 0:
+                self._check()
+
+        def _record_losses(self) -> None:
+            values = self.model.logger.name_to_value
+            log.rows[-1].update(
+                loss=values.get("train/loss", np.nan),
+                value_loss=values.get("train/value_loss", np.nan),
+                approx_kl=values.get("train/approx_kl", np.nan),
+            )
+
+        def _check(self) -> None:
+            score = _validation_score(pool, Backbone.from_policy(self.model.policy), episodes)
+            if score > best["score"]:
+                best.update(score=score, state=copy.deepcopy(self.model.policy.state_dict()),
+                            at=self.model.num_timesteps)  # fmt: skip
+
+        def _on_training_end(self) -> None:
+            self._record_losses()
+            self._check()
+            self.bar.close()
+
+    if ppo.timesteps > 0:
+        model.learn(total_timesteps=ppo.timesteps, callback=Monitor(), reset_num_timesteps=True)
+    return best
+
+
+# ------------------------------------------------------------- evaluation
+def evaluate(pool: FlightPool, backbone: Backbone, episodes: int) -> pd.DataFrame:
+    """Teacher and expert on the same held-out seeds: one row per policy and flight."""
+    frames = []
+    for name, bb in (("teacher", None), ("expert", backbone)):
+        sorties = [Sortie(seed=HELD_OUT_SEED + i, backbone=bb) for i in range(episodes)]
+        df = summary_frame(pool.map(sorties)).drop(columns="episode")
+        frames.append(df.assign(policy=name))
+    return pd.concat(frames, ignore_index=True)[EVAL_SCHEMA.names]
+
+
+def train_expert(profile: Profile, out: Path) -> pd.DataFrame:
+    """Run the whole stage into out/ (policy.zip last, so that Make sees it only when all is done)."""
+    cfg = profile.expert
+    log = _Log(start=time.perf_counter(), rows=[])
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(profile, out / "config.json")
+    vec_env = make_vec_env(profile, cfg.n_envs, cfg.seed)
+    try:
+        model = build_model(profile, vec_env)
+        with FlightPool(profile.env, cfg.n_envs) as pool:
+            warm_start(model, pool, profile, log)
+            best = fine_tune(model, pool, profile, log)
+            model.policy.load_state_dict(best["state"])
+            evaluation = evaluate(pool, Backbone.from_policy(model.policy), cfg.eval_episodes)
+    finally:
+        vec_env.close()
+    write_table(log.frame(), out / "training.parquet", TRAINING_SCHEMA)
+    write_table(evaluation, out / "eval.parquet", EVAL_SCHEMA)
+    with atomic_path(out / "policy.zip") as tmp:
+        model.save(tmp)
+    _print_summary(evaluation, best, log)
+    return evaluation
+
+
+def _print_summary(evaluation: pd.DataFrame, best: dict[str, Any], log: _Log) -> None:
+    means = evaluation.groupby("policy")["in_cone"].agg(["mean", "min"])
+    bad = evaluation[~evaluation["termination"].eq("time_limit")].groupby("policy").size()
+    print(f"expert: kept the checkpoint at PPO step {best['at']} (validation in-cone "
+          f"{best['score']:.3f}); stage took {time.perf_counter() - log.start:.0f} s")  # fmt: skip
+    for name in ("teacher", "expert"):
+        print(f"  held-out in-cone fraction, {name}: mean {means.loc[name, 'mean']:.3f}, "
+              f"min {means.loc[name, 'min']:.3f}, early ends {int(bad.get(name, 0))}")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> None:
+    profile, data, _ = parse_stage_args(__doc__.splitlines()[0], argv)
+    torch.set_num_threads(1)
+    run_stage("expert", lambda: train_expert(profile, data / "expert"))
+
+
+if __name__ == "__main__":
+    main()

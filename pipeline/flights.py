@@ -1,0 +1,174 @@
+"""Seeded episodes flown in worker processes: the one loop that DAgger, evaluation and rollouts share.
+
+A `Sortie` says who flies (the teacher, the expert's backbone, or a per-step mix of the two) and
+what to record; `fly` flies it in an env and returns a `Flight`: a per-step trace and a summary.
+`FlightPool` flies many sorties across processes and yields their flights in sortie order, so the
+result never depends on the number of workers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from aircraft.geometry import aspect_overshoot_deg, range_overshoot_ft
+from aircraft.teacher import Teacher
+from aircraft.trail_env import TrailConfig, TrailEnv
+from pipeline.backbone import Backbone
+
+__all__ = ["Flight", "FlightPool", "Sortie", "fly", "summary_frame"]
+
+
+@dataclass(frozen=True)
+class Sortie:
+    """One episode to fly."""
+
+    seed: int
+    """Seed of env.reset (lead plan and initial conditions) and of the sortie's own noise."""
+    backbone: Backbone | None = None
+    """The expert flying; None = the teacher flies."""
+    beta: float = 0.0
+    """Probability per step that the teacher flies instead of the backbone (DAgger)."""
+    noise: float = 0.0
+    """Std of Gaussian noise added to the flown action (clipped to [-1, 1])."""
+    label: bool = False
+    """Record the teacher's action at every visited state."""
+    episode: int = 0
+    """The episode's index in its dataset (carried through to the trace)."""
+
+
+class Flight(NamedTuple):
+    """What one sortie produced."""
+
+    summary: dict[str, Any]
+    """seed, episode, steps, in_cone, time_outside_s, worst_range_ft, worst_aspect_deg,
+    safety_violations, return, termination."""
+    trace: dict[str, np.ndarray]
+    """Per step t (the state the action was chosen in): obs, z, y (the expert's action, NaN
+    when the teacher flies alone), flown, teacher (NaN where it was not asked), t_s, range_ft,
+    aspect_deg, in_cone, safety, lead, chase; and of the step's transition: reward,
+    terminated, truncated."""
+
+
+def fly(env: TrailEnv, teacher: Teacher, sortie: Sortie) -> Flight:
+    """Fly one sortie to its end (termination or the time limit)."""
+    rng = np.random.default_rng((sortie.seed, 0x5EED))
+    obs, info = env.reset(seed=sortie.seed)
+    cfg, bb = env.config, sortie.backbone
+    rows: dict[str, list] = {k: [] for k in _STEP_KEYS}
+    nan2 = np.full(2, np.nan, np.float32)
+    ret, terminated, truncated = 0.0, False, False
+    while not (terminated or truncated):
+        use_teacher = bb is None or (sortie.beta > 0.0 and rng.random() < sortie.beta)
+        teach = teacher.act(info) if (use_teacher or sortie.label) else nan2
+        z = None if bb is None else bb.latent(obs[None])[0]
+        y = nan2 if z is None else bb.head(z[None])[0]
+        flown = teach if use_teacher else y
+        if sortie.noise > 0.0:
+            flown = np.clip(flown + rng.normal(0.0, sortie.noise, 2), -1.0, 1.0)
+        flown = np.asarray(flown, np.float32)
+        _append(rows, obs, z, y, flown, teach, info)
+        obs, reward, terminated, truncated, next_info = env.step(flown)
+        rows["reward"].append(reward)
+        rows["terminated"].append(terminated)
+        rows["truncated"].append(truncated)
+        ret += reward
+        info = next_info
+    trace = {k: np.asarray(v) for k, v in rows.items() if v and v[0] is not None}
+    return Flight(_summary(sortie, cfg, trace, ret, info["termination"]), trace)
+
+
+_STEP_KEYS = (
+    "obs", "z", "y", "flown", "teacher", "t_s", "range_ft", "aspect_deg", "in_cone", "safety",
+    "lead", "chase", "reward", "terminated", "truncated",
+)  # fmt: skip
+
+
+def _append(rows: dict[str, list], obs, z, y, flown, teach, info) -> None:
+    for key, value in (
+        ("obs", obs), ("z", z), ("y", y), ("flown", flown), ("teacher", teach),
+        ("t_s", info["t_s"]), ("range_ft", info["range_ft"]), ("aspect_deg", info["aspect_deg"]),
+        ("in_cone", info["in_cone"]), ("safety", info["safety"]), ("lead", info["lead"]),
+        ("chase", info["chase"]),
+    ):  # fmt: skip
+        rows[key].append(value)
+
+
+def _summary(
+    sortie: Sortie, cfg: TrailConfig, trace: dict[str, np.ndarray], ret: float, end: str
+) -> dict[str, Any]:
+    steps = len(trace["reward"])
+    in_cone = int(trace["in_cone"].sum())
+    # Steps lost to an early termination count as outside: the fraction is over the full flight.
+    return {
+        "seed": sortie.seed,
+        "episode": sortie.episode,
+        "steps": steps,
+        "in_cone": in_cone / cfg.max_steps,
+        "time_outside_s": (cfg.max_steps - in_cone) / cfg.agent_hz,
+        "worst_range_ft": float(max(0.0, range_overshoot_ft(trace["range_ft"], cfg.cone).max())),
+        "worst_aspect_deg": float(
+            max(0.0, aspect_overshoot_deg(trace["aspect_deg"], cfg.cone).max())
+        ),
+        "safety_violations": int((trace["safety"] > 0.0).any(axis=1).sum()),
+        "return": float(ret),
+        "termination": end,
+    }
+
+
+def summary_frame(flights: Iterable[Flight]):
+    """The flights' summaries as a DataFrame, one row per flight."""
+    import pandas as pd
+
+    return pd.DataFrame([f.summary for f in flights])
+
+
+# ------------------------------------------------------------------ workers
+_WORKER: tuple[TrailEnv, Teacher] | None = None
+
+
+def _init_worker(config: TrailConfig) -> None:
+    global _WORKER
+    _WORKER = (TrailEnv(config), Teacher(config))
+
+
+def _fly_in_worker(sortie: Sortie) -> Flight:
+    assert _WORKER is not None
+    return fly(*_WORKER, sortie)
+
+
+class FlightPool:
+    """Processes that each hold one env and one teacher, built once; `map` keeps sortie order.
+
+    With one worker everything runs in this process (no pickling), with identical results.
+    """
+
+    def __init__(self, config: TrailConfig, workers: int) -> None:
+        self.config, self.workers = config, workers
+        if workers > 1:
+            # spawn: the workers need only numpy and JSBSim, never a forked copy of torch.
+            self._pool = mp.get_context("spawn").Pool(workers, _init_worker, (config,))
+        else:
+            self._pool = None
+            self._local = (TrailEnv(config), Teacher(config))
+
+    def map(self, sorties: Iterable[Sortie]) -> Iterator[Flight]:
+        """Fly the sorties; their flights in the same order."""
+        if self._pool is None:
+            return (fly(*self._local, s) for s in sorties)
+        return self._pool.imap(_fly_in_worker, sorties)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+
+    def __enter__(self) -> FlightPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

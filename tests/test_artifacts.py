@@ -1,0 +1,92 @@
+"""Artifact I/O: schema checks with one-line errors, atomic writes, row-group writing."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.artifacts import ArtifactError, Column, Schema, TableWriter, read_table, write_table
+
+SCHEMA = Schema(
+    "demo",
+    (
+        Column("episode", "int64"),
+        Column("x", "float32"),
+        Column("maybe", "float64", nullable=True),
+        Column("ok", "bool"),
+        Column("why", "string"),
+    ),
+    target="demo-target",
+)
+
+
+def _frame(n=5, start=0):
+    return pd.DataFrame({
+        "episode": np.arange(start, start + n, dtype=np.int64),
+        "x": np.linspace(0, 1, n, dtype=np.float32),
+        "maybe": [np.nan] + [1.0] * (n - 1),
+        "ok": np.arange(n) % 2 == 0,
+        "why": ["a"] * n,
+    })  # fmt: skip
+
+
+def test_round_trip_keeps_values_and_dtypes(tmp_path):
+    path = tmp_path / "t.parquet"
+    write_table(_frame(), path, SCHEMA)
+    back = read_table(path, SCHEMA)
+    pd.testing.assert_frame_equal(back, _frame(), check_dtype=False)
+    assert back["x"].dtype == np.float32 and back["episode"].dtype == np.int64
+    assert back["ok"].dtype == bool
+    assert list(tmp_path.iterdir()) == [path]  # no temporary left behind
+
+
+@pytest.mark.parametrize(
+    ("mutate", "words"),
+    [
+        (lambda df: df.drop(columns="x"), "missing column 'x'"),
+        (lambda df: df.assign(x=df["x"].astype(str)), "column 'x' is"),
+        (lambda df: df.assign(episode=df["episode"].astype(float)), "column 'episode' is"),
+        (lambda df: df.assign(x=np.float32(np.nan)), "column 'x' holds NaN"),
+    ],
+)
+def test_bad_tables_get_one_line_errors_naming_file_and_column(tmp_path, mutate, words):
+    path = tmp_path / "bad.parquet"
+    mutate(_frame()).to_parquet(path)
+    with pytest.raises(ArtifactError) as err:
+        read_table(path, SCHEMA)
+    message = str(err.value)
+    assert words in message and str(path) in message and "\n" not in message
+    assert "make demo-target" in message
+
+
+def test_writing_a_bad_table_writes_nothing(tmp_path):
+    path = tmp_path / "t.parquet"
+    with pytest.raises(ArtifactError):
+        write_table(_frame().drop(columns="why"), path, SCHEMA)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_truncated_and_missing_files(tmp_path):
+    path = tmp_path / "t.parquet"
+    write_table(_frame(), path, SCHEMA)
+    path.write_bytes(path.read_bytes()[:-20])
+    with pytest.raises(ArtifactError, match="not a complete parquet file"):
+        read_table(path, SCHEMA)
+    with pytest.raises(ArtifactError, match=r"not found \(make demo-target"):
+        read_table(tmp_path / "nope.parquet", SCHEMA)
+
+
+def test_table_writer_row_groups_and_interruption(tmp_path):
+    path = tmp_path / "t.parquet"
+    with TableWriter(path, SCHEMA) as w:
+        w.write(_frame(3))
+        w.write(_frame(4, start=3))
+    import pyarrow.parquet as pq
+
+    assert pq.ParquetFile(path).metadata.num_row_groups == 2
+    assert read_table(path, SCHEMA)["episode"].tolist() == list(range(7))
+    before = path.read_bytes()
+    with pytest.raises(KeyboardInterrupt), TableWriter(path, SCHEMA) as w:
+        w.write(_frame(2))
+        raise KeyboardInterrupt
+    assert path.read_bytes() == before  # the earlier complete file is untouched
+    assert list(tmp_path.iterdir()) == [path]

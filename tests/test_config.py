@@ -1,0 +1,52 @@
+"""Profiles: frozen, named, serialisable, and seeds kept apart."""
+
+import dataclasses
+import json
+
+import pytest
+
+from pipeline.config import HELD_OUT_SEED, PROFILES, get_profile, to_json
+
+
+def test_profiles_are_named_frozen_and_json():
+    assert set(PROFILES) == {"smoke", "default", "paper"}
+    for name, profile in PROFILES.items():
+        assert profile.name == name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            profile.name = "x"  # type: ignore[misc]
+        data = json.loads(to_json(profile))
+        assert data["expert"]["latent_dim"] == profile.expert.latent_dim
+        assert data["env"]["cone"]["min_aspect_deg"] == 30.0
+    assert get_profile("paper").rollouts.samples == 500_000
+
+
+def test_unknown_profile_lists_known_names():
+    with pytest.raises(ValueError, match="known: smoke, default, paper"):
+        get_profile("nope")
+
+
+def test_training_seeds_stay_below_the_held_out_range():
+    from pipeline.expert import VALIDATION_SEED
+
+    for p in PROFILES.values():
+        e = p.expert
+        assert e.seed + e.bc_episodes + e.dagger_rounds * e.dagger_episodes < VALIDATION_SEED
+        assert VALIDATION_SEED + e.eval_episodes < HELD_OUT_SEED
+        assert p.rollouts.seed < VALIDATION_SEED
+
+
+def test_every_table_column_is_documented_in_data_readme():
+    import re
+    from pathlib import Path
+
+    from pipeline.expert import EVAL_SCHEMA, TRAINING_SCHEMA
+    from pipeline.rollout import rollout_schema
+
+    text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
+    documented = set(re.findall(r"`([a-z_<>]+)`", text))
+    for schema in (TRAINING_SCHEMA, EVAL_SCHEMA, rollout_schema(2)):
+        for name in schema.names:
+            pattern = re.sub(r"^(x|z|lead|chase|safety)_.*", lambda m: m.group(1), name)
+            assert name in documented or any(
+                d.startswith(f"{pattern}_<") for d in documented
+            ), f"{schema.name}: column {name} not documented in data/README.md"
