@@ -15,9 +15,10 @@ DATA := data/$(PROFILE)
 
 EXPERT := $(DATA)/expert/policy.zip
 ROLLOUTS := $(DATA)/rollouts.parquet
+LABELS := $(DATA)/labels.parquet
 STAGE = $(PY) -m pipeline.$(1) --profile $(PROFILE) --data $(DATA)
 
-.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts
+.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -32,9 +33,9 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev]"
 	touch $@
 
-all: rollouts ## The pipeline on PROFILE, as far as it is built (expert -> rollouts)
-	@echo "Built for profile '$(PROFILE)': $(EXPERT), $(ROLLOUTS)."
-	@echo "Stages labels, ccwnet, evaluate and report are open issues (see README)."
+all: labels ## The pipeline on PROFILE, as far as it is built (expert -> rollouts -> labels)
+	@echo "Built for profile '$(PROFILE)': $(EXPERT), $(ROLLOUTS), $(LABELS)."
+	@echo "Stages ccwnet, evaluate and report are open issues (see README)."
 
 expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the teacher, then PPO
 $(EXPERT): | $(VENV)/.installed
@@ -43,6 +44,10 @@ $(EXPERT): | $(VENV)/.installed
 rollouts: $(ROLLOUTS) ## Fly the frozen expert and log every step to rollouts.parquet
 $(ROLLOUTS): $(EXPERT) | $(VENV)/.installed
 	$(call STAGE,rollout)
+
+labels: $(LABELS) ## Label Lead/Lag and Climb/Dive from geometry; split by episode
+$(LABELS): $(ROLLOUTS) | $(VENV)/.installed
+	$(call STAGE,label)
 
 test: $(VENV)/.installed ## Run the whole test suite
 	$(PY) -m pytest -q

@@ -19,6 +19,7 @@ __all__ = [
     "HELD_OUT_SEED",
     "PROFILES",
     "ExpertConfig",
+    "LabelConfig",
     "PPOConfig",
     "Profile",
     "RolloutConfig",
@@ -31,33 +32,33 @@ __all__ = [
 class PPOConfig:
     """PPO fine-tuning of the warm-started expert (stable-baselines3 names)."""
 
-    timesteps: int = 400_000
+    timesteps: int = 1_200_000
     """Environment steps of PPO, all processes together."""
-    n_steps: int = 1024
+    n_steps: int = 256
     """Steps per process between updates."""
     batch_size: int = 256
     """Minibatch size."""
-    n_epochs: int = 5
+    n_epochs: int = 10
     """Passes over each rollout buffer."""
-    learning_rate: float = 1e-4
+    learning_rate: float = 3e-4
     """Adam step size, constant."""
-    gamma: float = 0.98
-    """Discount per agent step (0.1 s): a horizon of ~5 s."""
+    gamma: float = 0.99
+    """Discount per agent step (0.1 s): a horizon of ~10 s."""
     gae_lambda: float = 0.95
     """GAE lambda."""
-    clip_range: float = 0.1
-    """PPO ratio clip; small, to stay near the warm start."""
+    clip_range: float = 0.2
+    """PPO ratio clip."""
     ent_coef: float = 0.0
     """Entropy bonus."""
     vf_coef: float = 0.5
     """Value-loss weight."""
     max_grad_norm: float = 0.5
     """Gradient-norm clip."""
-    target_kl: float | None = 0.02
+    target_kl: float | None = None
     """Stop an update's epochs early past this KL."""
-    log_std_init: float = -1.6
-    """Initial log standard deviation of the Gaussian policy (std ~0.2 of the action range)."""
-    value_warmup_updates: int = 4
+    log_std_init: float = -1.2
+    """Initial log standard deviation of the Gaussian policy (std ~0.3 of the action range)."""
+    value_warmup_updates: int = 10
     """First updates that train only the value network, so that an untrained critic cannot
     tear down the warm-started policy."""
 
@@ -72,8 +73,9 @@ class ExpertConfig:
 
     seed: int = 0
     """Seed of everything in the stage; training episodes use seeds from here up."""
-    n_envs: int = 2
-    """Simulator processes (one per core)."""
+    n_envs: int = 8
+    """Simulator processes. More than the 2 cores on purpose: PPO's per-step overhead in the
+    main process is shared by more envs (measured 1,078 steps/s with 2, 1,548 with 8)."""
     hidden: tuple[int, ...] = (128,)
     """Widths of the policy's hidden layers before the latent."""
     latent_dim: int = 64
@@ -128,6 +130,28 @@ class RolloutConfig:
 
 
 @dataclass(frozen=True)
+class LabelConfig:
+    """Concept labels from geometry, and the train/validation/test split."""
+
+    val_fraction: float = 0.15
+    """Share of the data in the validation split."""
+    test_fraction: float = 0.15
+    """Share of the data in the test split."""
+    split_by: str = "episode"
+    """episode: whole flights go to one split, so that neighbouring, nearly identical steps of a
+    flight never sit on both sides; sample: rows are split one by one (the paper's protocol)."""
+    seed: int = 0
+    """Seed of the split."""
+
+    def __post_init__(self) -> None:
+        if self.split_by not in ("episode", "sample"):
+            raise ValueError(f"split_by must be 'episode' or 'sample', got {self.split_by!r}")
+        fractions = (self.val_fraction, self.test_fraction)
+        if min(fractions) <= 0.0 or sum(fractions) >= 1.0:
+            raise ValueError("val_fraction and test_fraction must be positive, summing below 1")
+
+
+@dataclass(frozen=True)
 class Profile:
     """One named set of settings for the whole pipeline."""
 
@@ -139,12 +163,15 @@ class Profile:
     """Stage `expert`."""
     rollouts: RolloutConfig = field(default_factory=RolloutConfig)
     """Stage `rollouts`."""
+    labels: LabelConfig = field(default_factory=LabelConfig)
+    """Stage `labels`."""
 
 
 _SMOKE = Profile(
     name="smoke",
     env=TrailConfig(episode_s=20.0),
     expert=ExpertConfig(
+        n_envs=2,
         hidden=(32,),
         latent_dim=16,
         value_hidden=(32,),
@@ -162,7 +189,7 @@ _SMOKE = Profile(
 _DEFAULT = Profile(name="default")
 _PAPER = Profile(
     name="paper",
-    expert=ExpertConfig(dagger_rounds=4, ppo=PPOConfig(timesteps=2_000_000)),
+    expert=ExpertConfig(dagger_rounds=4, ppo=PPOConfig(timesteps=3_000_000)),
     rollouts=RolloutConfig(samples=500_000),
 )
 PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}

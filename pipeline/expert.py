@@ -217,7 +217,7 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
     from stable_baselines3.common.callbacks import BaseCallback
 
     cfg, ppo = profile.expert, profile.expert.ppo
-    episodes = max(2, cfg.eval_episodes // 2)
+    episodes = cfg.eval_episodes
     best = {"score": _validation_score(pool, Backbone.from_policy(model.policy), episodes),
             "state": copy.deepcopy(model.policy.state_dict()), "at": 0}  # fmt: skip
     base_steps = log.timesteps
@@ -327,19 +327,49 @@ def train_expert(profile: Profile, out: Path) -> pd.DataFrame:
 
 
 def _print_summary(evaluation: pd.DataFrame, best: dict[str, Any], log: _Log) -> None:
-    means = evaluation.groupby("policy")["in_cone"].agg(["mean", "min"])
-    bad = evaluation[~evaluation["termination"].eq("time_limit")].groupby("policy").size()
     print(f"expert: kept the checkpoint at PPO step {best['at']} (validation in-cone "
           f"{best['score']:.3f}); stage took {time.perf_counter() - log.start:.0f} s")  # fmt: skip
+    print(side_by_side(evaluation))
+
+
+def side_by_side(evaluation: pd.DataFrame) -> str:
+    """Teacher and expert per held-out seed, and their means, as text."""
+    table = evaluation.pivot(index="seed", columns="policy", values="in_cone")
+    ends = evaluation.pivot(index="seed", columns="policy", values="termination")
+    lines = ["  seed   teacher  expert"]
+    for seed, row in table.iterrows():
+        note = "" if ends.loc[seed, "expert"] == "time_limit" else f"  ({ends.loc[seed, 'expert']})"
+        lines.append(f"  {seed}  {row['teacher']:.3f}    {row['expert']:.3f}{note}")
     for name in ("teacher", "expert"):
-        print(f"  held-out in-cone fraction, {name}: mean {means.loc[name, 'mean']:.3f}, "
-              f"min {means.loc[name, 'min']:.3f}, early ends {int(bad.get(name, 0))}")  # fmt: skip
+        col = table[name]
+        early = int((ends[name] != "time_limit").sum())
+        lines.append(f"held-out in-cone fraction, {name}: mean {col.mean():.3f}, min {col.min():.3f}, "
+                     f"max {col.max():.3f}, early ends {early}")  # fmt: skip
+    return "\n".join(lines)
+
+
+def show(out: Path) -> None:
+    """Print what a finished stage measured, from its files alone."""
+    from pipeline.artifacts import read_table
+
+    evaluation = read_table(out / "eval.parquet", EVAL_SCHEMA)
+    training = read_table(out / "training.parquet", TRAINING_SCHEMA)
+    print(f"{out}: trained in {training['seconds'].max():.0f} s over "
+          f"{training['timesteps'].max()} env steps")  # fmt: skip
+    print(side_by_side(evaluation))
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, _ = parse_stage_args(__doc__.splitlines()[0], argv)
+    profile, data, args = parse_stage_args(
+        __doc__.splitlines()[0],
+        argv,
+        lambda p: p.add_argument("--show", action="store_true", help="print the saved figures"),
+    )
     torch.set_num_threads(1)
-    run_stage("expert", lambda: train_expert(profile, data / "expert"))
+    if args.show:
+        run_stage("expert", lambda: show(data / "expert"))
+    else:
+        run_stage("expert", lambda: train_expert(profile, data / "expert"))
 
 
 if __name__ == "__main__":

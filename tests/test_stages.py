@@ -1,4 +1,4 @@
-"""Stages `expert` and `rollouts` on the smoke profile, through their real entry points."""
+"""Stages `expert`, `rollouts` and `labels` on the smoke profile, through their entry points."""
 
 import json
 import shutil
@@ -28,7 +28,7 @@ def _stage(module: str, data: Path) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory) -> Path:
     data = tmp_path_factory.mktemp("smoke")
-    for module in ("expert", "rollout"):
+    for module in ("expert", "rollout", "label"):
         done = _stage(module, data)
         assert done.returncode == 0, done.stderr[-2000:]
     return data
@@ -98,3 +98,14 @@ def test_missing_expert_names_its_target(tmp_path):
     assert done.returncode == 1
     last = done.stderr.strip().splitlines()[-1]
     assert "policy.zip: not found (make expert" in last and "Traceback" not in done.stderr
+
+
+def test_labels_key_every_rollout_row(smoke):
+    from pipeline.label import BALANCE_SCHEMA, LABEL_SCHEMA
+
+    labels = read_table(smoke / "labels.parquet", LABEL_SCHEMA)
+    rows = rollout.read_rollouts(smoke / "rollouts.parquet", columns=["episode", "step"])
+    pd.testing.assert_frame_equal(labels[["episode", "step"]], rows)
+    assert set(labels["split"]) == {"train", "val", "test"}
+    table = read_table(smoke / "label_balance.parquet", BALANCE_SCHEMA)
+    assert table.groupby("split")["rows"].sum().sum() == len(labels)

@@ -1,0 +1,76 @@
+"""Labels: hand-built geometries with known concepts; splits by episode, stratified."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.config import LabelConfig
+from pipeline.label import SPLITS, balance, label, split
+
+
+def _rows(chase_vel, chase_euler, lead_pos=(1000.0, 500.0, 0.0), lead_vel=(600.0, 0.0, 0.0)):
+    n = len(chase_vel)
+    cols = {"episode": np.zeros(n, np.int64), "step": np.arange(n, dtype=np.int64)}
+    for i, axis in enumerate("ned"):
+        cols[f"lead_pos_{axis}"] = np.full(n, lead_pos[i])
+        cols[f"lead_vel_{axis}"] = np.full(n, lead_vel[i])
+        cols[f"chase_pos_{axis}"] = np.zeros(n)
+        cols[f"chase_vel_{axis}"] = np.asarray(chase_vel, float)[:, i]
+    for i, angle in enumerate(("phi", "theta", "psi")):
+        cols[f"chase_{angle}"] = np.asarray(chase_euler, float)[:, i]
+    return pd.DataFrame(cols)
+
+
+def test_known_geometries():
+    # Lead 1000 ft ahead and 500 ft right, flying north. Nose due north points ahead of the lead
+    # (Lead pursuit by the line-of-sight angle, atan2(500, 1000)); nose at the lead = pure
+    # pursuit; nose 60 deg right of north, past the lead, points behind it (Lag): seen from the
+    # chase the lead moves leftwards across the line of sight.
+    los = np.degrees(np.arctan2(500.0, 1000.0))
+    euler = [(0, 0, 0), (0, 0, np.radians(los)), (0, 0, np.radians(60)), (0, np.radians(10), 0)]
+    vel = [(600, 0, -30), (600, 0, 30), (600, 0, 0), (590, 0, -104)]
+    out = label(_rows(vel, euler))
+    np.testing.assert_allclose(out["pursuit_angle_deg"][:3], [los, 0.0, -(60 - los)], atol=1e-9)
+    assert out["concept_lead"][[0, 2, 3]].tolist() == [True, False, True]
+    assert (out["concept_lead"] == (out["pursuit_angle_deg"] > 0.0)).all()
+    np.testing.assert_allclose(out["flight_path_deg"][1], -np.degrees(np.arcsin(30 / np.hypot(600, 30))))
+    assert out["concept_climb"].tolist() == [True, False, False, True]  # level counts as Dive
+
+
+def _synthetic_labels(episodes=40, steps=50, seed=0):
+    rng = np.random.default_rng(seed)
+    frames = []
+    for e in range(episodes):
+        lead_share = rng.uniform(0.1, 0.9)
+        frames.append(pd.DataFrame({
+            "episode": e, "step": np.arange(steps),
+            "concept_lead": rng.random(steps) < lead_share,
+            "concept_climb": rng.random(steps) < 0.5,
+        }))  # fmt: skip
+    return pd.concat(frames, ignore_index=True)
+
+
+def test_episode_split_keeps_flights_whole_and_balanced():
+    labels = _synthetic_labels()
+    labels["split"] = split(labels, LabelConfig())
+    assert (labels.groupby("episode")["split"].nunique() == 1).all()
+    shares = labels["split"].value_counts(normalize=True)
+    assert set(shares.index) == set(SPLITS)
+    assert abs(shares["test"] - 0.15) < 0.06 and abs(shares["val"] - 0.15) < 0.06
+    table = balance(labels)
+    overall = labels["concept_lead"].mean()
+    for name in SPLITS:
+        part = table[table["split"] == name]
+        assert abs(part[part["concept_lead"]]["share"].sum() - overall) < 0.1
+    again = split(labels, LabelConfig())
+    pd.testing.assert_series_equal(labels["split"], again)
+
+
+def test_sample_split_and_too_few_episodes():
+    labels = _synthetic_labels(episodes=2)
+    sample = split(labels, LabelConfig(split_by="sample"))
+    assert labels.assign(split=sample).groupby("episode")["split"].nunique().max() == 3
+    from pipeline.cli import StageError
+
+    with pytest.raises(StageError, match="2 episodes cannot fill 3 splits"):
+        split(labels, LabelConfig())
