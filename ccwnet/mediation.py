@@ -1,0 +1,243 @@
+"""Interventional mediation by calipered kernel matching (appendix E of the paper).
+
+Samples are grouped by treatment (one boolean per concept pair, coded as bits). For a query with
+covariates C* and a target group a', mediators are drawn from a' 's reference rows near C*:
+covariates standardised within a', D_i = |C~* - C~_i|^2 / p, eligible if D_i <= caliper^2,
+weights proportional to exp(-D_i / (2 tau^2)) on the eligible set (nearest neighbour when it is
+empty), S draws with replacement (multinomial, equivalent to Gumbel-max).
+
+Hybrids swap a whole pair's blocks: Y_{p<-p'} takes pair p's two blocks from donors of the group
+with pair p flipped; Y_both takes every pair's blocks from its own, independent donors. Then
+TE = Y_obs - Y_both, Delta_p = Y_obs - Y_{p<-p'}, IE of the pair's active concept = Delta_p (0 for
+the inactive one), IE_mu = TE - sum_j IE_j and phi_mu = <IE_mu, TE> / |TE|^2. Everything is
+vectorised over queries (in chunks) and draws; nothing loops over reference rows or samples.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+__all__ = ["Effects", "Matches", "ReferenceSet", "interventional_effects", "treatment_codes"]
+
+Decoder = Callable[[torch.Tensor], torch.Tensor]
+_TINY = 1e-12
+
+
+def treatment_codes(treatment: torch.Tensor) -> torch.Tensor:
+    """(N, P) booleans -> (N,) group codes sum_p treatment[:, p] * 2^p."""
+    weights = 2 ** torch.arange(treatment.shape[1], device=treatment.device)
+    return (treatment.long() * weights).sum(dim=1)
+
+
+class Matches(NamedTuple):
+    """Donors drawn for a batch of queries, with what the diagnostics need."""
+
+    donors: torch.Tensor
+    """(B, S) row indices into the reference set's rows."""
+    accepts: torch.Tensor
+    """(B,) eligible neighbours per query."""
+    ess: torch.Tensor
+    """(B,) 1 / sum w^2 of each query's weights."""
+    distances: torch.Tensor
+    """Distances D of every eligible (query, neighbour) pair, flattened."""
+    nearest: torch.Tensor
+    """(B,) distance to the nearest reference row."""
+
+
+@dataclass
+class ReferenceSet:
+    """Reference rows grouped by treatment, each group with its standardisation statistics."""
+
+    covariates: torch.Tensor
+    """(N, p) covariates C of the reference rows."""
+    treatment: torch.Tensor
+    """(N, P) booleans."""
+    mediators: torch.Tensor
+    """(N, J, d) concept vectors M of the rows (re-read from the model at each refresh)."""
+    caliper: float
+    tau: float
+    rows: dict[int, torch.Tensor]
+    """Group code -> row indices of that group."""
+    standardized: dict[int, torch.Tensor]
+    """Group code -> (N_g, p) covariates standardised within the group."""
+    mean: dict[int, torch.Tensor]
+    std: dict[int, torch.Tensor]
+
+    @classmethod
+    def build(
+        cls,
+        covariates: torch.Tensor,
+        treatment: torch.Tensor,
+        mediators: torch.Tensor,
+        caliper: float = 1.5,
+        tau: float = 0.25,
+    ) -> ReferenceSet:
+        """Group the rows by treatment and standardise covariates within each group."""
+        codes = treatment_codes(treatment)
+        n_groups = 2 ** treatment.shape[1]
+        rows, standardized, mean, std = {}, {}, {}, {}
+        for g in range(n_groups):
+            idx = torch.nonzero(codes == g).flatten()
+            if len(idx) == 0:
+                raise ValueError(f"treatment group {g} has no reference rows: no overlap to match on")
+            x = covariates[idx]
+            mu = x.mean(0)
+            sigma = x.std(0, unbiased=False).clamp_min(1e-6)
+            rows[g], mean[g], std[g] = idx, mu, sigma
+            standardized[g] = (x - mu) / sigma
+        return cls(covariates, treatment.bool(), mediators, caliper, tau, rows, standardized,
+                   mean, std)  # fmt: skip
+
+    def with_mediators(self, mediators: torch.Tensor) -> ReferenceSet:
+        """The same rows and matching, with mediators re-read from a model."""
+        return ReferenceSet(self.covariates, self.treatment, mediators, self.caliper, self.tau,
+                            self.rows, self.standardized, self.mean, self.std)  # fmt: skip
+
+    def match(
+        self,
+        covariates: torch.Tensor,
+        group: int,
+        samples: int,
+        generator: torch.Generator | None = None,
+        chunk: int = 256,
+    ) -> Matches:
+        """Draw `samples` donors from `group` for each query row of covariates."""
+        ref = self.standardized[group]
+        q_all = (covariates - self.mean[group]) / self.std[group]
+        p = ref.shape[1]
+        out: dict[str, list[torch.Tensor]] = {k: [] for k in Matches._fields}
+        delta_sq, two_tau_sq = self.caliper**2, 2.0 * self.tau**2
+        for start in range(0, len(q_all), chunk):
+            q = q_all[start : start + chunk]
+            dist = torch.cdist(q, ref).square_() / p  # (n, N_g)
+            eligible = dist <= delta_sq
+            nearest_d, nearest_i = dist.min(dim=1)
+            logw = torch.where(eligible, -dist / two_tau_sq, float("-inf"))
+            none = ~eligible.any(dim=1)
+            if none.any():  # nearest-neighbour fallback
+                logw[none] = float("-inf")
+                logw[none, nearest_i[none]] = 0.0
+            w = torch.softmax(logw, dim=1)
+            draws = torch.multinomial(w, samples, replacement=True, generator=generator)
+            out["donors"].append(self.rows[group][draws])
+            out["accepts"].append(eligible.sum(dim=1))
+            out["ess"].append(1.0 / (w * w).sum(dim=1))
+            out["distances"].append(dist[eligible])
+            out["nearest"].append(nearest_d)
+        return Matches(*(torch.cat(out[k]) for k in Matches._fields))
+
+
+class Effects(NamedTuple):
+    """Interventional effects of a batch."""
+
+    te: torch.Tensor
+    """(B, A) total effect Y_obs - Y_both."""
+    ie: torch.Tensor
+    """(B, J, A) per-concept indirect effects; zero for inactive concepts."""
+    ie_mu: torch.Tensor
+    """(B, A) residual interaction TE - sum_j IE_j."""
+    phi_mu: torch.Tensor
+    """(B,) signed interaction share <IE_mu, TE> / |TE|^2."""
+    diagnostics: dict[str, float]
+    """coverage, accepts_per_sample, ess, fallback_rate, dist_min, dist_median, dist_p90."""
+
+
+def _draw_all(
+    reference: ReferenceSet,
+    covariates: torch.Tensor,
+    codes: torch.Tensor,
+    flip: int,
+    samples: int,
+    generator: torch.Generator | None,
+) -> tuple[torch.Tensor, list[Matches]]:
+    """Donors (B, S) from each query's group with bit `flip` toggled."""
+    targets = codes ^ (1 << flip)
+    donors = torch.empty(len(codes), samples, dtype=torch.long, device=codes.device)
+    matches = []
+    for g in torch.unique(targets).tolist():
+        idx = torch.nonzero(targets == g).flatten()
+        m = reference.match(covariates[idx], g, samples, generator)
+        donors[idx] = m.donors
+        matches.append(m)
+    return donors, matches
+
+
+def _hybrid_mean(
+    decoder: Decoder,
+    mediators: torch.Tensor,
+    donor_mediators: torch.Tensor,
+    donors: dict[int, torch.Tensor],
+) -> torch.Tensor:
+    """Mean over draws of decoder(mediators with pair p's blocks from donors[p], for each p)."""
+    B, J, d = mediators.shape
+    S = next(iter(donors.values())).shape[1]
+    hybrid = mediators.unsqueeze(1).expand(B, S, J, d).clone()
+    for p, idx in donors.items():
+        hybrid[:, :, 2 * p : 2 * p + 2] = donor_mediators[idx][:, :, 2 * p : 2 * p + 2]
+    return decoder(hybrid.reshape(B * S, J, d)).reshape(B, S, -1).mean(dim=1)
+
+
+def summarize(matches: list[Matches]) -> dict[str, float]:
+    """Overlap diagnostics (appendix D.3.3) pooled over queries."""
+    accepts = torch.cat([m.accepts for m in matches]).double()
+    ess = torch.cat([m.ess for m in matches]).double()
+    dist = torch.cat([m.distances for m in matches]).double()
+    covered = (accepts > 0).double().mean().item()
+    # torch.quantile takes at most ~16M values; an even stride over the pool keeps it faithful.
+    dist_q = dist[:: max(1, -(-len(dist) // 1_000_000))]
+    quantiles = (
+        torch.quantile(dist_q, torch.tensor([0.5, 0.9], dtype=dist.dtype)).tolist()
+        if len(dist)
+        else [float("nan")] * 2
+    )
+    return {
+        "coverage": covered,
+        "accepts_per_sample": accepts.mean().item(),
+        "ess": ess.mean().item(),
+        "fallback_rate": 1.0 - covered,
+        "dist_min": dist.min().item() if len(dist) else float("nan"),
+        "dist_median": quantiles[0],
+        "dist_p90": quantiles[1],
+    }
+
+
+@torch.no_grad()
+def interventional_effects(
+    decoder: Decoder,
+    reference: ReferenceSet,
+    covariates: torch.Tensor,
+    treatment: torch.Tensor,
+    mediators: torch.Tensor,
+    samples: int = 8,
+    generator: torch.Generator | None = None,
+) -> Effects:
+    """TE, IE_j, IE_mu, phi_mu and diagnostics for a batch of queries (see the module docstring).
+
+    decoder maps mediators (n, J, d) to actions (n, A): the frozen decoder saved with `reference`.
+    """
+    codes = treatment_codes(treatment)
+    n_pairs = treatment.shape[1]
+    y_obs = decoder(mediators)
+    single, both, matches = {}, {}, []
+    for p in range(n_pairs):
+        single[p], m = _draw_all(reference, covariates, codes, p, samples, generator)
+        both[p], _ = _draw_all(reference, covariates, codes, p, samples, generator)
+        matches += m
+    deltas = [
+        y_obs - _hybrid_mean(decoder, mediators, reference.mediators, {p: single[p]})
+        for p in range(n_pairs)
+    ]
+    te = y_obs - _hybrid_mean(decoder, mediators, reference.mediators, both)
+    B, A = y_obs.shape
+    ie = y_obs.new_zeros(B, 2 * n_pairs, A)
+    first = treatment.bool()
+    for p, delta in enumerate(deltas):
+        ie[:, 2 * p] = torch.where(first[:, p : p + 1], delta, 0.0)
+        ie[:, 2 * p + 1] = torch.where(first[:, p : p + 1], 0.0, delta)
+    ie_mu = te - ie.sum(dim=1)
+    phi_mu = (ie_mu * te).sum(-1) / ((te * te).sum(-1) + _TINY)
+    return Effects(te, ie, ie_mu, phi_mu, summarize(matches))

@@ -1,0 +1,164 @@
+"""The Causal Concept-Wrapper Network: concept module h, per-block normalisation psi, head g.
+
+`CCWNet(latent_dim, spec, head)` maps a frozen latent z to pre-activations s (B, J, d), concept
+vectors c = psi(s) and an action y = g(c) (with a final tanh). Three heads, as in appendix F:
+
+- "cbm": vector concept bottleneck: c_j = softmax(s_j), y = tanh(sum_j P_j c_j + b);
+- "capsule": c_j = squash(s_j), votes W_jk c_j dynamically routed to K action capsules
+  (3 iterations, coupling softmax over the action capsules), y = tanh(mean_k P_k v_k);
+- "attention": c_j = tanh(s_j), one learned query per action dimension attending over concept
+  keys and values (softmax written out: no fused kernel), y_a = tanh(w_a . ctx_a + b_a).
+
+`local_effects(s)` is the directional derivative of g o psi along u_j = s_j / (|s_j| + eps) per
+concept block, (B, J, A), computed as A vector-Jacobian products with create_graph (A = 2 < J),
+so that it trains through. Nothing couples samples in a batch, which that formulation needs.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ccwnet.concepts import ConceptSpec
+
+__all__ = ["HEADS", "CCWNet", "Forward", "squash"]
+
+HEADS = ("cbm", "capsule", "attention")
+EPS = 1e-8
+
+
+class Forward(NamedTuple):
+    """What one forward pass gives."""
+
+    s: torch.Tensor
+    """Pre-activations, (B, J, d)."""
+    c: torch.Tensor
+    """Concept vectors psi(s), (B, J, d)."""
+    y: torch.Tensor
+    """Action g(c), (B, A)."""
+
+
+def squash(s: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Capsule squash |s|^2/(1+|s|^2) s/|s|, finite (and 0) at s = 0."""
+    sq = (s * s).sum(dim, keepdim=True)
+    return s * (sq / (1.0 + sq)) / torch.sqrt(sq + EPS)
+
+
+class CCWNet(nn.Module):
+    """Concept module, normalisation and head over a frozen latent (see the module docstring)."""
+
+    def __init__(
+        self,
+        latent_dim: int,
+        spec: ConceptSpec,
+        head: str = "cbm",
+        concept_dim: int = 8,
+        action_dim: int = 2,
+        hidden: tuple[int, ...] = (64,),
+        capsules: int = 2,
+        routing_iters: int = 3,
+    ) -> None:
+        super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {head!r}")
+        self.spec, self.head_kind = spec, head
+        self.latent_dim, self.concept_dim, self.action_dim = latent_dim, concept_dim, action_dim
+        self.routing_iters = routing_iters
+        J, d, A = spec.num_concepts, concept_dim, action_dim
+        layers: list[nn.Module] = []
+        width = latent_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.Tanh()]
+            width = h
+        layers.append(nn.Linear(width, J * d))
+        self.concepts = nn.Sequential(*layers)
+        if head == "cbm":
+            self.P = nn.Parameter(torch.randn(J, d, A) / d**0.5)
+            self.b = nn.Parameter(torch.zeros(A))
+        elif head == "capsule":
+            self.W = nn.Parameter(torch.randn(J, capsules, d, d) / d**0.5)
+            self.P = nn.Parameter(torch.randn(capsules, d, A) / d**0.5)
+        else:
+            self.K = nn.Linear(d, d, bias=False)
+            self.V = nn.Linear(d, d, bias=False)
+            self.q = nn.Parameter(torch.randn(A, d) / d**0.5)
+            self.w_out = nn.Parameter(torch.randn(A, d) / d**0.5)
+            self.b = nn.Parameter(torch.zeros(A))
+
+    # ---------------------------------------------------------------- passes
+    def preactivations(self, z: torch.Tensor) -> torch.Tensor:
+        """h(z): (B, J, d)."""
+        return self.concepts(z).view(len(z), self.spec.num_concepts, self.concept_dim)
+
+    def normalize(self, s: torch.Tensor) -> torch.Tensor:
+        """psi applied block by block."""
+        if self.head_kind == "cbm":
+            return torch.softmax(s, dim=-1)
+        if self.head_kind == "capsule":
+            return squash(s)
+        return torch.tanh(s)
+
+    def decode(self, c: torch.Tensor) -> torch.Tensor:
+        """The head g alone: concept vectors (B, J, d) -> action (B, A)."""
+        if self.head_kind == "cbm":
+            return torch.tanh(torch.einsum("bjd,jda->ba", c, self.P) + self.b)
+        if self.head_kind == "capsule":
+            return torch.tanh(self._route(c))
+        keys, values = self.K(c), self.V(c)  # (B, J, d)
+        scores = torch.einsum("ad,bjd->baj", self.q, keys) / self.concept_dim**0.5
+        scores = scores - scores.max(dim=-1, keepdim=True).values.detach()
+        weights = scores.exp()
+        alpha = weights / weights.sum(dim=-1, keepdim=True)  # softmax over concepts j
+        ctx = torch.einsum("baj,bjd->bad", alpha, values)
+        return torch.tanh((ctx * self.w_out).sum(-1) + self.b)
+
+    def _route(self, c: torch.Tensor) -> torch.Tensor:
+        votes = torch.einsum("jkod,bjd->bjko", self.W, c)  # u_jk = W_jk c_j
+        logits = torch.zeros(votes.shape[:3], dtype=c.dtype, device=c.device)  # (B, J, K)
+        for i in range(self.routing_iters):
+            coupling = torch.softmax(logits, dim=2)  # each concept splits its vote over k
+            v = squash((coupling.unsqueeze(-1) * votes).sum(dim=1))  # (B, K, d)
+            if i + 1 < self.routing_iters:
+                logits = logits + (votes * v.unsqueeze(1)).sum(-1)
+        return torch.einsum("bko,koa->ba", v, self.P) / v.shape[1]
+
+    def forward(self, z: torch.Tensor) -> Forward:
+        s = self.preactivations(z)
+        c = self.normalize(s)
+        return Forward(s, c, self.decode(c))
+
+    # ----------------------------------------------------------- attribution
+    def local_effects(self, s: torch.Tensor) -> torch.Tensor:
+        """Delta a_j = J_{s_j}(g o psi)(s) u_j, (B, J, A); differentiable in the parameters."""
+        with torch.enable_grad():
+            if not s.requires_grad:
+                s = s.detach().requires_grad_(True)
+            y = self.decode(self.normalize(s))
+            u = s / (s.norm(dim=-1, keepdim=True) + EPS)
+            effects = []
+            for a in range(self.action_dim):
+                (grad,) = torch.autograd.grad(y[:, a].sum(), s, create_graph=True)
+                effects.append((grad * u).sum(-1))
+        return torch.stack(effects, dim=-1)
+
+    # ------------------------------------------------------------- concepts
+    def concept_scores(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """Per pair, the score of its first concept minus its second's, (B, P): > 0 = first."""
+        # Capsule lengths, or the block means of s that serve as each pair's two logits.
+        strength = c.norm(dim=-1) if self.head_kind == "capsule" else s.mean(dim=-1)
+        return strength[:, 0::2] - strength[:, 1::2]
+
+    def concept_loss(self, s: torch.Tensor, c: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
+        """Margin loss on capsule lengths, or cross-entropy per pair on block means of s."""
+        target = self.spec.active_mask(treatment).to(s.dtype)  # (B, J)
+        if self.head_kind == "capsule":
+            length = c.norm(dim=-1)
+            present = target * F.relu(0.9 - length) ** 2
+            absent = 0.5 * (1.0 - target) * F.relu(length - 0.1) ** 2
+            return (present + absent).sum(-1).mean()
+        logits = s.mean(dim=-1).view(len(s), self.spec.num_pairs, 2)
+        labels = (~treatment.bool()).long()  # class 0 = the pair's first concept
+        return F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1))

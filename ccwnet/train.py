@@ -1,0 +1,321 @@
+"""Training CCW-Net: imitation + concept supervision, then causal alignment (appendix D, E.6).
+
+Loss = MSE(y_hat, y) + lambda_cls * L_cls + lambda_align * mean_b sum_j m_j (1 - cos(Da_j, IE_j)).
+Alignment is off for the warm-up epochs. When it starts, the training rows are split into two
+folds and each fold becomes a reference set (covariates, treatment, the current model's concept
+vectors) with a frozen copy of the decoder; a fold's queries are matched only against the other
+fold (cross-fitting). Every later epoch refreshes each reference set by re-reading the concept
+vectors of a random share of its rows from the current model, and the decoder copy with them,
+then recomputes the targets IE of every training row. Baseline runs (lambda_align = 0) build and
+refresh the same references, so that both regimes report alignment the same way.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+from ccwnet.concepts import ConceptSpec
+from ccwnet.mediation import ReferenceSet, interventional_effects
+from ccwnet.model import CCWNet
+
+__all__ = ["Dataset", "TrainConfig", "Trainer", "cosine", "evaluate"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One CCW-Net run."""
+
+    head: str = "cbm"
+    """cbm, capsule or attention."""
+    concept_dim: int = 8
+    """Width d of each concept vector."""
+    hidden: tuple[int, ...] = (64,)
+    """Hidden widths of the concept module h."""
+    epochs: int = 20
+    """Training epochs."""
+    warmup_epochs: int = 10
+    """Epochs with lambda_align = 0 before alignment starts."""
+    batch_size: int = 256
+    """Minibatch size."""
+    learning_rate: float = 1e-3
+    """Adam step size."""
+    lambda_cls: float = 1.0
+    """Weight of the concept loss."""
+    lambda_align: float = 0.05
+    """Weight of the alignment loss after warm-up (0 = the baseline regime)."""
+    samples: int = 8
+    """Monte Carlo draws S per interventional estimate."""
+    caliper: float = 1.5
+    """Caliper delta on the standardised distance."""
+    tau: float = 0.25
+    """Kernel bandwidth."""
+    refresh_fraction: float = 0.1
+    """Share of each reference set's rows whose concept vectors are re-read every epoch."""
+    checkpoint_every: int = 5
+    """Save a checkpoint every this many epochs (and at the end)."""
+    seed: int = 0
+    """Seed of initialisation, shuffling, folds and Monte Carlo draws."""
+    device: str = "cpu"
+    """torch device."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.warmup_epochs < self.epochs:
+            raise ValueError("need 0 <= warmup_epochs < epochs (alignment must start)")
+        if not 0.0 < self.refresh_fraction <= 1.0:
+            raise ValueError("refresh_fraction must be in (0, 1]")
+
+
+class Dataset(NamedTuple):
+    """Tensors of one split: latent z, covariates x, treatment (B, P) booleans, expert action y."""
+
+    z: torch.Tensor
+    x: torch.Tensor
+    treatment: torch.Tensor
+    y: torch.Tensor
+
+    @classmethod
+    def from_numpy(cls, z, x, treatment, y, device: str = "cpu") -> Dataset:
+        f = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=device)  # noqa: E731
+        return cls(f(z), f(x), torch.as_tensor(np.asarray(treatment, bool), device=device), f(y))
+
+    def __len__(self) -> int:
+        return len(self.z)
+
+    def take(self, idx: torch.Tensor) -> Dataset:
+        return Dataset(*(t[idx] for t in self))
+
+
+def cosine(u: torch.Tensor, v: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """cos(u, v) over the last axis, <u, v> / (|u| |v| + eps)."""
+    return (u * v).sum(-1) / (u.norm(dim=-1) * v.norm(dim=-1) + eps)
+
+
+def _frozen_decoder(model: CCWNet) -> Callable[[torch.Tensor], torch.Tensor]:
+    snapshot = copy.deepcopy(model).eval()
+    for p in snapshot.parameters():
+        p.requires_grad_(False)
+    return snapshot.decode
+
+
+@torch.no_grad()
+def _mediators(model: CCWNet, z: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
+    return torch.cat([model(z[i : i + chunk]).c for i in range(0, len(z), chunk)])
+
+
+class _Fold(NamedTuple):
+    rows: torch.Tensor  # indices into the training set
+    reference: ReferenceSet
+    decoder: Callable[[torch.Tensor], torch.Tensor]
+
+
+class Targets(NamedTuple):
+    """Per training row: IE (N, J, A), phi_mu (N,), and the pooled overlap diagnostics."""
+
+    ie: torch.Tensor
+    phi_mu: torch.Tensor
+    diagnostics: dict[str, float]
+
+
+def _effects_in_chunks(decoder, reference, data: Dataset, mediators, cfg, gen, chunk=1024):
+    ies, phis, diags = [], [], []
+    for i in range(0, len(data), chunk):
+        sl = slice(i, i + chunk)
+        eff = interventional_effects(decoder, reference, data.x[sl], data.treatment[sl],
+                                     mediators[sl], cfg.samples, gen)  # fmt: skip
+        ies.append(eff.ie)
+        phis.append(eff.phi_mu)
+        diags.append((len(eff.phi_mu), eff.diagnostics))
+    total = sum(n for n, _ in diags)
+    pooled = {k: sum(n * d[k] for n, d in diags) / total for k in diags[0][1]}
+    pooled["dist_min"] = min(d["dist_min"] for _, d in diags)
+    return torch.cat(ies), torch.cat(phis), pooled
+
+
+class Trainer:
+    """Trains one CCWNet on a training split, logging per-epoch metrics on a validation split."""
+
+    def __init__(
+        self,
+        spec: ConceptSpec,
+        config: TrainConfig,
+        train: Dataset,
+        val: Dataset,
+        checkpoint_dir: Path | None = None,
+        progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.spec, self.cfg = spec, config
+        self.train, self.val = train, val
+        self.checkpoint_dir, self.progress = checkpoint_dir, progress
+        torch.manual_seed(config.seed)
+        self.model = CCWNet(
+            train.z.shape[1], spec, config.head, config.concept_dim, train.y.shape[1], config.hidden
+        ).to(config.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.learning_rate)
+        self.gen = torch.Generator(device=config.device).manual_seed(config.seed)
+        self.folds: list[_Fold] = []
+        self.targets: Targets | None = None
+        self.history: list[dict[str, Any]] = []
+
+    # ------------------------------------------------------------ references
+    def _build_folds(self) -> None:
+        n = len(self.train)
+        order = torch.randperm(n, generator=self.gen, device=self.cfg.device)
+        med = _mediators(self.model, self.train.z)
+        decoder = _frozen_decoder(self.model)
+        self.folds = []
+        for rows in (order[: n // 2], order[n // 2 :]):
+            ref = ReferenceSet.build(self.train.x[rows], self.train.treatment[rows], med[rows],
+                                     self.cfg.caliper, self.cfg.tau)  # fmt: skip
+            self.folds.append(_Fold(rows, ref, decoder))
+
+    def _refresh_folds(self) -> None:
+        """Re-read the concept vectors of a random share of each fold's rows; new decoder copy."""
+        decoder = _frozen_decoder(self.model)
+        for k, fold in enumerate(self.folds):
+            n = len(fold.rows)
+            pick = torch.randperm(n, generator=self.gen, device=self.cfg.device)
+            pick = pick[: max(1, round(self.cfg.refresh_fraction * n))]
+            med = fold.reference.mediators.clone()
+            med[pick] = _mediators(self.model, self.train.z[fold.rows[pick]])
+            self.folds[k] = _Fold(fold.rows, fold.reference.with_mediators(med), decoder)
+
+    def _compute_targets(self) -> Targets:
+        """IE of every training row, each fold's rows matched against the other fold."""
+        n = len(self.train)
+        med = _mediators(self.model, self.train.z)
+        J, A = self.spec.num_concepts, self.train.y.shape[1]
+        ie = torch.zeros(n, J, A, device=self.cfg.device)
+        phi = torch.zeros(n, device=self.cfg.device)
+        diags = []
+        for k, fold in enumerate(self.folds):
+            other = self.folds[1 - k]
+            rows = fold.rows
+            ie[rows], phi[rows], d = _effects_in_chunks(
+                other.decoder, other.reference, self.train.take(rows), med[rows], self.cfg, self.gen
+            )
+            diags.append((len(rows), d))
+        total = sum(m for m, _ in diags)
+        pooled = {key: sum(m * d[key] for m, d in diags) / total for key in diags[0][1]}
+        return Targets(ie, phi, pooled)
+
+    # --------------------------------------------------------------- epochs
+    def fit(self) -> list[dict[str, Any]]:
+        """Train for cfg.epochs; returns the history (one dict per epoch)."""
+        for epoch in range(self.cfg.epochs):
+            start = time.perf_counter()
+            aligning = epoch >= self.cfg.warmup_epochs
+            if aligning:
+                if not self.folds:
+                    self._build_folds()
+                else:
+                    self._refresh_folds()
+                self.targets = self._compute_targets()
+            train_mse, train_align = self._epoch(aligning)
+            row = {"epoch": epoch, "aligning": aligning, "train_mse": train_mse,
+                   "train_align_loss": train_align}  # fmt: skip
+            row.update(self._validate(aligning))
+            row["seconds"] = time.perf_counter() - start
+            self.history.append(row)
+            if self.progress is not None:
+                self.progress(row)
+            last = epoch + 1 == self.cfg.epochs
+            if self.checkpoint_dir is not None and ((epoch + 1) % self.cfg.checkpoint_every == 0 or last):
+                self.save(self.checkpoint_dir / f"epoch{epoch + 1:03d}.pt")
+        return self.history
+
+    def _epoch(self, aligning: bool) -> tuple[float, float]:
+        cfg, model, data = self.cfg, self.model, self.train
+        model.train()
+        order = torch.randperm(len(data), generator=self.gen, device=cfg.device)
+        mse_sum = align_sum = 0.0
+        use_align = aligning and cfg.lambda_align > 0.0
+        for i in range(0, len(order), cfg.batch_size):
+            idx = order[i : i + cfg.batch_size]
+            z, _, t, y = data.take(idx)
+            out = model(z)
+            imit = ((out.y - y) ** 2).mean()
+            loss = imit + cfg.lambda_cls * model.concept_loss(out.s, out.c, t)
+            if use_align:
+                assert self.targets is not None
+                align = self._align_loss(out.s, self.targets.ie[idx], t)
+                loss = loss + cfg.lambda_align * align
+                align_sum += float(align.detach()) * len(idx)
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            mse_sum += float(imit.detach()) * len(idx)
+        n = len(order)
+        return mse_sum / n, (align_sum / n if use_align else float("nan"))
+
+    def _align_loss(self, s: torch.Tensor, ie: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        mask = self.spec.active_mask(t).to(s.dtype)
+        return (mask * (1.0 - cosine(self.model.local_effects(s), ie))).sum(-1).mean()
+
+    def _validate(self, aligning: bool) -> dict[str, Any]:
+        ref = None
+        if aligning:  # validation queries against fold 0's references and decoder
+            fold = self.folds[0]
+            ref = (fold.reference, fold.decoder)
+        out = evaluate(self.model, self.val, self.cfg, references=ref, generator=self.gen)
+        out = {f"val_{k}": v for k, v in out.items()}
+        if self.targets is not None:
+            out.update({f"overlap_{k}": v for k, v in self.targets.diagnostics.items()})
+            out["train_phi_mu"] = float(self.targets.phi_mu.mean())
+        return out
+
+    def save(self, path: Path) -> None:
+        """Weights with their config and spec, written atomically."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save({"config": asdict(self.cfg), "spec": self.spec.pairs,
+                    "state_dict": self.model.state_dict(), "history": self.history}, tmp)  # fmt: skip
+        tmp.replace(path)
+
+
+@torch.no_grad()
+def _predict(model: CCWNet, z: torch.Tensor, chunk: int = 8192):
+    outs = [model(z[i : i + chunk]) for i in range(0, len(z), chunk)]
+    return tuple(torch.cat(parts) for parts in zip(*outs, strict=True))
+
+
+def evaluate(
+    model: CCWNet,
+    data: Dataset,
+    cfg: TrainConfig,
+    references: tuple[ReferenceSet, Callable] | None = None,
+    generator: torch.Generator | None = None,
+) -> dict[str, Any]:
+    """MSE, per-pair accuracy and, given (reference, frozen decoder), causal alignment of data.
+
+    Alignment: mean over rows and active concepts of cos(Da_j, IE_j), IE_j matched against the
+    references; also per concept, phi_mu and the overlap diagnostics.
+    """
+    model.eval()
+    s, c, y_hat = _predict(model, data.z)
+    out: dict[str, Any] = {"mse": float(((y_hat - data.y) ** 2).mean())}
+    correct = (model.concept_scores(s, c) > 0) == data.treatment
+    for p, pair in enumerate(model.spec.pairs):
+        out[f"acc_{pair[0]}_{pair[1]}"] = float(correct[:, p].double().mean())
+    if references is None:
+        return out
+    reference, decoder = references
+    ie, phi, diag = _effects_in_chunks(decoder, reference, data, c, cfg, generator)
+    effects = torch.cat([model.local_effects(s[i : i + 4096]).detach()
+                         for i in range(0, len(s), 4096)])  # fmt: skip
+    cos = cosine(effects, ie)
+    mask = model.spec.active_mask(data.treatment)
+    out["alignment"] = float(cos[mask].mean())
+    for j, name in enumerate(model.spec.names):
+        active = mask[:, j]
+        out[f"cos_{name}"] = float(cos[active, j].mean()) if active.any() else float("nan")
+    out["phi_mu"] = float(phi.mean())
+    out.update(diag)
+    return out

@@ -1,0 +1,95 @@
+"""CCW-Net heads: shapes, decode(normalize(s)) = forward, local effects vs finite differences."""
+
+import pytest
+import torch
+
+from ccwnet import HEADS, CCWNet, ConceptSpec
+from ccwnet.model import squash
+
+SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
+
+
+def _net(head, seed=0):
+    torch.manual_seed(seed)
+    return CCWNet(latent_dim=6, spec=SPEC, head=head, concept_dim=4, hidden=(8,)).double()
+
+
+def test_spec_blocks_and_mask():
+    assert SPEC.names == ("Lead", "Lag", "Climb", "Dive") and SPEC.num_concepts == 4
+    mask = SPEC.active_mask(torch.tensor([[True, False], [False, True]]))
+    assert mask.tolist() == [[True, False, False, True], [False, True, True, False]]
+    with pytest.raises(ValueError):
+        ConceptSpec(pairs=(("A", "A"),))
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_forward_shapes_and_decoder_split(head):
+    net = _net(head)
+    z = torch.randn(5, 6, dtype=torch.float64)
+    s, c, y = net(z)
+    assert s.shape == c.shape == (5, 4, 4) and y.shape == (5, 2)
+    torch.testing.assert_close(net.decode(net.normalize(s)), y, rtol=0, atol=0)
+    assert (y.abs() < 1).all()
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_local_effects_match_central_differences(head):
+    net = _net(head)
+    s = torch.randn(3, 4, 4, dtype=torch.float64)
+    effects = net.local_effects(s)
+    assert effects.shape == (3, 4, 2)
+    f = lambda x: net.decode(net.normalize(x))  # noqa: E731
+    h = 1e-6
+    for j in range(4):
+        u = torch.zeros_like(s)
+        u[:, j] = s[:, j] / (s[:, j].norm(dim=-1, keepdim=True) + 1e-8)
+        fd = (f(s + h * u) - f(s - h * u)) / (2 * h)
+        torch.testing.assert_close(effects[:, j], fd, rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_alignment_gradient_matches_finite_differences(head):
+    net = _net(head)
+    z = torch.randn(4, 6, dtype=torch.float64)
+    target = torch.randn(4, 4, 2, dtype=torch.float64)
+
+    def loss():
+        eff = net.local_effects(net(z).s)
+        cos = (eff * target).sum(-1) / (eff.norm(dim=-1) * target.norm(dim=-1) + 1e-8)
+        return (1 - cos).sum()
+
+    param = next(p for name, p in net.named_parameters() if name.startswith("concepts.0"))
+    (grad,) = torch.autograd.grad(loss(), param)
+    h = 1e-6
+    for idx in [(0, 0), (3, 2), (7, 5)]:
+        with torch.no_grad():
+            param[idx] += h
+            up = loss().item()
+            param[idx] -= 2 * h
+            down = loss().item()
+            param[idx] += h
+        assert abs(grad[idx].item() - (up - down) / (2 * h)) < 1e-5 * max(1.0, abs(grad[idx].item()))
+
+
+def test_squash_is_safe_at_zero_and_below_one():
+    s = torch.zeros(2, 3, requires_grad=True)
+    out = squash(s)
+    out.sum().backward()
+    assert torch.isfinite(s.grad).all() and (out == 0).all()
+    assert squash(torch.full((1, 3), 100.0)).norm() < 1.0
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_concept_loss_and_scores(head):
+    net = _net(head)
+    z = torch.randn(16, 6, dtype=torch.float64)
+    treatment = torch.rand(16, 2) < 0.5
+    opt = torch.optim.Adam(net.parameters(), lr=0.05)
+    for _ in range(150):
+        s, c, _ = net(z)
+        loss = net.concept_loss(s, c, treatment)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    s, c, _ = net(z)
+    assert ((net.concept_scores(s, c) > 0) == treatment).all()  # it can fit the labels

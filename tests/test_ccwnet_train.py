@@ -1,0 +1,44 @@
+"""The CCW-Net trainer on a small synthetic task: it learns, aligns and checkpoints."""
+
+import math
+
+import pytest
+import torch
+
+from ccwnet import ConceptSpec
+from ccwnet.train import Dataset, TrainConfig, Trainer
+
+SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
+
+
+def _data(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, 4, generator=g)
+    t = torch.stack((x[:, 0] + 0.3 * torch.randn(n, generator=g) > 0, x[:, 1] > 0), dim=1)
+    z = torch.tanh(torch.cat((x, x[:, :2] * x[:, 2:]), dim=1))
+    y = torch.tanh(torch.stack((x[:, 0] - 0.5 * x[:, 1], 0.8 * x[:, 1] + 0.2 * x[:, 3]), 1))
+    return Dataset(z, x, t, y)
+
+
+@pytest.mark.parametrize("head", ["cbm", "capsule", "attention"])
+def test_trainer_learns_and_logs(head, tmp_path):
+    cfg = TrainConfig(head=head, concept_dim=4, hidden=(16,), epochs=4, warmup_epochs=2,
+                      batch_size=128, learning_rate=3e-3, checkpoint_every=2)  # fmt: skip
+    trainer = Trainer(SPEC, cfg, _data(1500, 0), _data(300, 1), checkpoint_dir=tmp_path)
+    history = trainer.fit()
+    assert [r["epoch"] for r in history] == [0, 1, 2, 3]
+    assert not history[1]["aligning"] and history[2]["aligning"]
+    assert math.isnan(history[0]["train_align_loss"]) and history[3]["train_align_loss"] >= 0
+    assert history[-1]["val_mse"] < history[0]["val_mse"]
+    assert "val_alignment" not in history[1] and -1 <= history[3]["val_alignment"] <= 1
+    assert history[3]["overlap_coverage"] > 0.5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["epoch002.pt", "epoch004.pt"]
+    saved = torch.load(tmp_path / "epoch004.pt", weights_only=False)
+    assert saved["config"]["head"] == head and len(saved["history"]) == 4
+
+
+def test_same_seed_same_run():
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1, batch_size=256)
+    runs = [Trainer(SPEC, cfg, _data(600, 0), _data(200, 1)).fit() for _ in range(2)]
+    assert runs[0][-1]["val_mse"] == runs[1][-1]["val_mse"]
+    assert runs[0][-1]["val_alignment"] == runs[1][-1]["val_alignment"]

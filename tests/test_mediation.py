@@ -1,0 +1,125 @@
+"""Interventional effects on a synthetic structural causal model with known answers."""
+
+import pytest
+import torch
+
+from ccwnet.mediation import ReferenceSet, interventional_effects, treatment_codes
+
+D = 2  # concept dimension
+A_VEC = torch.tensor([1.0, -0.5])  # shift of the active block of a pair
+B_VEC = torch.tensor([0.8, 0.6])  # how the pair's blocks follow their confounder
+
+
+def _scm(n, seed):
+    """Confounded treatments, mediators that depend on treatment and C, and no direct path."""
+    g = torch.Generator().manual_seed(seed)
+    C = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    L = torch.rand(n, generator=g, dtype=torch.float64) < torch.sigmoid(2.0 * C[:, 0])
+    K = torch.rand(n, generator=g, dtype=torch.float64) < torch.sigmoid(-1.5 * C[:, 1])
+    T = torch.stack((L, K), dim=1)
+    M = torch.zeros(n, 4, D, dtype=torch.float64)
+    for p, conf in ((0, C[:, 0]), (1, C[:, 1])):
+        on = T[:, p : p + 1].double()
+        base = conf[:, None] * B_VEC
+        M[:, 2 * p] = on * A_VEC + base
+        M[:, 2 * p + 1] = (1 - on) * A_VEC + base
+    M += 0.01 * torch.randn(M.shape, generator=g, dtype=torch.float64)
+    return C, T, M
+
+
+W = torch.randn(4 * D, 2, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+
+
+def linear(m):
+    return m.reshape(len(m), -1) @ W
+
+
+def interacting(m):  # a product of the Lead and Climb blocks: effects that do not add up
+    return linear(m) + 2.0 * (m[:, 0] * m[:, 2]).sum(-1, keepdim=True)
+
+
+def _true_delta(p, T):
+    """Closed form: swapping pair p moves A_VEC from the active block to the other one."""
+    shift = torch.zeros(len(T), 4, D, dtype=torch.float64)
+    sign = torch.where(T[:, p], 1.0, -1.0).double()[:, None]
+    shift[:, 2 * p] = sign * A_VEC
+    shift[:, 2 * p + 1] = -sign * A_VEC
+    return shift
+
+
+@pytest.fixture(scope="module")
+def data():
+    return _scm(20_000, seed=1), _scm(400, seed=2)
+
+
+def _pair_error(eff, T, p):
+    """Mean |IE estimate - truth| / mean |truth| over queries, for pair p's active concept."""
+    truth = linear(_true_delta(p, T))  # Y_obs - Y_swap = W . (M_obs - M_swap)
+    active = 2 * p + (~T[:, p]).long()
+    est = eff.ie[torch.arange(len(T)), active]
+    inactive = 2 * p + T[:, p].long()
+    assert (eff.ie[torch.arange(len(T)), inactive] == 0).all()
+    return ((est - truth).norm(dim=1).mean() / truth.norm(dim=1).mean()).item()
+
+
+@pytest.mark.parametrize(("tau", "tolerance"), [(0.25, 0.4), (0.05, 0.2)])
+def test_linear_decoder_recovers_known_effects_and_naive_does_not(data, tau, tolerance):
+    # With the paper's bandwidth (tau = 0.25) the kernel's width and the confounding give a
+    # bias of ~30% (the donors near C* lean towards where their group is denser); it shrinks
+    # with the bandwidth, as a consistent estimator's should.
+    ref, (C, T, M) = data
+    reference = ReferenceSet.build(*ref, tau=tau)
+    eff = interventional_effects(linear, reference, C, T, M, samples=32,
+                                 generator=torch.Generator().manual_seed(0))  # fmt: skip
+    Tr, y = reference.treatment, linear(reference.mediators)
+    for p in (0, 1):
+        err = _pair_error(eff, T, p)
+        assert err < tolerance, f"pair {p}: relative error {err:.3f}"
+        naive = y[Tr[:, p]].mean(0) - y[~Tr[:, p]].mean(0)  # unmatched group contrast
+        true_mean = linear(_true_delta(p, torch.ones(1, 2, dtype=torch.bool)))[0]
+        assert (naive - true_mean).norm() / true_mean.norm() > 3 * err
+    # Additive: no interaction beyond the Monte Carlo noise of independent draws.
+    assert eff.ie_mu.abs().mean() < 0.1 * eff.te.abs().mean()
+    d = eff.diagnostics
+    assert d["coverage"] == 1.0 and d["fallback_rate"] == 0.0 and d["ess"] > 2
+
+
+def test_interaction_decoder_shows_the_known_residual(data):
+    ref, (C, T, M) = data
+    eff = interventional_effects(interacting, ReferenceSet.build(*ref), C, T, M, samples=8,
+                                 generator=torch.Generator().manual_seed(0))  # fmt: skip
+    # Y_L + Y_C - Y_obs - Y_both = -2 <dm0, dm2> for the product term of blocks 0 and 2.
+    truth = -2.0 * (_true_delta(0, T)[:, 0] * _true_delta(1, T)[:, 2]).sum(-1)
+    assert ((eff.ie_mu[:, 0] * truth) > 0).double().mean() > 0.95
+    ratio = (eff.ie_mu[:, 0] * truth.sign()).mean() / truth.abs().mean()
+    assert abs(ratio - 1.0) < 0.05
+    assert eff.phi_mu.abs().mean() > 0.05
+
+
+def test_diagnostics_match_hand_counts_and_fallback():
+    # Group (False,) holds rows at 0, 1, 10; group (True,) rows at 0 and 4 (one covariate).
+    C = torch.tensor([[0.0], [1.0], [10.0], [0.0], [4.0]], dtype=torch.float64)
+    T = torch.tensor([[False], [False], [False], [True], [True]])
+    M = torch.arange(5, dtype=torch.float64).reshape(5, 1, 1).expand(5, 2, 1).clone()
+    ref = ReferenceSet.build(C, T, M, caliper=0.5, tau=0.25)
+    assert treatment_codes(T).tolist() == [0, 0, 0, 1, 1]
+    # Group 0: mean 11/3, std 4.497; standardised distances from a query at 0 to its rows.
+    m = ref.match(torch.tensor([[0.0]], dtype=torch.float64), 0, samples=4,
+                  generator=torch.Generator().manual_seed(0))  # fmt: skip
+    sd = C[:3].std(unbiased=False).item()
+    expect = torch.tensor([0.0, 1.0, 100.0], dtype=torch.float64) / sd**2
+    assert m.accepts.item() == int((expect <= 0.25).sum())  # rows at 0 and 1
+    w = torch.softmax(-expect[:2] / (2 * 0.25**2), 0)
+    assert m.ess.item() == pytest.approx(1.0 / (w * w).sum().item())
+    # A query far from every row of group 1 falls back to its nearest row (index 4).
+    far = ref.match(torch.tensor([[50.0]], dtype=torch.float64), 1, samples=3)
+    assert far.accepts.item() == 0 and far.donors.tolist() == [[4, 4, 4]] and far.ess.item() == 1
+    eff = interventional_effects(lambda x: x.sum(dim=(1, 2))[:, None], ref,
+                                 torch.tensor([[50.0]], dtype=torch.float64),
+                                 torch.tensor([[False]]), M[:1], samples=3)  # fmt: skip
+    assert eff.diagnostics["fallback_rate"] == 1.0 and eff.diagnostics["coverage"] == 0.0
+
+
+def test_empty_group_is_a_clear_error():
+    with pytest.raises(ValueError, match="group 1 has no reference rows"):
+        ReferenceSet.build(torch.zeros(3, 1), torch.zeros(3, 1, dtype=torch.bool), torch.zeros(3, 2, 1))
