@@ -16,9 +16,10 @@ DATA := data/$(PROFILE)
 EXPERT := $(DATA)/expert/policy.zip
 ROLLOUTS := $(DATA)/rollouts.parquet
 LABELS := $(DATA)/labels.parquet
+CCWNET := $(DATA)/ccwnet/runs.parquet
 STAGE = $(PY) -m pipeline.$(1) --profile $(PROFILE) --data $(DATA)
 
-.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels
+.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -33,9 +34,9 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev]"
 	touch $@
 
-all: labels ## The pipeline on PROFILE, as far as it is built (expert -> rollouts -> labels)
-	@echo "Built for profile '$(PROFILE)': $(EXPERT), $(ROLLOUTS), $(LABELS)."
-	@echo "Stages ccwnet, evaluate and report are open issues (see README)."
+all: ccwnet ## The pipeline on PROFILE, as far as it is built (expert -> ... -> ccwnet)
+	@echo "Built for profile '$(PROFILE)': $(EXPERT), $(ROLLOUTS), $(LABELS), $(CCWNET)."
+	@echo "Stages evaluate and report are an open issue (see README)."
 
 expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the teacher, then PPO
 $(EXPERT): | $(VENV)/.installed
@@ -49,6 +50,10 @@ labels: $(LABELS) ## Label Lead/Lag and Climb/Dive from geometry; split by episo
 $(LABELS): $(ROLLOUTS) | $(VENV)/.installed
 	$(call STAGE,label)
 
+ccwnet: $(CCWNET) ## Train CCW-Net: every head x regime (baseline, causal) x seed
+$(CCWNET): $(ROLLOUTS) $(LABELS) | $(VENV)/.installed
+	$(call STAGE,train)
+
 test: $(VENV)/.installed ## Run the whole test suite
 	$(PY) -m pytest -q
 
@@ -61,6 +66,7 @@ lint: $(VENV)/.installed ## ruff
 bench: $(VENV)/.installed ## Env steps/s vs bare JSBSim; rollout samples/s and parallel efficiency
 	$(PY) -m bench.env_speed
 	$(PY) -m bench.rollout_speed
+	$(PY) -m bench.ccwnet_speed
 
 teacher-eval: $(VENV)/.installed ## Teacher's in-cone fraction over 20 seeded 2-minute flights
 	$(PY) -m aircraft.teacher_eval --episodes 20

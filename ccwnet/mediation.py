@@ -21,10 +21,24 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["Effects", "Matches", "ReferenceSet", "interventional_effects", "treatment_codes"]
+__all__ = [
+    "DonorPool",
+    "Effects",
+    "Matches",
+    "NoOverlapError",
+    "ReferenceSet",
+    "draw_pool",
+    "effects_from_pool",
+    "interventional_effects",
+    "treatment_codes",
+]
 
 Decoder = Callable[[torch.Tensor], torch.Tensor]
 _TINY = 1e-12
+
+
+class NoOverlapError(ValueError):
+    """A treatment group has no reference rows, so nothing can be matched to it."""
 
 
 def treatment_codes(treatment: torch.Tensor) -> torch.Tensor:
@@ -43,7 +57,7 @@ class Matches(NamedTuple):
     ess: torch.Tensor
     """(B,) 1 / sum w^2 of each query's weights."""
     distances: torch.Tensor
-    """Distances D of every eligible (query, neighbour) pair, flattened."""
+    """Distances D of the eligible (query, neighbour) pairs of every 8th query, flattened."""
     nearest: torch.Tensor
     """(B,) distance to the nearest reference row."""
 
@@ -83,7 +97,7 @@ class ReferenceSet:
         for g in range(n_groups):
             idx = torch.nonzero(codes == g).flatten()
             if len(idx) == 0:
-                raise ValueError(f"treatment group {g} has no reference rows: no overlap to match on")
+                raise NoOverlapError(f"treatment group {g} has no reference rows: no overlap to match on")
             x = covariates[idx]
             mu = x.mean(0)
             sigma = x.std(0, unbiased=False).clamp_min(1e-6)
@@ -113,10 +127,10 @@ class ReferenceSet:
         delta_sq, two_tau_sq = self.caliper**2, 2.0 * self.tau**2
         for start in range(0, len(q_all), chunk):
             q = q_all[start : start + chunk]
-            dist = torch.cdist(q, ref).square_() / p  # (n, N_g)
+            dist = torch.cdist(q, ref).square_().div_(p)  # (n, N_g)
             eligible = dist <= delta_sq
             nearest_d, nearest_i = dist.min(dim=1)
-            logw = torch.where(eligible, -dist / two_tau_sq, float("-inf"))
+            logw = dist.mul(-1.0 / two_tau_sq).masked_fill_(~eligible, float("-inf"))
             none = ~eligible.any(dim=1)
             if none.any():  # nearest-neighbour fallback
                 logw[none] = float("-inf")
@@ -126,7 +140,9 @@ class ReferenceSet:
             out["donors"].append(self.rows[group][draws])
             out["accepts"].append(eligible.sum(dim=1))
             out["ess"].append(1.0 / (w * w).sum(dim=1))
-            out["distances"].append(dist[eligible])
+            # Distance quantiles from every 8th query: gathering all eligible pairs costs more
+            # than the matching itself when most of the group is within the caliper.
+            out["distances"].append(dist[::8][eligible[::8]])
             out["nearest"].append(nearest_d)
         return Matches(*(torch.cat(out[k]) for k in Matches._fields))
 
@@ -205,6 +221,82 @@ def summarize(matches: list[Matches]) -> dict[str, float]:
     }
 
 
+class DonorPool(NamedTuple):
+    """Donors drawn once per query: covariates never change, so neither do the matches."""
+
+    single: tuple[torch.Tensor, ...]
+    """Per pair, (B, K) donors for swapping that pair alone."""
+    both: tuple[torch.Tensor, ...]
+    """Per pair, (B, K) independent donors for the joint swap."""
+    diagnostics: dict[str, float]
+
+    def take(self, idx: torch.Tensor | slice) -> DonorPool:
+        """The pool of a subset of the queries (diagnostics kept whole)."""
+        return DonorPool(tuple(d[idx] for d in self.single), tuple(d[idx] for d in self.both),
+                         self.diagnostics)  # fmt: skip
+
+
+@torch.no_grad()
+def draw_pool(
+    reference: ReferenceSet,
+    covariates: torch.Tensor,
+    treatment: torch.Tensor,
+    size: int,
+    generator: torch.Generator | None = None,
+) -> DonorPool:
+    """`size` single-swap and `size` joint-swap donors per query and pair, i.i.d. from the kernel."""
+    codes = treatment_codes(treatment)
+    single, both, matches = [], [], []
+    for p in range(treatment.shape[1]):
+        donors, m = _draw_all(reference, covariates, codes, p, 2 * size, generator)
+        single.append(donors[:, :size])
+        both.append(donors[:, size:])
+        matches += m
+    return DonorPool(tuple(single), tuple(both), summarize(matches))
+
+
+def _pick(donors: torch.Tensor, samples: int, generator: torch.Generator | None) -> torch.Tensor:
+    """`samples` distinct pool entries per query (i.i.d. draws stay i.i.d. draws)."""
+    if samples == donors.shape[1]:
+        return donors
+    if samples > donors.shape[1]:
+        raise ValueError(f"a pool of {donors.shape[1]} cannot give {samples} draws")
+    noise = torch.rand(donors.shape, generator=generator, device=donors.device)
+    return donors.gather(1, noise.argsort(dim=1)[:, :samples])
+
+
+@torch.no_grad()
+def effects_from_pool(
+    decoder: Decoder,
+    donor_mediators: torch.Tensor,
+    treatment: torch.Tensor,
+    mediators: torch.Tensor,
+    pool: DonorPool,
+    samples: int = 8,
+    generator: torch.Generator | None = None,
+) -> Effects:
+    """Effects with donors taken from a pool; donor_mediators are the reference rows' current
+    concept vectors (indexed as the pool's donors)."""
+    n_pairs = treatment.shape[1]
+    y_obs = decoder(mediators)
+    single = {p: _pick(pool.single[p], samples, generator) for p in range(n_pairs)}
+    both = {p: _pick(pool.both[p], samples, generator) for p in range(n_pairs)}
+    deltas = [
+        y_obs - _hybrid_mean(decoder, mediators, donor_mediators, {p: single[p]})
+        for p in range(n_pairs)
+    ]
+    te = y_obs - _hybrid_mean(decoder, mediators, donor_mediators, both)
+    B, A = y_obs.shape
+    ie = y_obs.new_zeros(B, 2 * n_pairs, A)
+    first = treatment.bool()
+    for p, delta in enumerate(deltas):
+        ie[:, 2 * p] = torch.where(first[:, p : p + 1], delta, 0.0)
+        ie[:, 2 * p + 1] = torch.where(first[:, p : p + 1], 0.0, delta)
+    ie_mu = te - ie.sum(dim=1)
+    phi_mu = (ie_mu * te).sum(-1) / ((te * te).sum(-1) + _TINY)
+    return Effects(te, ie, ie_mu, phi_mu, pool.diagnostics)
+
+
 @torch.no_grad()
 def interventional_effects(
     decoder: Decoder,
@@ -218,26 +310,9 @@ def interventional_effects(
     """TE, IE_j, IE_mu, phi_mu and diagnostics for a batch of queries (see the module docstring).
 
     decoder maps mediators (n, J, d) to actions (n, A): the frozen decoder saved with `reference`.
+    The direct path: fresh draws for this call (`draw_pool` + `effects_from_pool` is the fast
+    path that reuses matches across refreshes).
     """
-    codes = treatment_codes(treatment)
-    n_pairs = treatment.shape[1]
-    y_obs = decoder(mediators)
-    single, both, matches = {}, {}, []
-    for p in range(n_pairs):
-        single[p], m = _draw_all(reference, covariates, codes, p, samples, generator)
-        both[p], _ = _draw_all(reference, covariates, codes, p, samples, generator)
-        matches += m
-    deltas = [
-        y_obs - _hybrid_mean(decoder, mediators, reference.mediators, {p: single[p]})
-        for p in range(n_pairs)
-    ]
-    te = y_obs - _hybrid_mean(decoder, mediators, reference.mediators, both)
-    B, A = y_obs.shape
-    ie = y_obs.new_zeros(B, 2 * n_pairs, A)
-    first = treatment.bool()
-    for p, delta in enumerate(deltas):
-        ie[:, 2 * p] = torch.where(first[:, p : p + 1], delta, 0.0)
-        ie[:, 2 * p + 1] = torch.where(first[:, p : p + 1], 0.0, delta)
-    ie_mu = te - ie.sum(dim=1)
-    phi_mu = (ie_mu * te).sum(-1) / ((te * te).sum(-1) + _TINY)
-    return Effects(te, ie, ie_mu, phi_mu, summarize(matches))
+    pool = draw_pool(reference, covariates, treatment, samples, generator)
+    return effects_from_pool(decoder, reference.mediators, treatment, mediators, pool, samples,
+                             generator)  # fmt: skip

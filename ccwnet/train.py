@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ccwnet.concepts import ConceptSpec
-from ccwnet.mediation import ReferenceSet, interventional_effects
+from ccwnet.mediation import DonorPool, ReferenceSet, draw_pool, effects_from_pool
 from ccwnet.model import CCWNet
 
 __all__ = ["Dataset", "TrainConfig", "Trainer", "cosine", "evaluate"]
@@ -53,12 +53,20 @@ class TrainConfig:
     """Weight of the alignment loss after warm-up (0 = the baseline regime)."""
     samples: int = 8
     """Monte Carlo draws S per interventional estimate."""
+    pool_size: int = 32
+    """Donors matched once per query and pair, from which each refresh takes its S draws."""
     caliper: float = 1.5
     """Caliper delta on the standardised distance."""
     tau: float = 0.25
     """Kernel bandwidth."""
     refresh_fraction: float = 0.1
-    """Share of each reference set's rows whose concept vectors are re-read every epoch."""
+    """Partial replacement p per epoch. reference_model "polyak": the reference model moves a
+    share p of the way to the current weights; "rows": the concept vectors of a share p of the
+    reference rows are re-read from the current model (and the decoder copy replaced)."""
+    reference_model: str = "polyak"
+    """polyak: targets come from one lagged copy of the model (its concept vectors for every
+    reference and query row, and its decoder), so that they stay consistent and move slowly;
+    rows: the current model's decoder over reference rows re-read 10% at a time."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many epochs (and at the end)."""
     seed: int = 0
@@ -69,6 +77,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not 0 <= self.warmup_epochs < self.epochs:
             raise ValueError("need 0 <= warmup_epochs < epochs (alignment must start)")
+        if self.pool_size < self.samples:
+            raise ValueError("pool_size must be at least samples")
+        if self.reference_model not in ("polyak", "rows"):
+            raise ValueError(f"reference_model must be polyak or rows, got {self.reference_model!r}")
         if not 0.0 < self.refresh_fraction <= 1.0:
             raise ValueError("refresh_fraction must be in (0, 1]")
 
@@ -83,8 +95,8 @@ class Dataset(NamedTuple):
 
     @classmethod
     def from_numpy(cls, z, x, treatment, y, device: str = "cpu") -> Dataset:
-        f = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=device)  # noqa: E731
-        return cls(f(z), f(x), torch.as_tensor(np.asarray(treatment, bool), device=device), f(y))
+        f = lambda a: torch.tensor(np.asarray(a, np.float32), device=device)  # noqa: E731
+        return cls(f(z), f(x), torch.tensor(np.asarray(treatment, bool), device=device), f(y))
 
     def __len__(self) -> int:
         return len(self.z)
@@ -114,6 +126,7 @@ class _Fold(NamedTuple):
     rows: torch.Tensor  # indices into the training set
     reference: ReferenceSet
     decoder: Callable[[torch.Tensor], torch.Tensor]
+    pool: DonorPool | None  # this fold's rows as queries, matched against the other fold
 
 
 class Targets(NamedTuple):
@@ -124,19 +137,17 @@ class Targets(NamedTuple):
     diagnostics: dict[str, float]
 
 
-def _effects_in_chunks(decoder, reference, data: Dataset, mediators, cfg, gen, chunk=1024):
-    ies, phis, diags = [], [], []
+def _effects_in_chunks(decoder, donor_mediators, data: Dataset, mediators, pool: DonorPool,
+                       cfg: TrainConfig, gen, chunk: int = 4096):  # fmt: skip
+    """IE (N, J, A) and phi_mu (N,) of every row, chunk by chunk, donors from the pool."""
+    ies, phis = [], []
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)
-        eff = interventional_effects(decoder, reference, data.x[sl], data.treatment[sl],
-                                     mediators[sl], cfg.samples, gen)  # fmt: skip
+        eff = effects_from_pool(decoder, donor_mediators, data.treatment[sl], mediators[sl],
+                                pool.take(sl), cfg.samples, gen)  # fmt: skip
         ies.append(eff.ie)
         phis.append(eff.phi_mu)
-        diags.append((len(eff.phi_mu), eff.diagnostics))
-    total = sum(n for n, _ in diags)
-    pooled = {k: sum(n * d[k] for n, d in diags) / total for k in diags[0][1]}
-    pooled["dist_min"] = min(d["dist_min"] for _, d in diags)
-    return torch.cat(ies), torch.cat(phis), pooled
+    return torch.cat(ies), torch.cat(phis)
 
 
 class Trainer:
@@ -162,48 +173,69 @@ class Trainer:
         self.gen = torch.Generator(device=config.device).manual_seed(config.seed)
         self.folds: list[_Fold] = []
         self.targets: Targets | None = None
+        self.val_pool: DonorPool | None = None
         self.history: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------ references
     def _build_folds(self) -> None:
-        n = len(self.train)
-        order = torch.randperm(n, generator=self.gen, device=self.cfg.device)
+        cfg, n = self.cfg, len(self.train)
+        order = torch.randperm(n, generator=self.gen, device=cfg.device)
+        self.lagged = copy.deepcopy(self.model).eval().requires_grad_(False)
         med = _mediators(self.model, self.train.z)
-        decoder = _frozen_decoder(self.model)
+        decoder = self.lagged.decode
+        halves = (order[: n // 2], order[n // 2 :])
+        refs = [ReferenceSet.build(self.train.x[r], self.train.treatment[r], med[r],
+                                   cfg.caliper, cfg.tau) for r in halves]  # fmt: skip
         self.folds = []
-        for rows in (order[: n // 2], order[n // 2 :]):
-            ref = ReferenceSet.build(self.train.x[rows], self.train.treatment[rows], med[rows],
-                                     self.cfg.caliper, self.cfg.tau)  # fmt: skip
-            self.folds.append(_Fold(rows, ref, decoder))
+        for k, rows in enumerate(halves):
+            pool = draw_pool(refs[1 - k], self.train.x[rows], self.train.treatment[rows],
+                             cfg.pool_size, self.gen)  # fmt: skip
+            self.folds.append(_Fold(rows, refs[k], decoder, pool))
+        self.val_pool = draw_pool(refs[0], self.val.x, self.val.treatment, cfg.pool_size, self.gen)
 
     def _refresh_folds(self) -> None:
-        """Re-read the concept vectors of a random share of each fold's rows; new decoder copy."""
+        """Partial replacement: see TrainConfig.refresh_fraction and reference_model."""
+        p = self.cfg.refresh_fraction
+        if self.cfg.reference_model == "polyak":
+            with torch.no_grad():
+                for lag, cur in zip(self.lagged.parameters(), self.model.parameters(), strict=True):
+                    lag.lerp_(cur, p)
+            med = _mediators(self.lagged, self.train.z)
+            decoder = self.lagged.decode
+            for k, fold in enumerate(self.folds):
+                self.folds[k] = fold._replace(reference=fold.reference.with_mediators(med[fold.rows]),
+                                              decoder=decoder)  # fmt: skip
+            return
         decoder = _frozen_decoder(self.model)
         for k, fold in enumerate(self.folds):
             n = len(fold.rows)
             pick = torch.randperm(n, generator=self.gen, device=self.cfg.device)
-            pick = pick[: max(1, round(self.cfg.refresh_fraction * n))]
+            pick = pick[: max(1, round(p * n))]
             med = fold.reference.mediators.clone()
             med[pick] = _mediators(self.model, self.train.z[fold.rows[pick]])
-            self.folds[k] = _Fold(fold.rows, fold.reference.with_mediators(med), decoder)
+            self.folds[k] = fold._replace(reference=fold.reference.with_mediators(med),
+                                          decoder=decoder)  # fmt: skip
 
     def _compute_targets(self) -> Targets:
         """IE of every training row, each fold's rows matched against the other fold."""
         n = len(self.train)
-        med = _mediators(self.model, self.train.z)
+        source = self.lagged if self.cfg.reference_model == "polyak" else self.model
+        med = _mediators(source, self.train.z)
         J, A = self.spec.num_concepts, self.train.y.shape[1]
         ie = torch.zeros(n, J, A, device=self.cfg.device)
         phi = torch.zeros(n, device=self.cfg.device)
         diags = []
         for k, fold in enumerate(self.folds):
-            other = self.folds[1 - k]
-            rows = fold.rows
-            ie[rows], phi[rows], d = _effects_in_chunks(
-                other.decoder, other.reference, self.train.take(rows), med[rows], self.cfg, self.gen
-            )
-            diags.append((len(rows), d))
+            other, rows = self.folds[1 - k], fold.rows
+            assert fold.pool is not None
+            ie[rows], phi[rows] = _effects_in_chunks(
+                other.decoder, other.reference.mediators, self.train.take(rows), med[rows],
+                fold.pool, self.cfg, self.gen,
+            )  # fmt: skip
+            diags.append((len(rows), fold.pool.diagnostics))
         total = sum(m for m, _ in diags)
         pooled = {key: sum(m * d[key] for m, d in diags) / total for key in diags[0][1]}
+        pooled["dist_min"] = min(d["dist_min"] for _, d in diags)
         return Targets(ie, phi, pooled)
 
     # --------------------------------------------------------------- epochs
@@ -264,12 +296,22 @@ class Trainer:
         if aligning:  # validation queries against fold 0's references and decoder
             fold = self.folds[0]
             ref = (fold.reference, fold.decoder)
-        out = evaluate(self.model, self.val, self.cfg, references=ref, generator=self.gen)
+        lagged = self.lagged if aligning and self.cfg.reference_model == "polyak" else None
+        out = evaluate(self.model, self.val, self.cfg, references=ref, generator=self.gen,
+                       pool=self.val_pool if aligning else None, reference_model=lagged)  # fmt: skip
         out = {f"val_{k}": v for k, v in out.items()}
         if self.targets is not None:
             out.update({f"overlap_{k}": v for k, v in self.targets.diagnostics.items()})
             out["train_phi_mu"] = float(self.targets.phi_mu.mean())
         return out
+
+    def final_references(self) -> tuple[ReferenceSet, Callable]:
+        """All training rows with the final model's concept vectors, and its frozen decoder:
+        the references that held-out rows are matched against after training."""
+        med = _mediators(self.model, self.train.z)
+        ref = ReferenceSet.build(self.train.x, self.train.treatment, med, self.cfg.caliper,
+                                 self.cfg.tau)  # fmt: skip
+        return ref, _frozen_decoder(self.model)
 
     def save(self, path: Path) -> None:
         """Weights with their config and spec, written atomically."""
@@ -292,11 +334,15 @@ def evaluate(
     cfg: TrainConfig,
     references: tuple[ReferenceSet, Callable] | None = None,
     generator: torch.Generator | None = None,
+    pool: DonorPool | None = None,
+    reference_model: CCWNet | None = None,
 ) -> dict[str, Any]:
     """MSE, per-pair accuracy and, given (reference, frozen decoder), causal alignment of data.
 
     Alignment: mean over rows and active concepts of cos(Da_j, IE_j), IE_j matched against the
-    references; also per concept, phi_mu and the overlap diagnostics.
+    references (donors from `pool` when given, else drawn now); also per concept, phi_mu and the
+    overlap diagnostics. reference_model (default: model) gives the queries' own concept
+    vectors for the estimates, so that they share a concept space with the references.
     """
     model.eval()
     s, c, y_hat = _predict(model, data.z)
@@ -307,7 +353,10 @@ def evaluate(
     if references is None:
         return out
     reference, decoder = references
-    ie, phi, diag = _effects_in_chunks(decoder, reference, data, c, cfg, generator)
+    if pool is None:
+        pool = draw_pool(reference, data.x, data.treatment, cfg.samples, generator)
+    query_med = c if reference_model is None else _mediators(reference_model, data.z)
+    ie, phi = _effects_in_chunks(decoder, reference.mediators, data, query_med, pool, cfg, generator)
     effects = torch.cat([model.local_effects(s[i : i + 4096]).detach()
                          for i in range(0, len(s), 4096)])  # fmt: skip
     cos = cosine(effects, ie)
@@ -317,5 +366,5 @@ def evaluate(
         active = mask[:, j]
         out[f"cos_{name}"] = float(cos[active, j].mean()) if active.any() else float("nan")
     out["phi_mu"] = float(phi.mean())
-    out.update(diag)
+    out.update(pool.diagnostics)
     return out

@@ -14,10 +14,12 @@ from typing import Any
 
 from aircraft.teacher_eval import HELD_OUT_SEED
 from aircraft.trail_env import TrailConfig
+from ccwnet.train import TrainConfig
 
 __all__ = [
     "HELD_OUT_SEED",
     "PROFILES",
+    "CCWNetConfig",
     "ExpertConfig",
     "LabelConfig",
     "PPOConfig",
@@ -142,13 +144,41 @@ class LabelConfig:
     flight never sit on both sides; sample: rows are split one by one (the paper's protocol)."""
     seed: int = 0
     """Seed of the split."""
+    lead_rule: str = "track"
+    """track: Lead when the nose points at the lead's path ahead of it, between pure pursuit
+    and parallel to the lead (0 < pursuit angle < aspect); line_of_sight: Lead whenever the
+    nose is ahead of the line of sight (pursuit angle > 0, DESIGN.md's literal rule, under
+    which a chase flying parallel in the cone is always Lead)."""
 
     def __post_init__(self) -> None:
+        if self.lead_rule not in ("track", "line_of_sight"):
+            raise ValueError(f"lead_rule must be 'track' or 'line_of_sight', got {self.lead_rule!r}")
         if self.split_by not in ("episode", "sample"):
             raise ValueError(f"split_by must be 'episode' or 'sample', got {self.split_by!r}")
         fractions = (self.val_fraction, self.test_fraction)
         if min(fractions) <= 0.0 or sum(fractions) >= 1.0:
             raise ValueError("val_fraction and test_fraction must be positive, summing below 1")
+
+
+@dataclass(frozen=True)
+class CCWNetConfig:
+    """Stage `ccwnet`: every head x regime x seed trained on the frozen latent."""
+
+    heads: tuple[str, ...] = ("cbm", "capsule", "attention")
+    """Policy heads to wrap."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Seeds per head and regime."""
+    lambda_align: float = 0.05
+    """lambda_align of the causal regime (the baseline has 0)."""
+    workers: int = 2
+    """Runs trained side by side (processes, one torch thread each)."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Settings shared by every run (its head, seed and lambda_align are set per run)."""
+
+    @property
+    def regimes(self) -> dict[str, float]:
+        """Regime name -> lambda_align."""
+        return {"baseline": 0.0, "causal": self.lambda_align}
 
 
 @dataclass(frozen=True)
@@ -165,6 +195,8 @@ class Profile:
     """Stage `rollouts`."""
     labels: LabelConfig = field(default_factory=LabelConfig)
     """Stage `labels`."""
+    ccwnet: CCWNetConfig = field(default_factory=CCWNetConfig)
+    """Stage `ccwnet`."""
 
 
 _SMOKE = Profile(
@@ -185,12 +217,20 @@ _SMOKE = Profile(
         ),
     ),
     rollouts=RolloutConfig(samples=1_000, episodes_per_batch=2),
+    ccwnet=CCWNetConfig(
+        seeds=(0,),
+        train=TrainConfig(concept_dim=4, hidden=(16,), epochs=3, warmup_epochs=1, batch_size=128),
+    ),
 )
 _DEFAULT = Profile(name="default")
 _PAPER = Profile(
     name="paper",
     expert=ExpertConfig(dagger_rounds=4, ppo=PPOConfig(timesteps=3_000_000)),
     rollouts=RolloutConfig(samples=500_000),
+    ccwnet=CCWNetConfig(
+        seeds=(0, 1, 2, 3, 4),
+        train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4),
+    ),
 )
 PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}
 

@@ -1,7 +1,10 @@
 """Stage `labels`: Lead/Lag and Climb/Dive from geometry alone, and the split (`make labels`).
 
-From rollouts.parquet, with `aircraft.geometry` only: the pursuit angle (> 0 Lead, else Lag) and
-the chase's flight-path angle (> 0 Climb, else Dive) at every step, and a train/val/test split
+From rollouts.parquet, with `aircraft.geometry` only: the pursuit angle and the chase's
+flight-path angle (> 0 Climb, else Dive) at every step. Lead (default rule "track"): the nose
+points at the lead's path ahead of the lead, 0 < pursuit angle < aspect; else Lag. DESIGN.md's
+literal rule (pursuit angle > 0, `lead_rule="line_of_sight"`) labels a chase flying parallel
+inside the cone as Lead, which made 99.85% of the expert's steps Lead. Then a train/val/test split
 stratified over the joint label (Lead-Climb, Lead-Dive, Lag-Climb, Lag-Dive). By default whole
 episodes go to one split; `split_by="sample"` splits rows (the paper's protocol).
 
@@ -30,9 +33,9 @@ LABEL_SCHEMA = Schema(
     (
         Column("episode", "int64", "episode index (as in rollouts.parquet)"),
         Column("step", "int64", "agent step within the episode"),
-        Column("pursuit_angle_deg", "float64", "signed pursuit angle: > 0 Lead, else Lag"),
+        Column("pursuit_angle_deg", "float64", "signed pursuit angle off the line of sight, deg"),
         Column("flight_path_deg", "float64", "chase flight-path angle: > 0 Climb, else Dive"),
-        Column("concept_lead", "bool", "True = Lead pursuit, False = Lag"),
+        Column("concept_lead", "bool", "True = Lead pursuit, False = Lag (see lead_rule)"),
         Column("concept_climb", "bool", "True = Climb, False = Dive"),
         Column("split", "string", "train, val or test"),
     ),
@@ -53,7 +56,7 @@ _GEOMETRY_COLUMNS = [
     "episode", "step",
     "lead_pos_n", "lead_pos_e", "lead_pos_d", "lead_vel_n", "lead_vel_e", "lead_vel_d",
     "chase_pos_n", "chase_pos_e", "chase_pos_d", "chase_vel_n", "chase_vel_e", "chase_vel_d",
-    "chase_phi", "chase_theta", "chase_psi",
+    "chase_phi", "chase_theta", "chase_psi", "aspect_deg",
 ]  # fmt: skip
 
 
@@ -61,8 +64,12 @@ def _xyz(df: pd.DataFrame, prefix: str) -> np.ndarray:
     return df[[f"{prefix}_n", f"{prefix}_e", f"{prefix}_d"]].to_numpy(np.float64)
 
 
-def label(rollouts: pd.DataFrame) -> pd.DataFrame:
-    """The continuous angles and boolean concepts of every row (no split yet)."""
+def label(rollouts: pd.DataFrame, lead_rule: str = "track") -> pd.DataFrame:
+    """The continuous angles and boolean concepts of every row (no split yet).
+
+    The lead's own velocity makes the angle `aspect` with the line of sight, in the same plane
+    as the pursuit angle: a nose at 0 points at the lead, at `aspect` it flies parallel.
+    """
     nose = nose_vector(*(rollouts[f"chase_{a}"].to_numpy() for a in ("phi", "theta", "psi")))
     pursuit = pursuit_angle_deg(
         _xyz(rollouts, "lead_pos"), _xyz(rollouts, "lead_vel"), _xyz(rollouts, "chase_pos"), nose
@@ -73,9 +80,15 @@ def label(rollouts: pd.DataFrame) -> pd.DataFrame:
         "step": rollouts["step"].to_numpy(np.int64),
         "pursuit_angle_deg": pursuit,
         "flight_path_deg": gamma,
-        "concept_lead": pursuit > 0.0,
+        "concept_lead": _lead(pursuit, rollouts["aspect_deg"].to_numpy(), lead_rule),
         "concept_climb": gamma > 0.0,
     })  # fmt: skip
+
+
+def _lead(pursuit: np.ndarray, aspect: np.ndarray, rule: str) -> np.ndarray:
+    if rule == "line_of_sight":
+        return pursuit > 0.0
+    return (pursuit > 0.0) & (pursuit < aspect)  # pure pursuit and parallel both count as Lag
 
 
 def _joint(labels: pd.DataFrame) -> np.ndarray:
@@ -131,7 +144,7 @@ def balance(labels: pd.DataFrame) -> pd.DataFrame:
 
 def run(profile: Profile, data: Path) -> None:
     rollouts = read_rollouts(data / "rollouts.parquet", columns=_GEOMETRY_COLUMNS)
-    labels = label(rollouts)
+    labels = label(rollouts, profile.labels.lead_rule)
     labels["split"] = split(labels, profile.labels)
     write_config(profile, data / "labels.json")
     table = balance(labels)

@@ -42,3 +42,29 @@ def test_same_seed_same_run():
     runs = [Trainer(SPEC, cfg, _data(600, 0), _data(200, 1)).fit() for _ in range(2)]
     assert runs[0][-1]["val_mse"] == runs[1][-1]["val_mse"]
     assert runs[0][-1]["val_alignment"] == runs[1][-1]["val_alignment"]
+
+
+def test_row_refresh_mode_and_config_checks():
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=256,
+                      reference_model="rows", refresh_fraction=0.5)  # fmt: skip
+    trainer = Trainer(SPEC, cfg, _data(600, 0), _data(200, 1))
+    trainer.fit()
+    first = trainer.folds[0].reference.mediators
+    assert first.shape == (300, 4, 4)
+    with pytest.raises(ValueError, match="reference_model"):
+        TrainConfig(reference_model="nope")
+    with pytest.raises(ValueError, match="warmup_epochs"):
+        TrainConfig(epochs=3, warmup_epochs=3)
+    with pytest.raises(ValueError, match="pool_size"):
+        TrainConfig(samples=8, pool_size=4)
+
+
+def test_polyak_reference_model_lags_the_model():
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128,
+                      refresh_fraction=0.1)  # fmt: skip
+    trainer = Trainer(SPEC, cfg, _data(600, 0), _data(200, 1))
+    trainer.fit()
+    lagged = dict(trainer.lagged.named_parameters())
+    moved = [(lagged[n] - p).abs().max().item() for n, p in trainer.model.named_parameters()]
+    assert max(moved) > 0  # it lags...
+    torch.testing.assert_close(trainer.folds[0].decoder.__self__.P, trainer.lagged.P)  # ...and decodes

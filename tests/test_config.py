@@ -40,13 +40,18 @@ def test_every_table_column_is_documented_in_data_readme():
     from pathlib import Path
 
     from pipeline.expert import EVAL_SCHEMA, TRAINING_SCHEMA
+    from pipeline.label import BALANCE_SCHEMA, LABEL_SCHEMA
     from pipeline.rollout import rollout_schema
+    from pipeline.train import RUNS_SCHEMA, history_schema
 
     text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
-    documented = set(re.findall(r"`([a-z_<>]+)`", text))
-    for schema in (TRAINING_SCHEMA, EVAL_SCHEMA, rollout_schema(2)):
+    documented = set(re.findall(r"`([A-Za-z_<>]+)`", text))
+    schemas = (TRAINING_SCHEMA, EVAL_SCHEMA, rollout_schema(2), LABEL_SCHEMA, BALANCE_SCHEMA,
+               RUNS_SCHEMA, history_schema())  # fmt: skip
+    for schema in schemas:
         for name in schema.names:
-            pattern = re.sub(r"^(x|z|lead|chase|safety)_.*", lambda m: m.group(1), name)
+            pattern = re.sub(r"^(x|z|lead|chase|safety|val_cos|val|overlap)_.*",
+                             lambda m: m.group(1), name)  # fmt: skip
             assert name in documented or any(
                 d.startswith(f"{pattern}_<") for d in documented
             ), f"{schema.name}: column {name} not documented in data/README.md"

@@ -10,7 +10,9 @@ from pipeline.label import SPLITS, balance, label, split
 
 def _rows(chase_vel, chase_euler, lead_pos=(1000.0, 500.0, 0.0), lead_vel=(600.0, 0.0, 0.0)):
     n = len(chase_vel)
-    cols = {"episode": np.zeros(n, np.int64), "step": np.arange(n, dtype=np.int64)}
+    aspect = np.degrees(np.arctan2(lead_pos[1], lead_pos[0]))  # chase at the origin
+    cols = {"episode": np.zeros(n, np.int64), "step": np.arange(n, dtype=np.int64),
+            "aspect_deg": np.full(n, aspect)}  # fmt: skip
     for i, axis in enumerate("ned"):
         cols[f"lead_pos_{axis}"] = np.full(n, lead_pos[i])
         cols[f"lead_vel_{axis}"] = np.full(n, lead_vel[i])
@@ -22,19 +24,24 @@ def _rows(chase_vel, chase_euler, lead_pos=(1000.0, 500.0, 0.0), lead_vel=(600.0
 
 
 def test_known_geometries():
-    # Lead 1000 ft ahead and 500 ft right, flying north. Nose due north points ahead of the lead
-    # (Lead pursuit by the line-of-sight angle, atan2(500, 1000)); nose at the lead = pure
-    # pursuit; nose 60 deg right of north, past the lead, points behind it (Lag): seen from the
-    # chase the lead moves leftwards across the line of sight.
+    # Lead 1000 ft ahead and 500 ft right, flying north: the line of sight is los = 26.6 deg
+    # right of north, and from the chase the lead moves leftwards across it. Nose due north
+    # (parallel) is los ahead of the line of sight; nose 10 deg right of north points at the
+    # lead's path ahead of the lead; nose at the lead is pure pursuit; nose 60 deg right of north
+    # points behind the lead; nose 20 deg left of north diverges from the lead's path.
     los = np.degrees(np.arctan2(500.0, 1000.0))
-    euler = [(0, 0, 0), (0, 0, np.radians(los)), (0, 0, np.radians(60)), (0, np.radians(10), 0)]
-    vel = [(600, 0, -30), (600, 0, 30), (600, 0, 0), (590, 0, -104)]
-    out = label(_rows(vel, euler))
-    np.testing.assert_allclose(out["pursuit_angle_deg"][:3], [los, 0.0, -(60 - los)], atol=1e-9)
-    assert out["concept_lead"][[0, 2, 3]].tolist() == [True, False, True]
-    assert (out["concept_lead"] == (out["pursuit_angle_deg"] > 0.0)).all()
+    headings = [0.0, 10.0, los, 60.0, -20.0]
+    euler = [(0, 0, np.radians(h)) for h in headings] + [(0, np.radians(10), 0)]
+    vel = [(600, 0, -30), (600, 0, 30), (600, 0, 0), (600, 0, 0), (600, 0, 0), (590, 0, -104)]
+    rows = _rows(vel, euler)
+    out = label(rows)
+    np.testing.assert_allclose(out["pursuit_angle_deg"][:5], [los - h for h in headings], atol=1e-9)
+    # (Row 2 is pure pursuit only to rounding: its angle is ~1e-15, either side of the tie.)
+    assert out["concept_lead"][[0, 1, 3, 4, 5]].tolist() == [False, True, False, False, False]
+    literal = label(rows, lead_rule="line_of_sight")["concept_lead"]
+    assert literal[[0, 1, 3, 4, 5]].tolist() == [True, True, False, True, True]
     np.testing.assert_allclose(out["flight_path_deg"][1], -np.degrees(np.arcsin(30 / np.hypot(600, 30))))
-    assert out["concept_climb"].tolist() == [True, False, False, True]  # level counts as Dive
+    assert out["concept_climb"].tolist() == [True, False, False, False, False, True]
 
 
 def _synthetic_labels(episodes=40, steps=50, seed=0):

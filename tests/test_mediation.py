@@ -123,3 +123,25 @@ def test_diagnostics_match_hand_counts_and_fallback():
 def test_empty_group_is_a_clear_error():
     with pytest.raises(ValueError, match="group 1 has no reference rows"):
         ReferenceSet.build(torch.zeros(3, 1), torch.zeros(3, 1, dtype=torch.bool), torch.zeros(3, 2, 1))
+
+
+def test_pooled_fast_path_agrees_with_direct_draws(data):
+    from ccwnet.mediation import draw_pool, effects_from_pool
+
+    ref, (C, T, M) = data
+    reference = ReferenceSet.build(*ref)
+    direct = interventional_effects(linear, reference, C, T, M, samples=8,
+                                    generator=torch.Generator().manual_seed(3))  # fmt: skip
+    pool = draw_pool(reference, C, T, size=64, generator=torch.Generator().manual_seed(4))
+    assert pool.single[0].shape == (len(C), 64)
+    for key in ("coverage", "fallback_rate"):  # matching on C alone: the same support
+        assert pool.diagnostics[key] == direct.diagnostics[key]
+    assert pool.diagnostics["ess"] == pytest.approx(direct.diagnostics["ess"])
+    gen = torch.Generator().manual_seed(5)
+    fast = effects_from_pool(linear, reference.mediators, T, M, pool, samples=8, generator=gen)
+    for p in (0, 1):
+        assert abs(_pair_error(fast, T, p) - _pair_error(direct, T, p)) < 0.05
+    # Mediators re-read from a "new model" flow through the same matches.
+    shifted = effects_from_pool(linear, reference.mediators + 1.0, T, M + 1.0, pool, 8, gen)
+    assert torch.allclose(shifted.ie.abs().mean(), fast.ie.abs().mean(), rtol=0.05)
+    assert shifted.diagnostics == pool.diagnostics

@@ -1,4 +1,4 @@
-"""Stages `expert`, `rollouts` and `labels` on the smoke profile, through their entry points."""
+"""Stages expert, rollouts, labels and ccwnet on the smoke profile, through their entry points."""
 
 import json
 import shutil
@@ -28,7 +28,7 @@ def _stage(module: str, data: Path) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory) -> Path:
     data = tmp_path_factory.mktemp("smoke")
-    for module in ("expert", "rollout", "label"):
+    for module in ("expert", "rollout", "label", "train"):
         done = _stage(module, data)
         assert done.returncode == 0, done.stderr[-2000:]
     return data
@@ -109,3 +109,22 @@ def test_labels_key_every_rollout_row(smoke):
     assert set(labels["split"]) == {"train", "val", "test"}
     table = read_table(smoke / "label_balance.parquet", BALANCE_SCHEMA)
     assert table.groupby("split")["rows"].sum().sum() == len(labels)
+
+
+def test_ccwnet_runs(smoke):
+    from pipeline.train import RUNS_SCHEMA, history_schema, run_name
+
+    runs = read_table(smoke / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
+    cfg = SMOKE.ccwnet
+    assert len(runs) == len(cfg.heads) * 2 * len(cfg.seeds)
+    assert set(runs["regime"]) == {"baseline", "causal"}
+    for row in runs.itertuples():
+        folder = smoke / row.path
+        assert folder.name == run_name(row.head, row.regime, row.seed)
+        history = read_table(folder / "history.parquet", history_schema())
+        assert len(history) == cfg.train.epochs
+        assert history["aligning"].tolist() == [
+            e >= cfg.train.warmup_epochs for e in range(cfg.train.epochs)
+        ]
+        assert history["val_alignment"].iloc[-1] == pytest.approx(row.val_alignment)
+        assert (folder / "model.pt").is_file() and (folder / "config.json").is_file()

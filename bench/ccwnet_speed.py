@@ -1,0 +1,84 @@
+"""CCW-Net training-step throughput per head: plain (imitation + concept loss) vs causal
+(plus the local effects and the masked-cosine alignment loss), measured in one process.
+
+The ratio causal/plain (time per step) is the cost of alignment in the loop; the target is at
+most 4 for every head. Targets are fixed random vectors: their estimation runs once per epoch,
+outside the step, and is reported apart (samples/s of the pooled estimator).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from ccwnet import HEADS, CCWNet, ConceptSpec
+from ccwnet.mediation import ReferenceSet, draw_pool, effects_from_pool
+from ccwnet.train import cosine
+
+SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
+
+
+def _step_seconds(net: CCWNet, batch, causal: bool, steps: int) -> float:
+    z, t, y, ie = batch
+    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+
+    def step() -> None:
+        out = net(z)
+        loss = ((out.y - y) ** 2).mean() + net.concept_loss(out.s, out.c, t)
+        if causal:
+            mask = SPEC.active_mask(t).float()
+            loss = loss + 0.05 * (mask * (1 - cosine(net.local_effects(out.s), ie))).sum(-1).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    for _ in range(5):
+        step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return (time.perf_counter() - start) / steps
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=100)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(0)
+    b, latent = args.batch, 64
+    batch = (torch.randn(b, latent, generator=g), torch.rand(b, 2, generator=g) < 0.5,
+             torch.rand(b, 2, generator=g) * 2 - 1, torch.randn(b, 4, 2, generator=g))  # fmt: skip
+    print(f"ccwnet bench: batch {b}, latent {latent}, d 8, one thread")
+    for head in HEADS:
+        torch.manual_seed(0)
+        net = CCWNet(latent, SPEC, head)
+        plain = _step_seconds(net, batch, False, args.steps)
+        causal = _step_seconds(net, batch, True, args.steps)
+        print(f"  {head:9s}: plain {b / plain:8.0f} samples/s, causal {b / causal:8.0f} samples/s, "
+              f"ratio {causal / plain:.2f} (target <= 4)")  # fmt: skip
+    # The per-epoch estimator: pooled donors re-read through the frozen decoder.
+    n, p = 20_000, 24
+    x = torch.randn(n, p, generator=g)
+    treat = torch.rand(n, 2, generator=g) < 0.5
+    for head in HEADS:
+        torch.manual_seed(0)
+        net = CCWNet(latent, SPEC, head)
+        with torch.no_grad():
+            med = net(torch.randn(n, latent, generator=g)).c
+        ref = ReferenceSet.build(x, treat, med)
+        start = time.perf_counter()
+        pool = draw_pool(ref, x[:4096], treat[:4096], 32, g)
+        built = time.perf_counter() - start
+        start = time.perf_counter()
+        effects_from_pool(net.decode, med, treat[:4096], med[:4096], pool, 8, g)
+        used = time.perf_counter() - start
+        print(f"  {head:9s}: targets {4096 / used:8.0f} samples/s from the pool "
+              f"(pool built once at {4096 / built:.0f} samples/s, 20k references)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
