@@ -29,7 +29,7 @@ def _step_seconds(net: CCWNet, batch, causal: bool, steps: int) -> float:
         loss = ((out.y - y) ** 2).mean() + net.concept_loss(out.s, out.c, t)
         if causal:
             mask = SPEC.active_mask(t).float()
-            loss = loss + 0.05 * (mask * (1 - cosine(net.local_effects(out.s), ie))).sum(-1).mean()
+            loss = loss + 0.05 * (mask * (1 - cosine(net.local_effects(out.s, out.y), ie))).sum(-1).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -131,12 +131,17 @@ class CCWNet(nn.Module):
         return Forward(s, c, self.decode(c))
 
     # ----------------------------------------------------------- attribution
-    def local_effects(self, s: torch.Tensor) -> torch.Tensor:
-        """Delta a_j = J_{s_j}(g o psi)(s) u_j, (B, J, A); differentiable in the parameters."""
+    def local_effects(self, s: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
+        """Delta a_j = J_{s_j}(g o psi)(s) u_j, (B, J, A); differentiable in the parameters.
+
+        Pass the y = decode(normalize(s)) of a forward pass (with its graph) to reuse it
+        rather than run the head again.
+        """
         with torch.enable_grad():
-            if not s.requires_grad:
-                s = s.detach().requires_grad_(True)
-            y = self.decode(self.normalize(s))
+            if y is None or not s.requires_grad:
+                if not s.requires_grad:
+                    s = s.detach().requires_grad_(True)
+                y = self.decode(self.normalize(s))
             u = s / (s.norm(dim=-1, keepdim=True) + EPS)
             effects = []
             for a in range(self.action_dim):

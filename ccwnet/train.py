@@ -277,7 +277,7 @@ class Trainer:
             loss = imit + cfg.lambda_cls * model.concept_loss(out.s, out.c, t)
             if use_align:
                 assert self.targets is not None
-                align = self._align_loss(out.s, self.targets.ie[idx], t)
+                align = self._align_loss(out.s, out.y, self.targets.ie[idx], t)
                 loss = loss + cfg.lambda_align * align
                 align_sum += float(align.detach()) * len(idx)
             self.optimizer.zero_grad()
@@ -287,9 +287,11 @@ class Trainer:
         n = len(order)
         return mse_sum / n, (align_sum / n if use_align else float("nan"))
 
-    def _align_loss(self, s: torch.Tensor, ie: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    def _align_loss(
+        self, s: torch.Tensor, y: torch.Tensor, ie: torch.Tensor, t: torch.Tensor
+    ) -> torch.Tensor:
         mask = self.spec.active_mask(t).to(s.dtype)
-        return (mask * (1.0 - cosine(self.model.local_effects(s), ie))).sum(-1).mean()
+        return (mask * (1.0 - cosine(self.model.local_effects(s, y), ie))).sum(-1).mean()
 
     def _validate(self, aligning: bool) -> dict[str, Any]:
         ref = None

@@ -93,3 +93,11 @@ def test_concept_loss_and_scores(head):
         opt.step()
     s, c, _ = net(z)
     assert ((net.concept_scores(s, c) > 0) == treatment).all()  # it can fit the labels
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_local_effects_reuse_the_forward_pass(head):
+    net = _net(head)
+    z = torch.randn(4, 6, dtype=torch.float64)
+    out = net(z)
+    torch.testing.assert_close(net.local_effects(out.s, out.y), net.local_effects(out.s))
