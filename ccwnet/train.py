@@ -26,7 +26,7 @@ from ccwnet.concepts import ConceptSpec
 from ccwnet.mediation import DonorPool, ReferenceSet, draw_pool, effects_from_pool
 from ccwnet.model import CCWNet
 
-__all__ = ["Dataset", "TrainConfig", "Trainer", "cosine", "evaluate"]
+__all__ = ["Dataset", "TrainConfig", "Trainer", "cosine", "evaluate", "load_model"]
 
 
 @dataclass(frozen=True)
@@ -370,3 +370,16 @@ def evaluate(
     out["phi_mu"] = float(phi.mean())
     out.update(pool.diagnostics)
     return out
+
+
+def load_model(path: Path | str, device: str = "cpu") -> tuple[CCWNet, TrainConfig]:
+    """A CCWNet saved by Trainer.save, in eval mode, with its TrainConfig."""
+    saved = torch.load(path, map_location=device, weights_only=False)
+    cfg = TrainConfig(**{k: tuple(v) if k == "hidden" else v for k, v in saved["config"].items()})
+    state = saved["state_dict"]
+    latent_dim = state["concepts.0.weight"].shape[1]
+    action_dim = state["q"].shape[0] if cfg.head == "attention" else state["P"].shape[-1]
+    model = CCWNet(latent_dim, ConceptSpec(pairs=saved["spec"]), cfg.head, cfg.concept_dim,
+                   action_dim, cfg.hidden).to(device)  # fmt: skip
+    model.load_state_dict(state)
+    return model.eval(), cfg

@@ -11,16 +11,22 @@ from __future__ import annotations
 import multiprocessing as mp
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
 from aircraft.geometry import aspect_overshoot_deg, range_overshoot_ft
 from aircraft.teacher import Teacher
 from aircraft.trail_env import TrailConfig, TrailEnv
-from pipeline.backbone import Backbone
 
-__all__ = ["Flight", "FlightPool", "Sortie", "fly", "summary_frame"]
+__all__ = ["Flight", "FlightPool", "Pilot", "Sortie", "fly", "summary_frame"]
+
+
+class Pilot(Protocol):
+    """What can fly a sortie: the expert's Backbone, or a CCW-Net wrapped around it."""
+
+    def latent(self, x: np.ndarray) -> np.ndarray: ...
+    def head(self, z: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -29,8 +35,8 @@ class Sortie:
 
     seed: int
     """Seed of env.reset (lead plan and initial conditions) and of the sortie's own noise."""
-    backbone: Backbone | None = None
-    """The expert flying; None = the teacher flies."""
+    backbone: Pilot | None = None
+    """The policy flying (latent, then head); None = the teacher flies."""
     beta: float = 0.0
     """Probability per step that the teacher flies instead of the backbone (DAgger)."""
     noise: float = 0.0

@@ -68,3 +68,18 @@ def test_polyak_reference_model_lags_the_model():
     moved = [(lagged[n] - p).abs().max().item() for n, p in trainer.model.named_parameters()]
     assert max(moved) > 0  # it lags...
     torch.testing.assert_close(trainer.folds[0].decoder.__self__.P, trainer.lagged.P)  # ...and decodes
+
+
+@pytest.mark.parametrize("head", ["cbm", "capsule", "attention"])
+def test_saved_model_loads_back(head, tmp_path):
+    from ccwnet.train import load_model
+
+    cfg = TrainConfig(head=head, concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1)
+    trainer = Trainer(SPEC, cfg, _data(300, 0), _data(100, 1))
+    trainer.fit()
+    trainer.save(tmp_path / "model.pt")
+    model, loaded_cfg = load_model(tmp_path / "model.pt")
+    assert loaded_cfg == cfg
+    z = _data(50, 2).z
+    with torch.no_grad():
+        torch.testing.assert_close(model(z).y, trainer.model.eval()(z).y, rtol=0, atol=0)
