@@ -63,7 +63,7 @@ test-unit: $(VENV)/.installed ## Run the fast tests only (no slow flights)
 lint: $(VENV)/.installed ## ruff
 	$(VENV)/bin/ruff check .
 
-bench: $(VENV)/.installed ## Env steps/s vs bare JSBSim; rollout samples/s and parallel efficiency
+bench: $(VENV)/.installed ## Env vs bare JSBSim; rollout samples/s, parallel efficiency; CCW-Net step costs
 	$(PY) -m bench.env_speed
 	$(PY) -m bench.rollout_speed
 	$(PY) -m bench.ccwnet_speed
