@@ -17,9 +17,10 @@ EXPERT := $(DATA)/expert/policy.zip
 ROLLOUTS := $(DATA)/rollouts.parquet
 LABELS := $(DATA)/labels.parquet
 CCWNET := $(DATA)/ccwnet/runs.parquet
+EVALUATE := $(DATA)/eval/metrics.parquet
 STAGE = $(PY) -m pipeline.$(1) --profile $(PROFILE) --data $(DATA)
 
-.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet
+.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet evaluate
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -34,9 +35,9 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev]"
 	touch $@
 
-all: ccwnet ## The pipeline on PROFILE, as far as it is built (expert -> ... -> ccwnet)
-	@echo "Built for profile '$(PROFILE)': $(EXPERT), $(ROLLOUTS), $(LABELS), $(CCWNET)."
-	@echo "Stages evaluate and report are an open issue (see README)."
+all: evaluate ## The pipeline on PROFILE, as far as it is built (expert -> ... -> evaluate)
+	@echo "Built for profile '$(PROFILE)': $(EXPERT), $(ROLLOUTS), $(LABELS), $(CCWNET), $(EVALUATE)."
+	@echo "Stage report is an open issue (see README)."
 
 expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the teacher, then PPO
 $(EXPERT): | $(VENV)/.installed
@@ -53,6 +54,10 @@ $(LABELS): $(ROLLOUTS) | $(VENV)/.installed
 ccwnet: $(CCWNET) ## Train CCW-Net: every head x regime (baseline, causal) x seed
 $(CCWNET): $(ROLLOUTS) $(LABELS) | $(VENV)/.installed
 	$(call STAGE,train)
+
+evaluate: $(EVALUATE) ## Test metrics of every run; closed-loop flights against the expert
+$(EVALUATE): $(CCWNET) $(EXPERT) | $(VENV)/.installed
+	$(call STAGE,evaluate)
 
 test: $(VENV)/.installed ## Run the whole test suite
 	$(PY) -m pytest -q

@@ -26,7 +26,16 @@ from ccwnet.concepts import ConceptSpec
 from ccwnet.mediation import DonorPool, ReferenceSet, draw_pool, effects_from_pool
 from ccwnet.model import CCWNet
 
-__all__ = ["Dataset", "TrainConfig", "Trainer", "cosine", "evaluate", "load_model"]
+__all__ = [
+    "Dataset",
+    "TrainConfig",
+    "Trainer",
+    "cosine",
+    "evaluate",
+    "final_references",
+    "held_out_metrics",
+    "load_model",
+]
 
 
 @dataclass(frozen=True)
@@ -308,12 +317,8 @@ class Trainer:
         return out
 
     def final_references(self) -> tuple[ReferenceSet, Callable]:
-        """All training rows with the final model's concept vectors, and its frozen decoder:
-        the references that held-out rows are matched against after training."""
-        med = _mediators(self.model, self.train.z)
-        ref = ReferenceSet.build(self.train.x, self.train.treatment, med, self.cfg.caliper,
-                                 self.cfg.tau)  # fmt: skip
-        return ref, _frozen_decoder(self.model)
+        """All training rows with the final model's concept vectors, and its frozen decoder."""
+        return final_references(self.model, self.cfg, self.train)
 
     def save(self, path: Path) -> None:
         """Weights with their config and spec, written atomically."""
@@ -370,6 +375,22 @@ def evaluate(
     out["phi_mu"] = float(phi.mean())
     out.update(pool.diagnostics)
     return out
+
+
+def final_references(
+    model: CCWNet, cfg: TrainConfig, train: Dataset
+) -> tuple[ReferenceSet, Callable]:
+    """The references held-out rows are matched against after training: every training row
+    with the model's concept vectors, and a frozen copy of its decoder."""
+    med = _mediators(model, train.z)
+    ref = ReferenceSet.build(train.x, train.treatment, med, cfg.caliper, cfg.tau)
+    return ref, _frozen_decoder(model)
+
+
+def held_out_metrics(model: CCWNet, cfg: TrainConfig, train: Dataset, test: Dataset) -> dict:
+    """`evaluate` on held-out rows against final_references, with the run's seed."""
+    return evaluate(model, test, cfg, references=final_references(model, cfg, train),
+                    generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
 
 
 def load_model(path: Path | str, device: str = "cpu") -> tuple[CCWNet, TrainConfig]:

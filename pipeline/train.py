@@ -23,7 +23,7 @@ from tqdm import tqdm
 from aircraft.trail_env import OBSERVATION_NAMES
 from ccwnet import ConceptSpec
 from ccwnet.mediation import NoOverlapError
-from ccwnet.train import Dataset, TrainConfig, Trainer, evaluate
+from ccwnet.train import Dataset, TrainConfig, Trainer, held_out_metrics
 from pipeline.artifacts import ArtifactError, Column, Schema, atomic_path, read_table, write_table
 from pipeline.cli import StageError, parse_stage_args, run_stage
 from pipeline.config import Profile, write_config
@@ -129,8 +129,7 @@ def _train_one(job: tuple[Path, str, TrainConfig]) -> dict[str, Any]:
         tmp.write_text(json.dumps({"run": name, "train": asdict(cfg)}, indent=2) + "\n")
     trainer.save(folder / "model.pt")
     seconds = time.perf_counter() - start
-    test = evaluate(trainer.model, splits["test"], cfg, references=trainer.final_references(),
-                    generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
+    test = held_out_metrics(trainer.model, cfg, splits["train"], splits["test"])
     last = history.iloc[-1]
     return {"path": str(Path("ccwnet") / name), "val_mse": float(last["val_mse"]),
             "val_alignment": float(last["val_alignment"]),

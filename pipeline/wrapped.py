@@ -37,6 +37,8 @@ class WrappedPolicy:
     @torch.no_grad()
     def head(self, z: np.ndarray) -> np.ndarray:
         """CCW-Net's action for latent z (already in [-1, 1] through its final tanh)."""
+        if torch.get_num_threads() != 1:  # one step's tiny batch: threads only contend
+            torch.set_num_threads(1)
         return self.model(torch.as_tensor(np.asarray(z, np.float32))).y.numpy()
 
     def act(self, x: np.ndarray) -> np.ndarray:

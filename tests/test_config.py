@@ -39,15 +39,16 @@ def test_every_table_column_is_documented_in_data_readme():
     import re
     from pathlib import Path
 
+    from pipeline.evaluate import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA
     from pipeline.expert import EVAL_SCHEMA, TRAINING_SCHEMA
     from pipeline.label import BALANCE_SCHEMA, LABEL_SCHEMA
     from pipeline.rollout import rollout_schema
     from pipeline.train import RUNS_SCHEMA, history_schema
 
     text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
-    documented = set(re.findall(r"`([A-Za-z_<>]+)`", text))
+    documented = set(re.findall(r"`([A-Za-z0-9_<>]+)`", text))
     schemas = (TRAINING_SCHEMA, EVAL_SCHEMA, rollout_schema(2), LABEL_SCHEMA, BALANCE_SCHEMA,
-               RUNS_SCHEMA, history_schema())  # fmt: skip
+               RUNS_SCHEMA, history_schema(), METRICS_SCHEMA, CLOSED_LOOP_SCHEMA)  # fmt: skip
     for schema in schemas:
         for name in schema.names:
             pattern = re.sub(r"^(x|z|lead|chase|safety|val_cos|val|overlap)_.*",

@@ -1,4 +1,4 @@
-"""Stages expert, rollouts, labels and ccwnet on the smoke profile, through their entry points."""
+"""The stages on the smoke profile, expert to evaluate, through their entry points."""
 
 import json
 import shutil
@@ -28,7 +28,7 @@ def _stage(module: str, data: Path) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory) -> Path:
     data = tmp_path_factory.mktemp("smoke")
-    for module in ("expert", "rollout", "label", "train"):
+    for module in ("expert", "rollout", "label", "train", "evaluate"):
         done = _stage(module, data)
         assert done.returncode == 0, done.stderr[-2000:]
     return data
@@ -128,3 +128,21 @@ def test_ccwnet_runs(smoke):
         ]
         assert history["val_alignment"].iloc[-1] == pytest.approx(row.val_alignment)
         assert (folder / "model.pt").is_file() and (folder / "config.json").is_file()
+
+
+def test_evaluate_agrees_with_the_stages_before_it(smoke):
+    from pipeline.evaluate import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA
+    from pipeline.train import RUNS_SCHEMA
+
+    metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
+    runs = read_table(smoke / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
+    both = metrics.merge(runs, on=["head", "regime", "seed"])
+    assert len(both) == len(runs)
+    for name in ("mse", "acc_Lead_Lag", "acc_Climb_Dive", "alignment", "phi_mu"):
+        np.testing.assert_allclose(both[name], both[f"test_{name}"], rtol=1e-6)
+    loop = read_table(smoke / "eval" / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
+    assert len(loop) == (len(runs) + 1) * SMOKE.expert.eval_episodes
+    expert = loop[loop["head"] == "expert"].set_index("flight_seed")["in_cone"]
+    stage = read_table(smoke / "expert" / "eval.parquet", EVAL_SCHEMA)
+    mine = stage[stage["policy"] == "expert"].set_index("seed")["in_cone"]
+    pd.testing.assert_series_equal(expert.sort_index(), mine.sort_index(), check_names=False)
