@@ -16,6 +16,12 @@ import numpy as np
 __all__ = ["Backbone"]
 
 
+def _matvec(h: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """h @ w.T in numpy's own loops: BLAS may sum in an order that depends on threads and memory
+    alignment, which made two runs' rollouts differ in the last bit of a few steps."""
+    return np.einsum("bi,oi->bo", h, w, optimize=False)
+
+
 class Backbone:
     """Deterministic, batched, numpy in and out (float32), picklable into worker processes."""
 
@@ -47,12 +53,12 @@ class Backbone:
         """Z: the input of the policy's last layer, (B, latent_dim) for x of shape (B, obs_dim)."""
         h = np.asarray(x, np.float32)
         for w, b in self.layers:
-            h = np.tanh(h @ w.T + b)
+            h = np.tanh(_matvec(h, w) + b)
         return h
 
     def head(self, z: np.ndarray) -> np.ndarray:
         """The last layer and SB3's deterministic clipping: Z -> action Y."""
-        mean = np.asarray(z, np.float32) @ self.head_weight.T + self.head_bias
+        mean = _matvec(np.asarray(z, np.float32), self.head_weight) + self.head_bias
         return np.clip(mean, self.low, self.high)
 
     def act(self, x: np.ndarray) -> np.ndarray:
