@@ -58,8 +58,6 @@ class Matches(NamedTuple):
     """(B,) 1 / sum w^2 of each query's weights."""
     distances: torch.Tensor
     """Distances D of the eligible (query, neighbour) pairs of every 8th query, flattened."""
-    nearest: torch.Tensor
-    """(B,) distance to the nearest reference row."""
 
 
 @dataclass
@@ -129,12 +127,12 @@ class ReferenceSet:
             q = q_all[start : start + chunk]
             dist = torch.cdist(q, ref).square_().div_(p)  # (n, N_g)
             eligible = dist <= delta_sq
-            nearest_d, nearest_i = dist.min(dim=1)
+            nearest = dist.argmin(dim=1)
             logw = dist.mul(-1.0 / two_tau_sq).masked_fill_(~eligible, float("-inf"))
             none = ~eligible.any(dim=1)
             if none.any():  # nearest-neighbour fallback
                 logw[none] = float("-inf")
-                logw[none, nearest_i[none]] = 0.0
+                logw[none, nearest[none]] = 0.0
             w = torch.softmax(logw, dim=1)
             draws = torch.multinomial(w, samples, replacement=True, generator=generator)
             out["donors"].append(self.rows[group][draws])
@@ -143,7 +141,6 @@ class ReferenceSet:
             # Distance quantiles from every 8th query: gathering all eligible pairs costs more
             # than the matching itself when most of the group is within the caliper.
             out["distances"].append(dist[::8][eligible[::8]])
-            out["nearest"].append(nearest_d)
         return Matches(*(torch.cat(out[k]) for k in Matches._fields))
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -255,7 +255,3 @@ def write_config(config: Any, path: Path) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(to_json(config))
 
-
-def with_overrides(profile: Profile, **stages: Any) -> Profile:
-    """A copy of profile with whole stage configs replaced (for tests and experiments)."""
-    return replace(profile, **stages)

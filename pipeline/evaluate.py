@@ -21,7 +21,7 @@ from pipeline.artifacts import Column, Schema, read_table, require, write_table
 from pipeline.backbone import Backbone
 from pipeline.cli import parse_stage_args, run_stage
 from pipeline.config import HELD_OUT_SEED, Profile, write_config
-from pipeline.flights import FlightPool, Sortie
+from pipeline.flights import FLIGHT_COLUMNS, FlightPool, Sortie
 from pipeline.train import RUNS_SCHEMA, SPEC, load_split
 from pipeline.wrapped import WrappedPolicy
 
@@ -52,14 +52,7 @@ CLOSED_LOOP_SCHEMA = Schema(
     (
         *_RUN_KEYS,
         Column("flight_seed", "int64", "held-out env seed"),
-        Column("steps", "int64", "agent steps flown"),
-        Column("in_cone", "float64", "in-cone fraction of the full flight (early end = outside)"),
-        Column("time_outside_s", "float64", "seconds outside the cone (early end = outside)"),
-        Column("worst_range_ft", "float64", "largest range excursion outside the band, ft"),
-        Column("worst_aspect_deg", "float64", "largest aspect excursion outside the band, deg"),
-        Column("safety_violations", "int64", "steps with a soft-limit violation"),
-        Column("return", "float64", "episode return"),
-        Column("termination", "string", "how the flight ended"),
+        *FLIGHT_COLUMNS,
     ),
     target="evaluate",
 )

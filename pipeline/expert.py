@@ -32,7 +32,7 @@ from pipeline.artifacts import Column, Schema, atomic_path, write_table
 from pipeline.backbone import Backbone
 from pipeline.cli import parse_stage_args, run_stage
 from pipeline.config import HELD_OUT_SEED, ExpertConfig, Profile, write_config
-from pipeline.flights import Flight, FlightPool, Sortie, summary_frame
+from pipeline.flights import FLIGHT_COLUMNS, Flight, FlightPool, Sortie, summary_frame
 
 __all__ = ["EVAL_SCHEMA", "TRAINING_SCHEMA", "main", "train_expert"]
 
@@ -62,14 +62,7 @@ EVAL_SCHEMA = Schema(
     (
         Column("policy", "string", "teacher or expert"),
         Column("seed", "int64", "held-out env seed"),
-        Column("steps", "int64", "agent steps flown"),
-        Column("in_cone", "float64", "in-cone fraction of the full flight (early end = outside)"),
-        Column("time_outside_s", "float64", "seconds outside the cone (early end = outside)"),
-        Column("worst_range_ft", "float64", "largest range excursion outside the band, ft"),
-        Column("worst_aspect_deg", "float64", "largest aspect excursion outside the band, deg"),
-        Column("safety_violations", "int64", "steps with a soft-limit violation"),
-        Column("return", "float64", "episode return"),
-        Column("termination", "string", "how the flight ended"),
+        *FLIGHT_COLUMNS,
     ),
     target="expert",
 )

@@ -18,8 +18,21 @@ import numpy as np
 from aircraft.geometry import aspect_overshoot_deg, range_overshoot_ft
 from aircraft.teacher import Teacher
 from aircraft.trail_env import TrailConfig, TrailEnv
+from pipeline.artifacts import Column
 
-__all__ = ["Flight", "FlightPool", "Pilot", "Sortie", "fly", "summary_frame"]
+__all__ = ["FLIGHT_COLUMNS", "Flight", "FlightPool", "Pilot", "Sortie", "fly", "summary_frame"]
+
+FLIGHT_COLUMNS = (
+    Column("steps", "int64", "agent steps flown"),
+    Column("in_cone", "float64", "in-cone fraction of the full flight (early end = outside)"),
+    Column("time_outside_s", "float64", "seconds outside the cone (early end = outside)"),
+    Column("worst_range_ft", "float64", "largest range excursion outside the band, ft"),
+    Column("worst_aspect_deg", "float64", "largest aspect excursion outside the band, deg"),
+    Column("safety_violations", "int64", "steps with a soft-limit violation"),
+    Column("return", "float64", "episode return"),
+    Column("termination", "string", "how the flight ended"),
+)
+"""The per-flight summary columns that every table of flights shares (see Flight.summary)."""
 
 
 class Pilot(Protocol):

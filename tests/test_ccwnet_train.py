@@ -67,7 +67,12 @@ def test_polyak_reference_model_lags_the_model():
     lagged = dict(trainer.lagged.named_parameters())
     moved = [(lagged[n] - p).abs().max().item() for n, p in trainer.model.named_parameters()]
     assert max(moved) > 0  # it lags...
-    torch.testing.assert_close(trainer.folds[0].decoder.__self__.P, trainer.lagged.P)  # ...and decodes
+    # ...and every target comes from it: the decoder and each reference row's concept vectors.
+    for fold in trainer.folds:
+        assert fold.decoder.__self__ is trainer.lagged
+        with torch.no_grad():
+            expected = trainer.lagged(trainer.train.z[fold.rows]).c
+        torch.testing.assert_close(fold.reference.mediators, expected)
 
 
 @pytest.mark.parametrize("head", ["cbm", "capsule", "attention"])

@@ -47,12 +47,12 @@ def test_every_table_column_is_documented_in_data_readme():
 
     text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
     documented = set(re.findall(r"`([A-Za-z0-9_<>]+)`", text))
+    # A documented `x_<name>` stands for x_ followed by one name.
+    patterns = [re.compile(re.sub(r"<[a-z]+>", "[A-Za-z0-9_]+", d)) for d in documented if "<" in d]
     schemas = (TRAINING_SCHEMA, EVAL_SCHEMA, rollout_schema(2), LABEL_SCHEMA, BALANCE_SCHEMA,
                RUNS_SCHEMA, history_schema(), METRICS_SCHEMA, CLOSED_LOOP_SCHEMA)  # fmt: skip
     for schema in schemas:
         for name in schema.names:
-            pattern = re.sub(r"^(x|z|lead|chase|safety|val_cos|val|overlap)_.*",
-                             lambda m: m.group(1), name)  # fmt: skip
-            assert name in documented or any(
-                d.startswith(f"{pattern}_<") for d in documented
-            ), f"{schema.name}: column {name} not documented in data/README.md"
+            assert name in documented or any(p.fullmatch(name) for p in patterns), (
+                f"{schema.name}: column {name} not documented in data/README.md"
+            )
