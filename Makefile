@@ -18,9 +18,10 @@ ROLLOUTS := $(DATA)/rollouts.parquet
 LABELS := $(DATA)/labels.parquet
 CCWNET := $(DATA)/ccwnet/runs.parquet
 EVALUATE := $(DATA)/eval/metrics.parquet
+REPORT := $(DATA)/report/REPORT.md
 STAGE = $(PY) -m pipeline.$(1) --profile $(PROFILE) --data $(DATA)
 
-.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet evaluate
+.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet evaluate report
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -35,9 +36,8 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev]"
 	touch $@
 
-all: evaluate ## The pipeline on PROFILE, as far as it is built (expert -> ... -> evaluate)
-	@echo "Built for profile '$(PROFILE)': $(EXPERT), $(ROLLOUTS), $(LABELS), $(CCWNET), $(EVALUATE)."
-	@echo "Stage report is an open issue (see README)."
+all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels -> ccwnet -> evaluate -> report
+	@$(PY) -m pipeline.report --profile $(PROFILE) --data $(DATA) --show
 
 expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the teacher, then PPO
 $(EXPERT): | $(VENV)/.installed
@@ -55,9 +55,13 @@ ccwnet: $(CCWNET) ## Train CCW-Net: every head x regime (baseline, causal) x see
 $(CCWNET): $(ROLLOUTS) $(LABELS) | $(VENV)/.installed
 	$(call STAGE,train)
 
-evaluate: $(EVALUATE) ## Test metrics of every run; closed-loop flights against the expert
+evaluate: $(EVALUATE) ## Test metrics of every run; closed-loop flights against the expert, explained
 $(EVALUATE): $(CCWNET) $(EXPERT) | $(VENV)/.installed
 	$(call STAGE,evaluate)
+
+report: $(REPORT) ## REPORT.md and figures from the parquet files alone (tables 3-4, closed loop, H1-H4)
+$(REPORT): $(EVALUATE) | $(VENV)/.installed
+	$(call STAGE,report)
 
 test: $(VENV)/.installed ## Run the whole test suite
 	$(PY) -m pytest -q

@@ -28,10 +28,12 @@ from ccwnet.model import CCWNet
 
 __all__ = [
     "Dataset",
+    "Explanation",
     "TrainConfig",
     "Trainer",
     "cosine",
     "evaluate",
+    "explain",
     "final_references",
     "held_out_metrics",
     "load_model",
@@ -335,6 +337,60 @@ def _predict(model: CCWNet, z: torch.Tensor, chunk: int = 8192):
     return tuple(torch.cat(parts) for parts in zip(*outs, strict=True))
 
 
+class Explanation(NamedTuple):
+    """Per row: what the wrapper does and, given references, what the data say it should."""
+
+    y_hat: torch.Tensor
+    """(N, A) the wrapper's action."""
+    scores: torch.Tensor
+    """(N, P) per pair, > 0 = the pair's first concept is the active one."""
+    lengths: torch.Tensor
+    """(N, J) concept vector lengths |c_j|."""
+    effects: torch.Tensor
+    """(N, J, A) local effects Da_j."""
+    ie: torch.Tensor
+    """(N, J, A) interventional indirect effects IE_j (zero for concepts the treatment makes
+    inactive)."""
+    phi_mu: torch.Tensor
+    """(N,) interaction share."""
+    cos: torch.Tensor
+    """(N, J) cos(Da_j, IE_j)."""
+    active: torch.Tensor
+    """(N, J) the concepts the treatment makes active."""
+    diagnostics: dict[str, float]
+    """The overlap diagnostics of the matches."""
+
+
+def explain(
+    model: CCWNet,
+    data: Dataset,
+    cfg: TrainConfig,
+    references: tuple[ReferenceSet, Callable],
+    generator: torch.Generator | None = None,
+    pool: DonorPool | None = None,
+    reference_model: CCWNet | None = None,
+    chunk: int = 4096,
+) -> Explanation:
+    """Every row's concepts, Da_j and IE_j, the latter matched against (reference, frozen decoder).
+
+    Donors come from `pool` when given, else are drawn now. reference_model (default: model)
+    gives the queries' own concept vectors for the estimates, so that they share a concept
+    space with the references.
+    """
+    model.eval()
+    s, c, y_hat = _predict(model, data.z)
+    reference, decoder = references
+    if pool is None:
+        pool = draw_pool(reference, data.x, data.treatment, cfg.samples, generator)
+    query_med = c if reference_model is None else _mediators(reference_model, data.z)
+    ie, phi = _effects_in_chunks(decoder, reference.mediators, data, query_med, pool, cfg, generator)
+    effects = torch.cat([model.local_effects(s[i : i + chunk]).detach()
+                         for i in range(0, len(s), chunk)])  # fmt: skip
+    return Explanation(y_hat, model.concept_scores(s, c), c.norm(dim=-1), effects, ie, phi,
+                       cosine(effects, ie), model.spec.active_mask(data.treatment),
+                       pool.diagnostics)  # fmt: skip
+
+
 def evaluate(
     model: CCWNet,
     data: Dataset,
@@ -346,34 +402,29 @@ def evaluate(
 ) -> dict[str, Any]:
     """MSE, per-pair accuracy and, given (reference, frozen decoder), causal alignment of data.
 
-    Alignment: mean over rows and active concepts of cos(Da_j, IE_j), IE_j matched against the
-    references (donors from `pool` when given, else drawn now); also per concept, phi_mu and the
-    overlap diagnostics. reference_model (default: model) gives the queries' own concept
-    vectors for the estimates, so that they share a concept space with the references.
+    Alignment: mean over rows and active concepts of cos(Da_j, IE_j) (see `explain`); also per
+    concept, phi_mu and the overlap diagnostics.
     """
     model.eval()
-    s, c, y_hat = _predict(model, data.z)
-    out: dict[str, Any] = {"mse": float(((y_hat - data.y) ** 2).mean())}
-    correct = (model.concept_scores(s, c) > 0) == data.treatment
-    for p, pair in enumerate(model.spec.pairs):
-        out[f"acc_{pair[0]}_{pair[1]}"] = float(correct[:, p].double().mean())
     if references is None:
-        return out
-    reference, decoder = references
-    if pool is None:
-        pool = draw_pool(reference, data.x, data.treatment, cfg.samples, generator)
-    query_med = c if reference_model is None else _mediators(reference_model, data.z)
-    ie, phi = _effects_in_chunks(decoder, reference.mediators, data, query_med, pool, cfg, generator)
-    effects = torch.cat([model.local_effects(s[i : i + 4096]).detach()
-                         for i in range(0, len(s), 4096)])  # fmt: skip
-    cos = cosine(effects, ie)
-    mask = model.spec.active_mask(data.treatment)
-    out["alignment"] = float(cos[mask].mean())
+        s, c, y_hat = _predict(model, data.z)
+        return _fit_metrics(model.spec, data, y_hat, model.concept_scores(s, c))
+    ex = explain(model, data, cfg, references, generator, pool, reference_model)
+    out = _fit_metrics(model.spec, data, ex.y_hat, ex.scores)
+    out["alignment"] = float(ex.cos[ex.active].mean())
     for j, name in enumerate(model.spec.names):
-        active = mask[:, j]
-        out[f"cos_{name}"] = float(cos[active, j].mean()) if active.any() else float("nan")
-    out["phi_mu"] = float(phi.mean())
-    out.update(pool.diagnostics)
+        active = ex.active[:, j]
+        out[f"cos_{name}"] = float(ex.cos[active, j].mean()) if active.any() else float("nan")
+    out["phi_mu"] = float(ex.phi_mu.mean())
+    out.update(ex.diagnostics)
+    return out
+
+
+def _fit_metrics(spec: ConceptSpec, data: Dataset, y_hat: torch.Tensor, scores: torch.Tensor):
+    out: dict[str, Any] = {"mse": float(((y_hat - data.y) ** 2).mean())}
+    correct = (scores > 0) == data.treatment
+    for p, pair in enumerate(spec.pairs):
+        out[f"acc_{pair[0]}_{pair[1]}"] = float(correct[:, p].double().mean())
     return out
 
 

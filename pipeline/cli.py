@@ -4,13 +4,27 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Callable
+from datetime import UTC, datetime
 from pathlib import Path
 
-from pipeline.artifacts import ArtifactError
+import pandas as pd
+
+from pipeline.artifacts import ArtifactError, Column, Schema, write_table
 from pipeline.config import Profile, get_profile
 
-__all__ = ["StageError", "parse_stage_args", "run_stage"]
+__all__ = ["TIMING_SCHEMA", "StageError", "parse_stage_args", "run_stage"]
+
+TIMING_SCHEMA = Schema(
+    "timings/<stage>",
+    (
+        Column("stage", "string", "the stage (its Make target)"),
+        Column("seconds", "float64", "wall-clock seconds of the stage's last successful run"),
+        Column("finished_utc", "string", "when it finished, ISO 8601 UTC"),
+    ),
+    target="all",
+)
 
 
 class StageError(Exception):
@@ -36,10 +50,18 @@ def parse_stage_args(
     return profile, args.data or Path("data") / profile.name, args
 
 
-def run_stage(name: str, body: Callable[[], None]) -> None:
-    """Run a stage's body; known failures and Ctrl-C end it with one line and a non-zero exit."""
+def run_stage(name: str, body: Callable[[], None], data: Path | None = None) -> None:
+    """Run a stage's body; known failures and Ctrl-C end it with one line and a non-zero exit.
+
+    With data, a successful run records its wall-clock time in <data>/timings/<name>.parquet.
+    """
+    start = time.perf_counter()
     try:
         body()
+        if data is not None:
+            row = {"stage": name, "seconds": time.perf_counter() - start,
+                   "finished_utc": datetime.now(UTC).isoformat(timespec="seconds")}  # fmt: skip
+            write_table(pd.DataFrame([row]), data / "timings" / f"{name}.parquet", TIMING_SCHEMA)
     except (ArtifactError, StageError) as err:
         sys.exit(f"{name}: error: {err}")
     except KeyboardInterrupt:

@@ -20,10 +20,12 @@ __all__ = [
     "HELD_OUT_SEED",
     "PROFILES",
     "CCWNetConfig",
+    "EvaluateConfig",
     "ExpertConfig",
     "LabelConfig",
     "PPOConfig",
     "Profile",
+    "ReportConfig",
     "RolloutConfig",
     "get_profile",
     "to_json",
@@ -182,6 +184,43 @@ class CCWNetConfig:
 
 
 @dataclass(frozen=True)
+class EvaluateConfig:
+    """Stage `evaluate`: test metrics, closed-loop flights and their per-step explanations."""
+
+    explain_seeds: tuple[int, ...] = (0,)
+    """Run seeds whose closed-loop flights are explained step by step, for every head and
+    regime (each explained run costs one interventional estimate per flown step)."""
+    workers: int = 2
+    """Processes for the flights and for the per-run estimates (one torch thread each)."""
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError("workers must be positive")
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """Stage `report`: the tests behind the tables and the verdicts on H1-H4."""
+
+    alpha: float = 0.05
+    """Significance level of the paired tests (and 1 - the confidence of the intervals)."""
+    in_cone_tolerance: float = 0.05
+    """H2: the largest drop in mean closed-loop in-cone fraction against the frozen expert
+    that still counts as no degradation."""
+    mse_tolerance: float = 0.005
+    """H3: the largest rise in test MSE against the baseline wrapper that counts as none."""
+    accuracy_tolerance: float = 0.01
+    """H4: the largest drop in either concept accuracy against the baseline that counts as none."""
+    track_flight: int = -1
+    """Held-out flight seed drawn in the 3-D track figure; -1 = the explained flight on which
+    the causal wrappers spend the most time outside the cone."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError("alpha must be in (0, 1)")
+
+
+@dataclass(frozen=True)
 class Profile:
     """One named set of settings for the whole pipeline."""
 
@@ -197,6 +236,10 @@ class Profile:
     """Stage `labels`."""
     ccwnet: CCWNetConfig = field(default_factory=CCWNetConfig)
     """Stage `ccwnet`."""
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    """Stage `evaluate`."""
+    report: ReportConfig = field(default_factory=ReportConfig)
+    """Stage `report`."""
 
 
 _SMOKE = Profile(

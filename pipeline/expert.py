@@ -362,7 +362,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.show:
         run_stage("expert", lambda: show(data / "expert"))
     else:
-        run_stage("expert", lambda: train_expert(profile, data / "expert"))
+        run_stage("expert", lambda: train_expert(profile, data / "expert"), data)
 
 
 if __name__ == "__main__":

@@ -152,7 +152,7 @@ def run(profile: Profile, data: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     profile, data, _ = parse_stage_args(__doc__.splitlines()[0], argv)
-    run_stage("rollouts", lambda: run(profile, data))
+    run_stage("rollouts", lambda: run(profile, data), data)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ history.parquet and config.json. runs.parquet, written last, lists the runs.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -18,7 +17,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
 from aircraft.trail_env import OBSERVATION_NAMES
 from ccwnet import ConceptSpec
@@ -28,6 +26,7 @@ from pipeline.artifacts import ArtifactError, Column, Schema, atomic_path, read_
 from pipeline.cli import StageError, parse_stage_args, run_stage
 from pipeline.config import Profile, write_config
 from pipeline.label import LABEL_SCHEMA
+from pipeline.parallel import imap_jobs
 from pipeline.rollout import ACTION_NAMES, read_rollouts
 
 __all__ = ["SPEC", "history_schema", "load_split", "main", "run_name"]
@@ -138,19 +137,6 @@ def _train_one(job: tuple[Path, str, TrainConfig]) -> dict[str, Any]:
             "seconds": seconds}  # fmt: skip
 
 
-def _run_all(jobs: list, workers: int, rows: list[dict[str, Any]]) -> None:
-    with tqdm(total=len(jobs), desc="ccwnet", unit="run") as bar:
-        if workers > 1:
-            with mp.get_context("spawn").Pool(workers) as pool:
-                for row in pool.imap(_train_one, jobs):
-                    rows.append(row)
-                    bar.update()
-        else:
-            for job in jobs:
-                rows.append(_train_one(job))
-                bar.update()
-
-
 def run(profile: Profile, data: Path) -> None:
     cfg = profile.ccwnet
     load_split(data)  # fail early, with a clear error, before any worker starts
@@ -162,9 +148,8 @@ def run(profile: Profile, data: Path) -> None:
                 train_cfg = replace(cfg.train, head=head, seed=seed, lambda_align=lam)
                 jobs.append((data, run_name(head, regime, seed), train_cfg))
                 meta.append({"head": head, "regime": regime, "seed": seed, "lambda_align": lam})
-    rows: list[dict[str, Any]] = []
     try:
-        _run_all(jobs, cfg.workers, rows)
+        rows = list(imap_jobs(_train_one, jobs, cfg.workers, desc="ccwnet", unit="run"))
     except NoOverlapError as err:
         raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
     table = pd.DataFrame([{**m, **r} for m, r in zip(meta, rows, strict=True)])
@@ -200,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.show:
         run_stage("ccwnet", lambda: show(data))
     else:
-        run_stage("ccwnet", lambda: run(profile, data))
+        run_stage("ccwnet", lambda: run(profile, data), data)
 
 
 if __name__ == "__main__":

@@ -2,18 +2,21 @@
 
 `WrappedPolicy` has the backbone's interface (`latent`, `head`, `act`), so the same flight loop
 flies the expert and every wrapped policy; `explain` gives, per step, the active concepts, the
-concept vector lengths and the local effects Da_j behind the action.
+concept vector lengths, the local effects Da_j behind the action and the interventional effects
+IE_j that the data say they should match.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ccwnet.mediation import ReferenceSet
 from ccwnet.model import CCWNet
-from ccwnet.train import load_model
+from ccwnet.train import Dataset, Explanation, TrainConfig, explain, load_model
 from pipeline.backbone import Backbone
 
 __all__ = ["WrappedPolicy"]
@@ -22,13 +25,14 @@ __all__ = ["WrappedPolicy"]
 class WrappedPolicy:
     """A CCW-Net head on the frozen backbone; numpy in and out, deterministic."""
 
-    def __init__(self, backbone: Backbone, model: CCWNet) -> None:
+    def __init__(self, backbone: Backbone, model: CCWNet, config: TrainConfig | None = None) -> None:
         self.backbone, self.model = backbone, model.eval()
+        self.config = config or TrainConfig(head=model.head_kind)
         self.latent_dim = backbone.latent_dim
 
     @classmethod
     def load(cls, backbone: Backbone, path: Path | str) -> WrappedPolicy:
-        return cls(backbone, load_model(path)[0])
+        return cls(backbone, *load_model(path))
 
     def latent(self, x: np.ndarray) -> np.ndarray:
         """The frozen expert's latent Z."""
@@ -44,12 +48,18 @@ class WrappedPolicy:
     def act(self, x: np.ndarray) -> np.ndarray:
         return self.head(self.latent(x))
 
-    def explain(self, x: np.ndarray) -> dict[str, np.ndarray]:
-        """Per row: concept scores (> 0 = a pair's first concept), |c_j| and Da_j (B, J, A)."""
-        z = torch.as_tensor(self.latent(x))
-        out = self.model(z)
-        effects = self.model.local_effects(out.s, out.y).detach().numpy()
-        with torch.no_grad():
-            scores = self.model.concept_scores(out.s, out.c).numpy()
-            lengths = out.c.norm(dim=-1).numpy()
-        return {"scores": scores, "lengths": lengths, "effects": effects}
+    def explain(
+        self,
+        x: np.ndarray,
+        treatment: np.ndarray,
+        references: tuple[ReferenceSet, Callable],
+        generator: torch.Generator | None = None,
+    ) -> Explanation:
+        """Per row of observations x with their (B, P) treatment: concepts, Da_j and IE_j.
+
+        references: the (reference set, frozen decoder) the IE_j are matched against, e.g.
+        `ccwnet.train.final_references` of the training rows.
+        """
+        z = self.latent(x)
+        data = Dataset.from_numpy(z, x, treatment, np.zeros((len(x), self.model.action_dim)))
+        return explain(self.model, data, self.config, references, generator)

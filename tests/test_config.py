@@ -39,9 +39,11 @@ def test_every_table_column_is_documented_in_data_readme():
     import re
     from pathlib import Path
 
-    from pipeline.evaluate import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA
+    from pipeline.cli import TIMING_SCHEMA
+    from pipeline.evaluate import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA, METRICS_SCHEMA
     from pipeline.expert import EVAL_SCHEMA, TRAINING_SCHEMA
     from pipeline.label import BALANCE_SCHEMA, LABEL_SCHEMA
+    from pipeline.report import SUMMARY_SCHEMA
     from pipeline.rollout import rollout_schema
     from pipeline.train import RUNS_SCHEMA, history_schema
 
@@ -50,7 +52,8 @@ def test_every_table_column_is_documented_in_data_readme():
     # A documented `x_<name>` stands for x_ followed by one name.
     patterns = [re.compile(re.sub(r"<[a-z]+>", "[A-Za-z0-9_]+", d)) for d in documented if "<" in d]
     schemas = (TRAINING_SCHEMA, EVAL_SCHEMA, rollout_schema(2), LABEL_SCHEMA, BALANCE_SCHEMA,
-               RUNS_SCHEMA, history_schema(), METRICS_SCHEMA, CLOSED_LOOP_SCHEMA)  # fmt: skip
+               RUNS_SCHEMA, history_schema(), METRICS_SCHEMA, CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA,
+               SUMMARY_SCHEMA, TIMING_SCHEMA)  # fmt: skip
     for schema in schemas:
         for name in schema.names:
             assert name in documented or any(p.fullmatch(name) for p in patterns), (

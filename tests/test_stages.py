@@ -1,9 +1,12 @@
-"""The stages on the smoke profile, expert to evaluate, through their entry points."""
+"""The whole chain on the smoke profile through `make all`, in a temporary copy of the project."""
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,22 +21,110 @@ from pipeline.expert import EVAL_SCHEMA, TRAINING_SCHEMA
 
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")
+ROOT = Path(__file__).parents[1]
+VENV = Path(sys.prefix)
+_SKIP = {".git", ".venv", "__pycache__", ".pytest_cache", ".ruff_cache"}
 
 
-def _stage(module: str, data: Path) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", f"pipeline.{module}", "--profile", "smoke", "--data", str(data)]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+def _copy_project(dest: Path) -> Path:
+    """The project's sources (no venv, no artifacts) copied to dest, file times kept."""
+
+    def ignore(folder, names):
+        skip = {n for n in names if n in _SKIP or n.endswith(".egg-info")}
+        if Path(folder).resolve() == (ROOT / "data").resolve():
+            skip |= {n for n in names if n != "README.md"}
+        return skip
+
+    shutil.copytree(ROOT, dest, ignore=ignore)
+    return dest
+
+
+def _make(project: Path, *args: str) -> subprocess.CompletedProcess:
+    """make in the copy, with this interpreter's venv taken as built (never reinstalled)."""
+    cmd = ["make", "-C", str(project), f"VENV={VENV}", "-o", f"{VENV}/.installed",
+           "PROFILE=smoke", *args]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+def _stage(module: str, data: Path, *extra: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", f"pipeline.{module}", "--profile", "smoke", "--data", str(data),
+           *extra]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
 
 
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory) -> Path:
-    data = tmp_path_factory.mktemp("smoke")
-    for module in ("expert", "rollout", "label", "train", "evaluate"):
-        done = _stage(module, data)
-        assert done.returncode == 0, done.stderr[-2000:]
-    return data
+def project(tmp_path_factory) -> Path:
+    """A copy of the project in which `make all PROFILE=smoke` has run."""
+    copy = _copy_project(tmp_path_factory.mktemp("project") / "ccw")
+    done = _make(copy, "all")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    (copy / "make_all.log").write_text(done.stdout)
+    return copy
 
 
+@pytest.fixture(scope="module")
+def smoke(project) -> Path:
+    return project / "data" / "smoke"
+
+
+def _one_line_error(exc: pytest.ExceptionInfo) -> str:
+    message = str(exc.value.code)
+    assert "\n" not in message and "Traceback" not in message
+    return message
+
+
+# ---------------------------------------------------------------- make all
+def test_make_all_ends_with_the_report_path_and_headline(project, smoke):
+    log = (project / "make_all.log").read_text()
+    report = smoke / "report" / "REPORT.md"
+    assert "Report: data/smoke/report/REPORT.md" in log
+    assert "## Table 3: test split" in log and "**H1**" in log and "**H4**" in log
+    text = report.read_text()
+    for name in ("alignment", "deltas", "training", "phi_mu", "track"):
+        png = smoke / "report" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+        assert f"({name}.png)" in text
+    timings = sorted(p.stem for p in (smoke / "timings").glob("*.parquet"))
+    assert timings == ["ccwnet", "evaluate", "expert", "labels", "report", "rollouts"]
+
+
+def _touch(data: Path, *groups) -> None:
+    """Make each group of files newer than everything in data and than the groups before it
+    (explicit times: the clock behind a plain touch can be too coarse to order them)."""
+    t = max(p.stat().st_mtime_ns for p in data.rglob("*") if p.is_file())
+    for k, group in enumerate(groups, start=1):
+        for path in group:
+            os.utime(path, ns=(t + k * 10**9, t + k * 10**9))
+
+
+def test_stages_are_file_targets(project, smoke):
+    report = "data/smoke/report/REPORT.md"
+    assert _make(project, "-q", report).returncode == 0  # everything is up to date
+    _touch(smoke, [smoke / "labels.parquet"])  # touching the labels...
+    plan = _make(project, "-n", "all").stdout
+    for later in ("pipeline.train", "pipeline.evaluate", "pipeline.report"):
+        assert later in plan  # ... reruns everything after them
+    for earlier in ("pipeline.expert", "pipeline.rollout", "pipeline.label "):
+        assert earlier not in plan  # ... and nothing before
+    _touch(smoke, [smoke / "rollouts.parquet"])
+    assert "pipeline.label " in _make(project, "-n", "all").stdout
+    # Put the chain back in order for the other tests.
+    _touch(smoke, [smoke / "labels.parquet"], smoke.glob("ccwnet/**/*"), smoke.glob("eval/*"),
+           smoke.glob("report/*"))  # fmt: skip
+    assert _make(project, "-q", report).returncode == 0
+
+
+def test_report_alone_redraws_from_the_files(project, smoke, tmp_path):
+    before = (smoke / "report" / "summary.parquet").read_bytes()
+    shutil.rmtree(smoke / "report")
+    plan = _make(project, "-n", "all").stdout.splitlines()
+    assert any(line.endswith("pipeline.report --profile smoke --data data/smoke") for line in plan)
+    assert not any("pipeline.evaluate" in line for line in plan)
+    assert _make(project, "report").returncode == 0
+    assert (smoke / "report" / "summary.parquet").read_bytes() == before  # same inputs, same numbers
+
+
+# ------------------------------------------------------------- each stage
 def test_expert_outputs(smoke):
     out = smoke / "expert"
     assert json.loads((out / "config.json").read_text()) == json.loads(to_json(SMOKE))
@@ -146,3 +237,142 @@ def test_evaluate_agrees_with_the_stages_before_it(smoke):
     stage = read_table(smoke / "expert" / "eval.parquet", EVAL_SCHEMA)
     mine = stage[stage["policy"] == "expert"].set_index("seed")["in_cone"]
     pd.testing.assert_series_equal(expert.sort_index(), mine.sort_index(), check_names=False)
+
+
+def test_flights_explain_every_step_of_the_closed_loop(smoke):
+    """flights.parquet re-derived independently: re-fly one flight, relabel it, re-explain it."""
+    import torch
+
+    from ccwnet.train import final_references
+    from pipeline.evaluate import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA
+    from pipeline.flights import FlightPool, Sortie
+    from pipeline.label import label
+    from pipeline.train import SPEC, load_split
+    from pipeline.wrapped import WrappedPolicy
+
+    flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
+    loop = read_table(smoke / "eval" / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
+    keys = ["head", "regime", "seed", "flight_seed"]
+    steps = flights.groupby(keys).size().rename("n").reset_index().merge(loop, on=keys)
+    assert len(steps) == 6 * SMOKE.expert.eval_episodes and (steps["n"] == steps["steps"]).all()
+    # IE only where the geometric label makes a concept active; cos NaN elsewhere.
+    for name, first, col in (("Lead", True, "concept_lead"), ("Lag", False, "concept_lead"),
+                             ("Climb", True, "concept_climb"), ("Dive", False, "concept_climb")):
+        inactive = flights[col] != first
+        assert (flights.loc[inactive, [f"ie_{name}_pitch", f"ie_{name}_roll"]] == 0).all().all()
+        assert flights.loc[inactive, f"cos_{name}"].isna().all()
+        assert flights.loc[~inactive, f"cos_{name}"].notna().all()
+
+    # The capsule causal run's flights, flown again, labelled again, explained again together
+    # (as the stage does: the Monte Carlo draws depend on the whole batch).
+    one = flights[(flights["head"] == "capsule") & (flights["regime"] == "causal")]
+    bb = Backbone.load(smoke / "expert" / "policy.zip")
+    policy = WrappedPolicy.load(bb, smoke / "ccwnet" / "capsule-causal-s0" / "model.pt")
+    seeds = sorted(one["flight_seed"].unique())
+    with FlightPool(SMOKE.env, 1) as pool:
+        flown = list(pool.map([Sortie(seed=int(s), backbone=policy) for s in seeds]))
+    trace = {k: np.concatenate([f.trace[k] for f in flown]) for k in ("flown", "chase", "obs")}
+    np.testing.assert_array_equal(trace["flown"][:, 0], one["a_pitch"].to_numpy())
+    np.testing.assert_array_equal(trace["chase"][:, 0], one["chase_pos_n"].to_numpy())
+    labels = pd.concat([label(rollout.episode_frame(f), SMOKE.labels.lead_rule) for f in flown])
+    np.testing.assert_array_equal(labels["concept_lead"], one["concept_lead"])
+    refs = final_references(policy.model, policy.config, load_split(smoke)["train"])
+    treatment = one[["concept_lead", "concept_climb"]].to_numpy()
+    ex = policy.explain(trace["obs"], treatment, refs,
+                        torch.Generator().manual_seed(policy.config.seed))  # fmt: skip
+    for j, name in enumerate(SPEC.names):
+        np.testing.assert_allclose(one[f"da_{name}_roll"], ex.effects[:, j, 1].numpy(), atol=1e-6)
+        np.testing.assert_allclose(one[f"ie_{name}_pitch"], ex.ie[:, j, 0].numpy(), atol=1e-6)
+        np.testing.assert_allclose(one[f"len_{name}"], ex.lengths[:, j].numpy(), atol=1e-6)
+
+
+def test_report_numbers_equal_a_recomputation_from_metrics(smoke):
+    from pipeline.evaluate import METRICS_SCHEMA
+    from pipeline.report import SUMMARY_SCHEMA
+
+    metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
+    summary = read_table(smoke / "report" / "summary.parquet", SUMMARY_SCHEMA)
+    text = (smoke / "report" / "REPORT.md").read_text()
+    for (head, regime), g in metrics.groupby(["head", "regime"]):
+        means = g[["mse", "acc_Lead_Lag", "acc_Climb_Dive", "alignment"]].mean()
+        mine = summary[(summary["table"] == "table3") & (summary["head"] == head)
+                       & (summary["row"] == regime)].set_index("metric")["mean"]  # fmt: skip
+        np.testing.assert_allclose(mine[means.index], means.to_numpy(), rtol=1e-12)
+        # One seed: the cells are the plain means.
+        row = (f"| {head} | {regime} | {means['mse']:.4f} | {means['acc_Lead_Lag']:.3f} | "
+               f"{means['acc_Climb_Dive']:.3f} | {means['alignment']:.3f} |")  # fmt: skip
+        assert row in text
+    for _, g in metrics.groupby("head"):
+        b, c = (g[g["regime"] == r].set_index("seed")["alignment"] for r in ("baseline", "causal"))
+        assert f"{(c - b).mean():+.3f} (no test, n=1 < 3)" in text
+
+
+# ------------------------------------------------------------- robustness
+def _corrupt(path: Path, how: str) -> None:
+    df = pd.read_parquet(path)
+    if how == "missing":
+        df = df.drop(columns=["alignment"])
+    elif how == "mistyped":
+        df["seed"] = df["seed"].astype(float)
+    elif how == "nan":
+        df.loc[df.index[0], "mse"] = np.nan
+    if how == "truncated":
+        path.write_bytes(path.read_bytes()[:-200])
+    else:
+        df.to_parquet(path)
+
+
+@pytest.mark.parametrize(
+    ("how", "expected"),
+    [("missing", "missing column 'alignment'"), ("mistyped", "column 'seed'"),
+     ("nan", "column 'mse' holds NaN"), ("truncated", "not a complete parquet file"),
+     ("deleted", "not found (make evaluate")],
+)  # fmt: skip
+def test_bad_input_stops_the_report_with_one_line(smoke, tmp_path, how, expected):
+    from pipeline import report
+
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data)
+    before = (data / "report" / "REPORT.md").read_bytes()
+    target = data / "eval" / "metrics.parquet"
+    if how == "deleted":
+        target.unlink()
+    else:
+        _corrupt(target, how)
+    with pytest.raises(SystemExit) as exc:
+        report.main(["--profile", "smoke", "--data", str(data)])
+    message = _one_line_error(exc)
+    assert str(target) in message and expected in message
+    assert (data / "report" / "REPORT.md").read_bytes() == before  # outputs untouched
+
+
+def test_bad_runs_table_stops_evaluate_before_any_flight(smoke, tmp_path):
+    from pipeline import evaluate
+
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data)
+    before = {p.name: p.read_bytes() for p in (data / "eval").iterdir()}
+    runs = data / "ccwnet" / "runs.parquet"
+    df = pd.read_parquet(runs)
+    df["test_mse"] = df["test_mse"].astype(str)
+    df.to_parquet(runs)
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(["--profile", "smoke", "--data", str(data)])
+    assert "runs.parquet" in _one_line_error(exc) and "test_mse" in str(exc.value.code)
+    assert {p.name: p.read_bytes() for p in (data / "eval").iterdir()} == before
+
+
+def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("eval", "report"))
+    cmd = [sys.executable, "-m", "pipeline.evaluate", "--profile", "smoke", "--data", str(data)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    seen, deadline = b"", time.monotonic() + 120
+    while b"evaluate: flights" not in seen and time.monotonic() < deadline:
+        seen += os.read(proc.stderr.fileno(), 4096)  # the flights have started
+    os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1
+    assert "evaluate: interrupted" in err.decode() and "Traceback" not in err.decode()
+    left = list((data / "eval").rglob("*")) if (data / "eval").exists() else []
+    assert not [p for p in left if p.suffix in (".parquet", ".tmp")], left

@@ -1,0 +1,140 @@
+"""The report's figures, each drawn from tables alone and saved atomically as PNG."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display, the same output everywhere
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from pipeline.artifacts import atomic_path
+from pipeline.stats import mean_ci
+
+__all__ = ["alignment", "deltas", "phi_mu", "save", "track", "training"]
+
+REGIME_COLOURS = {"baseline": "tab:red", "causal": "tab:blue"}  # as in the paper's figures
+JOINT_COLOURS = {
+    (True, True): "tab:green", (True, False): "tab:olive",
+    (False, True): "tab:purple", (False, False): "tab:orange",
+}  # fmt: skip
+"""(Lead?, Climb?) -> colour of the chase's track."""
+
+
+def save(fig: plt.Figure, path: Path) -> None:
+    """Write fig as PNG at path atomically, and release it."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _bars(ax, groups: list[str], series: dict[str, list], alpha: float) -> None:
+    """Grouped bars, one per regime, each a mean with its t interval over seeds."""
+    width = 0.8 / max(len(series), 1)
+    for k, (regime, per_group) in enumerate(series.items()):
+        est = [mean_ci(v, alpha) for v in per_group]
+        means = np.array([e.mean for e in est])
+        err = np.nan_to_num(np.array([e.half_width for e in est]))
+        pos = np.arange(len(groups)) + (k - (len(series) - 1) / 2) * width
+        ax.bar(pos, means, width, yerr=err, capsize=3, label=regime,
+               color=REGIME_COLOURS.get(regime, f"C{k}"))  # fmt: skip
+    ax.set_xticks(np.arange(len(groups)), groups)
+    ax.axhline(0.0, color="black", lw=0.6)
+
+
+def alignment(metrics: pd.DataFrame, concepts: list[str], alpha: float) -> plt.Figure:
+    """Test causal alignment per concept and overall, baseline vs causal, one panel per head."""
+    heads = list(dict.fromkeys(metrics["head"]))
+    fig, axes = plt.subplots(1, len(heads), figsize=(4.2 * len(heads), 3.4), sharey=True,
+                             squeeze=False)  # fmt: skip
+    groups = [*concepts, "mean"]
+    cols = [*(f"cos_{c}" for c in concepts), "alignment"]
+    for ax, head in zip(axes[0], heads, strict=True):
+        part = metrics[metrics["head"] == head]
+        series = {r: [g[c].dropna().to_numpy() for c in cols] for r, g in part.groupby("regime")}
+        _bars(ax, groups, series, alpha)
+        ax.set_title(head)
+        ax.set_ylim(-1.0, 1.0)
+    axes[0, 0].set_ylabel("test cos(Δâ_j, IE_j), active concepts")
+    axes[0, -1].legend(loc="lower right")
+    fig.suptitle(f"Causal concept alignment, mean ± {1 - alpha:.0%} CI over seeds", y=1.03)
+    return fig
+
+
+def deltas(table: pd.DataFrame, metrics: list[tuple[str, str]]) -> plt.Figure:
+    """Causal - baseline per head of each (metric, label), with its interval (table: Δ rows)."""
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.4 * len(metrics), 3.0), squeeze=False)
+    for ax, (metric, title) in zip(axes[0], metrics, strict=True):
+        rows = table[table["metric"] == metric]
+        err = np.nan_to_num((rows["high"] - rows["low"]).to_numpy() / 2.0)
+        ax.bar(rows["head"], rows["mean"], yerr=err, capsize=3, color="tab:blue")
+        ax.axhline(0.0, color="black", lw=0.6)
+        ax.set_title(f"Δ {title}")
+    fig.suptitle("Change due to the causal loss (causal - baseline, paired by seed)")
+    fig.tight_layout()
+    return fig
+
+
+def training(histories: pd.DataFrame, panels: list[tuple[str, str]], warmup: int) -> plt.Figure:
+    """Validation curves per head and regime (mean over seeds, band = min..max), warm-up marked."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2), squeeze=False)
+    heads = list(dict.fromkeys(histories["head"]))
+    styles = dict(zip(heads, ("-", "--", ":", "-."), strict=False))
+    for ax, (col, title) in zip(axes[0], panels, strict=True):
+        for (head, regime), g in histories.groupby(["head", "regime"], sort=False):
+            by_epoch = g.groupby("epoch")[col]
+            mean = by_epoch.mean()
+            ax.plot(mean.index, mean.to_numpy(), styles[head], color=REGIME_COLOURS.get(regime),
+                    label=f"{head} {regime}")  # fmt: skip
+            ax.fill_between(mean.index, by_epoch.min(), by_epoch.max(),
+                            color=REGIME_COLOURS.get(regime), alpha=0.12)  # fmt: skip
+        ax.axvline(warmup - 0.5, color="grey", ls="--", lw=1)
+        ax.set_title(title)
+        ax.set_xlabel("epoch")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Training curves on the validation split (dashed grey: alignment starts)")
+    fig.tight_layout()
+    return fig
+
+
+def phi_mu(metrics: pd.DataFrame, alpha: float) -> plt.Figure:
+    """Test interaction share phi_mu per head, baseline vs causal."""
+    heads = list(dict.fromkeys(metrics["head"]))
+    series = {r: [g.loc[g["head"] == h, "phi_mu"].to_numpy() for h in heads]
+              for r, g in metrics.groupby("regime")}  # fmt: skip
+    fig, ax = plt.subplots(figsize=(5.0, 3.2))
+    _bars(ax, heads, series, alpha)
+    ax.set_ylabel("test φ_μ = <IE_μ, TE> / |TE|²")
+    ax.legend()
+    ax.set_title(f"Interaction share, mean ± {1 - alpha:.0%} CI over seeds")
+    return fig
+
+
+def track(flights: dict[str, pd.DataFrame], suptitle: str) -> plt.Figure:
+    """3-D tracks of both aircraft, one panel per policy; the chase coloured by its active
+    concepts (the wrapper's own scores), cone violations marked."""
+    fig = plt.figure(figsize=(5.2 * len(flights), 5.0))
+    for k, (title, f) in enumerate(flights.items()):
+        ax = fig.add_subplot(1, len(flights), k + 1, projection="3d")
+        ax.plot(f["lead_pos_e"], f["lead_pos_n"], -f["lead_pos_d"], color="black", lw=1.2,
+                label="lead")  # fmt: skip
+        lead, climb = f["score_Lead_Lag"] > 0, f["score_Climb_Dive"] > 0
+        for (is_lead, is_climb), colour in JOINT_COLOURS.items():
+            sel = (lead == is_lead) & (climb == is_climb)
+            name = f"{'Lead' if is_lead else 'Lag'}-{'Climb' if is_climb else 'Dive'}"
+            ax.scatter(f.loc[sel, "chase_pos_e"], f.loc[sel, "chase_pos_n"], -f.loc[sel, "chase_pos_d"],
+                       s=3, color=colour, depthshade=False, label=f"chase: {name}")  # fmt: skip
+        out = ~f["in_cone"]
+        ax.scatter(f.loc[out, "chase_pos_e"], f.loc[out, "chase_pos_n"], -f.loc[out, "chase_pos_d"],
+                   s=14, marker="x", color="red", lw=0.6, label="outside the cone")  # fmt: skip
+        ax.set_xlabel("east, ft")
+        ax.set_ylabel("north, ft")
+        ax.set_zlabel("height, ft")
+        ax.set_title(f"{title}: in cone {f['in_cone'].mean():.0%} of flown steps", fontsize=10)
+    ax.legend(fontsize=7, loc="upper left", markerscale=2)
+    fig.suptitle(suptitle)
+    return fig

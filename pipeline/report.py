@@ -1,0 +1,495 @@
+"""Stage `report`: tables, figures and H1-H4 verdicts from the parquet files alone (`make report`).
+
+Inputs: eval/metrics.parquet, eval/closed_loop.parquet, eval/flights.parquet, ccwnet/runs.parquet
+and each run's history.parquet, expert/eval.parquet, label_balance.parquet and timings/*.parquet.
+Outputs in <data>/report/: the PNG figures, summary.parquet (every number of the tables, with
+its interval and test) and REPORT.md, written last (the Make target). Nothing is retrained or
+re-estimated: rerunning the stage redraws everything in seconds.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from pipeline import figures
+from pipeline.artifacts import Column, Schema, atomic_path, read_table, write_table
+from pipeline.cli import TIMING_SCHEMA, StageError, parse_stage_args, run_stage
+from pipeline.config import Profile, ReportConfig
+from pipeline.evaluate import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA, METRICS_SCHEMA
+from pipeline.expert import EVAL_SCHEMA
+from pipeline.label import BALANCE_SCHEMA
+from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
+from pipeline.train import RUNS_SCHEMA, SPEC, history_schema
+
+__all__ = ["SUMMARY_SCHEMA", "Inputs", "closed_loop_table", "load_inputs", "main", "table3", "verdicts"]
+
+TABLE3 = (("mse", "test MSE", 4), ("acc_Lead_Lag", "Acc-LL", 3), ("acc_Climb_Dive", "Acc-CD", 3),
+          ("alignment", "alignment", 3))  # fmt: skip
+"""(metrics column, label, decimals) of Table 3's columns."""
+TABLE4 = (("coverage", 3), ("accepts_per_sample", 1), ("ess", 1), ("fallback_rate", 4),
+          ("dist_min", 4), ("dist_median", 3), ("dist_p90", 3))  # fmt: skip
+HEADLINE = ("<!-- headline -->", "<!-- /headline -->")
+SUMMARY_SCHEMA = Schema(
+    "report/summary",
+    (
+        Column("table", "string", "table3, table4, closed_loop or explained"),
+        Column("head", "string", "cbm, capsule, attention, or expert"),
+        Column("row", "string", "baseline, causal, delta (causal - baseline), delta_expert "
+                                "(wrapper - expert, paired by flight) or expert"),
+        Column("metric", "string", "the metrics column summarised"),
+        Column("mean", "float64", "mean over seeds (table3, table4) or flights (closed_loop)"),
+        Column("low", "float64", "lower bound of the t interval (NaN when n < 2)", True),
+        Column("high", "float64", "upper bound of the t interval (NaN when n < 2)", True),
+        Column("n", "int64", "seeds, pairs or flights behind the mean"),
+        Column("p", "float64", "two-sided paired t-test p (delta rows; NaN: no test run)", True),
+    ),
+    target="report",
+)
+
+
+class Inputs(NamedTuple):
+    """Every table the report reads."""
+
+    metrics: pd.DataFrame
+    loop: pd.DataFrame
+    flights: pd.DataFrame
+    runs: pd.DataFrame
+    histories: pd.DataFrame
+    expert_eval: pd.DataFrame
+    balance: pd.DataFrame
+    timings: pd.DataFrame
+
+
+def load_inputs(data: Path) -> Inputs:
+    """All inputs, each checked against its schema (a bad one names its file and column)."""
+    runs = read_table(data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
+    parts = []
+    for run in runs.itertuples():
+        history = read_table(data / run.path / "history.parquet", history_schema())
+        parts.append(history.assign(head=run.head, regime=run.regime, seed=run.seed))
+    timing_files = sorted((data / "timings").glob("*.parquet"))
+    timings = [read_table(p, TIMING_SCHEMA) for p in timing_files]
+    return Inputs(
+        read_table(data / "eval" / "metrics.parquet", METRICS_SCHEMA),
+        read_table(data / "eval" / "closed_loop.parquet", CLOSED_LOOP_SCHEMA),
+        read_table(data / "eval" / "flights.parquet", FLIGHTS_SCHEMA),
+        runs,
+        pd.concat(parts, ignore_index=True),
+        read_table(data / "expert" / "eval.parquet", EVAL_SCHEMA),
+        read_table(data / "label_balance.parquet", BALANCE_SCHEMA),
+        pd.concat(timings, ignore_index=True) if timings else TIMING_SCHEMA.arrow.empty_table().to_pandas(),
+    )
+
+
+# ------------------------------------------------------------------ tables
+def _row(table: str, head: str, row: str, metric: str, est: Estimate) -> dict:
+    return {"table": table, "head": head, "row": row, "metric": metric, "mean": est.mean,
+            "low": est.low, "high": est.high, "n": est.n, "p": est.p}  # fmt: skip
+
+
+def _heads(metrics: pd.DataFrame) -> list[str]:
+    return list(dict.fromkeys(metrics["head"]))
+
+
+def table3(metrics: pd.DataFrame, alpha: float) -> pd.DataFrame:
+    """Per head: baseline and causal means over seeds, and the paired causal - baseline delta."""
+    rows = []
+    for head in _heads(metrics):
+        part = metrics[metrics["head"] == head]
+        both = part[part["regime"] == "baseline"].merge(
+            part[part["regime"] == "causal"], on="seed", suffixes=("_b", "_c"))  # fmt: skip
+        for metric, _, _ in TABLE3:
+            for regime in ("baseline", "causal"):
+                values = part.loc[part["regime"] == regime, metric]
+                rows.append(_row("table3", head, regime, metric, mean_ci(values, alpha)))
+            est = paired(both[f"{metric}_c"], both[f"{metric}_b"], alpha)
+            rows.append(_row("table3", head, "delta", metric, est))
+    return pd.DataFrame(rows)
+
+
+def table4(metrics: pd.DataFrame, alpha: float) -> pd.DataFrame:
+    """Overlap diagnostics per head and regime, means over seeds."""
+    rows = []
+    for (head, regime), g in metrics.groupby(["head", "regime"], sort=False):
+        for metric, _ in TABLE4:
+            rows.append(_row("table4", head, regime, metric, mean_ci(g[metric].dropna(), alpha)))
+    return pd.DataFrame(rows)
+
+
+def _per_flight(loop: pd.DataFrame, head: str, regime: str, col: str) -> pd.Series:
+    """The policy's value per flight seed, averaged over run seeds."""
+    part = loop[(loop["head"] == head) & (loop["regime"] == regime)]
+    return part.groupby("flight_seed")[col].mean()
+
+
+def closed_loop_table(loop: pd.DataFrame, alpha: float) -> pd.DataFrame:
+    """In-cone fraction per policy (over flights) and its paired difference from the expert."""
+    rows = []
+    expert = _per_flight(loop, "expert", "expert", "in_cone")
+    rows.append(_row("closed_loop", "expert", "expert", "in_cone", mean_ci(expert, alpha)))
+    for (head, regime), _ in loop[loop["head"] != "expert"].groupby(["head", "regime"], sort=False):
+        mine = _per_flight(loop, head, regime, "in_cone")
+        rows.append(_row("closed_loop", head, regime, "in_cone", mean_ci(mine, alpha)))
+        both = pd.concat([mine, expert], axis=1, join="inner")
+        est = paired(both.iloc[:, 0], both.iloc[:, 1], alpha)
+        rows.append(_row("closed_loop", head, f"delta_expert_{regime}", "in_cone", est))
+    return pd.DataFrame(rows)
+
+
+def explained_table(flights: pd.DataFrame, alpha: float) -> pd.DataFrame:
+    """On the flown steps: concept accuracy against geometry and mean active alignment."""
+    rows = []
+    for (head, regime), g in flights.groupby(["head", "regime"], sort=False):
+        acc_ll = ((g["score_Lead_Lag"] > 0) == g["concept_lead"]).mean()
+        acc_cd = ((g["score_Climb_Dive"] > 0) == g["concept_climb"]).mean()
+        cos = g[[f"cos_{n}" for n in SPEC.names]].to_numpy()
+        values = {"acc_Lead_Lag": acc_ll, "acc_Climb_Dive": acc_cd,
+                  "alignment": np.nanmean(cos), "phi_mu": g["phi_mu"].mean()}  # fmt: skip
+        for metric, value in values.items():
+            rows.append(_row("explained", head, regime, metric, Estimate(float(value), math.nan,
+                                                                         math.nan, len(g))))
+    return pd.DataFrame(rows)
+
+
+# ---------------------------------------------------------------- verdicts
+def _get(summary: pd.DataFrame, table: str, head: str, row: str, metric: str) -> Estimate:
+    hit = summary[(summary["table"] == table) & (summary["head"] == head) & (summary["row"] == row)
+                  & (summary["metric"] == metric)]  # fmt: skip
+    r = hit.iloc[0]
+    return Estimate(r["mean"], r["low"], r["high"], int(r["n"]), r["p"])
+
+
+def _p(est: Estimate) -> str:
+    if est.tested:
+        return f"p={est.p:.3g}{stars(est.p)}"
+    return f"no test, n={est.n} < {MIN_TEST_N}" if est.n < MIN_TEST_N else "no test: all differences equal"
+
+
+def _overall(results: list[bool], partial: list[bool] | None = None) -> str:
+    if all(results):
+        return "supported"
+    if any(results) or (partial and any(partial)):
+        return "partly supported"
+    return "not supported"
+
+
+def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> list[str]:
+    """One line per hypothesis H1-H4, each computed from the numbers with cfg's thresholds."""
+    heads = list(dict.fromkeys(summary.loc[summary["table"] == "table3", "head"]))
+    lines = []
+    # H1: alignment higher under the causal regime, for every head (significantly, when tested).
+    ok, up, cells = [], [], []
+    for head in heads:
+        d = _get(summary, "table3", head, "delta", "alignment")
+        up.append(d.mean > 0)
+        ok.append(d.mean > 0 and (not d.tested or d.p < cfg.alpha))
+        cells.append(f"{head} {d.mean:+.3f} ({_p(d)})")
+    untested = not any(_get(summary, "table3", h, "delta", "alignment").tested for h in heads)
+    verdict = _overall(ok, up) + (" (direction only: no test was run)" if untested and all(ok) else "")
+    lines.append(f"**H1** causal alignment rises under CCW-Net for every head: **{verdict}**. "
+                 f"Δ alignment: {', '.join(cells)}.")  # fmt: skip
+    # H2: closed-loop flying no worse than the frozen expert.
+    expert = loop[loop["head"] == "expert"]
+    e_in = _get(summary, "closed_loop", "expert", "expert", "in_cone").mean
+    e_ends = (expert["termination"] != "time_limit").mean()
+    e_soft = expert["safety_violations"].mean()
+    ok, cells = [], []
+    for head in heads:
+        mine = loop[(loop["head"] == head) & (loop["regime"] == "causal")]
+        inc = _get(summary, "closed_loop", head, "causal", "in_cone").mean
+        ends = (mine["termination"] != "time_limit").mean()
+        soft = mine["safety_violations"].mean()
+        passed = e_in - inc <= cfg.in_cone_tolerance and ends <= e_ends and soft <= e_soft
+        ok.append(passed)
+        cells.append(f"{head} in-cone {inc:.3f} vs {e_in:.3f}, hard-limit ends {ends:.0%} vs "
+                     f"{e_ends:.0%}, soft-limit steps/flight {soft:.1f} vs {e_soft:.1f}")  # fmt: skip
+    lines.append(f"**H2** the causal wrappers fly no worse than the frozen expert (in-cone drop "
+                 f"≤ {cfg.in_cone_tolerance}, no more limit violations): **{_overall(ok)}**. "
+                 f"{'; '.join(cells)}.")  # fmt: skip
+    # H3: test MSE no worse than the baseline wrapper's.
+    ok, cells = [], []
+    for head in heads:
+        d = _get(summary, "table3", head, "delta", "mse")
+        ok.append(d.mean <= cfg.mse_tolerance)
+        cells.append(f"{head} {d.mean:+.4f} ({_p(d)})")
+    lines.append(f"**H3** test MSE stays within {cfg.mse_tolerance} of the baseline wrapper: "
+                 f"**{_overall(ok)}**. Δ MSE: {', '.join(cells)}.")  # fmt: skip
+    # H4: concept accuracies no worse than the baseline wrapper's.
+    ok, cells = [], []
+    for head in heads:
+        d_ll = _get(summary, "table3", head, "delta", "acc_Lead_Lag")
+        d_cd = _get(summary, "table3", head, "delta", "acc_Climb_Dive")
+        ok.append(min(d_ll.mean, d_cd.mean) >= -cfg.accuracy_tolerance)
+        cells.append(f"{head} LL {d_ll.mean:+.3f} ({_p(d_ll)}), CD {d_cd.mean:+.3f} ({_p(d_cd)})")
+    lines.append(f"**H4** concept accuracies drop by at most {cfg.accuracy_tolerance} against "
+                 f"the baseline: **{_overall(ok)}**. {'; '.join(cells)}.")  # fmt: skip
+    return lines
+
+
+# ---------------------------------------------------------------- markdown
+def _cell(est: Estimate, digits: int, signed: bool = False) -> str:
+    sign = "+" if signed else ""
+    text = f"{est.mean:{sign}.{digits}f}"
+    if not math.isnan(est.low):
+        text += f" ± {est.half_width:.{digits}f}"
+    return text
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _md_table3(summary: pd.DataFrame) -> str:
+    rows = []
+    for head in dict.fromkeys(summary.loc[summary["table"] == "table3", "head"]):
+        for row in ("baseline", "causal", "delta"):
+            cells = []
+            for metric, _, digits in TABLE3:
+                est = _get(summary, "table3", head, row, metric)
+                cell = _cell(est, digits, signed=row == "delta")
+                cells.append(cell + (f" ({_p(est)})" if row == "delta" else ""))
+            rows.append([head, "Δ" if row == "delta" else row, *cells])
+    return _table(["head", "regime", *(label for _, label, _ in TABLE3)], rows)
+
+
+def _md_table4(summary: pd.DataFrame) -> str:
+    part = summary[summary["table"] == "table4"]
+    rows = []
+    for (head, regime), _ in part.groupby(["head", "row"], sort=False):
+        rows.append([head, regime, *(f"{_get(summary, 'table4', head, regime, m).mean:.{d}f}"
+                                     for m, d in TABLE4)])  # fmt: skip
+    return _table(["head", "regime", *(m for m, _ in TABLE4)], rows)
+
+
+def _same_matches(metrics: pd.DataFrame) -> str:
+    diag = metrics[[m for m, _ in TABLE4]].round(12)
+    if len(diag.drop_duplicates()) == 1:
+        return ("Matching reads only covariates and treatments, not the model, so every run "
+                "has the same matches and the same diagnostics.")
+    return ""
+
+
+def _md_closed_loop(summary: pd.DataFrame, loop: pd.DataFrame) -> str:
+    rows = []
+    for (head, regime), g in loop.groupby(["head", "regime"], sort=False):
+        est = _get(summary, "closed_loop", head, regime, "in_cone")
+        delta = "—" if head == "expert" else (
+            f"{_cell(_get(summary, 'closed_loop', head, f'delta_expert_{regime}', 'in_cone'), 3, True)}"
+            f" ({_p(_get(summary, 'closed_loop', head, f'delta_expert_{regime}', 'in_cone'))})")
+        rows.append([head, regime, str(len(g)), _cell(est, 3), delta,
+                     f"{g['time_outside_s'].mean():.1f}", f"{g['worst_range_ft'].max():.0f}",
+                     f"{g['worst_aspect_deg'].max():.1f}", str(int(g["safety_violations"].sum())),
+                     str(int((g["termination"] != "time_limit").sum()))])  # fmt: skip
+    header = ["policy", "regime", "flights", "in-cone", "Δ vs expert", "time outside, s (mean)",
+              "worst range excursion, ft", "worst aspect excursion, deg",
+              "soft-limit steps (total)", "hard-limit ends"]  # fmt: skip
+    return _table(header, rows)
+
+
+def _md_explained(summary: pd.DataFrame) -> str:
+    part = summary[summary["table"] == "explained"]
+    rows = []
+    for (head, regime), g in part.groupby(["head", "row"], sort=False):
+        v = g.set_index("metric")
+        rows.append([head, regime, str(int(v.loc["alignment", "n"])),
+                     *(f"{v.loc[m, 'mean']:.3f}" for m in ("acc_Lead_Lag", "acc_Climb_Dive",
+                                                          "alignment", "phi_mu"))])  # fmt: skip
+    return _table(["head", "regime", "steps", "Acc-LL", "Acc-CD", "alignment", "φ_μ"], rows)
+
+
+def _md_context(inputs: Inputs) -> str:
+    ev = inputs.expert_eval.groupby("policy")["in_cone"].agg(["mean", "min", "max", "count"])
+    lines = ["Expert and teacher on the held-out flights (expert/eval.parquet):", "",
+             _table(["policy", "flights", "in-cone mean", "min", "max"],
+                    [[p, str(int(r["count"])), f"{r['mean']:.3f}", f"{r['min']:.3f}",
+                      f"{r['max']:.3f}"] for p, r in ev.iterrows()]), "",
+             "Joint concept labels per split (label_balance.parquet):", ""]  # fmt: skip
+    bal = inputs.balance
+    names = {(True, True): "Lead-Climb", (True, False): "Lead-Dive", (False, True): "Lag-Climb",
+             (False, False): "Lag-Dive"}  # fmt: skip
+    rows = []
+    for split, g in bal.groupby("split", sort=False):
+        shares = {names[(r.concept_lead, r.concept_climb)]: r.share for r in g.itertuples()}
+        rows.append([split, str(int(g["rows"].sum())), *(f"{shares[n]:.3f}" for n in names.values())])
+    lines.append(_table(["split", "rows", *names.values()], rows))
+    return "\n".join(lines)
+
+
+def _md_timings(timings: pd.DataFrame) -> str:
+    if timings.empty:
+        return "No stage timings recorded (timings/*.parquet are written by each stage's run)."
+    order = ["expert", "rollouts", "labels", "ccwnet", "evaluate"]  # the report times itself
+    t = timings.set_index("stage").reindex([s for s in order if s in set(timings["stage"])])
+    rows = [[s, f"{r['seconds'] / 60:.1f}", r["finished_utc"]] for s, r in t.iterrows()]
+    rows.append(["total", f"{t['seconds'].sum() / 60:.1f}", ""])
+    return _table(["stage", "minutes", "finished (UTC)"], rows)
+
+
+# ----------------------------------------------------------------- figures
+_FIGURES = {
+    "alignment.png": "Causal alignment per concept, before (baseline) and after (causal) the causal loss",
+    "deltas.png": "Change in MSE, alignment and concept accuracy due to the causal loss",
+    "training.png": "Training curves of alignment, MSE and both accuracies, warm-up marked",
+    "phi_mu.png": "Interaction share φ_μ per head and regime",
+    "track.png": "3-D track of both aircraft, the chase coloured by its active concepts",
+}
+
+
+def _track_flight(inputs: Inputs, cfg: ReportConfig) -> int:
+    causal = inputs.flights[inputs.flights["regime"] == "causal"]
+    if cfg.track_flight >= 0:
+        if cfg.track_flight not in set(causal["flight_seed"]):
+            raise StageError(f"track_flight {cfg.track_flight} was not explained by evaluate")
+        return cfg.track_flight
+    outside = (~causal["in_cone"]).groupby(causal["flight_seed"]).sum()
+    return int(outside.idxmax())
+
+
+def draw(inputs: Inputs, summary: pd.DataFrame, profile: Profile, out: Path) -> int:
+    """Every figure into out/; returns the flight seed of the track figure."""
+    alpha = profile.report.alpha
+    figures.save(figures.alignment(inputs.metrics, list(SPEC.names), alpha), out / "alignment.png")
+    deltas = summary[(summary["table"] == "table3") & (summary["row"] == "delta")]
+    figures.save(figures.deltas(deltas, [(m, label) for m, label, _ in TABLE3]), out / "deltas.png")
+    panels = [("val_alignment", "alignment"), ("val_mse", "MSE"),
+              ("val_acc_Lead_Lag", "Acc-LL"), ("val_acc_Climb_Dive", "Acc-CD")]  # fmt: skip
+    fig = figures.training(inputs.histories, panels, profile.ccwnet.train.warmup_epochs)
+    figures.save(fig, out / "training.png")
+    figures.save(figures.phi_mu(inputs.metrics, alpha), out / "phi_mu.png")
+    seed = _track_flight(inputs, profile.report)
+    shown = inputs.flights[(inputs.flights["regime"] == "causal") & (inputs.flights["flight_seed"] == seed)]
+    run_seed = int(shown["seed"].min())
+    panels_by_head = {f"{h} causal s{run_seed}": g for h, g in
+                      shown[shown["seed"] == run_seed].groupby("head", sort=False)}  # fmt: skip
+    figures.save(figures.track(panels_by_head, f"Held-out flight {seed}"), out / "track.png")
+    return seed
+
+
+# ------------------------------------------------------------------- stage
+def build(profile: Profile, data: Path) -> Path:
+    """Write the report of the data folder; returns the path of REPORT.md."""
+    inputs = load_inputs(data)
+    if inputs.flights.empty:
+        raise StageError(f"{data / 'eval' / 'flights.parquet'}: no explained flights "
+                         f"(evaluate.explain_seeds names no trained seed; remake it: make evaluate)")
+    alpha = profile.report.alpha
+    summary = pd.concat([table3(inputs.metrics, alpha), table4(inputs.metrics, alpha),
+                         closed_loop_table(inputs.loop, alpha),
+                         explained_table(inputs.flights, alpha)], ignore_index=True)  # fmt: skip
+    out = data / "report"
+    seed = draw(inputs, summary, profile, out)
+    write_table(summary, out / "summary.parquet", SUMMARY_SCHEMA)
+    text = render(inputs, summary, profile, seed, data)
+    with atomic_path(out / "REPORT.md") as tmp:  # the Make target, last
+        tmp.write_text(text)
+    return out / "REPORT.md"
+
+
+def render(inputs: Inputs, summary: pd.DataFrame, profile: Profile, track_seed: int,
+           data: Path) -> str:
+    """REPORT.md's text."""
+    cfg = profile.report
+    n_seeds = inputs.metrics.groupby(["head", "regime"]).size().min()
+    ci = f"{1 - cfg.alpha:.0%}"
+    parts = [
+        f"# CCW-Net on the extended-trail F-16 expert: profile `{profile.name}`",
+        "",
+        f"Generated by `make report` from the parquet files in `{data}` alone. "
+        f"Means over {n_seeds} seed(s) per head and regime, ± the half-width of the {ci} t "
+        f"interval; Δ = causal - baseline paired by seed, two-sided paired t-test "
+        f"(* p < 0.05, ** p < 0.01, *** p < 0.001; none with fewer than {MIN_TEST_N} seeds).",
+        "",
+        HEADLINE[0],
+        "## Table 3: test split",
+        "",
+        _md_table3(summary),
+        "",
+        "## Hypotheses",
+        "",
+        *(f"- {line}" for line in verdicts(summary, inputs.loop, cfg)),
+        HEADLINE[1],
+        "",
+        "![alignment](alignment.png)",
+        "",
+        "![deltas](deltas.png)",
+        "",
+        "## Table 4: overlap diagnostics of the test estimates",
+        "",
+        "Means over seeds; matches of the test rows against every training row "
+        "(coverage = share of queries with a donor inside the caliper). "
+        + _same_matches(inputs.metrics),
+        "",
+        _md_table4(summary),
+        "",
+        "![phi_mu](phi_mu.png)",
+        "",
+        f"## Closed loop: held-out {profile.env.episode_s:g}-second flights",
+        "",
+        f"Every wrapped policy and the frozen expert fly the same {inputs.loop['flight_seed'].nunique()} "
+        f"held-out flights. In-cone: mean over flights (run seeds averaged per flight) ± {ci} "
+        f"interval over flights; Δ vs expert paired by flight. An early end counts as time outside.",
+        "",
+        _md_closed_loop(summary, inputs.loop),
+        "",
+        "Explanations on the flown steps (eval/flights.parquet: the wrapper's concepts against "
+        "the geometric labels, and mean active cos(Δâ_j, IE_j) off the training distribution):",
+        "",
+        _md_explained(summary),
+        "",
+        f"![track](track.png)  \nFlight {track_seed}: the chase's track is coloured by the "
+        f"concepts the causal wrapper holds active at each step; red crosses mark cone violations.",
+        "",
+        "![training](training.png)",
+        "",
+        "## Context",
+        "",
+        _md_context(inputs),
+        "",
+        "## Stage wall-clock",
+        "",
+        _md_timings(inputs.timings),
+        "",
+        "## Figures",
+        "",
+        *(f"- `{name}`: {what}" for name, what in _FIGURES.items()),
+        "",
+    ]
+    return "\n".join(parts)
+
+
+def headline(report: Path) -> str:
+    """The headline section of a written REPORT.md."""
+    text = report.read_text()
+    start, end = (text.index(m) for m in HEADLINE)
+    return text[start + len(HEADLINE[0]) : end].strip()
+
+
+def show(data: Path) -> None:
+    path = data / "report" / "REPORT.md"
+    if not path.is_file():
+        raise StageError(f"{path}: not found (make report creates it)")
+    print(f"Report: {path}\n")
+    print(headline(path))
+
+
+def main(argv: list[str] | None = None) -> None:
+    profile, data, args = parse_stage_args(
+        __doc__.splitlines()[0],
+        argv,
+        lambda p: p.add_argument("--show", action="store_true",
+                                 help="print the path and headline of the written report"),
+    )  # fmt: skip
+    if args.show:
+        run_stage("report", lambda: show(data))
+    else:
+        run_stage("report", lambda: print(f"report: {build(profile, data)}"), data)
+
+
+if __name__ == "__main__":
+    main()

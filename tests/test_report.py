@@ -1,0 +1,103 @@
+"""The report's statistics, tables and verdicts on hand-made metrics with known answers."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.config import ReportConfig
+from pipeline.report import _md_table3, closed_loop_table, table3, verdicts
+from pipeline.stats import mean_ci, paired, stars
+
+
+def test_mean_ci_and_paired_test_match_hand_computation():
+    est = mean_ci([1.0, 2.0, 3.0])
+    # t_{0.975, 2} = 4.302653; sd = 1; half-width = 4.302653 / sqrt(3).
+    assert est.mean == 2.0 and est.half_width == pytest.approx(4.302653 / math.sqrt(3), rel=1e-6)
+    d = paired([2.0, 4.0, 6.0], [1.0, 2.0, 3.0])  # differences 1, 2, 3: t = 2 sqrt(3), df 2
+    assert d.mean == 2.0 and d.p == pytest.approx(0.0741799, rel=1e-5)
+    assert stars(d.p) == "" and stars(0.004) == "**" and stars(0.0004) == "***"
+
+
+def test_no_test_below_three_pairs_and_no_interval_for_one():
+    assert not paired([1.0, 2.0], [0.0, 0.5]).tested
+    one = mean_ci([0.7])
+    assert one.mean == 0.7 and math.isnan(one.low) and one.n == 1
+    assert not paired([1.0, 2.0, 3.0], [0.0, 1.0, 2.0]).tested  # identical differences
+
+
+def _metrics(seeds=(0, 1, 2), align_gain=(0.5, 0.3, -0.2), mse_gain=0.001):
+    """Hand-made metrics: per head, causal = baseline + a known shift plus seed noise."""
+    rows = []
+    for h, head in enumerate(("cbm", "capsule", "attention")):
+        for seed in seeds:
+            noise = 0.01 * (seed - 1)
+            base = {"mse": 0.010 + 0.001 * seed, "acc_Lead_Lag": 0.90, "acc_Climb_Dive": 0.85,
+                    "alignment": 0.1 + noise, "phi_mu": 0.0}  # fmt: skip
+            rows.append({"head": head, "regime": "baseline", "seed": seed, **base})
+            causal = dict(base, mse=base["mse"] + mse_gain + 0.0001 * seed,
+                          alignment=base["alignment"] + align_gain[h] + noise)  # fmt: skip
+            rows.append({"head": head, "regime": "causal", "seed": seed, **causal})
+    return pd.DataFrame(rows)
+
+
+def test_table3_delta_is_the_paired_difference():
+    metrics = _metrics()
+    table = table3(metrics, alpha=0.05)
+    row = table[(table["head"] == "cbm") & (table["row"] == "delta") & (table["metric"] == "alignment")]
+    b = metrics[(metrics["head"] == "cbm") & (metrics["regime"] == "baseline")]["alignment"].to_numpy()
+    c = metrics[(metrics["head"] == "cbm") & (metrics["regime"] == "causal")]["alignment"].to_numpy()
+    from scipy import stats
+
+    assert row["mean"].item() == pytest.approx(np.mean(c - b))
+    assert row["p"].item() == pytest.approx(stats.ttest_rel(c, b).pvalue)
+    causal = table[(table["head"] == "cbm") & (table["row"] == "causal") & (table["metric"] == "mse")]
+    expected = metrics.query("head == 'cbm' and regime == 'causal'")["mse"].mean()
+    assert causal["mean"].item() == pytest.approx(expected)
+
+
+def _loop(expert_in_cone=0.8, wrapper_drop=0.0):
+    rows = []
+    for f in range(5):
+        rows.append({"head": "expert", "regime": "expert", "seed": -1, "flight_seed": 10000 + f,
+                     "in_cone": expert_in_cone, "safety_violations": 0, "termination": "time_limit"})
+        for head in ("cbm", "capsule", "attention"):
+            for regime in ("baseline", "causal"):
+                rows.append({"head": head, "regime": regime, "seed": 0, "flight_seed": 10000 + f,
+                             "in_cone": expert_in_cone - wrapper_drop + 0.01 * f,
+                             "safety_violations": 0, "termination": "time_limit"})  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_verdicts_follow_the_numbers():
+    cfg = ReportConfig()
+    metrics, loop = _metrics(), _loop()
+    summary = pd.concat([table3(metrics, 0.05), closed_loop_table(loop, 0.05)], ignore_index=True)
+    lines = verdicts(summary, loop, cfg)
+    assert len(lines) == 4
+    assert "**partly supported**" in lines[0]  # attention's alignment went down
+    assert "**supported**" in lines[1] and "**supported**" in lines[2] and "**supported**" in lines[3]
+    # Every head up and significant: H1 supported.
+    up = _metrics(align_gain=(0.5, 0.3, 0.2))
+    summary = pd.concat([table3(up, 0.05), closed_loop_table(loop, 0.05)], ignore_index=True)
+    assert "**supported**" in verdicts(summary, loop, cfg)[0]
+    # A wrapper that loses the cone, and an MSE rise past the tolerance.
+    bad_loop = _loop(wrapper_drop=0.2)
+    worse = _metrics(mse_gain=0.01)
+    summary = pd.concat([table3(worse, 0.05), closed_loop_table(bad_loop, 0.05)], ignore_index=True)
+    lines = verdicts(summary, bad_loop, cfg)
+    assert "**not supported**" in lines[1] and "**not supported**" in lines[2]
+
+
+def test_markdown_cells_carry_the_summary_numbers():
+    metrics = _metrics()
+    table = table3(metrics, 0.05)
+    text = _md_table3(table)
+    base = metrics.query("head == 'capsule' and regime == 'baseline'")["alignment"]
+    est = mean_ci(base)
+    assert "| capsule | baseline | " in text
+    assert f"{est.mean:.3f} ± {est.half_width:.3f}" in text
+    assert "(p=" in text and "n=3 < 3" not in text
+    one_seed = table3(_metrics(seeds=(0,)), 0.05)
+    assert "no test, n=1 < 3" in _md_table3(one_seed)
