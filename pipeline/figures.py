@@ -15,7 +15,7 @@ import pandas as pd
 from pipeline.artifacts import atomic_path
 from pipeline.stats import mean_ci
 
-__all__ = ["alignment", "deltas", "phi_mu", "save", "track", "training"]
+__all__ = ["alignment", "deltas", "phi_mu", "save", "timeline", "track", "training"]
 
 REGIME_COLOURS = {"baseline": "tab:red", "causal": "tab:blue"}  # as in the paper's figures
 JOINT_COLOURS = {
@@ -137,4 +137,45 @@ def track(flights: dict[str, pd.DataFrame], suptitle: str) -> plt.Figure:
         ax.set_title(f"{title}: in cone {f['in_cone'].mean():.0%} of flown steps", fontsize=10)
     ax.legend(fontsize=7, loc="upper left", markerscale=2)
     fig.suptitle(suptitle)
+    return fig
+
+
+def timeline(flights: dict[str, pd.DataFrame], cone, concepts: list[str]) -> plt.Figure:
+    """Per policy, over one flight: the trail geometry against the cone, the wrapper's concept
+    scores against the geometric labels, and cos(Δâ_j, IE_j) of the active concepts."""
+    fig, axes = plt.subplots(3, len(flights), figsize=(4.8 * len(flights), 7.5), sharex=True,
+                             squeeze=False)  # fmt: skip
+    for k, (title, f) in enumerate(flights.items()):
+        t = f["t_s"].to_numpy()
+        geo, score, cos = axes[:, k]
+        geo.plot(t, f["aspect_deg"], color="black", lw=1, label="aspect, deg")
+        geo.axhspan(cone.min_aspect_deg, cone.max_aspect_deg, color="grey", alpha=0.2)
+        rng = geo.twinx()
+        rng.plot(t, f["range_ft"], color="tab:brown", lw=1, label="range, ft")
+        rng.axhspan(cone.min_range_ft, cone.max_range_ft, color="tab:brown", alpha=0.08)
+        outside = ~f["in_cone"].to_numpy()
+        geo.fill_between(t, 0, 1, where=outside, color="red", alpha=0.15, lw=0,
+                         transform=geo.get_xaxis_transform(), label="outside the cone")  # fmt: skip
+        geo.set_title(title, fontsize=10)
+        geo.set_ylabel("aspect, deg (band grey)")
+        rng.set_ylabel("range, ft", color="tab:brown")
+        for col, label, colour in (("score_Lead_Lag", "Lead (+) / Lag (-)", "tab:green"),
+                                   ("score_Climb_Dive", "Climb (+) / Dive (-)", "tab:purple")):
+            score.plot(t, f[col], color=colour, lw=1, label=f"score {label}")
+        truth = f["concept_lead"].to_numpy(float) * 2 - 1
+        lim = float(np.abs(f[["score_Lead_Lag", "score_Climb_Dive"]].to_numpy()).max() or 1.0)
+        score.plot(t, truth * lim * 1.05, ".", ms=1.5, color="tab:green", alpha=0.5,
+                   label="geometric Lead/Lag")  # fmt: skip
+        score.axhline(0.0, color="black", lw=0.6)
+        score.set_ylabel("concept score")
+        for name in concepts:
+            cos.plot(t, f[f"cos_{name}"], ".", ms=2, label=name)
+        cos.set_ylim(-1.05, 1.05)
+        cos.set_ylabel("cos(Δâ_j, IE_j), active j")
+        cos.set_xlabel("time, s")
+    axes[0, 0].legend(fontsize=7, loc="upper left")
+    axes[1, 0].legend(fontsize=7, loc="lower left")
+    axes[2, 0].legend(fontsize=7, loc="lower left", markerscale=3)
+    fig.suptitle("Why the wrapper flew what it flew: geometry, concepts and their causal alignment")
+    fig.tight_layout()
     return fig

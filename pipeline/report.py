@@ -34,6 +34,9 @@ TABLE3 = (("mse", "test MSE", 4), ("acc_Lead_Lag", "Acc-LL", 3), ("acc_Climb_Div
 TABLE4 = (("coverage", 3), ("accepts_per_sample", 1), ("ess", 1), ("fallback_rate", 4),
           ("dist_min", 4), ("dist_median", 3), ("dist_p90", 3))  # fmt: skip
 HEADLINE = ("<!-- headline -->", "<!-- /headline -->")
+TASK_ENDS = ("time_limit", "lost_lead", "fuel")
+"""Flight ends that are task outcomes, not safety events: the in-cone fraction already counts
+the time a flight loses by ending early; every other end is a hard safety limit."""
 SUMMARY_SCHEMA = Schema(
     "report/summary",
     (
@@ -178,6 +181,19 @@ def _overall(results: list[bool], partial: list[bool] | None = None) -> str:
     return "not supported"
 
 
+def _lost(flights: pd.DataFrame) -> float:
+    return float((flights["termination"] == "lost_lead").mean())
+
+
+def _soft(flights: pd.DataFrame) -> str:
+    return f"{int(flights['safety_violations'].sum())} in {len(flights)} flights"
+
+
+def _unsafe(flights: pd.DataFrame) -> float:
+    """Share of flights ended by a hard safety limit."""
+    return float((~flights["termination"].isin(TASK_ENDS)).mean())
+
+
 def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> list[str]:
     """One line per hypothesis H1-H4, each computed from the numbers with cfg's thresholds."""
     heads = list(dict.fromkeys(summary.loc[summary["table"] == "table3", "head"]))
@@ -193,24 +209,23 @@ def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> li
     verdict = _overall(ok, up) + (" (direction only: no test was run)" if untested and all(ok) else "")
     lines.append(f"**H1** causal alignment rises under CCW-Net for every head: **{verdict}**. "
                  f"Δ alignment: {', '.join(cells)}.")  # fmt: skip
-    # H2: closed-loop flying no worse than the frozen expert.
+    # H2: closed-loop flying no worse than the frozen expert: the task (in-cone fraction, in
+    # which losing the lead already counts as time outside) and safety (limits), separately.
     expert = loop[loop["head"] == "expert"]
     e_in = _get(summary, "closed_loop", "expert", "expert", "in_cone").mean
-    e_ends = (expert["termination"] != "time_limit").mean()
-    e_soft = expert["safety_violations"].mean()
+    e_unsafe, e_soft = _unsafe(expert), expert["safety_violations"].mean()
     ok, cells = [], []
     for head in heads:
         mine = loop[(loop["head"] == head) & (loop["regime"] == "causal")]
         inc = _get(summary, "closed_loop", head, "causal", "in_cone").mean
-        ends = (mine["termination"] != "time_limit").mean()
-        soft = mine["safety_violations"].mean()
-        passed = e_in - inc <= cfg.in_cone_tolerance and ends <= e_ends and soft <= e_soft
-        ok.append(passed)
-        cells.append(f"{head} in-cone {inc:.3f} vs {e_in:.3f}, hard-limit ends {ends:.0%} vs "
-                     f"{e_ends:.0%}, soft-limit steps/flight {soft:.1f} vs {e_soft:.1f}")  # fmt: skip
+        unsafe, soft = _unsafe(mine), mine["safety_violations"].mean()
+        ok.append(e_in - inc <= cfg.in_cone_tolerance and unsafe <= e_unsafe and soft <= e_soft)
+        cells.append(f"{head} in-cone {inc:.3f} vs {e_in:.3f}, safety ends {unsafe:.0%} vs "
+                     f"{e_unsafe:.0%}, soft-limit steps {_soft(mine)} vs {_soft(expert)}, "
+                     f"lost-lead ends {_lost(mine):.0%} vs {_lost(expert):.0%}")  # fmt: skip
     lines.append(f"**H2** the causal wrappers fly no worse than the frozen expert (in-cone drop "
-                 f"≤ {cfg.in_cone_tolerance}, no more limit violations): **{_overall(ok)}**. "
-                 f"{'; '.join(cells)}.")  # fmt: skip
+                 f"≤ {cfg.in_cone_tolerance}; no more safety ends or soft-limit steps per "
+                 f"flight): **{_overall(ok)}**. {'; '.join(cells)}.")  # fmt: skip
     # H3: test MSE no worse than the baseline wrapper's.
     ok, cells = [], []
     for head in heads:
@@ -279,16 +294,18 @@ def _md_closed_loop(summary: pd.DataFrame, loop: pd.DataFrame) -> str:
     rows = []
     for (head, regime), g in loop.groupby(["head", "regime"], sort=False):
         est = _get(summary, "closed_loop", head, regime, "in_cone")
-        delta = "—" if head == "expert" else (
-            f"{_cell(_get(summary, 'closed_loop', head, f'delta_expert_{regime}', 'in_cone'), 3, True)}"
-            f" ({_p(_get(summary, 'closed_loop', head, f'delta_expert_{regime}', 'in_cone'))})")
+        delta = "—"
+        if head != "expert":
+            d = _get(summary, "closed_loop", head, f"delta_expert_{regime}", "in_cone")
+            delta = f"{_cell(d, 3, signed=True)} ({_p(d)})"
         rows.append([head, regime, str(len(g)), _cell(est, 3), delta,
                      f"{g['time_outside_s'].mean():.1f}", f"{g['worst_range_ft'].max():.0f}",
                      f"{g['worst_aspect_deg'].max():.1f}", str(int(g["safety_violations"].sum())),
-                     str(int((g["termination"] != "time_limit").sum()))])  # fmt: skip
+                     str(int((g["termination"] == "lost_lead").sum())),
+                     str(round(_unsafe(g) * len(g)))])  # fmt: skip
     header = ["policy", "regime", "flights", "in-cone", "Δ vs expert", "time outside, s (mean)",
               "worst range excursion, ft", "worst aspect excursion, deg",
-              "soft-limit steps (total)", "hard-limit ends"]  # fmt: skip
+              "soft-limit steps (total)", "lost-lead ends", "safety ends"]  # fmt: skip
     return _table(header, rows)
 
 
@@ -338,6 +355,7 @@ _FIGURES = {
     "training.png": "Training curves of alignment, MSE and both accuracies, warm-up marked",
     "phi_mu.png": "Interaction share φ_μ per head and regime",
     "track.png": "3-D track of both aircraft, the chase coloured by its active concepts",
+    "timeline.png": "The same flight over time: geometry and cone, concept scores, alignment",
 }
 
 
@@ -368,6 +386,8 @@ def draw(inputs: Inputs, summary: pd.DataFrame, profile: Profile, out: Path) -> 
     panels_by_head = {f"{h} causal s{run_seed}": g for h, g in
                       shown[shown["seed"] == run_seed].groupby("head", sort=False)}  # fmt: skip
     figures.save(figures.track(panels_by_head, f"Held-out flight {seed}"), out / "track.png")
+    fig = figures.timeline(panels_by_head, profile.env.cone, list(SPEC.names))
+    figures.save(fig, out / "timeline.png")
     return seed
 
 
@@ -444,6 +464,8 @@ def render(inputs: Inputs, summary: pd.DataFrame, profile: Profile, track_seed: 
         "",
         f"![track](track.png)  \nFlight {track_seed}: the chase's track is coloured by the "
         f"concepts the causal wrapper holds active at each step; red crosses mark cone violations.",
+        "",
+        "![timeline](timeline.png)",
         "",
         "![training](training.png)",
         "",

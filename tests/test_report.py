@@ -57,7 +57,7 @@ def test_table3_delta_is_the_paired_difference():
     assert causal["mean"].item() == pytest.approx(expected)
 
 
-def _loop(expert_in_cone=0.8, wrapper_drop=0.0):
+def _loop(expert_in_cone=0.8, wrapper_drop=0.0, wrapper_end="time_limit"):
     rows = []
     for f in range(5):
         rows.append({"head": "expert", "regime": "expert", "seed": -1, "flight_seed": 10000 + f,
@@ -66,7 +66,8 @@ def _loop(expert_in_cone=0.8, wrapper_drop=0.0):
             for regime in ("baseline", "causal"):
                 rows.append({"head": head, "regime": regime, "seed": 0, "flight_seed": 10000 + f,
                              "in_cone": expert_in_cone - wrapper_drop + 0.01 * f,
-                             "safety_violations": 0, "termination": "time_limit"})  # fmt: skip
+                             "safety_violations": 0,
+                             "termination": wrapper_end if f == 0 else "time_limit"})  # fmt: skip
     return pd.DataFrame(rows)
 
 
@@ -101,3 +102,13 @@ def test_markdown_cells_carry_the_summary_numbers():
     assert "(p=" in text and "n=3 < 3" not in text
     one_seed = table3(_metrics(seeds=(0,)), 0.05)
     assert "no test, n=1 < 3" in _md_table3(one_seed)
+
+
+def test_h2_weighs_safety_ends_not_lost_leads():
+    """Losing the lead is a task outcome the in-cone fraction already counts; hitting the
+    ground is a safety failure whatever the in-cone fraction says."""
+    cfg, metrics = ReportConfig(), _metrics()
+    for end, verdict in (("lost_lead", "**supported**"), ("ground", "**not supported**")):
+        loop = _loop(wrapper_end=end)
+        summary = pd.concat([table3(metrics, 0.05), closed_loop_table(loop, 0.05)], ignore_index=True)
+        assert verdict in verdicts(summary, loop, cfg)[1], end

@@ -80,7 +80,7 @@ def test_make_all_ends_with_the_report_path_and_headline(project, smoke):
     assert "Report: data/smoke/report/REPORT.md" in log
     assert "## Table 3: test split" in log and "**H1**" in log and "**H4**" in log
     text = report.read_text()
-    for name in ("alignment", "deltas", "training", "phi_mu", "track"):
+    for name in ("alignment", "deltas", "training", "phi_mu", "track", "timeline"):
         png = smoke / "report" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
         assert f"({name}.png)" in text
@@ -369,7 +369,9 @@ def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     seen, deadline = b"", time.monotonic() + 120
     while b"evaluate: flights" not in seen and time.monotonic() < deadline:
-        seen += os.read(proc.stderr.fileno(), 4096)  # the flights have started
+        chunk = os.read(proc.stderr.fileno(), 4096)  # wait until the flights have started
+        assert chunk, f"evaluate ended before its flights: {seen.decode()[-2000:]}"
+        seen += chunk
     os.kill(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1
