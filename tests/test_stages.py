@@ -239,6 +239,17 @@ def test_evaluate_agrees_with_the_stages_before_it(smoke):
     pd.testing.assert_series_equal(expert.sort_index(), mine.sort_index(), check_names=False)
 
 
+def test_evaluate_same_inputs_same_outputs(smoke, tmp_path):
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("eval", "report"))
+    done = _stage("evaluate", data)
+    assert done.returncode == 0, done.stderr[-2000:]
+    for name in ("metrics", "closed_loop", "flights"):
+        a = pd.read_parquet(smoke / "eval" / f"{name}.parquet")
+        b = pd.read_parquet(data / "eval" / f"{name}.parquet")
+        pd.testing.assert_frame_equal(a, b, check_exact=True)
+
+
 def test_flights_explain_every_step_of_the_closed_loop(smoke):
     """flights.parquet re-derived independently: re-fly one flight, relabel it, re-explain it."""
     import torch
