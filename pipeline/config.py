@@ -212,8 +212,9 @@ class ReportConfig:
     accuracy_tolerance: float = 0.01
     """H4: the largest drop in either concept accuracy against the baseline that counts as none."""
     track_flight: int = -1
-    """Held-out flight seed drawn in the 3-D track figure; -1 = the explained flight on which
-    the causal wrappers spend the most time outside the cone."""
+    """Held-out flight seed drawn in the track and timeline figures; -1 = a typical flight
+    with violations: the median, by the causal wrappers' steps outside the cone, of the
+    explained flights that have any."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:

@@ -365,8 +365,12 @@ def _track_flight(inputs: Inputs, cfg: ReportConfig) -> int:
         if cfg.track_flight not in set(causal["flight_seed"]):
             raise StageError(f"track_flight {cfg.track_flight} was not explained by evaluate")
         return cfg.track_flight
-    outside = (~causal["in_cone"]).groupby(causal["flight_seed"]).sum()
-    return int(outside.idxmax())
+    # A typical flight that has violations to show: the median one by steps outside the cone
+    # among the flights with any (the worst is usually lost by every policy, the expert too).
+    outside = (~causal["in_cone"]).groupby(causal["flight_seed"]).sum().sort_values(kind="stable")
+    some = outside[outside > 0]
+    pool = some if len(some) else outside
+    return int(pool.index[(len(pool) - 1) // 2])
 
 
 def draw(inputs: Inputs, summary: pd.DataFrame, profile: Profile, out: Path) -> int:
