@@ -22,6 +22,7 @@ from typing import NamedTuple
 import torch
 
 __all__ = [
+    "DIAGNOSTICS",
     "DonorPool",
     "Effects",
     "Matches",
@@ -34,6 +35,9 @@ __all__ = [
 ]
 
 Decoder = Callable[[torch.Tensor], torch.Tensor]
+DIAGNOSTICS = ("coverage", "accepts_per_sample", "ess", "fallback_rate", "dist_min", "dist_median",
+               "dist_p90")  # fmt: skip
+"""The overlap diagnostics `summarize` reports (appendix D.3.3), in its order."""
 _TINY = 1e-12
 
 

@@ -438,9 +438,17 @@ def final_references(
     return ref, _frozen_decoder(model)
 
 
-def held_out_metrics(model: CCWNet, cfg: TrainConfig, train: Dataset, test: Dataset) -> dict:
-    """`evaluate` on held-out rows against final_references, with the run's seed."""
-    return evaluate(model, test, cfg, references=final_references(model, cfg, train),
+def held_out_metrics(
+    model: CCWNet,
+    cfg: TrainConfig,
+    train: Dataset,
+    test: Dataset,
+    references: tuple[ReferenceSet, Callable] | None = None,
+) -> dict:
+    """`evaluate` on held-out rows against final_references (built from train unless given),
+    with the run's seed."""
+    references = references or final_references(model, cfg, train)
+    return evaluate(model, test, cfg, references=references,
                     generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
 
 

@@ -75,6 +75,10 @@ class Schema:
     def arrow(self) -> pa.Schema:
         return pa.schema([(c.name, _ARROW_TYPES[c.dtype], c.nullable) for c in self.columns])
 
+    def empty(self) -> pd.DataFrame:
+        """A table of this schema with no rows."""
+        return self.arrow.empty_table().to_pandas()
+
     def to_arrow(self, df: pd.DataFrame, path: Path | str = "<table>") -> pa.Table:
         """df as an Arrow table of exactly this schema; ArtifactError if it does not fit."""
         self.check(df, path)

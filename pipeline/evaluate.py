@@ -22,9 +22,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import torch
+from tqdm import tqdm
 
 from aircraft.trail_env import OBSERVATION_NAMES
-from ccwnet.train import Dataset, explain, final_references, held_out_metrics, load_model
+from ccwnet.mediation import DIAGNOSTICS
+from ccwnet.train import (
+    Dataset,
+    Explanation,
+    explain,
+    final_references,
+    held_out_metrics,
+    load_model,
+)
 from pipeline.artifacts import Column, Schema, read_table, require, write_table
 from pipeline.backbone import Backbone
 from pipeline.cli import parse_stage_args, run_stage
@@ -38,8 +47,6 @@ from pipeline.wrapped import WrappedPolicy
 
 __all__ = ["CLOSED_LOOP_SCHEMA", "FLIGHTS_SCHEMA", "METRICS_SCHEMA", "main"]
 
-_DIAG = ("coverage", "accepts_per_sample", "ess", "fallback_rate", "dist_min", "dist_median",
-         "dist_p90")  # fmt: skip
 _RUN_KEYS = (
     Column("head", "string", "cbm, capsule or attention ('expert' for the frozen expert)"),
     Column("regime", "string", "baseline or causal ('expert' for the frozen expert)"),
@@ -54,7 +61,7 @@ METRICS_SCHEMA = Schema(
         Column("alignment", "float64", "test mean active cos(Da_j, IE_j)"),
         *(Column(f"cos_{n}", "float64", f"test cos for {n} where active", True) for n in SPEC.names),
         Column("phi_mu", "float64", "test mean interaction share"),
-        *(Column(d, "float64", f"overlap diagnostic {d}", True) for d in _DIAG),
+        *(Column(d, "float64", f"overlap diagnostic {d}", True) for d in DIAGNOSTICS),
     ),
     target="evaluate",
 )
@@ -72,7 +79,7 @@ _PAIRS = [f"{a}_{b}" for a, b in SPEC.pairs]
 FLIGHTS_SCHEMA = Schema(
     "eval/flights",
     (
-        *_RUN_KEYS[:3],
+        *_RUN_KEYS,
         Column("flight_seed", "int64", "held-out env seed"),
         Column("step", "int64", "agent step within the flight, from 0"),
         Column("t_s", "float64", "time since reset, s"),
@@ -111,25 +118,19 @@ def closed_loop(
         pilots.append((run.head, run.regime, int(run.seed), policy))
     seeds = [HELD_OUT_SEED + i for i in range(profile.expert.eval_episodes)]
     sorties = [Sortie(seed=s, backbone=p[3]) for p in pilots for s in seeds]
-    explain = set(profile.evaluate.explain_seeds)
+    explained_seeds = set(profile.evaluate.explain_seeds)
     rows, kept = [], {}
     with FlightPool(profile.env, profile.evaluate.workers) as pool:
-        flights = pool.map(sorties)
-        for i, flight in enumerate(_progress(flights, len(sorties))):
+        flights = tqdm(pool.map(sorties), total=len(sorties), desc="evaluate: flights", unit="flight")
+        for i, flight in enumerate(flights):
             pilot = i // len(seeds)
             head, regime, seed, _ = pilots[pilot]
             summary = dict(flight.summary)
             summary["flight_seed"] = summary.pop("seed")
             rows.append({"head": head, "regime": regime, "seed": seed, **summary})
-            if pilot > 0 and seed in explain:
+            if pilot > 0 and seed in explained_seeds:
                 kept[(pilot - 1, summary["flight_seed"])] = flight
     return pd.DataFrame(rows)[CLOSED_LOOP_SCHEMA.names], kept
-
-
-def _progress(items, total: int):
-    from tqdm import tqdm
-
-    return tqdm(items, total=total, desc="evaluate: flights", unit="flight")
 
 
 def flight_frame(flight: Flight, lead_rule: str) -> pd.DataFrame:
@@ -146,16 +147,16 @@ def flight_frame(flight: Flight, lead_rule: str) -> pd.DataFrame:
     return out
 
 
-def explanation_columns(explained, names=SPEC.names) -> dict[str, np.ndarray]:
+def explanation_columns(explained: Explanation) -> dict[str, np.ndarray]:
     """An Explanation's per-step columns of flights.parquet."""
     ex = {k: v.numpy() for k, v in explained._asdict().items() if k != "diagnostics"}
     cols = {f"score_{p}": ex["scores"][:, i] for i, p in enumerate(_PAIRS)}
-    for j, n in enumerate(names):
+    for j, n in enumerate(SPEC.names):
         cols[f"len_{n}"] = ex["lengths"][:, j]
         for k, a in enumerate(ACTION_NAMES):
             cols[f"da_{n}_{a}"] = ex["effects"][:, j, k]
             cols[f"ie_{n}_{a}"] = ex["ie"][:, j, k]
-    for j, n in enumerate(names):
+    for j, n in enumerate(SPEC.names):
         cols[f"cos_{n}"] = np.where(ex["active"][:, j], ex["cos"][:, j], np.nan)
     cols["phi_mu"] = ex["phi_mu"]
     return {k: np.asarray(v, np.float64) for k, v in cols.items()}
@@ -175,13 +176,13 @@ def _evaluate_run(job: tuple[Path, str, pd.DataFrame | None, np.ndarray | None])
         _SPLITS[data] = load_split(data)
     splits = _SPLITS[data]
     model, cfg = load_model(data / path / "model.pt")
-    metrics = held_out_metrics(model, cfg, splits["train"], splits["test"])
+    references = final_references(model, cfg, splits["train"])  # for the test rows and flights
+    metrics = held_out_metrics(model, cfg, splits["train"], splits["test"], references)
     if frame is None:
         return metrics, None
     steps = Dataset.from_numpy(z, frame[[f"x_{n}" for n in OBSERVATION_NAMES]].to_numpy(),
                                frame[["concept_lead", "concept_climb"]].to_numpy(),
                                frame[[f"a_{n}" for n in ACTION_NAMES]].to_numpy())  # fmt: skip
-    references = final_references(model, cfg, splits["train"])
     explained = explain(model, steps, cfg, references, torch.Generator().manual_seed(cfg.seed))
     return metrics, frame.assign(**explanation_columns(explained))
 
@@ -207,12 +208,8 @@ def offline(
         rows.append({**keys, **metrics})
         if frame is not None:
             explained.append(frame.assign(**keys))
-    flights = pd.concat(explained, ignore_index=True) if explained else _empty(FLIGHTS_SCHEMA)
+    flights = pd.concat(explained, ignore_index=True) if explained else FLIGHTS_SCHEMA.empty()
     return pd.DataFrame(rows)[METRICS_SCHEMA.names], flights[FLIGHTS_SCHEMA.names]
-
-
-def _empty(schema: Schema) -> pd.DataFrame:
-    return schema.arrow.empty_table().to_pandas()
 
 
 def run(profile: Profile, data: Path) -> None:

@@ -13,15 +13,14 @@ import numpy as np
 import pandas as pd
 
 from pipeline.artifacts import atomic_path
+from pipeline.label import JOINT_LABELS, joint_name
 from pipeline.stats import mean_ci
 
 __all__ = ["alignment", "deltas", "phi_mu", "save", "timeline", "track", "training"]
 
 REGIME_COLOURS = {"baseline": "tab:red", "causal": "tab:blue"}  # as in the paper's figures
-JOINT_COLOURS = {
-    (True, True): "tab:green", (True, False): "tab:olive",
-    (False, True): "tab:purple", (False, False): "tab:orange",
-}  # fmt: skip
+JOINT_COLOURS = dict(zip(JOINT_LABELS, ("tab:green", "tab:olive", "tab:purple", "tab:orange"),
+                         strict=True))  # fmt: skip
 """(Lead?, Climb?) -> colour of the chase's track."""
 
 
@@ -125,9 +124,9 @@ def track(flights: dict[str, pd.DataFrame], suptitle: str) -> plt.Figure:
         lead, climb = f["score_Lead_Lag"] > 0, f["score_Climb_Dive"] > 0
         for (is_lead, is_climb), colour in JOINT_COLOURS.items():
             sel = (lead == is_lead) & (climb == is_climb)
-            name = f"{'Lead' if is_lead else 'Lag'}-{'Climb' if is_climb else 'Dive'}"
             ax.scatter(f.loc[sel, "chase_pos_e"], f.loc[sel, "chase_pos_n"], -f.loc[sel, "chase_pos_d"],
-                       s=3, color=colour, depthshade=False, label=f"chase: {name}")  # fmt: skip
+                       s=3, color=colour, depthshade=False,
+                       label=f"chase: {joint_name(is_lead, is_climb)}")  # fmt: skip
         out = ~f["in_cone"]
         ax.scatter(f.loc[out, "chase_pos_e"], f.loc[out, "chase_pos_n"], -f.loc[out, "chase_pos_d"],
                    s=14, marker="x", color="red", lw=0.6, label="outside the cone")  # fmt: skip

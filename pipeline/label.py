@@ -25,9 +25,12 @@ from pipeline.cli import StageError, parse_stage_args, run_stage
 from pipeline.config import LabelConfig, Profile, write_config
 from pipeline.rollout import read_rollouts
 
-__all__ = ["BALANCE_SCHEMA", "LABEL_SCHEMA", "SPLITS", "label", "main", "split"]
+__all__ = ["BALANCE_SCHEMA", "JOINT_LABELS", "LABEL_SCHEMA", "SPLITS", "joint_name", "label", "main",
+           "split"]  # fmt: skip
 
 SPLITS = ("train", "val", "test")
+JOINT_LABELS = ((True, True), (True, False), (False, True), (False, False))
+"""The four treatment groups as (Lead?, Climb?), in the order tables list them."""
 LABEL_SCHEMA = Schema(
     "labels",
     (
@@ -91,6 +94,11 @@ def _lead(pursuit: np.ndarray, aspect: np.ndarray, rule: str) -> np.ndarray:
     return (pursuit > 0.0) & (pursuit < aspect)  # pure pursuit and parallel both count as Lag
 
 
+def joint_name(lead: bool, climb: bool) -> str:
+    """Lead-Climb, Lead-Dive, Lag-Climb or Lag-Dive."""
+    return f"{'Lead' if lead else 'Lag'}-{'Climb' if climb else 'Dive'}"
+
+
 def _joint(labels: pd.DataFrame) -> np.ndarray:
     """Joint label code 0..3: 2 * Lead + Climb."""
     return 2 * labels["concept_lead"].to_numpy(int) + labels["concept_climb"].to_numpy(int)
@@ -134,11 +142,10 @@ def balance(labels: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for name in SPLITS:
         part = labels[labels["split"] == name]
-        for lead in (True, False):
-            for climb in (True, False):
-                n = int(((part["concept_lead"] == lead) & (part["concept_climb"] == climb)).sum())
-                rows.append({"split": name, "concept_lead": lead, "concept_climb": climb,
-                             "rows": n, "share": n / max(len(part), 1)})  # fmt: skip
+        for lead, climb in JOINT_LABELS:
+            n = int(((part["concept_lead"] == lead) & (part["concept_climb"] == climb)).sum())
+            rows.append({"split": name, "concept_lead": lead, "concept_climb": climb,
+                         "rows": n, "share": n / max(len(part), 1)})  # fmt: skip
     return pd.DataFrame(rows)
 
 
@@ -154,9 +161,7 @@ def run(profile: Profile, data: Path) -> None:
     for name in SPLITS:
         part = table[table["split"] == name]
         shares = ", ".join(
-            f"{'Lead' if r.concept_lead else 'Lag'}-{'Climb' if r.concept_climb else 'Dive'} "
-            f"{r.share:.2f}"
-            for r in part.itertuples()
+            f"{joint_name(r.concept_lead, r.concept_climb)} {r.share:.2f}" for r in part.itertuples()
         )
         print(f"  {name}: {int(part['rows'].sum())} rows; {shares}")
 

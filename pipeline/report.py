@@ -22,7 +22,7 @@ from pipeline.cli import TIMING_SCHEMA, StageError, parse_stage_args, run_stage
 from pipeline.config import Profile, ReportConfig
 from pipeline.evaluate import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA, METRICS_SCHEMA
 from pipeline.expert import EVAL_SCHEMA
-from pipeline.label import BALANCE_SCHEMA
+from pipeline.label import BALANCE_SCHEMA, JOINT_LABELS, joint_name
 from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
 from pipeline.train import RUNS_SCHEMA, SPEC, history_schema
 
@@ -85,7 +85,7 @@ def load_inputs(data: Path) -> Inputs:
         pd.concat(parts, ignore_index=True),
         read_table(data / "expert" / "eval.parquet", EVAL_SCHEMA),
         read_table(data / "label_balance.parquet", BALANCE_SCHEMA),
-        pd.concat(timings, ignore_index=True) if timings else TIMING_SCHEMA.arrow.empty_table().to_pandas(),
+        pd.concat(timings, ignore_index=True) if timings else TIMING_SCHEMA.empty(),
     )
 
 
@@ -95,14 +95,10 @@ def _row(table: str, head: str, row: str, metric: str, est: Estimate) -> dict:
             "low": est.low, "high": est.high, "n": est.n, "p": est.p}  # fmt: skip
 
 
-def _heads(metrics: pd.DataFrame) -> list[str]:
-    return list(dict.fromkeys(metrics["head"]))
-
-
 def table3(metrics: pd.DataFrame, alpha: float) -> pd.DataFrame:
     """Per head: baseline and causal means over seeds, and the paired causal - baseline delta."""
     rows = []
-    for head in _heads(metrics):
+    for head in dict.fromkeys(metrics["head"]):
         part = metrics[metrics["head"] == head]
         both = part[part["regime"] == "baseline"].merge(
             part[part["regime"] == "causal"], on="seed", suffixes=("_b", "_c"))  # fmt: skip
@@ -199,13 +195,11 @@ def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> li
     heads = list(dict.fromkeys(summary.loc[summary["table"] == "table3", "head"]))
     lines = []
     # H1: alignment higher under the causal regime, for every head (significantly, when tested).
-    ok, up, cells = [], [], []
-    for head in heads:
-        d = _get(summary, "table3", head, "delta", "alignment")
-        up.append(d.mean > 0)
-        ok.append(d.mean > 0 and (not d.tested or d.p < cfg.alpha))
-        cells.append(f"{head} {d.mean:+.3f} ({_p(d)})")
-    untested = not any(_get(summary, "table3", h, "delta", "alignment").tested for h in heads)
+    deltas = [_get(summary, "table3", head, "delta", "alignment") for head in heads]
+    up = [d.mean > 0 for d in deltas]
+    ok = [d.mean > 0 and (not d.tested or d.p < cfg.alpha) for d in deltas]
+    cells = [f"{head} {d.mean:+.3f} ({_p(d)})" for head, d in zip(heads, deltas, strict=True)]
+    untested = not any(d.tested for d in deltas)
     verdict = _overall(ok, up) + (" (direction only: no test was run)" if untested and all(ok) else "")
     lines.append(f"**H1** causal alignment rises under CCW-Net for every head: **{verdict}**. "
                  f"Δ alignment: {', '.join(cells)}.")  # fmt: skip
@@ -328,13 +322,11 @@ def _md_context(inputs: Inputs) -> str:
                       f"{r['max']:.3f}"] for p, r in ev.iterrows()]), "",
              "Joint concept labels per split (label_balance.parquet):", ""]  # fmt: skip
     bal = inputs.balance
-    names = {(True, True): "Lead-Climb", (True, False): "Lead-Dive", (False, True): "Lag-Climb",
-             (False, False): "Lag-Dive"}  # fmt: skip
     rows = []
     for split, g in bal.groupby("split", sort=False):
-        shares = {names[(r.concept_lead, r.concept_climb)]: r.share for r in g.itertuples()}
-        rows.append([split, str(int(g["rows"].sum())), *(f"{shares[n]:.3f}" for n in names.values())])
-    lines.append(_table(["split", "rows", *names.values()], rows))
+        shares = {(r.concept_lead, r.concept_climb): r.share for r in g.itertuples()}
+        rows.append([split, str(int(g["rows"].sum())), *(f"{shares[j]:.3f}" for j in JOINT_LABELS)])
+    lines.append(_table(["split", "rows", *(joint_name(*j) for j in JOINT_LABELS)], rows))
     return "\n".join(lines)
 
 

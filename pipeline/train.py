@@ -20,7 +20,7 @@ import pandas as pd
 
 from aircraft.trail_env import OBSERVATION_NAMES
 from ccwnet import ConceptSpec
-from ccwnet.mediation import NoOverlapError
+from ccwnet.mediation import DIAGNOSTICS, NoOverlapError
 from ccwnet.train import Dataset, TrainConfig, Trainer, held_out_metrics
 from pipeline.artifacts import ArtifactError, Column, Schema, atomic_path, read_table, write_table
 from pipeline.cli import StageError, parse_stage_args, run_stage
@@ -33,9 +33,6 @@ __all__ = ["SPEC", "history_schema", "load_split", "main", "run_name"]
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 """The trail concepts: treatment = (concept_lead, concept_climb)."""
-
-_DIAGNOSTICS = ("coverage", "accepts_per_sample", "ess", "fallback_rate", "dist_min",
-                "dist_median", "dist_p90")  # fmt: skip
 
 
 def history_schema() -> Schema:
@@ -52,8 +49,8 @@ def history_schema() -> Schema:
         f("val_alignment", "validation mean active cos(Da_j, IE_j)"),
         *(f(f"val_cos_{n}", f"validation cos for concept {n} where active") for n in SPEC.names),
         f("val_phi_mu", "validation mean interaction share"),
-        *(f(f"val_{d}", f"validation overlap diagnostic {d}") for d in _DIAGNOSTICS),
-        *(f(f"overlap_{d}", f"training-target overlap diagnostic {d}") for d in _DIAGNOSTICS),
+        *(f(f"val_{d}", f"validation overlap diagnostic {d}") for d in DIAGNOSTICS),
+        *(f(f"overlap_{d}", f"training-target overlap diagnostic {d}") for d in DIAGNOSTICS),
         f("train_phi_mu", "mean interaction share of the training targets"),
         Column("seconds", "float64", "wall-clock seconds of the epoch"),
     ]

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from ccwnet.mediation import ReferenceSet, interventional_effects, treatment_codes
+from ccwnet.mediation import DIAGNOSTICS, ReferenceSet, interventional_effects, treatment_codes
 
 D = 2  # concept dimension
 A_VEC = torch.tensor([1.0, -0.5])  # shift of the active block of a pair
@@ -118,6 +118,7 @@ def test_diagnostics_match_hand_counts_and_fallback():
                                  torch.tensor([[50.0]], dtype=torch.float64),
                                  torch.tensor([[False]]), M[:1], samples=3)  # fmt: skip
     assert eff.diagnostics["fallback_rate"] == 1.0 and eff.diagnostics["coverage"] == 0.0
+    assert tuple(eff.diagnostics) == DIAGNOSTICS  # the names every table's columns are built from
 
 
 def test_empty_group_is_a_clear_error():
