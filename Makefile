@@ -5,7 +5,8 @@ SHELL := bash
 .DEFAULT_GOAL := help
 MAKEFLAGS += --warn-undefined-variables --no-builtin-rules
 
-PYTHON_BOOT ?= python3
+# A Python 3.11 to build the venv with: python3.11 if on PATH, else python3 (checked below).
+PYTHON_BOOT ?= $(shell command -v python3.11 2>/dev/null || echo python3)
 ## Variables: PROFILE (smoke|default|paper), TORCH_SPEC (the CPU torch wheel installed first)
 PROFILE ?= default
 TORCH_SPEC ?= torch==2.13.0
@@ -19,7 +20,7 @@ LABELS := $(DATA)/labels.parquet
 CCWNET := $(DATA)/ccwnet/runs.parquet
 EVALUATE := $(DATA)/eval/metrics.parquet
 REPORT := $(DATA)/report/REPORT.md
-STAGE = $(PY) -m pipeline.$(1) --profile $(PROFILE) --data $(DATA)
+STAGE = $(PY) -m pipeline.stages.$(1) --profile $(PROFILE) --data $(DATA)
 
 .PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet evaluate report
 
@@ -30,6 +31,8 @@ help: ## Show this help
 venv: $(VENV)/.installed ## Create .venv: pinned CPU torch first, then the project with [dev]
 
 $(VENV)/.installed: pyproject.toml
+	@$(PYTHON_BOOT) -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null || \
+	  { echo "make venv: needs Python 3.11 (set PYTHON_BOOT=/path/to/python3.11); '$(PYTHON_BOOT)' is $$($(PYTHON_BOOT) --version 2>&1 || echo 'not a Python')" >&2; exit 1; }
 	$(PYTHON_BOOT) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --upgrade pip
 	$(VENV)/bin/pip install --quiet "$(TORCH_SPEC)"
@@ -37,7 +40,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels -> ccwnet -> evaluate -> report
-	@$(PY) -m pipeline.report --profile $(PROFILE) --data $(DATA) --show
+	@$(PY) -m pipeline.stages.report --profile $(PROFILE) --data $(DATA) --show
 
 expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the teacher, then PPO
 $(EXPERT): | $(VENV)/.installed
@@ -45,15 +48,15 @@ $(EXPERT): | $(VENV)/.installed
 
 rollouts: $(ROLLOUTS) ## Fly the frozen expert and log every step to rollouts.parquet
 $(ROLLOUTS): $(EXPERT) | $(VENV)/.installed
-	$(call STAGE,rollout)
+	$(call STAGE,rollouts)
 
 labels: $(LABELS) ## Label Lead/Lag and Climb/Dive from geometry; split by episode
 $(LABELS): $(ROLLOUTS) | $(VENV)/.installed
-	$(call STAGE,label)
+	$(call STAGE,labels)
 
 ccwnet: $(CCWNET) ## Train CCW-Net: every head x regime (baseline, causal) x seed
 $(CCWNET): $(ROLLOUTS) $(LABELS) | $(VENV)/.installed
-	$(call STAGE,train)
+	$(call STAGE,ccwnet)
 
 evaluate: $(EVALUATE) ## Test metrics of every run; closed-loop flights against the expert, explained
 $(EVALUATE): $(CCWNET) $(EXPERT) | $(VENV)/.installed

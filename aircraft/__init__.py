@@ -4,13 +4,31 @@ from gymnasium.envs.registration import register, registry
 
 from aircraft.geometry import Cone
 from aircraft.lead import Segment
-from aircraft.trail_env import OBSERVATION_NAMES, SAFETY_NAMES, STATE_NAMES, TrailConfig, TrailEnv
+from aircraft.trail_env import (
+    ACTION_NAMES,
+    EPISODE_ENDS,
+    OBSERVATION_NAMES,
+    OBSERVATIONS,
+    SAFETY_ENDS,
+    SAFETY_NAMES,
+    STATE_NAMES,
+    TASK_ENDS,
+    TIME_LIMIT,
+    TrailConfig,
+    TrailEnv,
+)
 
 __all__ = [
+    "ACTION_NAMES",
     "ENV_ID",
+    "EPISODE_ENDS",
+    "OBSERVATIONS",
     "OBSERVATION_NAMES",
+    "SAFETY_ENDS",
     "SAFETY_NAMES",
     "STATE_NAMES",
+    "TASK_ENDS",
+    "TIME_LIMIT",
     "Cone",
     "Segment",
     "TrailConfig",

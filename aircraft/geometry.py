@@ -17,6 +17,7 @@ __all__ = [
     "band_excursion",
     "cone_excursion",
     "flight_path_deg",
+    "flight_path_rad",
     "in_cone",
     "nose_vector",
     "pursuit_angle_deg",
@@ -156,8 +157,16 @@ def pursuit_angle_deg(
     return np.where(across_norm > 1e-6, angle, 0.0)
 
 
-def flight_path_deg(vel: np.ndarray) -> np.ndarray:
-    """Flight-path angle asin(-v_down / |v|), deg: > 0 climbing; 0 (Dive downstream) at rest."""
+def flight_path_rad(vel: np.ndarray, speed: np.ndarray | float | None = None) -> np.ndarray:
+    """Flight-path angle asin(-v_down / speed), rad: > 0 climbing, 0 at rest.
+
+    speed defaults to |vel|; the env passes the airspeed it observes.
+    """
     vel = np.asarray(vel, dtype=float)
-    speed = _norm(vel)
-    return np.degrees(np.arcsin((-vel[..., 2] / np.maximum(speed, _TINY)).clip(-1.0, 1.0)))
+    speed = _norm(vel) if speed is None else np.asarray(speed, dtype=float)
+    return np.arcsin((-vel[..., 2] / np.maximum(speed, _TINY)).clip(-1.0, 1.0))
+
+
+def flight_path_deg(vel: np.ndarray) -> np.ndarray:
+    """`flight_path_rad` of vel in degrees."""
+    return np.degrees(flight_path_rad(vel))

@@ -9,11 +9,15 @@ from typing import Any
 import numpy as np
 
 from aircraft.frames import euler_to_dcm
-from aircraft.trail_env import G_FPS2, TrailConfig
+from aircraft.trail_env import G_FPS2, TrailConfig, state_index
 
 __all__ = ["Teacher", "TeacherGains"]
 
 _DOWN = np.array((0.0, 0.0, 1.0))
+_POS = state_index("pos_n", "pos_e", "pos_d")
+_VEL = state_index("vel_n", "vel_e", "vel_d")
+_EULER = state_index("phi", "theta", "psi")
+_NZ = int(state_index("nz")[0])
 
 
 @dataclass(frozen=True)
@@ -62,8 +66,8 @@ class Teacher:
         """The action for the state described by `info`."""
         cfg, k = self.config, self.gains
         lead, chase = info["lead"], info["chase"]
-        p_l, v_l, e_l, nz_l = lead[0:3], lead[3:6], lead[6:9], lead[11]
-        p_c, v_c, e_c = chase[0:3], chase[3:6], chase[6:9]
+        p_l, v_l, e_l, nz_l = lead[_POS], lead[_VEL], lead[_EULER], lead[_NZ]
+        p_c, v_c, e_c = chase[_POS], chase[_VEL], chase[_EULER]
         vhat_l = _unit(v_l, np.array((1.0, 0.0, 0.0)))
         target = self._cone_point(p_l, vhat_l, p_c)
         v_des = self._desired_velocity(v_l, vhat_l, p_c, v_c, target)

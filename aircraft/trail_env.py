@@ -5,33 +5,99 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 
 from aircraft.f16 import F16, AircraftState, ControlGains, InitialCondition
-from aircraft.geometry import Cone, aspect_deg, band_excursion, range_ft
+from aircraft.geometry import Cone, aspect_deg, band_excursion, flight_path_rad, range_ft
 from aircraft.lead import LeadAutopilot, PlanConfig, Segment, parse_plan, random_plan
 
-__all__ = ["OBSERVATION_NAMES", "SAFETY_NAMES", "STATE_NAMES", "TrailConfig", "TrailEnv"]
+__all__ = [
+    "ACTION_NAMES",
+    "EPISODE_ENDS",
+    "OBSERVATIONS",
+    "OBSERVATION_NAMES",
+    "SAFETY_ENDS",
+    "SAFETY_NAMES",
+    "STATE_NAMES",
+    "TASK_ENDS",
+    "TIME_LIMIT",
+    "Observation",
+    "TrailConfig",
+    "TrailEnv",
+    "state_index",
+]
 
 G_FPS2 = 32.174
 FT_PER_RAD_LAT = 20_925_646.0  # WGS84 equatorial radius, ft: placement only, measured after
 
-OBSERVATION_NAMES = (
-    "rel_pos_x", "rel_pos_y", "rel_pos_z",  # lead minus chase, chase body axes, /1000 ft
-    "rel_vel_x", "rel_vel_y", "rel_vel_z",  # lead minus chase, chase body axes, /100 ft/s
-    "range", "aspect", "range_rate", "aspect_rate",
-    "sin_bank", "cos_bank", "load_factor", "roll_rate", "alpha", "speed", "flight_path",
-    "altitude", "energy_diff", "speed_diff",
-    "lead_bank", "lead_load_factor", "cmd_load_factor", "cmd_roll_rate",
-)  # fmt: skip
+ACTION_NAMES = ("pitch", "roll")
+"""The two action channels: load-factor and roll-rate target increments, in [-1, 1]."""
+
+
+class Observation(NamedTuple):
+    """One observation: the physical quantity, its unit, and the scale it is divided by."""
+
+    name: str
+    unit: str
+    scale: float
+    meaning: str
+
+
+OBSERVATIONS = (
+    Observation("rel_pos_x", "ft", 1000.0, "lead minus chase position, chase body x (forward)"),
+    Observation("rel_pos_y", "ft", 1000.0, "lead minus chase position, chase body y (right)"),
+    Observation("rel_pos_z", "ft", 1000.0, "lead minus chase position, chase body z (down)"),
+    Observation("rel_vel_x", "ft/s", 100.0, "lead minus chase velocity, chase body x"),
+    Observation("rel_vel_y", "ft/s", 100.0, "lead minus chase velocity, chase body y"),
+    Observation("rel_vel_z", "ft/s", 100.0, "lead minus chase velocity, chase body z"),
+    Observation("range", "ft", 500.0, "range minus the cone's centre range"),
+    Observation("aspect", "deg", 15.0, "aspect minus the cone's centre aspect"),
+    Observation("range_rate", "ft/s", 100.0, "rate of change of range (> 0 opening)"),
+    Observation("aspect_rate", "deg/s", 10.0, "aspect change over the last agent step"),
+    Observation("sin_bank", "1", 1.0, "sine of the chase's bank angle"),
+    Observation("cos_bank", "1", 1.0, "cosine of the chase's bank angle"),
+    Observation("load_factor", "g", 3.0, "chase normal load factor minus 1 g"),
+    Observation("roll_rate", "rad/s", 1.0, "chase body roll rate"),
+    Observation("alpha", "rad", 0.2, "chase angle of attack"),
+    Observation("speed", "ft/s", 100.0, "chase true airspeed minus 600 ft/s"),
+    Observation("flight_path", "rad", 0.2, "chase flight-path angle (> 0 climbing)"),
+    Observation("altitude", "ft", 5000.0, "chase altitude minus 15,000 ft"),
+    Observation("energy_diff", "ft", 1000.0, "lead minus chase specific energy h + V^2/2g"),
+    Observation("speed_diff", "ft/s", 100.0, "lead minus chase true airspeed"),
+    Observation("lead_bank", "rad", 1.0, "the lead's bank angle"),
+    Observation("lead_load_factor", "g", 3.0, "the lead's normal load factor minus 1 g"),
+    Observation("cmd_load_factor", "g", 3.0, "the chase's load-factor target minus 1 g"),
+    Observation("cmd_roll_rate", "rad/s", 1.0, "the chase's roll-rate target"),
+)
+"""The observation vector, in order: observation i is (quantity in `unit`) / `scale`."""
+OBSERVATION_NAMES = tuple(o.name for o in OBSERVATIONS)
+_OBS_SCALES = np.array([o.scale for o in OBSERVATIONS])
+_SPEED_REF_FPS = 600.0
+_ALTITUDE_REF_FT = 15_000.0
+
 SAFETY_NAMES = ("altitude_floor", "separation", "load_factor", "alpha")
 STATE_NAMES = (
     "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "phi", "theta", "psi",
     "alt_ft", "vt_fps", "nz",
 )  # fmt: skip
+
+TIME_LIMIT = "time_limit"
+"""The end of a flight that ran its full length."""
+TASK_ENDS = (TIME_LIMIT, "lost_lead", "fuel")
+"""Ends that are task outcomes, not safety events (the in-cone fraction already counts the time
+a flight loses by ending early)."""
+SAFETY_ENDS = ("ground", "collision", "over_g", "alpha", "nonfinite", "sim_stopped")
+"""Ends at a hard safety limit, or a simulation that could not go on."""
+EPISODE_ENDS = TASK_ENDS + SAFETY_ENDS
+"""Every value `info["termination"]` takes at the end of an episode."""
+
+
+def state_index(*names: str) -> np.ndarray:
+    """Positions of the named entries in a state vector (STATE_NAMES order)."""
+    return np.array([STATE_NAMES.index(n) for n in names])
 
 
 @dataclass(frozen=True)
@@ -131,10 +197,69 @@ LEAD_GAINS = ControlGains(k_phi=1.0, p_max_rps=0.5, nz_min=-0.5, nz_max=5.0)
 class TrailEnv(gym.Env):
     """Fly the chase F-16 in the lead's extended-trail cone for one episode.
 
-    Action: increments of the chase's load-factor and roll-rate targets, in [-1, 1]^2 (scaled by
-    max_delta_nz, max_delta_p_rps), tracked by JSBSim-native loops every frame. Observation:
-    OBSERVATION_NAMES, roughly unit scale. Info: geometry, the safety vector (SAFETY_NAMES,
-    > 0 = violated), both aircraft's states (STATE_NAMES) and, at the end, "termination".
+    Both aircraft are JSBSim's bundled F-16, each built once and reset cheaply; the lead flies a
+    plan of segments (random per reset, or `lead_plan`) under its own autopilot, independently
+    of the chase. All positions, velocities and angles are in one local north-east-down frame
+    fixed at reset (ft, ft/s, rad).
+
+    ## Action space
+
+    `Box(-1, 1, (2,), float32)`, ACTION_NAMES:
+
+    | index | name | effect |
+    |---|---|---|
+    | 0 | pitch | load-factor target += action * max_delta_nz (0.4 g), kept in nz_cmd_range (-1..7 g) |
+    | 1 | roll | roll-rate target += action * max_delta_p_rps (0.25 rad/s), kept within +-1.5 rad/s |
+
+    JSBSim-native control loops track both targets every frame; the throttle is fixed.
+
+    ## Observation space
+
+    `Box(-inf, inf, (24,), float32)`: OBSERVATIONS, each a physical quantity divided by a scale
+    so that it is roughly of unit size:
+
+    | index | name | unit | scale | quantity |
+    |---|---|---|---|---|
+    | 0-2 | rel_pos_x, rel_pos_y, rel_pos_z | ft | 1000 | lead minus chase position, chase body axes |
+    | 3-5 | rel_vel_x, rel_vel_y, rel_vel_z | ft/s | 100 | lead minus chase velocity, chase body axes |
+    | 6 | range | ft | 500 | range minus the cone's centre range |
+    | 7 | aspect | deg | 15 | aspect minus the cone's centre aspect |
+    | 8 | range_rate | ft/s | 100 | rate of change of range (> 0 opening) |
+    | 9 | aspect_rate | deg/s | 10 | aspect change over the last agent step |
+    | 10, 11 | sin_bank, cos_bank | 1 | 1 | sine and cosine of the chase's bank angle |
+    | 12 | load_factor | g | 3 | chase normal load factor minus 1 g |
+    | 13 | roll_rate | rad/s | 1 | chase body roll rate |
+    | 14 | alpha | rad | 0.2 | chase angle of attack |
+    | 15 | speed | ft/s | 100 | chase true airspeed minus 600 ft/s |
+    | 16 | flight_path | rad | 0.2 | chase flight-path angle (> 0 climbing) |
+    | 17 | altitude | ft | 5000 | chase altitude minus 15,000 ft |
+    | 18 | energy_diff | ft | 1000 | lead minus chase specific energy h + V^2/2g |
+    | 19 | speed_diff | ft/s | 100 | lead minus chase true airspeed |
+    | 20 | lead_bank | rad | 1 | the lead's bank angle |
+    | 21 | lead_load_factor | g | 3 | the lead's normal load factor minus 1 g |
+    | 22 | cmd_load_factor | g | 3 | the chase's load-factor target minus 1 g |
+    | 23 | cmd_roll_rate | rad/s | 1 | the chase's roll-rate target |
+
+    ## Reward
+
+    Per step: w_in_cone (1.0) inside the cone; w_center (0.5) times a Gaussian of the distance
+    to the cone's centre (aspect and range, each in half band widths); minus w_action (0.02)
+    times the squared action; minus w_safety (1.0) times the sum of the positive soft-limit
+    values (SAFETY_NAMES: altitude floor, separation, load factor, alpha); minus
+    termination_penalty (20) on an episode end at a hard limit.
+
+    ## Episode end
+
+    `info["termination"]` names it (EPISODE_ENDS): truncation after episode_s (`time_limit`);
+    terminations `lost_lead` (range > 6,000 ft) and `fuel` (TASK_ENDS), and the SAFETY_ENDS
+    `ground`, `collision` (range < 100 ft), `over_g` (load factor outside -4..10 g), `alpha`
+    (> 40 deg), `nonfinite` (NaN or inf in the state: the observation is zeroed) and
+    `sim_stopped` (JSBSim refused to run on).
+
+    ## Info
+
+    t_s, range_ft, aspect_deg, in_cone, cone_excursion, the safety vector (> 0 = violated),
+    both aircraft's states (STATE_NAMES) and the current targets `cmd` (nz, p).
     """
 
     metadata = {"render_modes": []}  # noqa: RUF012
@@ -150,7 +275,6 @@ class TrailEnv(gym.Env):
         self.agent_hz = self.config.agent_hz
         self.user_plan = None if lead_plan is None else parse_plan(lead_plan)
         self.observation_names = OBSERVATION_NAMES
-        self.safety_names = SAFETY_NAMES
         self.render_mode = render_mode
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = gym.spaces.Box(
@@ -225,6 +349,7 @@ class TrailEnv(gym.Env):
         self._prev_aspect = self._aspect
         self._read()
         termination = "sim_stopped" if not ran else self._termination()
+        assert termination is None or termination in EPISODE_ENDS
         obs = self._observation()
         if termination == "nonfinite" or not math.isfinite(float(obs.sum())):
             termination = "nonfinite"
@@ -239,7 +364,7 @@ class TrailEnv(gym.Env):
         if termination is not None:
             info["termination"] = termination
         elif truncated:
-            info["termination"] = "time_limit"
+            info["termination"] = TIME_LIMIT
         return obs, float(reward), termination is not None, truncated, info
 
     # -------------------------------------------------------------- helpers
@@ -275,21 +400,18 @@ class TrailEnv(gym.Env):
         aspect_rate = (self._aspect - self._prev_aspect) * self.agent_hz
         e_lead = L.alt_ft + L.vt_fps**2 / (2 * G_FPS2)
         e_chase = C.alt_ft + C.vt_fps**2 / (2 * G_FPS2)
-        gamma = math.asin(max(-1.0, min(1.0, -C.vel[2] / max(C.vt_fps, 1e-6))))
+        gamma = float(flight_path_rad(C.vel, max(C.vt_fps, 1e-6)))
         cone = self.config.cone
-        obs = (
-            rel_pos[0] / 1000.0, rel_pos[1] / 1000.0, rel_pos[2] / 1000.0,
-            rel_vel[0] / 100.0, rel_vel[1] / 100.0, rel_vel[2] / 100.0,
-            (rng - cone.center_range_ft) / 500.0,
-            (self._aspect - cone.center_aspect_deg) / 15.0,
-            range_rate / 100.0, aspect_rate / 10.0,
-            math.sin(C.euler[0]), math.cos(C.euler[0]), (C.nz - 1.0) / 3.0, C.p_rps,
-            C.alpha_rad / 0.2, (C.vt_fps - 600.0) / 100.0, gamma / 0.2,
-            (C.alt_ft - 15_000.0) / 5_000.0, (e_lead - e_chase) / 1_000.0,
-            (L.vt_fps - C.vt_fps) / 100.0,
-            L.euler[0], (L.nz - 1.0) / 3.0, (self.nz_cmd - 1.0) / 3.0, self.p_cmd,
+        quantities = (  # in OBSERVATIONS order and units
+            rel_pos[0], rel_pos[1], rel_pos[2], rel_vel[0], rel_vel[1], rel_vel[2],
+            rng - cone.center_range_ft, self._aspect - cone.center_aspect_deg,
+            range_rate, aspect_rate,
+            math.sin(C.euler[0]), math.cos(C.euler[0]), C.nz - 1.0, C.p_rps,
+            C.alpha_rad, C.vt_fps - _SPEED_REF_FPS, gamma,
+            C.alt_ft - _ALTITUDE_REF_FT, e_lead - e_chase, L.vt_fps - C.vt_fps,
+            L.euler[0], L.nz - 1.0, self.nz_cmd - 1.0, self.p_cmd,
         )  # fmt: skip
-        return np.array(obs, dtype=np.float32)
+        return (np.array(quantities, dtype=np.float64) / _OBS_SCALES).astype(np.float32)
 
     def _safety(self) -> np.ndarray:
         cfg, C = self.config, self.chase_state

@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
         pool = draw_pool(ref, x[:4096], treat[:4096], 32, g)
         built = time.perf_counter() - start
         start = time.perf_counter()
-        effects_from_pool(net.decode, med, treat[:4096], med[:4096], pool, 8, g)
+        effects_from_pool(net.spec, net.decode, med, treat[:4096], med[:4096], pool, 8, g)
         used = time.perf_counter() - start
         print(f"  {head:9s}: targets {4096 / used:8.0f} samples/s from the pool "
               f"(pool built once at {4096 / built:.0f} samples/s, 20k references)")  # fmt: skip

@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.backbone import Backbone
 from pipeline.config import get_profile
-from pipeline.rollout import collect
+from pipeline.stages.rollouts import collect
 
 
 def _fallback_backbone(latent_dim: int, hidden: tuple[int, ...], obs_dim: int) -> Backbone:

@@ -11,9 +11,11 @@ __all__ = ["ConceptSpec"]
 
 @dataclass(frozen=True)
 class ConceptSpec:
-    """Mutually exclusive concept pairs; blocks are ordered pair by pair, first concept first.
+    """Mutually exclusive concept pairs, and the layout of their blocks.
 
-    The treatment of a sample is one boolean per pair: True = the pair's first concept is active.
+    The treatment of a sample is one boolean per pair: True = the pair's first concept is
+    active. Concept blocks (of pre-activations, concept vectors, effects) are ordered pair by
+    pair, first concept first: every place that needs the layout asks this class for it.
     """
 
     pairs: tuple[tuple[str, str], ...]
@@ -37,7 +39,37 @@ class ConceptSpec:
     def num_concepts(self) -> int:
         return 2 * len(self.pairs)
 
+    @property
+    def pair_names(self) -> tuple[str, ...]:
+        """One name per pair, "First_Second"."""
+        return tuple(f"{a}_{b}" for a, b in self.pairs)
+
+    def blocks(self, pair: int) -> slice:
+        """The blocks of one pair's two concepts."""
+        return slice(2 * pair, 2 * pair + 2)
+
+    @property
+    def first_blocks(self) -> list[int]:
+        """The block of each pair's first concept, pair by pair."""
+        return [2 * p for p in range(self.num_pairs)]
+
+    @property
+    def second_blocks(self) -> list[int]:
+        """The block of each pair's second concept, pair by pair."""
+        return [2 * p + 1 for p in range(self.num_pairs)]
+
+    @property
+    def block_pairs(self) -> list[int]:
+        """The pair each block belongs to."""
+        return [p for p in range(self.num_pairs) for _ in range(2)]
+
     def active_mask(self, treatment: torch.Tensor) -> torch.Tensor:
         """(B, P) booleans -> (B, J) booleans: which concept block of each pair is active."""
         first = treatment.bool()
         return torch.stack((first, ~first), dim=-1).reshape(len(first), self.num_concepts)
+
+    def to_active(self, per_pair: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
+        """(B, P, ...) values per pair -> (B, J, ...): on each pair's active block, 0 on the other."""
+        mask = self.active_mask(treatment).view(*treatment.shape[:1], self.num_concepts,
+                                                *([1] * (per_pair.dim() - 2)))  # fmt: skip
+        return torch.where(mask, per_pair[:, self.block_pairs], 0.0)

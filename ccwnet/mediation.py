@@ -21,6 +21,8 @@ from typing import NamedTuple
 
 import torch
 
+from ccwnet.concepts import ConceptSpec
+
 __all__ = [
     "DIAGNOSTICS",
     "DonorPool",
@@ -28,6 +30,7 @@ __all__ = [
     "Matches",
     "NoOverlapError",
     "ReferenceSet",
+    "References",
     "draw_pool",
     "effects_from_pool",
     "interventional_effects",
@@ -148,6 +151,14 @@ class ReferenceSet:
         return Matches(*(torch.cat(out[k]) for k in Matches._fields))
 
 
+class References(NamedTuple):
+    """What interventional estimates are matched against: reference rows and the frozen
+    decoder that turns their (hybrid) concept vectors into actions."""
+
+    reference: ReferenceSet
+    decoder: Decoder
+
+
 class Effects(NamedTuple):
     """Interventional effects of a batch."""
 
@@ -184,6 +195,7 @@ def _draw_all(
 
 
 def _hybrid_mean(
+    spec: ConceptSpec,
     decoder: Decoder,
     mediators: torch.Tensor,
     donor_mediators: torch.Tensor,
@@ -194,7 +206,8 @@ def _hybrid_mean(
     S = next(iter(donors.values())).shape[1]
     hybrid = mediators.unsqueeze(1).expand(B, S, J, d).clone()
     for p, idx in donors.items():
-        hybrid[:, :, 2 * p : 2 * p + 2] = donor_mediators[idx][:, :, 2 * p : 2 * p + 2]
+        blocks = spec.blocks(p)
+        hybrid[:, :, blocks] = donor_mediators[idx][:, :, blocks]
     return decoder(hybrid.reshape(B * S, J, d)).reshape(B, S, -1).mean(dim=1)
 
 
@@ -207,7 +220,7 @@ def summarize(matches: list[Matches]) -> dict[str, float]:
     # torch.quantile takes at most ~16M values; an even stride over the pool keeps it faithful.
     dist_q = dist[:: max(1, -(-len(dist) // 1_000_000))]
     quantiles = (
-        torch.quantile(dist_q, torch.tensor([0.5, 0.9], dtype=dist.dtype)).tolist()
+        torch.quantile(dist_q, torch.tensor([0.5, 0.9], dtype=dist.dtype, device=dist.device)).tolist()
         if len(dist)
         else [float("nan")] * 2
     )
@@ -268,6 +281,7 @@ def _pick(donors: torch.Tensor, samples: int, generator: torch.Generator | None)
 
 @torch.no_grad()
 def effects_from_pool(
+    spec: ConceptSpec,
     decoder: Decoder,
     donor_mediators: torch.Tensor,
     treatment: torch.Tensor,
@@ -282,17 +296,12 @@ def effects_from_pool(
     y_obs = decoder(mediators)
     single = {p: _pick(pool.single[p], samples, generator) for p in range(n_pairs)}
     both = {p: _pick(pool.both[p], samples, generator) for p in range(n_pairs)}
-    deltas = [
-        y_obs - _hybrid_mean(decoder, mediators, donor_mediators, {p: single[p]})
+    deltas = torch.stack([
+        y_obs - _hybrid_mean(spec, decoder, mediators, donor_mediators, {p: single[p]})
         for p in range(n_pairs)
-    ]
-    te = y_obs - _hybrid_mean(decoder, mediators, donor_mediators, both)
-    B, A = y_obs.shape
-    ie = y_obs.new_zeros(B, 2 * n_pairs, A)
-    first = treatment.bool()
-    for p, delta in enumerate(deltas):
-        ie[:, 2 * p] = torch.where(first[:, p : p + 1], delta, 0.0)
-        ie[:, 2 * p + 1] = torch.where(first[:, p : p + 1], 0.0, delta)
+    ], dim=1)  # fmt: skip
+    te = y_obs - _hybrid_mean(spec, decoder, mediators, donor_mediators, both)
+    ie = spec.to_active(deltas, treatment)  # a pair's swap effect belongs to its active concept
     ie_mu = te - ie.sum(dim=1)
     phi_mu = (ie_mu * te).sum(-1) / ((te * te).sum(-1) + _TINY)
     return Effects(te, ie, ie_mu, phi_mu, pool.diagnostics)
@@ -300,6 +309,7 @@ def effects_from_pool(
 
 @torch.no_grad()
 def interventional_effects(
+    spec: ConceptSpec,
     decoder: Decoder,
     reference: ReferenceSet,
     covariates: torch.Tensor,
@@ -310,10 +320,11 @@ def interventional_effects(
 ) -> Effects:
     """TE, IE_j, IE_mu, phi_mu and diagnostics for a batch of queries (see the module docstring).
 
-    decoder maps mediators (n, J, d) to actions (n, A): the frozen decoder saved with `reference`.
+    spec gives the pairs' block layout; decoder maps mediators (n, J, d) to actions (n, A): the
+    frozen decoder saved with `reference`.
     The direct path: fresh draws for this call (`draw_pool` + `effects_from_pool` is the fast
     path that reuses matches across refreshes).
     """
     pool = draw_pool(reference, covariates, treatment, samples, generator)
-    return effects_from_pool(decoder, reference.mediators, treatment, mediators, pool, samples,
-                             generator)  # fmt: skip
+    return effects_from_pool(spec, decoder, reference.mediators, treatment, mediators, pool,
+                             samples, generator)  # fmt: skip

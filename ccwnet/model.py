@@ -16,6 +16,7 @@ so that it trains through. Nothing couples samples in a batch, which that formul
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -41,6 +42,19 @@ class Forward(NamedTuple):
     """Action g(c), (B, A)."""
 
 
+def _linear(width_in: int, width_out: int, bias: bool = True) -> nn.Linear:
+    """An uninitialised Linear layer (CCWNet.reset_parameters initialises it)."""
+    return nn.utils.skip_init(nn.Linear, width_in, width_out, bias=bias)
+
+
+def _init_linear(m: nn.Linear, generator: torch.Generator | None) -> None:
+    """nn.Linear's own default initialisation, drawn from generator."""
+    nn.init.kaiming_uniform_(m.weight, a=math.sqrt(5), generator=generator)
+    if m.bias is not None:
+        bound = 1.0 / math.sqrt(m.weight.shape[1]) if m.weight.shape[1] > 0 else 0.0
+        nn.init.uniform_(m.bias, -bound, bound, generator=generator)
+
+
 def squash(s: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Capsule squash |s|^2/(1+|s|^2) s/|s|, finite (and 0) at s = 0."""
     sq = (s * s).sum(dim, keepdim=True)
@@ -60,33 +74,62 @@ class CCWNet(nn.Module):
         hidden: tuple[int, ...] = (64,),
         capsules: int = 2,
         routing_iters: int = 3,
+        generator: torch.Generator | None = None,
     ) -> None:
+        """generator: where the initial weights come from (None: torch's global generator)."""
         super().__init__()
         if head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {head!r}")
         self.spec, self.head_kind = spec, head
         self.latent_dim, self.concept_dim, self.action_dim = latent_dim, concept_dim, action_dim
-        self.routing_iters = routing_iters
+        self.hidden, self.capsules, self.routing_iters = tuple(hidden), capsules, routing_iters
         J, d, A = spec.num_concepts, concept_dim, action_dim
         layers: list[nn.Module] = []
         width = latent_dim
         for h in hidden:
-            layers += [nn.Linear(width, h), nn.Tanh()]
+            layers += [_linear(width, h), nn.Tanh()]
             width = h
-        layers.append(nn.Linear(width, J * d))
+        layers.append(_linear(width, J * d))
         self.concepts = nn.Sequential(*layers)
+        empty = lambda *shape: nn.Parameter(torch.empty(*shape))  # noqa: E731
         if head == "cbm":
-            self.P = nn.Parameter(torch.randn(J, d, A) / d**0.5)
-            self.b = nn.Parameter(torch.zeros(A))
+            self.P, self.b = empty(J, d, A), empty(A)
         elif head == "capsule":
-            self.W = nn.Parameter(torch.randn(J, capsules, d, d) / d**0.5)
-            self.P = nn.Parameter(torch.randn(capsules, d, A) / d**0.5)
+            self.W, self.P = empty(J, capsules, d, d), empty(capsules, d, A)
         else:
-            self.K = nn.Linear(d, d, bias=False)
-            self.V = nn.Linear(d, d, bias=False)
-            self.q = nn.Parameter(torch.randn(A, d) / d**0.5)
-            self.w_out = nn.Parameter(torch.randn(A, d) / d**0.5)
-            self.b = nn.Parameter(torch.zeros(A))
+            self.K, self.V = _linear(d, d, bias=False), _linear(d, d, bias=False)
+            self.q, self.w_out, self.b = empty(A, d), empty(A, d), empty(A)
+        self.reset_parameters(generator)
+
+    @property
+    def settings(self) -> dict:
+        """The constructor's arguments (but the spec and generator): enough to rebuild it."""
+        return {"latent_dim": self.latent_dim, "head": self.head_kind,
+                "concept_dim": self.concept_dim, "action_dim": self.action_dim,
+                "hidden": self.hidden, "capsules": self.capsules,
+                "routing_iters": self.routing_iters}  # fmt: skip
+
+    @torch.no_grad()
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """PyTorch's default Linear initialisation and scaled normal head weights, drawn in a
+        fixed order from generator."""
+        randn = lambda p: p.copy_(torch.randn(p.shape, generator=generator))  # noqa: E731
+        scale = self.concept_dim**0.5
+        for m in self.concepts:
+            if isinstance(m, nn.Linear):
+                _init_linear(m, generator)
+        if self.head_kind == "cbm":
+            randn(self.P).div_(scale)
+            self.b.zero_()
+        elif self.head_kind == "capsule":
+            randn(self.W).div_(scale)
+            randn(self.P).div_(scale)
+        else:
+            _init_linear(self.K, generator)
+            _init_linear(self.V, generator)
+            randn(self.q).div_(scale)
+            randn(self.w_out).div_(scale)
+            self.b.zero_()
 
     # ---------------------------------------------------------------- passes
     def preactivations(self, z: torch.Tensor) -> torch.Tensor:
@@ -154,7 +197,7 @@ class CCWNet(nn.Module):
         """Per pair, the score of its first concept minus its second's, (B, P): > 0 = first."""
         # Capsule lengths, or the block means of s that serve as each pair's two logits.
         strength = c.norm(dim=-1) if self.head_kind == "capsule" else s.mean(dim=-1)
-        return strength[:, 0::2] - strength[:, 1::2]
+        return strength[:, self.spec.first_blocks] - strength[:, self.spec.second_blocks]
 
     def concept_loss(self, s: torch.Tensor, c: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
         """Margin loss on capsule lengths, or cross-entropy per pair on block means of s."""
@@ -164,6 +207,7 @@ class CCWNet(nn.Module):
             present = target * F.relu(0.9 - length) ** 2
             absent = 0.5 * (1.0 - target) * F.relu(length - 0.1) ** 2
             return (present + absent).sum(-1).mean()
-        logits = s.mean(dim=-1).view(len(s), self.spec.num_pairs, 2)
+        means = s.mean(dim=-1)
+        logits = torch.stack((means[:, self.spec.first_blocks], means[:, self.spec.second_blocks]), -1)
         labels = (~treatment.bool()).long()  # class 0 = the pair's first concept
         return F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1))

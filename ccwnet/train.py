@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ccwnet.concepts import ConceptSpec
-from ccwnet.mediation import DonorPool, ReferenceSet, draw_pool, effects_from_pool
+from ccwnet.mediation import DonorPool, References, ReferenceSet, draw_pool, effects_from_pool
 from ccwnet.model import CCWNet
 
 __all__ = [
@@ -50,6 +50,10 @@ class TrainConfig:
     """Width d of each concept vector."""
     hidden: tuple[int, ...] = (64,)
     """Hidden widths of the concept module h."""
+    capsules: int = 2
+    """Action capsules K of the capsule head."""
+    routing_iters: int = 3
+    """Dynamic-routing iterations of the capsule head."""
     epochs: int = 20
     """Training epochs."""
     warmup_epochs: int = 10
@@ -81,9 +85,10 @@ class TrainConfig:
     checkpoint_every: int = 5
     """Save a checkpoint every this many epochs (and at the end)."""
     seed: int = 0
-    """Seed of initialisation, shuffling, folds and Monte Carlo draws."""
+    """Seed of initialisation, shuffling, folds and Monte Carlo draws (the trainer's own
+    generators: torch's global one is never touched)."""
     device: str = "cpu"
-    """torch device."""
+    """torch device of the model, the data and every tensor the trainer makes."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.warmup_epochs < self.epochs:
@@ -114,6 +119,9 @@ class Dataset(NamedTuple):
 
     def take(self, idx: torch.Tensor) -> Dataset:
         return Dataset(*(t[idx] for t in self))
+
+    def to(self, device: str | torch.device) -> Dataset:
+        return Dataset(*(t.to(device) for t in self))
 
 
 def cosine(u: torch.Tensor, v: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
@@ -148,13 +156,13 @@ class Targets(NamedTuple):
     diagnostics: dict[str, float]
 
 
-def _effects_in_chunks(decoder, donor_mediators, data: Dataset, mediators, pool: DonorPool,
-                       cfg: TrainConfig, gen, chunk: int = 4096):  # fmt: skip
+def _effects_in_chunks(spec: ConceptSpec, decoder, donor_mediators, data: Dataset, mediators,
+                       pool: DonorPool, cfg: TrainConfig, gen, chunk: int = 4096):  # fmt: skip
     """IE (N, J, A) and phi_mu (N,) of every row, chunk by chunk, donors from the pool."""
     ies, phis = [], []
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)
-        eff = effects_from_pool(decoder, donor_mediators, data.treatment[sl], mediators[sl],
+        eff = effects_from_pool(spec, decoder, donor_mediators, data.treatment[sl], mediators[sl],
                                 pool.take(sl), cfg.samples, gen)  # fmt: skip
         ies.append(eff.ie)
         phis.append(eff.phi_mu)
@@ -174,11 +182,12 @@ class Trainer:
         progress: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         self.spec, self.cfg = spec, config
-        self.train, self.val = train, val
+        self.train, self.val = train.to(config.device), val.to(config.device)
         self.checkpoint_dir, self.progress = checkpoint_dir, progress
-        torch.manual_seed(config.seed)
         self.model = CCWNet(
-            train.z.shape[1], spec, config.head, config.concept_dim, train.y.shape[1], config.hidden
+            train.z.shape[1], spec, config.head, config.concept_dim, train.y.shape[1],
+            config.hidden, config.capsules, config.routing_iters,
+            generator=torch.Generator().manual_seed(config.seed),
         ).to(config.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.learning_rate)
         self.gen = torch.Generator(device=config.device).manual_seed(config.seed)
@@ -240,7 +249,7 @@ class Trainer:
             other, rows = self.folds[1 - k], fold.rows
             assert fold.pool is not None
             ie[rows], phi[rows] = _effects_in_chunks(
-                other.decoder, other.reference.mediators, self.train.take(rows), med[rows],
+                self.spec, other.decoder, other.reference.mediators, self.train.take(rows), med[rows],
                 fold.pool, self.cfg, self.gen,
             )  # fmt: skip
             diags.append((len(rows), fold.pool.diagnostics))
@@ -308,7 +317,7 @@ class Trainer:
         ref = None
         if aligning:  # validation queries against fold 0's references and decoder
             fold = self.folds[0]
-            ref = (fold.reference, fold.decoder)
+            ref = References(fold.reference, fold.decoder)
         lagged = self.lagged if aligning and self.cfg.reference_model == "polyak" else None
         out = evaluate(self.model, self.val, self.cfg, references=ref, generator=self.gen,
                        pool=self.val_pool if aligning else None, reference_model=lagged)  # fmt: skip
@@ -318,16 +327,13 @@ class Trainer:
             out["train_phi_mu"] = float(self.targets.phi_mu.mean())
         return out
 
-    def final_references(self) -> tuple[ReferenceSet, Callable]:
-        """All training rows with the final model's concept vectors, and its frozen decoder."""
-        return final_references(self.model, self.cfg, self.train)
-
     def save(self, path: Path) -> None:
         """Weights with their config and spec, written atomically."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
         torch.save({"config": asdict(self.cfg), "spec": self.spec.pairs,
-                    "state_dict": self.model.state_dict(), "history": self.history}, tmp)  # fmt: skip
+                    "model": self.model.settings, "state_dict": self.model.state_dict(),
+                    "history": self.history}, tmp)  # fmt: skip
         tmp.replace(path)
 
 
@@ -365,7 +371,7 @@ def explain(
     model: CCWNet,
     data: Dataset,
     cfg: TrainConfig,
-    references: tuple[ReferenceSet, Callable],
+    references: References,
     generator: torch.Generator | None = None,
     pool: DonorPool | None = None,
     reference_model: CCWNet | None = None,
@@ -383,7 +389,8 @@ def explain(
     if pool is None:
         pool = draw_pool(reference, data.x, data.treatment, cfg.samples, generator)
     query_med = c if reference_model is None else _mediators(reference_model, data.z)
-    ie, phi = _effects_in_chunks(decoder, reference.mediators, data, query_med, pool, cfg, generator)
+    ie, phi = _effects_in_chunks(model.spec, decoder, reference.mediators, data, query_med, pool,
+                                 cfg, generator)  # fmt: skip
     effects = torch.cat([model.local_effects(s[i : i + chunk]).detach()
                          for i in range(0, len(s), chunk)])  # fmt: skip
     return Explanation(y_hat, model.concept_scores(s, c), c.norm(dim=-1), effects, ie, phi,
@@ -395,7 +402,7 @@ def evaluate(
     model: CCWNet,
     data: Dataset,
     cfg: TrainConfig,
-    references: tuple[ReferenceSet, Callable] | None = None,
+    references: References | None = None,
     generator: torch.Generator | None = None,
     pool: DonorPool | None = None,
     reference_model: CCWNet | None = None,
@@ -428,14 +435,17 @@ def _fit_metrics(spec: ConceptSpec, data: Dataset, y_hat: torch.Tensor, scores: 
     return out
 
 
-def final_references(
-    model: CCWNet, cfg: TrainConfig, train: Dataset
-) -> tuple[ReferenceSet, Callable]:
+def final_references(model: CCWNet, cfg: TrainConfig, train: Dataset) -> References:
     """The references held-out rows are matched against after training: every training row
     with the model's concept vectors, and a frozen copy of its decoder."""
+    train = train.to(_device(model))
     med = _mediators(model, train.z)
     ref = ReferenceSet.build(train.x, train.treatment, med, cfg.caliper, cfg.tau)
-    return ref, _frozen_decoder(model)
+    return References(ref, _frozen_decoder(model))
+
+
+def _device(model: CCWNet) -> torch.device:
+    return next(model.parameters()).device
 
 
 def held_out_metrics(
@@ -443,23 +453,24 @@ def held_out_metrics(
     cfg: TrainConfig,
     train: Dataset,
     test: Dataset,
-    references: tuple[ReferenceSet, Callable] | None = None,
+    references: References | None = None,
 ) -> dict:
     """`evaluate` on held-out rows against final_references (built from train unless given),
     with the run's seed."""
     references = references or final_references(model, cfg, train)
-    return evaluate(model, test, cfg, references=references,
-                    generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
+    device = _device(model)
+    return evaluate(model, test.to(device), cfg, references=references,
+                    generator=torch.Generator(device=device).manual_seed(cfg.seed))  # fmt: skip
 
 
 def load_model(path: Path | str, device: str = "cpu") -> tuple[CCWNet, TrainConfig]:
     """A CCWNet saved by Trainer.save, in eval mode, with its TrainConfig."""
     saved = torch.load(path, map_location=device, weights_only=False)
-    cfg = TrainConfig(**{k: tuple(v) if k == "hidden" else v for k, v in saved["config"].items()})
-    state = saved["state_dict"]
-    latent_dim = state["concepts.0.weight"].shape[1]
-    action_dim = state["q"].shape[0] if cfg.head == "attention" else state["P"].shape[-1]
-    model = CCWNet(latent_dim, ConceptSpec(pairs=saved["spec"]), cfg.head, cfg.concept_dim,
-                   action_dim, cfg.hidden).to(device)  # fmt: skip
-    model.load_state_dict(state)
-    return model.eval(), cfg
+    try:
+        cfg = TrainConfig(**{k: tuple(v) if k == "hidden" else v for k, v in saved["config"].items()})
+        settings = {**saved["model"], "hidden": tuple(saved["model"]["hidden"])}
+        model = CCWNet(spec=ConceptSpec(pairs=saved["spec"]), **settings)
+        model.load_state_dict(saved["state_dict"])
+    except (KeyError, TypeError, RuntimeError) as err:
+        raise ValueError(f"{path}: not a CCW-Net model saved by Trainer.save ({err})") from None
+    return model.to(device).eval(), cfg

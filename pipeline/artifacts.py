@@ -100,11 +100,6 @@ class Schema:
                     f"{path}: column '{col.name}' holds NaN/null where none may be{self._remake()}"
                 )
 
-    def markdown(self) -> str:
-        """The schema as a Markdown table, for documentation."""
-        rows = [f"| `{c.name}` | {c.dtype} | {c.doc} |" for c in self.columns]
-        return "\n".join(["| column | dtype | meaning |", "|---|---|---|", *rows])
-
     def _remake(self) -> str:
         return f" (remake it: make {self.target})" if self.target else ""
 

@@ -11,20 +11,11 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.artifacts import ArtifactError, Column, Schema, write_table
+from pipeline.artifacts import ArtifactError, write_table
 from pipeline.config import Profile, get_profile
+from pipeline.tables import TIMING_SCHEMA
 
-__all__ = ["TIMING_SCHEMA", "StageError", "parse_stage_args", "run_stage"]
-
-TIMING_SCHEMA = Schema(
-    "timings/<stage>",
-    (
-        Column("stage", "string", "the stage (its Make target)"),
-        Column("seconds", "float64", "wall-clock seconds of the stage's last successful run"),
-        Column("finished_utc", "string", "when it finished, ISO 8601 UTC"),
-    ),
-    target="all",
-)
+__all__ = ["StageError", "parse_stage_args", "run_stage"]
 
 
 class StageError(Exception):

@@ -8,16 +8,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from aircraft.teacher_eval import HELD_OUT_SEED
 from aircraft.trail_env import TrailConfig
-from ccwnet.train import TrainConfig
+from ccwnet import TrainConfig
+from pipeline.artifacts import ArtifactError, atomic_path, require
+from pipeline.concepts import LEAD_RULES
 
 __all__ = [
-    "HELD_OUT_SEED",
     "PROFILES",
     "CCWNetConfig",
     "EvaluateConfig",
@@ -27,7 +30,9 @@ __all__ = [
     "Profile",
     "ReportConfig",
     "RolloutConfig",
+    "from_dict",
     "get_profile",
+    "read_profile",
     "to_json",
     "write_config",
 ]
@@ -103,7 +108,12 @@ class ExpertConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """PPO fine-tuning."""
     eval_episodes: int = 20
-    """Held-out evaluation flights (seeds HELD_OUT_SEED up), flown by teacher and expert."""
+    """Held-out evaluation flights (seeds held_out_seed up), flown by teacher and expert."""
+    validation_seed: int = 9_000
+    """Checkpoint selection flies eval_episodes seeds from here up: neither training nor
+    held-out."""
+    held_out_seed: int = HELD_OUT_SEED
+    """The held-out flights start here; no training or validation flight reaches it."""
 
     def __post_init__(self) -> None:
         if self.n_envs < 1 or self.latent_dim < 1 or self.eval_episodes < 1:
@@ -119,7 +129,7 @@ class RolloutConfig:
     samples: int = 100_000
     """Agent steps to log, at least (whole episodes are kept)."""
     seed: int = 1_000
-    """Episode e is flown with seed + e (below HELD_OUT_SEED, apart from the expert's)."""
+    """Episode e is flown with seed + e (below the expert's validation and held-out seeds)."""
     n_workers: int = 2
     """Simulator processes."""
     action_noise: float = 0.1
@@ -149,12 +159,12 @@ class LabelConfig:
     lead_rule: str = "track"
     """track: Lead when the nose points at the lead's path ahead of it, between pure pursuit
     and parallel to the lead (0 < pursuit angle < aspect); line_of_sight: Lead whenever the
-    nose is ahead of the line of sight (pursuit angle > 0, DESIGN.md's literal rule, under
-    which a chase flying parallel in the cone is always Lead)."""
+    nose is ahead of the line of sight (pursuit angle > 0, under which a chase flying parallel
+    in the cone is always Lead). See pipeline.concepts."""
 
     def __post_init__(self) -> None:
-        if self.lead_rule not in ("track", "line_of_sight"):
-            raise ValueError(f"lead_rule must be 'track' or 'line_of_sight', got {self.lead_rule!r}")
+        if self.lead_rule not in LEAD_RULES:
+            raise ValueError(f"lead_rule must be one of {LEAD_RULES}, got {self.lead_rule!r}")
         if self.split_by not in ("episode", "sample"):
             raise ValueError(f"split_by must be 'episode' or 'sample', got {self.split_by!r}")
         fractions = (self.val_fraction, self.test_fraction)
@@ -294,8 +304,43 @@ def to_json(config: Any) -> str:
 
 def write_config(config: Any, path: Path) -> None:
     """Write to_json(config) to path atomically."""
-    from pipeline.artifacts import atomic_path
-
     with atomic_path(path) as tmp:
         tmp.write_text(to_json(config))
 
+
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """The dataclass cls (nested ones included) from its to_json form; ValueError if it does
+    not fit."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no setting {sorted(unknown)[0]!r}")
+    return cls(**{k: _typed(hints[k], v) for k, v in data.items()})
+
+
+def _typed(tp: Any, value: Any) -> Any:
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (types.UnionType, typing.Union):
+        if value is None:
+            return None
+        return _typed(next(a for a in args if a is not type(None)), value)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_typed(args[0], v) for v in value)
+        return tuple(_typed(a, v) for a, v in zip(args, value, strict=True))
+    if tp is float and isinstance(value, int):
+        return float(value)
+    return value
+
+
+def read_profile(path: Path, target: str) -> Profile:
+    """The profile an earlier stage recorded in `path` (its config.json); ArtifactError naming
+    `target` if it is missing or unreadable."""
+    require(path, target)
+    try:
+        return from_dict(Profile, json.loads(path.read_text()))
+    except (ValueError, TypeError, KeyError, AttributeError) as err:
+        raise ArtifactError(f"{path}: not a readable profile ({err}) (remake it: make {target})") from None

@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.artifacts import atomic_path
-from pipeline.label import JOINT_LABELS, joint_name
+from pipeline.concepts import JOINT_LABELS, joint_name
 from pipeline.stats import mean_ci
 
 __all__ = ["alignment", "deltas", "phi_mu", "save", "timeline", "track", "training"]

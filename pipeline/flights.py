@@ -8,7 +8,6 @@ result never depends on the number of workers.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
@@ -18,21 +17,9 @@ import numpy as np
 from aircraft.geometry import aspect_overshoot_deg, range_overshoot_ft
 from aircraft.teacher import Teacher
 from aircraft.trail_env import TrailConfig, TrailEnv
-from pipeline.artifacts import Column
+from pipeline.parallel import WorkerPool
 
-__all__ = ["FLIGHT_COLUMNS", "Flight", "FlightPool", "Pilot", "Sortie", "fly", "summary_frame"]
-
-FLIGHT_COLUMNS = (
-    Column("steps", "int64", "agent steps flown"),
-    Column("in_cone", "float64", "in-cone fraction of the full flight (early end = outside)"),
-    Column("time_outside_s", "float64", "seconds outside the cone (early end = outside)"),
-    Column("worst_range_ft", "float64", "largest range excursion outside the band, ft"),
-    Column("worst_aspect_deg", "float64", "largest aspect excursion outside the band, deg"),
-    Column("safety_violations", "int64", "steps with a soft-limit violation"),
-    Column("return", "float64", "episode return"),
-    Column("termination", "string", "how the flight ended"),
-)
-"""The per-flight summary columns that every table of flights shares (see Flight.summary)."""
+__all__ = ["Flight", "FlightPool", "Pilot", "Sortie", "fly", "summary_frame"]
 
 
 class Pilot(Protocol):
@@ -147,17 +134,13 @@ def summary_frame(flights: Iterable[Flight]):
 
 
 # ------------------------------------------------------------------ workers
-_WORKER: tuple[TrailEnv, Teacher] | None = None
+def _flight_kit(config: TrailConfig) -> tuple[TrailEnv, Teacher]:
+    """What a worker builds once: one env and one teacher."""
+    return TrailEnv(config), Teacher(config)
 
 
-def _init_worker(config: TrailConfig) -> None:
-    global _WORKER
-    _WORKER = (TrailEnv(config), Teacher(config))
-
-
-def _fly_in_worker(sortie: Sortie) -> Flight:
-    assert _WORKER is not None
-    return fly(*_WORKER, sortie)
+def _fly_with(kit: tuple[TrailEnv, Teacher], sortie: Sortie) -> Flight:
+    return fly(*kit, sortie)
 
 
 class FlightPool:
@@ -168,23 +151,14 @@ class FlightPool:
 
     def __init__(self, config: TrailConfig, workers: int) -> None:
         self.config, self.workers = config, workers
-        if workers > 1:
-            # spawn: the workers need only numpy and JSBSim, never a forked copy of torch.
-            self._pool = mp.get_context("spawn").Pool(workers, _init_worker, (config,))
-        else:
-            self._pool = None
-            self._local = (TrailEnv(config), Teacher(config))
+        self._pool = WorkerPool(workers, _flight_kit, (config,))
 
     def map(self, sorties: Iterable[Sortie]) -> Iterator[Flight]:
         """Fly the sorties; their flights in the same order."""
-        if self._pool is None:
-            return (fly(*self._local, s) for s in sorties)
-        return self._pool.imap(_fly_in_worker, sorties)
+        return self._pool.imap(_fly_with, sorties)
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.terminate()
-            self._pool.join()
+        self._pool.close()
 
     def __enter__(self) -> FlightPool:
         return self

@@ -1,32 +1,83 @@
-"""Independent jobs across spawned processes, results in job order, with a progress bar."""
+"""Independent jobs across spawned processes, results in job order: the one process pool.
+
+Each worker builds its state once (`make_state(*args)`: simulators, a dataset) and runs every
+job it is handed as `fn(state, job)`. With one worker everything runs in this process, with
+identical results.
+"""
 
 from __future__ import annotations
 
 import multiprocessing as mp
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 from tqdm import tqdm
 
-__all__ = ["imap_jobs"]
+__all__ = ["WorkerPool", "imap_jobs"]
+
+_STATE: Any = None  # a worker process's own state
+
+
+def _init(make_state: Callable[..., Any] | None, args: tuple) -> None:
+    global _STATE
+    _STATE = make_state(*args) if make_state is not None else None
+
+
+def _call(item: tuple[Callable[[Any, Any], Any], Any]) -> Any:
+    fn, job = item
+    return fn(_STATE, job)
+
+
+class WorkerPool:
+    """Processes that each hold a state built once; `imap` keeps job order.
+
+    Spawn, not fork: the workers start clean of this process's torch threads and open files.
+    Functions and state factories must be module-level (they are pickled by name).
+    """
+
+    def __init__(
+        self, workers: int, make_state: Callable[..., Any] | None = None, args: tuple = ()
+    ) -> None:
+        if workers > 1:
+            self._pool = mp.get_context("spawn").Pool(workers, _init, (make_state, args))
+        else:
+            self._pool = None
+            self._state = make_state(*args) if make_state is not None else None
+
+    def imap(self, fn: Callable[[Any, Any], Any], jobs: Iterable[Any]) -> Iterator[Any]:
+        """fn(state, job) for every job, in job order."""
+        if self._pool is None:
+            return (fn(self._state, job) for job in jobs)
+        return self._pool.imap(_call, ((fn, job) for job in jobs))
+
+    def close(self) -> None:
+        """Stop the workers (at once: results not yet taken are dropped)."""
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def imap_jobs(
-    fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int, desc: str, unit: str
+    fn: Callable[[Any, Any], Any],
+    jobs: Sequence[Any],
+    workers: int,
+    desc: str,
+    unit: str,
+    make_state: Callable[..., Any] | None = None,
+    args: tuple = (),
 ) -> Iterator[Any]:
-    """fn(job) for every job, in job order; with workers > 1 in spawned processes.
-
-    fn must be a module-level function. Spawn, not fork: the workers start clean of this
-    process's torch threads and open files. Leaving the loop early terminates the workers.
-    """
-    with tqdm(total=len(jobs), desc=desc, unit=unit) as bar:
-        if workers > 1:
-            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-                for out in pool.imap(fn, jobs):
-                    bar.update()
-                    yield out
-        else:
-            for job in jobs:
-                out = fn(job)
-                bar.update()
-                yield out
+    """fn(state, job) for every job, in job order, on up to `workers` processes, with a
+    progress bar. Leaving the loop early terminates the workers."""
+    with (
+        tqdm(total=len(jobs), desc=desc, unit=unit) as bar,
+        WorkerPool(max(1, min(workers, len(jobs))), make_state, args) as pool,
+    ):
+        for out in pool.imap(fn, jobs):
+            bar.update()
+            yield out

@@ -8,15 +8,12 @@ IE_j that the data say they should match.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ccwnet.mediation import ReferenceSet
-from ccwnet.model import CCWNet
-from ccwnet.train import Dataset, Explanation, TrainConfig, explain, load_model
+from ccwnet import CCWNet, Dataset, Explanation, References, TrainConfig, explain, load_model
 from pipeline.backbone import Backbone
 
 __all__ = ["WrappedPolicy"]
@@ -28,7 +25,6 @@ class WrappedPolicy:
     def __init__(self, backbone: Backbone, model: CCWNet, config: TrainConfig | None = None) -> None:
         self.backbone, self.model = backbone, model.eval()
         self.config = config or TrainConfig(head=model.head_kind)
-        self.latent_dim = backbone.latent_dim
 
     @classmethod
     def load(cls, backbone: Backbone, path: Path | str) -> WrappedPolicy:
@@ -52,13 +48,13 @@ class WrappedPolicy:
         self,
         x: np.ndarray,
         treatment: np.ndarray,
-        references: tuple[ReferenceSet, Callable],
+        references: References,
         generator: torch.Generator | None = None,
     ) -> Explanation:
         """Per row of observations x with their (B, P) treatment: concepts, Da_j and IE_j.
 
-        references: the (reference set, frozen decoder) the IE_j are matched against, e.g.
-        `ccwnet.train.final_references` of the training rows.
+        references: what the IE_j are matched against, e.g. `ccwnet.final_references` of the
+        training rows.
         """
         z = self.latent(x)
         data = Dataset.from_numpy(z, x, treatment, np.zeros((len(x), self.model.action_dim)))

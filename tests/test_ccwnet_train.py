@@ -88,3 +88,31 @@ def test_saved_model_loads_back(head, tmp_path):
     z = _data(50, 2).z
     with torch.no_grad():
         torch.testing.assert_close(model(z).y, trainer.model.eval()(z).y, rtol=0, atol=0)
+
+
+def test_trainer_leaves_torch_global_generator_alone():
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1)
+    Trainer(SPEC, cfg, _data(300, 0), _data(100, 1)).fit()
+    assert torch.equal(torch.random.get_rng_state(), before)
+
+
+def test_every_constructor_setting_round_trips_through_config_and_file(tmp_path):
+    from ccwnet.train import load_model
+
+    cfg = TrainConfig(head="capsule", concept_dim=3, hidden=(8, 6), capsules=3, routing_iters=2,
+                      epochs=2, warmup_epochs=1)  # fmt: skip
+    trainer = Trainer(SPEC, cfg, _data(300, 0), _data(100, 1))
+    assert (trainer.model.capsules, trainer.model.routing_iters) == (3, 2)
+    assert trainer.model.W.shape[1] == 3 and trainer.model.hidden == (8, 6)
+    trainer.fit()
+    trainer.save(tmp_path / "model.pt")
+    model, loaded = load_model(tmp_path / "model.pt")
+    assert loaded == cfg and model.settings == trainer.model.settings
+    z = _data(40, 2).z
+    with torch.no_grad():
+        torch.testing.assert_close(model(z).y, trainer.model.eval()(z).y, rtol=0, atol=0)
+    torch.save({"state_dict": {}}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a CCW-Net model"):
+        load_model(tmp_path / "other.pt")

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from pipeline.config import HELD_OUT_SEED, PROFILES, get_profile, to_json
+from pipeline.config import PROFILES, get_profile, to_json
 
 
 def test_profiles_are_named_frozen_and_json():
@@ -26,26 +26,31 @@ def test_unknown_profile_lists_known_names():
 
 
 def test_training_seeds_stay_below_the_held_out_range():
-    from pipeline.expert import VALIDATION_SEED
-
     for p in PROFILES.values():
         e = p.expert
-        assert e.seed + e.bc_episodes + e.dagger_rounds * e.dagger_episodes < VALIDATION_SEED
-        assert VALIDATION_SEED + e.eval_episodes < HELD_OUT_SEED
-        assert p.rollouts.seed < VALIDATION_SEED
+        assert e.seed + e.bc_episodes + e.dagger_rounds * e.dagger_episodes < e.validation_seed
+        assert e.validation_seed + e.eval_episodes < e.held_out_seed
+        assert p.rollouts.seed < e.validation_seed
 
 
 def test_every_table_column_is_documented_in_data_readme():
     import re
     from pathlib import Path
 
-    from pipeline.cli import TIMING_SCHEMA
-    from pipeline.evaluate import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA, METRICS_SCHEMA
-    from pipeline.expert import EVAL_SCHEMA, TRAINING_SCHEMA
-    from pipeline.label import BALANCE_SCHEMA, LABEL_SCHEMA
-    from pipeline.report import SUMMARY_SCHEMA
-    from pipeline.rollout import rollout_schema
-    from pipeline.train import RUNS_SCHEMA, history_schema
+    from pipeline.tables import (
+        BALANCE_SCHEMA,
+        CLOSED_LOOP_SCHEMA,
+        EVAL_SCHEMA,
+        FLIGHTS_SCHEMA,
+        LABEL_SCHEMA,
+        METRICS_SCHEMA,
+        RUNS_SCHEMA,
+        SUMMARY_SCHEMA,
+        TIMING_SCHEMA,
+        TRAINING_SCHEMA,
+        history_schema,
+        rollout_schema,
+    )
 
     text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
     documented = set(re.findall(r"`([A-Za-z0-9_<>]+)`", text))

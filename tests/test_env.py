@@ -106,7 +106,7 @@ def test_ground_impact_ends_episode_with_reason():
         obs, reward, terminated, truncated, info = env.step(np.array([-1.0, 0.0]))  # push over
         if terminated or truncated:
             break
-    assert terminated and info["termination"] == "ground"
+    assert terminated and info["termination"] == "ground" in aircraft.SAFETY_ENDS
     assert np.all(np.isfinite(obs)) and math.isfinite(reward)
 
 
@@ -133,3 +133,50 @@ def test_bad_config_rejected():
 def test_untrimmable_condition_raises_trim_error():
     with pytest.raises(TrimError, match="trim failed at 45000 ft, 150 ft/s"):
         F16().reset(InitialCondition(alt_ft=45_000.0, vt_fps=150.0))
+
+
+def test_docstring_tables_every_observation_with_its_unit_and_scale():
+    from aircraft.trail_env import OBSERVATIONS
+
+    rows = [line.split("|")[1:-1] for line in TrailEnv.__doc__.splitlines()
+            if line.strip().startswith("| ") and line.count("|") == 6]  # fmt: skip
+    table = {}
+    for cells in rows:
+        index, names, unit, scale, _ = (c.strip() for c in cells)
+        if index == "index":
+            continue
+        for name in names.split(", "):
+            table[name] = (unit, float(scale))
+    assert list(table) == list(OBSERVATION_NAMES)
+    assert all(table[o.name] == (o.unit, o.scale) for o in OBSERVATIONS)
+
+
+def test_observations_are_the_named_quantities_over_their_scales():
+    from aircraft.trail_env import OBSERVATIONS
+
+    env = TrailEnv()
+    obs, info = env.reset(seed=4)
+    for _ in range(15):
+        obs, *_, info = env.step(np.array([0.6, -0.3], np.float32))
+    value = {o.name: float(v) * o.scale for o, v in zip(OBSERVATIONS, obs, strict=True)}
+    cone, chase = env.config.cone, dict(zip(aircraft.STATE_NAMES, info["chase"], strict=True))
+    assert value["range"] + cone.center_range_ft == pytest.approx(info["range_ft"], abs=0.05)
+    assert value["aspect"] + cone.center_aspect_deg == pytest.approx(info["aspect_deg"], abs=1e-3)
+    assert value["altitude"] + 15_000.0 == pytest.approx(chase["alt_ft"], abs=0.5)
+    assert value["speed"] + 600.0 == pytest.approx(chase["vt_fps"], abs=0.01)
+    gamma = math.asin(-chase["vel_d"] / math.sqrt(sum(chase[f"vel_{a}"] ** 2 for a in "ned")))
+    assert value["flight_path"] == pytest.approx(gamma, abs=2e-3)  # airspeed vs ground speed
+    assert math.atan2(value["sin_bank"], value["cos_bank"]) == pytest.approx(chase["phi"], abs=1e-6)
+    assert value["cmd_load_factor"] + 1.0 == pytest.approx(info["cmd"][0], abs=1e-6)
+    assert value["cmd_roll_rate"] == pytest.approx(info["cmd"][1], abs=1e-6)
+    rel = np.asarray(info["lead"][:3]) - np.asarray(info["chase"][:3])
+    body = np.array([value[f"rel_pos_{a}"] for a in "xyz"])
+    assert np.linalg.norm(body) == pytest.approx(np.linalg.norm(rel), abs=0.05)  # a rotation
+
+
+def test_episode_ends_come_from_one_vocabulary():
+    from aircraft import EPISODE_ENDS, SAFETY_ENDS, TASK_ENDS, TIME_LIMIT
+
+    assert set(TASK_ENDS) | set(SAFETY_ENDS) == set(EPISODE_ENDS)
+    assert not set(TASK_ENDS) & set(SAFETY_ENDS)
+    assert TIME_LIMIT in TASK_ENDS and "lost_lead" in TASK_ENDS and "ground" in SAFETY_ENDS

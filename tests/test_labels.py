@@ -4,8 +4,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pipeline.concepts import label
 from pipeline.config import LabelConfig
-from pipeline.label import SPLITS, balance, label, split
+from pipeline.stages.labels import balance, split
+from pipeline.tables import SPLITS
 
 
 def _rows(chase_vel, chase_euler, lead_pos=(1000.0, 500.0, 0.0), lead_vel=(600.0, 0.0, 0.0)):

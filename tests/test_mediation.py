@@ -3,8 +3,10 @@
 import pytest
 import torch
 
+from ccwnet import ConceptSpec
 from ccwnet.mediation import DIAGNOSTICS, ReferenceSet, interventional_effects, treatment_codes
 
+SPEC = ConceptSpec(pairs=(("A", "a"), ("B", "b")))
 D = 2  # concept dimension
 A_VEC = torch.tensor([1.0, -0.5])  # shift of the active block of a pair
 B_VEC = torch.tensor([0.8, 0.6])  # how the pair's blocks follow their confounder
@@ -69,7 +71,7 @@ def test_linear_decoder_recovers_known_effects_and_naive_does_not(data, tau, tol
     # with the bandwidth, as a consistent estimator's should.
     ref, (C, T, M) = data
     reference = ReferenceSet.build(*ref, tau=tau)
-    eff = interventional_effects(linear, reference, C, T, M, samples=32,
+    eff = interventional_effects(SPEC, linear, reference, C, T, M, samples=32,
                                  generator=torch.Generator().manual_seed(0))  # fmt: skip
     Tr, y = reference.treatment, linear(reference.mediators)
     for p in (0, 1):
@@ -86,7 +88,7 @@ def test_linear_decoder_recovers_known_effects_and_naive_does_not(data, tau, tol
 
 def test_interaction_decoder_shows_the_known_residual(data):
     ref, (C, T, M) = data
-    eff = interventional_effects(interacting, ReferenceSet.build(*ref), C, T, M, samples=8,
+    eff = interventional_effects(SPEC, interacting, ReferenceSet.build(*ref), C, T, M, samples=8,
                                  generator=torch.Generator().manual_seed(0))  # fmt: skip
     # Y_L + Y_C - Y_obs - Y_both = -2 <dm0, dm2> for the product term of blocks 0 and 2.
     truth = -2.0 * (_true_delta(0, T)[:, 0] * _true_delta(1, T)[:, 2]).sum(-1)
@@ -114,7 +116,8 @@ def test_diagnostics_match_hand_counts_and_fallback():
     # A query far from every row of group 1 falls back to its nearest row (index 4).
     far = ref.match(torch.tensor([[50.0]], dtype=torch.float64), 1, samples=3)
     assert far.accepts.item() == 0 and far.donors.tolist() == [[4, 4, 4]] and far.ess.item() == 1
-    eff = interventional_effects(lambda x: x.sum(dim=(1, 2))[:, None], ref,
+    one_pair = ConceptSpec(pairs=(("A", "a"),))
+    eff = interventional_effects(one_pair, lambda x: x.sum(dim=(1, 2))[:, None], ref,
                                  torch.tensor([[50.0]], dtype=torch.float64),
                                  torch.tensor([[False]]), M[:1], samples=3)  # fmt: skip
     assert eff.diagnostics["fallback_rate"] == 1.0 and eff.diagnostics["coverage"] == 0.0
@@ -131,7 +134,7 @@ def test_pooled_fast_path_agrees_with_direct_draws(data):
 
     ref, (C, T, M) = data
     reference = ReferenceSet.build(*ref)
-    direct = interventional_effects(linear, reference, C, T, M, samples=8,
+    direct = interventional_effects(SPEC, linear, reference, C, T, M, samples=8,
                                     generator=torch.Generator().manual_seed(3))  # fmt: skip
     pool = draw_pool(reference, C, T, size=64, generator=torch.Generator().manual_seed(4))
     assert pool.single[0].shape == (len(C), 64)
@@ -139,10 +142,10 @@ def test_pooled_fast_path_agrees_with_direct_draws(data):
         assert pool.diagnostics[key] == direct.diagnostics[key]
     assert pool.diagnostics["ess"] == pytest.approx(direct.diagnostics["ess"])
     gen = torch.Generator().manual_seed(5)
-    fast = effects_from_pool(linear, reference.mediators, T, M, pool, samples=8, generator=gen)
+    fast = effects_from_pool(SPEC, linear, reference.mediators, T, M, pool, samples=8, generator=gen)
     for p in (0, 1):
         assert abs(_pair_error(fast, T, p) - _pair_error(direct, T, p)) < 0.05
     # Mediators re-read from a "new model" flow through the same matches.
-    shifted = effects_from_pool(linear, reference.mediators + 1.0, T, M + 1.0, pool, 8, gen)
+    shifted = effects_from_pool(SPEC, linear, reference.mediators + 1.0, T, M + 1.0, pool, 8, gen)
     assert torch.allclose(shifted.ie.abs().mean(), fast.ie.abs().mean(), rtol=0.05)
     assert shifted.diagnostics == pool.diagnostics

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from pipeline.config import ReportConfig
-from pipeline.report import _md_table3, closed_loop_table, table3, verdicts
+from pipeline.stages.report import _md_table3, closed_loop_table, table3, verdicts
 from pipeline.stats import mean_ci, paired, stars
 
 

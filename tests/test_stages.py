@@ -12,59 +12,30 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import make
 
-from pipeline import rollout
+from aircraft.trail_env import OBSERVATION_NAMES
 from pipeline.artifacts import read_table
 from pipeline.backbone import Backbone
 from pipeline.config import get_profile, to_json
-from pipeline.expert import EVAL_SCHEMA, TRAINING_SCHEMA
+from pipeline.stages import rollouts
+from pipeline.tables import (
+    EVAL_SCHEMA,
+    TRAINING_SCHEMA,
+    episode_frame,
+    read_rollouts,
+    rollout_schema,
+)
 
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")
 ROOT = Path(__file__).parents[1]
-VENV = Path(sys.prefix)
-_SKIP = {".git", ".venv", "__pycache__", ".pytest_cache", ".ruff_cache"}
-
-
-def _copy_project(dest: Path) -> Path:
-    """The project's sources (no venv, no artifacts) copied to dest, file times kept."""
-
-    def ignore(folder, names):
-        skip = {n for n in names if n in _SKIP or n.endswith(".egg-info")}
-        if Path(folder).resolve() == (ROOT / "data").resolve():
-            skip |= {n for n in names if n != "README.md"}
-        return skip
-
-    shutil.copytree(ROOT, dest, ignore=ignore)
-    return dest
-
-
-def _make(project: Path, *args: str) -> subprocess.CompletedProcess:
-    """make in the copy, with this interpreter's venv taken as built (never reinstalled)."""
-    cmd = ["make", "-C", str(project), f"VENV={VENV}", "-o", f"{VENV}/.installed",
-           "PROFILE=smoke", *args]  # fmt: skip
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
 
 
 def _stage(module: str, data: Path, *extra: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", f"pipeline.{module}", "--profile", "smoke", "--data", str(data),
-           *extra]  # fmt: skip
+    cmd = [sys.executable, "-m", f"pipeline.stages.{module}", "--profile", "smoke", "--data",
+           str(data), *extra]  # fmt: skip
     return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
-
-
-@pytest.fixture(scope="module")
-def project(tmp_path_factory) -> Path:
-    """A copy of the project in which `make all PROFILE=smoke` has run."""
-    copy = _copy_project(tmp_path_factory.mktemp("project") / "ccw")
-    done = _make(copy, "all")
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    (copy / "make_all.log").write_text(done.stdout)
-    return copy
-
-
-@pytest.fixture(scope="module")
-def smoke(project) -> Path:
-    return project / "data" / "smoke"
 
 
 def _one_line_error(exc: pytest.ExceptionInfo) -> str:
@@ -99,28 +70,28 @@ def _touch(data: Path, *groups) -> None:
 
 def test_stages_are_file_targets(project, smoke):
     report = "data/smoke/report/REPORT.md"
-    assert _make(project, "-q", report).returncode == 0  # everything is up to date
+    assert make(project, "-q", report).returncode == 0  # everything is up to date
     _touch(smoke, [smoke / "labels.parquet"])  # touching the labels...
-    plan = _make(project, "-n", "all").stdout
-    for later in ("pipeline.train", "pipeline.evaluate", "pipeline.report"):
+    plan = make(project, "-n", "all").stdout
+    for later in ("stages.ccwnet ", "stages.evaluate ", "stages.report "):
         assert later in plan  # ... reruns everything after them
-    for earlier in ("pipeline.expert", "pipeline.rollout", "pipeline.label "):
+    for earlier in ("stages.expert ", "stages.rollouts ", "stages.labels "):
         assert earlier not in plan  # ... and nothing before
     _touch(smoke, [smoke / "rollouts.parquet"])
-    assert "pipeline.label " in _make(project, "-n", "all").stdout
+    assert "stages.labels " in make(project, "-n", "all").stdout
     # Put the chain back in order for the other tests.
     _touch(smoke, [smoke / "labels.parquet"], smoke.glob("ccwnet/**/*"), smoke.glob("eval/*"),
            smoke.glob("report/*"))  # fmt: skip
-    assert _make(project, "-q", report).returncode == 0
+    assert make(project, "-q", report).returncode == 0
 
 
 def test_report_alone_redraws_from_the_files(project, smoke, tmp_path):
     before = (smoke / "report" / "summary.parquet").read_bytes()
     shutil.rmtree(smoke / "report")
-    plan = _make(project, "-n", "all").stdout.splitlines()
-    assert any(line.endswith("pipeline.report --profile smoke --data data/smoke") for line in plan)
-    assert not any("pipeline.evaluate" in line for line in plan)
-    assert _make(project, "report").returncode == 0
+    plan = make(project, "-n", "all").stdout.splitlines()
+    assert any(line.endswith("stages.report --profile smoke --data data/smoke") for line in plan)
+    assert not any("stages.evaluate" in line for line in plan)
+    assert make(project, "report").returncode == 0
     assert (smoke / "report" / "summary.parquet").read_bytes() == before  # same inputs, same numbers
 
 
@@ -139,8 +110,8 @@ def test_expert_outputs(smoke):
 
 
 def test_rollouts_schema_and_consistency(smoke):
-    df = rollout.read_rollouts(smoke / "rollouts.parquet")
-    schema = rollout.rollout_schema(SMOKE.expert.latent_dim)
+    df = read_rollouts(smoke / "rollouts.parquet")
+    schema = rollout_schema(SMOKE.expert.latent_dim)
     assert list(df.columns) == schema.names
     assert df[[c for c in df.columns if c != "termination"]].notna().all().all()
     assert df["x_range"].dtype == np.float32 and df["episode"].dtype == np.int64
@@ -150,7 +121,7 @@ def test_rollouts_schema_and_consistency(smoke):
         assert (ep["termination"].iloc[:-1] == "").all() and ep["termination"].iloc[-1] != ""
         assert ep["terminated"].iloc[-1] or ep["truncated"].iloc[-1]
     bb = Backbone.load(smoke / "expert" / "policy.zip")
-    x = df[[f"x_{n}" for n in rollout.OBSERVATION_NAMES]].to_numpy()
+    x = df[[f"x_{n}" for n in OBSERVATION_NAMES]].to_numpy()
     z = df[[f"z_{i}" for i in range(bb.latent_dim)]].to_numpy()
     y = df[["y_pitch", "y_roll"]].to_numpy()
     np.testing.assert_allclose(bb.latent(x), z, atol=1e-6)
@@ -160,7 +131,7 @@ def test_rollouts_schema_and_consistency(smoke):
 
 def test_same_seed_same_file(smoke, tmp_path):
     shutil.copytree(smoke / "expert", tmp_path / "expert")
-    assert _stage("rollout", tmp_path).returncode == 0
+    assert _stage("rollouts", tmp_path).returncode == 0
     a = pd.read_parquet(smoke / "rollouts.parquet")
     b = pd.read_parquet(tmp_path / "rollouts.parquet")
     pd.testing.assert_frame_equal(a, b)
@@ -176,26 +147,26 @@ def test_interrupted_rollouts_leave_no_file(smoke, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(flight)
 
-    real = rollout.episode_frame
-    monkeypatch.setattr(rollout, "episode_frame", interrupted)
+    real = episode_frame
+    monkeypatch.setattr(rollouts, "episode_frame", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        rollout.run(SMOKE, tmp_path)
+        rollouts.run(SMOKE, tmp_path)
     assert not (tmp_path / "rollouts.parquet").exists()
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
 def test_missing_expert_names_its_target(tmp_path):
-    done = _stage("rollout", tmp_path)
+    done = _stage("rollouts", tmp_path)
     assert done.returncode == 1
     last = done.stderr.strip().splitlines()[-1]
     assert "policy.zip: not found (make expert" in last and "Traceback" not in done.stderr
 
 
 def test_labels_key_every_rollout_row(smoke):
-    from pipeline.label import BALANCE_SCHEMA, LABEL_SCHEMA
+    from pipeline.tables import BALANCE_SCHEMA, LABEL_SCHEMA
 
     labels = read_table(smoke / "labels.parquet", LABEL_SCHEMA)
-    rows = rollout.read_rollouts(smoke / "rollouts.parquet", columns=["episode", "step"])
+    rows = read_rollouts(smoke / "rollouts.parquet", columns=["episode", "step"])
     pd.testing.assert_frame_equal(labels[["episode", "step"]], rows)
     assert set(labels["split"]) == {"train", "val", "test"}
     table = read_table(smoke / "label_balance.parquet", BALANCE_SCHEMA)
@@ -203,7 +174,7 @@ def test_labels_key_every_rollout_row(smoke):
 
 
 def test_ccwnet_runs(smoke):
-    from pipeline.train import RUNS_SCHEMA, history_schema, run_name
+    from pipeline.tables import RUNS_SCHEMA, RunKey, history_schema
 
     runs = read_table(smoke / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
     cfg = SMOKE.ccwnet
@@ -211,7 +182,7 @@ def test_ccwnet_runs(smoke):
     assert set(runs["regime"]) == {"baseline", "causal"}
     for row in runs.itertuples():
         folder = smoke / row.path
-        assert folder.name == run_name(row.head, row.regime, row.seed)
+        assert folder.name == RunKey(row.head, row.regime, row.seed).name
         history = read_table(folder / "history.parquet", history_schema())
         assert len(history) == cfg.train.epochs
         assert history["aligning"].tolist() == [
@@ -222,8 +193,7 @@ def test_ccwnet_runs(smoke):
 
 
 def test_evaluate_agrees_with_the_stages_before_it(smoke):
-    from pipeline.evaluate import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA
-    from pipeline.train import RUNS_SCHEMA
+    from pipeline.tables import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA, RUNS_SCHEMA
 
     metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
     runs = read_table(smoke / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
@@ -254,11 +224,11 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     """flights.parquet re-derived independently: re-fly one flight, relabel it, re-explain it."""
     import torch
 
-    from ccwnet.train import final_references
-    from pipeline.evaluate import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA
+    from ccwnet import final_references
+    from pipeline.concepts import SPEC, label
     from pipeline.flights import FlightPool, Sortie
-    from pipeline.label import label
-    from pipeline.train import SPEC, load_split
+    from pipeline.splits import load_split
+    from pipeline.tables import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA
     from pipeline.wrapped import WrappedPolicy
 
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
@@ -285,7 +255,7 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     trace = {k: np.concatenate([f.trace[k] for f in flown]) for k in ("flown", "chase", "obs")}
     np.testing.assert_array_equal(trace["flown"][:, 0], one["a_pitch"].to_numpy())
     np.testing.assert_array_equal(trace["chase"][:, 0], one["chase_pos_n"].to_numpy())
-    labels = pd.concat([label(rollout.episode_frame(f), SMOKE.labels.lead_rule) for f in flown])
+    labels = pd.concat([label(episode_frame(f), SMOKE.labels.lead_rule) for f in flown])
     np.testing.assert_array_equal(labels["concept_lead"], one["concept_lead"])
     refs = final_references(policy.model, policy.config, load_split(smoke)["train"])
     treatment = one[["concept_lead", "concept_climb"]].to_numpy()
@@ -298,8 +268,7 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
 
 
 def test_report_numbers_equal_a_recomputation_from_metrics(smoke):
-    from pipeline.evaluate import METRICS_SCHEMA
-    from pipeline.report import SUMMARY_SCHEMA
+    from pipeline.tables import METRICS_SCHEMA, SUMMARY_SCHEMA
 
     metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
     summary = read_table(smoke / "report" / "summary.parquet", SUMMARY_SCHEMA)
@@ -340,7 +309,7 @@ def _corrupt(path: Path, how: str) -> None:
      ("deleted", "not found (make evaluate")],
 )  # fmt: skip
 def test_bad_input_stops_the_report_with_one_line(smoke, tmp_path, how, expected):
-    from pipeline import report
+    from pipeline.stages import report
 
     data = tmp_path / "smoke"
     shutil.copytree(smoke, data)
@@ -358,7 +327,7 @@ def test_bad_input_stops_the_report_with_one_line(smoke, tmp_path, how, expected
 
 
 def test_bad_runs_table_stops_evaluate_before_any_flight(smoke, tmp_path):
-    from pipeline import evaluate
+    from pipeline.stages import evaluate
 
     data = tmp_path / "smoke"
     shutil.copytree(smoke, data)
@@ -376,7 +345,7 @@ def test_bad_runs_table_stops_evaluate_before_any_flight(smoke, tmp_path):
 def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
     data = tmp_path / "smoke"
     shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("eval", "report"))
-    cmd = [sys.executable, "-m", "pipeline.evaluate", "--profile", "smoke", "--data", str(data)]
+    cmd = [sys.executable, "-m", "pipeline.stages.evaluate", "--profile", "smoke", "--data", str(data)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     seen, deadline = b"", time.monotonic() + 120
     while b"evaluate: flights" not in seen and time.monotonic() < deadline:
@@ -389,3 +358,30 @@ def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
     assert "evaluate: interrupted" in err.decode() and "Traceback" not in err.decode()
     left = list((data / "eval").rglob("*")) if (data / "eval").exists() else []
     assert not [p for p in left if p.suffix in (".parquet", ".tmp")], left
+
+
+def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke):
+    """evaluate and report read the task, the held-out seeds and the lead rule from what the
+    expert and labels stages recorded, not from the profile they are run with now."""
+    from dataclasses import replace
+
+    from pipeline.stages import evaluate, report
+
+    other = replace(SMOKE, env=replace(SMOKE.env, episode_s=99.0),
+                    expert=replace(SMOKE.expert, eval_episodes=7, held_out_seed=20_000),
+                    labels=replace(SMOKE.labels, lead_rule="line_of_sight"))  # fmt: skip
+    resolved, seeds = evaluate.resolve(other, smoke)
+    assert resolved.env == SMOKE.env and resolved.labels.lead_rule == SMOKE.labels.lead_rule
+    assert seeds == [SMOKE.expert.held_out_seed + i for i in range(SMOKE.expert.eval_episodes)]
+    assert resolved.evaluate == other.evaluate  # its own settings are today's
+    inputs = report.load_inputs(smoke)
+    assert inputs.evaluated.env == SMOKE.env
+    assert report._warmup_epochs(inputs.histories) == SMOKE.ccwnet.train.warmup_epochs
+
+
+def test_make_venv_needs_python_3_11(tmp_path):
+    done = subprocess.run(["make", "-C", str(ROOT), "venv", f"VENV={tmp_path}/venv",
+                           "PYTHON_BOOT=false"], capture_output=True, text=True)  # fmt: skip
+    assert done.returncode != 0 and not (tmp_path / "venv").exists()
+    lines = [line for line in done.stderr.splitlines() if not line.startswith(("make:", "make["))]
+    assert len(lines) == 1 and "needs Python 3.11" in lines[0]

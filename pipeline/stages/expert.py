@@ -28,44 +28,15 @@ import torch
 import torch.nn as nn
 from tqdm import tqdm
 
-from pipeline.artifacts import Column, Schema, atomic_path, write_table
+from aircraft.trail_env import TIME_LIMIT
+from pipeline.artifacts import atomic_path, read_table, write_table
 from pipeline.backbone import Backbone
 from pipeline.cli import parse_stage_args, run_stage
-from pipeline.config import HELD_OUT_SEED, ExpertConfig, Profile, write_config
-from pipeline.flights import FLIGHT_COLUMNS, Flight, FlightPool, Sortie, summary_frame
+from pipeline.config import ExpertConfig, Profile, write_config
+from pipeline.flights import Flight, FlightPool, Sortie, summary_frame
+from pipeline.tables import EVAL_SCHEMA, TRAINING_SCHEMA
 
-__all__ = ["EVAL_SCHEMA", "TRAINING_SCHEMA", "main", "train_expert"]
-
-VALIDATION_SEED = 9_000
-"""Checkpoint selection flies seeds from here up: neither training nor held-out."""
-
-TRAINING_SCHEMA = Schema(
-    "expert/training",
-    (
-        Column("phase", "string", "bc (teacher data), dagger (round k) or ppo"),
-        Column("update", "int64", "round or PPO update index within the phase"),
-        Column("timesteps", "int64", "env steps spent so far in the stage"),
-        Column("in_cone", "float64", "in-cone fraction of the steps flown in this update"),
-        Column("mean_return", "float64", "mean return of the episodes that ended", True),
-        Column("episode_len", "float64", "mean length of the episodes that ended, steps", True),
-        Column("terminations", "int64", "episodes ended by a hard limit (not the time limit)"),
-        Column("safety_violations", "float64", "fraction of steps with a soft-limit violation"),
-        Column("loss", "float64", "BC: imitation MSE; PPO: total loss of the update", True),
-        Column("value_loss", "float64", "PPO value loss", True),
-        Column("approx_kl", "float64", "PPO approximate KL of the update", True),
-        Column("seconds", "float64", "wall-clock seconds since the stage started"),
-    ),
-    target="expert",
-)
-EVAL_SCHEMA = Schema(
-    "expert/eval",
-    (
-        Column("policy", "string", "teacher or expert"),
-        Column("seed", "int64", "held-out env seed"),
-        *FLIGHT_COLUMNS,
-    ),
-    target="expert",
-)
+__all__ = ["main", "train_expert"]
 
 
 @dataclass
@@ -97,7 +68,7 @@ def _flight_stats(flights: list[Flight]) -> dict[str, Any]:
         "in_cone": sum(int(f.trace["in_cone"].sum()) for f in flights) / steps,
         "mean_return": float(np.mean([f.summary["return"] for f in flights])),
         "episode_len": float(np.mean([f.summary["steps"] for f in flights])),
-        "terminations": sum(f.summary["termination"] != "time_limit" for f in flights),
+        "terminations": sum(f.summary["termination"] != TIME_LIMIT for f in flights),
         "safety_violations": sum(f.summary["safety_violations"] for f in flights) / steps,
     }
 
@@ -200,8 +171,9 @@ def warm_start(model, pool: FlightPool, profile: Profile, log: _Log) -> None:
 
 
 # ------------------------------------------------------------ fine-tuning
-def _validation_score(pool: FlightPool, backbone: Backbone, episodes: int) -> float:
-    sorties = [Sortie(seed=VALIDATION_SEED + i, backbone=backbone) for i in range(episodes)]
+def _validation_score(pool: FlightPool, backbone: Backbone, cfg: ExpertConfig) -> float:
+    sorties = [Sortie(seed=cfg.validation_seed + i, backbone=backbone)
+               for i in range(cfg.eval_episodes)]  # fmt: skip
     return float(np.mean([f.summary["in_cone"] for f in pool.map(sorties)]))
 
 
@@ -210,8 +182,7 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
     from stable_baselines3.common.callbacks import BaseCallback
 
     cfg, ppo = profile.expert, profile.expert.ppo
-    episodes = cfg.eval_episodes
-    best = {"score": _validation_score(pool, Backbone.from_policy(model.policy), episodes),
+    best = {"score": _validation_score(pool, Backbone.from_policy(model.policy), cfg),
             "state": copy.deepcopy(model.policy.state_dict()), "at": 0}  # fmt: skip
     base_steps = log.timesteps
     updates_between_checks = max(1, (ppo.timesteps // (ppo.n_steps * cfg.n_envs)) // 6)
@@ -242,7 +213,7 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
                 if done:
                     self.returns.append(info["episode"]["r"])
                     self.lengths.append(info["episode"]["l"])
-                    self.terms += info.get("termination") != "time_limit"
+                    self.terms += info.get("termination") != TIME_LIMIT
             self.bar.update(len(self.locals["dones"]))
             return True
 
@@ -269,7 +240,7 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
             )
 
         def _check(self) -> None:
-            score = _validation_score(pool, Backbone.from_policy(self.model.policy), episodes)
+            score = _validation_score(pool, Backbone.from_policy(self.model.policy), cfg)
             if score > best["score"]:
                 best.update(score=score, state=copy.deepcopy(self.model.policy.state_dict()),
                             at=self.model.num_timesteps)  # fmt: skip
@@ -285,11 +256,11 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
 
 
 # ------------------------------------------------------------- evaluation
-def evaluate(pool: FlightPool, backbone: Backbone, episodes: int) -> pd.DataFrame:
+def held_out_flights(pool: FlightPool, backbone: Backbone, cfg: ExpertConfig) -> pd.DataFrame:
     """Teacher and expert on the same held-out seeds: one row per policy and flight."""
     frames = []
     for name, bb in (("teacher", None), ("expert", backbone)):
-        sorties = [Sortie(seed=HELD_OUT_SEED + i, backbone=bb) for i in range(episodes)]
+        sorties = [Sortie(seed=cfg.held_out_seed + i, backbone=bb) for i in range(cfg.eval_episodes)]
         df = summary_frame(pool.map(sorties)).drop(columns="episode")
         frames.append(df.assign(policy=name))
     return pd.concat(frames, ignore_index=True)[EVAL_SCHEMA.names]
@@ -308,7 +279,7 @@ def train_expert(profile: Profile, out: Path) -> pd.DataFrame:
             warm_start(model, pool, profile, log)
             best = fine_tune(model, pool, profile, log)
             model.policy.load_state_dict(best["state"])
-            evaluation = evaluate(pool, Backbone.from_policy(model.policy), cfg.eval_episodes)
+            evaluation = held_out_flights(pool, Backbone.from_policy(model.policy), cfg)
     finally:
         vec_env.close()
     write_table(log.frame(), out / "training.parquet", TRAINING_SCHEMA)
@@ -331,11 +302,11 @@ def side_by_side(evaluation: pd.DataFrame) -> str:
     ends = evaluation.pivot(index="seed", columns="policy", values="termination")
     lines = ["  seed   teacher  expert"]
     for seed, row in table.iterrows():
-        note = "" if ends.loc[seed, "expert"] == "time_limit" else f"  ({ends.loc[seed, 'expert']})"
+        note = "" if ends.loc[seed, "expert"] == TIME_LIMIT else f"  ({ends.loc[seed, 'expert']})"
         lines.append(f"  {seed}  {row['teacher']:.3f}    {row['expert']:.3f}{note}")
     for name in ("teacher", "expert"):
         col = table[name]
-        early = int((ends[name] != "time_limit").sum())
+        early = int((ends[name] != TIME_LIMIT).sum())
         lines.append(f"held-out in-cone fraction, {name}: mean {col.mean():.3f}, min {col.min():.3f}, "
                      f"max {col.max():.3f}, early ends {early}")  # fmt: skip
     return "\n".join(lines)
@@ -343,8 +314,6 @@ def side_by_side(evaluation: pd.DataFrame) -> str:
 
 def show(out: Path) -> None:
     """Print what a finished stage measured, from its files alone."""
-    from pipeline.artifacts import read_table
-
     evaluation = read_table(out / "eval.parquet", EVAL_SCHEMA)
     training = read_table(out / "training.parquet", TRAINING_SCHEMA)
     print(f"{out}: trained in {training['seconds'].max():.0f} s over "

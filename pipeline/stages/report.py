@@ -16,17 +16,26 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
+from aircraft.trail_env import SAFETY_ENDS
 from pipeline import figures
-from pipeline.artifacts import Column, Schema, atomic_path, read_table, write_table
-from pipeline.cli import TIMING_SCHEMA, StageError, parse_stage_args, run_stage
-from pipeline.config import Profile, ReportConfig
-from pipeline.evaluate import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA, METRICS_SCHEMA
-from pipeline.expert import EVAL_SCHEMA
-from pipeline.label import BALANCE_SCHEMA, JOINT_LABELS, joint_name
+from pipeline.artifacts import atomic_path, read_table, write_table
+from pipeline.cli import StageError, parse_stage_args, run_stage
+from pipeline.concepts import JOINT_LABELS, SPEC, joint_name
+from pipeline.config import Profile, ReportConfig, read_profile
 from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
-from pipeline.train import RUNS_SCHEMA, SPEC, history_schema
+from pipeline.tables import (
+    BALANCE_SCHEMA,
+    CLOSED_LOOP_SCHEMA,
+    EVAL_SCHEMA,
+    FLIGHTS_SCHEMA,
+    METRICS_SCHEMA,
+    RUNS_SCHEMA,
+    SUMMARY_SCHEMA,
+    TIMING_SCHEMA,
+    history_schema,
+)
 
-__all__ = ["SUMMARY_SCHEMA", "Inputs", "closed_loop_table", "load_inputs", "main", "table3", "verdicts"]
+__all__ = ["Inputs", "closed_loop_table", "load_inputs", "main", "table3", "verdicts"]
 
 TABLE3 = (("mse", "test MSE", 4), ("acc_Lead_Lag", "Acc-LL", 3), ("acc_Climb_Dive", "Acc-CD", 3),
           ("alignment", "alignment", 3))  # fmt: skip
@@ -34,25 +43,6 @@ TABLE3 = (("mse", "test MSE", 4), ("acc_Lead_Lag", "Acc-LL", 3), ("acc_Climb_Div
 TABLE4 = (("coverage", 3), ("accepts_per_sample", 1), ("ess", 1), ("fallback_rate", 4),
           ("dist_min", 4), ("dist_median", 3), ("dist_p90", 3))  # fmt: skip
 HEADLINE = ("<!-- headline -->", "<!-- /headline -->")
-TASK_ENDS = ("time_limit", "lost_lead", "fuel")
-"""Flight ends that are task outcomes, not safety events: the in-cone fraction already counts
-the time a flight loses by ending early; every other end is a hard safety limit."""
-SUMMARY_SCHEMA = Schema(
-    "report/summary",
-    (
-        Column("table", "string", "table3, table4, closed_loop or explained"),
-        Column("head", "string", "cbm, capsule, attention, or expert"),
-        Column("row", "string", "baseline, causal, delta (causal - baseline), delta_expert "
-                                "(wrapper - expert, paired by flight) or expert"),
-        Column("metric", "string", "the metrics column summarised"),
-        Column("mean", "float64", "mean over seeds (table3, table4) or flights (closed_loop)"),
-        Column("low", "float64", "lower bound of the t interval (NaN when n < 2)", True),
-        Column("high", "float64", "upper bound of the t interval (NaN when n < 2)", True),
-        Column("n", "int64", "seeds, pairs or flights behind the mean"),
-        Column("p", "float64", "two-sided paired t-test p (delta rows; NaN: no test run)", True),
-    ),
-    target="report",
-)
 
 
 class Inputs(NamedTuple):
@@ -66,6 +56,8 @@ class Inputs(NamedTuple):
     expert_eval: pd.DataFrame
     balance: pd.DataFrame
     timings: pd.DataFrame
+    evaluated: Profile
+    """The profile as the evaluate stage ran it (eval/config.json): the task the flights flew."""
 
 
 def load_inputs(data: Path) -> Inputs:
@@ -86,6 +78,7 @@ def load_inputs(data: Path) -> Inputs:
         read_table(data / "expert" / "eval.parquet", EVAL_SCHEMA),
         read_table(data / "label_balance.parquet", BALANCE_SCHEMA),
         pd.concat(timings, ignore_index=True) if timings else TIMING_SCHEMA.empty(),
+        read_profile(data / "eval" / "config.json", "evaluate"),
     )
 
 
@@ -187,7 +180,7 @@ def _soft(flights: pd.DataFrame) -> str:
 
 def _unsafe(flights: pd.DataFrame) -> float:
     """Share of flights ended by a hard safety limit."""
-    return float((~flights["termination"].isin(TASK_ENDS)).mean())
+    return float(flights["termination"].isin(SAFETY_ENDS).mean())
 
 
 def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> list[str]:
@@ -365,24 +358,30 @@ def _track_flight(inputs: Inputs, cfg: ReportConfig) -> int:
     return int(pool.index[(len(pool) - 1) // 2])
 
 
-def draw(inputs: Inputs, summary: pd.DataFrame, profile: Profile, out: Path) -> int:
+def _warmup_epochs(histories: pd.DataFrame) -> int:
+    """The first epoch with alignment, as the runs logged it."""
+    aligning = histories.loc[histories["aligning"], "epoch"]
+    return int(aligning.min()) if len(aligning) else int(histories["epoch"].max()) + 1
+
+
+def draw(inputs: Inputs, summary: pd.DataFrame, cfg: ReportConfig, out: Path) -> int:
     """Every figure into out/; returns the flight seed of the track figure."""
-    alpha = profile.report.alpha
+    alpha = cfg.alpha
     figures.save(figures.alignment(inputs.metrics, list(SPEC.names), alpha), out / "alignment.png")
     deltas = summary[(summary["table"] == "table3") & (summary["row"] == "delta")]
     figures.save(figures.deltas(deltas, [(m, label) for m, label, _ in TABLE3]), out / "deltas.png")
     panels = [("val_alignment", "alignment"), ("val_mse", "MSE"),
               ("val_acc_Lead_Lag", "Acc-LL"), ("val_acc_Climb_Dive", "Acc-CD")]  # fmt: skip
-    fig = figures.training(inputs.histories, panels, profile.ccwnet.train.warmup_epochs)
+    fig = figures.training(inputs.histories, panels, _warmup_epochs(inputs.histories))
     figures.save(fig, out / "training.png")
     figures.save(figures.phi_mu(inputs.metrics, alpha), out / "phi_mu.png")
-    seed = _track_flight(inputs, profile.report)
+    seed = _track_flight(inputs, cfg)
     shown = inputs.flights[(inputs.flights["regime"] == "causal") & (inputs.flights["flight_seed"] == seed)]
     run_seed = int(shown["seed"].min())
     panels_by_head = {f"{h} causal s{run_seed}": g for h, g in
                       shown[shown["seed"] == run_seed].groupby("head", sort=False)}  # fmt: skip
     figures.save(figures.track(panels_by_head, f"Held-out flight {seed}"), out / "track.png")
-    fig = figures.timeline(panels_by_head, profile.env.cone, list(SPEC.names))
+    fig = figures.timeline(panels_by_head, inputs.evaluated.env.cone, list(SPEC.names))
     figures.save(fig, out / "timeline.png")
     return seed
 
@@ -399,7 +398,7 @@ def build(profile: Profile, data: Path) -> Path:
                          closed_loop_table(inputs.loop, alpha),
                          explained_table(inputs.flights, alpha)], ignore_index=True)  # fmt: skip
     out = data / "report"
-    seed = draw(inputs, summary, profile, out)
+    seed = draw(inputs, summary, profile.report, out)
     write_table(summary, out / "summary.parquet", SUMMARY_SCHEMA)
     text = render(inputs, summary, profile, seed, data)
     with atomic_path(out / "REPORT.md") as tmp:  # the Make target, last
@@ -412,9 +411,10 @@ def render(inputs: Inputs, summary: pd.DataFrame, profile: Profile, track_seed: 
     """REPORT.md's text."""
     cfg = profile.report
     n_seeds = inputs.metrics.groupby(["head", "regime"]).size().min()
+    flown = inputs.evaluated
     ci = f"{1 - cfg.alpha:.0%}"
     parts = [
-        f"# CCW-Net on the extended-trail F-16 expert: profile `{profile.name}`",
+        f"# CCW-Net on the extended-trail F-16 expert: profile `{flown.name}`",
         "",
         f"Generated by `make report` from the parquet files in `{data}` alone. "
         f"Means over {n_seeds} seed(s) per head and regime, ± the half-width of the {ci} t "
@@ -445,7 +445,7 @@ def render(inputs: Inputs, summary: pd.DataFrame, profile: Profile, track_seed: 
         "",
         "![phi_mu](phi_mu.png)",
         "",
-        f"## Closed loop: held-out {profile.env.episode_s:g}-second flights",
+        f"## Closed loop: held-out {flown.env.episode_s:g}-second flights",
         "",
         f"Every wrapped policy and the frozen expert fly the same {inputs.loop['flight_seed'].nunique()} "
         f"held-out flights. In-cone: mean over flights (run seeds averaged per flight) ± {ci} "

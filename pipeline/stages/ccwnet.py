@@ -1,0 +1,112 @@
+"""Stage `ccwnet`: train CCW-Net for every head x regime x seed (`make ccwnet`).
+
+Inputs: rollouts.parquet (the frozen latent Z, the observations X as covariates, the expert's
+action Y) and labels.parquet (the treatment: Lead?, Climb?; the split). Each run trains on the
+train split and logs per-epoch metrics on the validation split, into
+<data>/ccwnet/<head>-<regime>-s<seed>/: model.pt (weights with config and spec), checkpoints,
+history.parquet and config.json. runs.parquet, written last, lists the runs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ccwnet import Dataset, NoOverlapError, TrainConfig, Trainer, held_out_metrics
+from pipeline.artifacts import atomic_path, read_table, write_table
+from pipeline.cli import StageError, parse_stage_args, run_stage
+from pipeline.concepts import SPEC
+from pipeline.config import Profile, write_config
+from pipeline.parallel import imap_jobs
+from pipeline.splits import load_split
+from pipeline.tables import RUNS_SCHEMA, RunKey, history_schema
+
+__all__ = ["main"]
+
+_TEST_METRICS = ("mse", *(f"acc_{p}" for p in SPEC.pair_names), "alignment", "phi_mu")
+
+
+def _train_one(splits: dict[str, Dataset], job: tuple[Path, RunKey, TrainConfig]) -> dict[str, Any]:
+    """One run into its folder; returns its row of runs.parquet."""
+    import torch
+
+    torch.set_num_threads(1)
+    data, key, cfg = job
+    folder = data / "ccwnet" / key.name
+    start = time.perf_counter()
+    trainer = Trainer(SPEC, cfg, splits["train"], splits["val"], checkpoint_dir=folder / "checkpoints")
+    history = pd.DataFrame(trainer.fit())
+    schema = history_schema()
+    for col in schema.columns:
+        if col.name not in history:
+            history[col.name] = np.nan
+    write_table(history[schema.names], folder / "history.parquet", schema)
+    with atomic_path(folder / "config.json") as tmp:
+        tmp.write_text(json.dumps({"run": key.name, "train": asdict(cfg)}, indent=2) + "\n")
+    trainer.save(folder / "model.pt")
+    seconds = time.perf_counter() - start
+    test = held_out_metrics(trainer.model, cfg, splits["train"], splits["test"])
+    last = history.iloc[-1]
+    return {**key._asdict(), "lambda_align": cfg.lambda_align,
+            "path": str(Path("ccwnet") / key.name), "val_mse": float(last["val_mse"]),
+            "val_alignment": float(last["val_alignment"]),
+            **{f"test_{k}": float(test[k]) for k in _TEST_METRICS}, "seconds": seconds}  # fmt: skip
+
+
+def run(profile: Profile, data: Path) -> None:
+    cfg = profile.ccwnet
+    load_split(data)  # fail early, with a clear error, before any worker starts
+    write_config(profile, data / "ccwnet" / "config.json")
+    jobs = []
+    for head in cfg.heads:
+        for regime, lam in cfg.regimes.items():
+            for seed in cfg.seeds:
+                train_cfg = replace(cfg.train, head=head, seed=seed, lambda_align=lam)
+                jobs.append((data, RunKey(head, regime, seed), train_cfg))
+    try:
+        rows = list(imap_jobs(_train_one, jobs, cfg.workers, desc="ccwnet", unit="run",
+                              make_state=load_split, args=(data,)))  # fmt: skip
+    except NoOverlapError as err:
+        raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
+    table = pd.DataFrame(rows)[RUNS_SCHEMA.names]
+    write_table(table, data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
+    summary = table.groupby(["head", "regime"])[[f"test_{k}" for k in _TEST_METRICS]].mean()
+    print(f"ccwnet: {len(table)} runs -> {data / 'ccwnet' / 'runs.parquet'}")
+    print(summary.round(4).to_string())
+
+
+def show(data: Path) -> None:
+    """Print the test-split figures of a finished stage, from runs.parquet alone."""
+    table = read_table(data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
+    cols = [f"test_{k}" for k in _TEST_METRICS]
+    grouped = table.groupby(["head", "regime"])[cols]
+    mean, std = grouped.mean(), grouped.std(ddof=1)
+    print(f"{data / 'ccwnet'}: {len(table)} runs, test split, mean (sd over seeds)")
+    print(f"  {'head':9s} {'regime':8s} " + " ".join(f"{c[5:]:>19s}" for c in cols))
+    for (head, regime), row in mean.iterrows():
+        sd = std.loc[(head, regime)]
+        cells = " ".join(f"{row[c]:10.4f} ({sd[c]:.4f})" for c in cols)
+        print(f"  {head:9s} {regime:8s} {cells}")
+    print(f"  training: {table['seconds'].sum() / 60:.1f} min of run time over all runs")
+
+
+def main(argv: list[str] | None = None) -> None:
+    profile, data, args = parse_stage_args(
+        __doc__.splitlines()[0],
+        argv,
+        lambda p: p.add_argument("--show", action="store_true", help="print the saved figures"),
+    )
+    if args.show:
+        run_stage("ccwnet", lambda: show(data))
+    else:
+        run_stage("ccwnet", lambda: run(profile, data), data)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""Stage `rollouts`: fly the frozen expert and log every agent step (`make rollouts`).
+
+Episode e is flown with env seed `rollouts.seed + e`, across processes, and written in episode
+order, one row group per batch, to <data>/rollouts.parquet (renamed into place when complete).
+Each row is one agent step t: the observation X the expert saw, its latent Z and its action Y,
+the state of both aircraft and the trail geometry at t, then the reward and end flags of the
+transition that followed. With `action_noise` > 0 the flown action `a_*` is Y plus Gaussian
+noise (for coverage of nearby states); `y_*` is always the expert's own action.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pandas as pd
+from tqdm import tqdm
+
+from pipeline.artifacts import TableWriter, require
+from pipeline.backbone import Backbone
+from pipeline.cli import StageError, parse_stage_args, run_stage
+from pipeline.config import Profile, read_profile, write_config
+from pipeline.flights import FlightPool, Sortie
+from pipeline.tables import episode_frame, rollout_schema
+
+__all__ = ["collect", "main"]
+
+
+def collect(
+    profile: Profile, backbone: Backbone, path: Path, workers: int | None = None
+) -> int:
+    """Fly and log episodes until profile.rollouts.samples rows; returns the rows written.
+
+    profile.env is the task the expert was trained on; the seeds stay below the expert's
+    validation and held-out seeds.
+    """
+    cfg = profile.rollouts
+    schema = rollout_schema(backbone.latent_dim)
+    workers = workers or cfg.n_workers
+    batch = cfg.episodes_per_batch
+    reserved = min(profile.expert.validation_seed, profile.expert.held_out_seed)
+    episode, rows = 0, 0
+    with (
+        FlightPool(profile.env, workers) as pool,
+        TableWriter(path, schema) as writer,
+        tqdm(total=cfg.samples, desc="rollouts", unit="sample") as bar,
+    ):
+        while rows < cfg.samples:
+            if cfg.seed + episode + batch > reserved:
+                raise StageError(f"rollout seeds would reach the expert's validation or held-out "
+                                 f"seeds ({reserved})")  # fmt: skip
+            sorties = [
+                Sortie(seed=cfg.seed + e, backbone=backbone, noise=cfg.action_noise, episode=e)
+                for e in range(episode, episode + batch)
+            ]
+            frames = []
+            for flight in pool.map(sorties):
+                if rows >= cfg.samples:
+                    break
+                frames.append(episode_frame(flight))
+                rows += len(frames[-1])
+                bar.update(len(frames[-1]))
+            writer.write(pd.concat(frames, ignore_index=True))
+            episode += batch
+    return rows
+
+
+def run(profile: Profile, data: Path) -> None:
+    policy = require(data / "expert" / "policy.zip", "expert")
+    # The task and the seeds the expert stage used, as it recorded them.
+    trained = read_profile(data / "expert" / "config.json", "expert")
+    resolved = replace(profile, env=trained.env, expert=trained.expert)
+    backbone = Backbone.load(policy)
+    write_config(resolved, data / "rollouts.json")
+    start = time.perf_counter()
+    rows = collect(resolved, backbone, data / "rollouts.parquet")
+    seconds = time.perf_counter() - start
+    print(
+        f"rollouts: {rows} samples in {seconds:.1f} s ({rows / seconds:.0f} samples/s, "
+        f"{profile.rollouts.n_workers} workers) -> {data / 'rollouts.parquet'}"
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    profile, data, _ = parse_stage_args(__doc__.splitlines()[0], argv)
+    run_stage("rollouts", lambda: run(profile, data), data)
+
+
+if __name__ == "__main__":
+    main()

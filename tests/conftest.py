@@ -1,0 +1,47 @@
+"""Shared fixtures: one smoke-profile chain (`make all PROFILE=smoke`) in a copy of the project."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).parents[1]
+VENV = Path(sys.prefix)
+_SKIP = {".git", ".venv", "__pycache__", ".pytest_cache", ".ruff_cache"}
+
+
+def copy_project(dest: Path) -> Path:
+    """The project's sources (no venv, no artifacts) copied to dest, file times kept."""
+
+    def ignore(folder, names):
+        skip = {n for n in names if n in _SKIP or n.endswith(".egg-info")}
+        if Path(folder).resolve() == (ROOT / "data").resolve():
+            skip |= {n for n in names if n != "README.md"}
+        return skip
+
+    shutil.copytree(ROOT, dest, ignore=ignore)
+    return dest
+
+
+def make(project: Path, *args: str) -> subprocess.CompletedProcess:
+    """make in the copy, with this interpreter's venv taken as built (never reinstalled)."""
+    cmd = ["make", "-C", str(project), f"VENV={VENV}", "-o", f"{VENV}/.installed",
+           "PROFILE=smoke", *args]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="session")
+def project(tmp_path_factory) -> Path:
+    """A copy of the project in which `make all PROFILE=smoke` has run."""
+    copy = copy_project(tmp_path_factory.mktemp("project") / "ccw")
+    done = make(copy, "all")
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    (copy / "make_all.log").write_text(done.stdout)
+    return copy
+
+
+@pytest.fixture(scope="session")
+def smoke(project) -> Path:
+    return project / "data" / "smoke"
