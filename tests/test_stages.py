@@ -346,7 +346,10 @@ def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
     data = tmp_path / "smoke"
     shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("eval", "report"))
     cmd = [sys.executable, "-m", "pipeline.stages.evaluate", "--profile", "smoke", "--data", str(data)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # SIGINT at its default, even when the suite itself runs in the background (where the
+    # shell starts it ignored, and Python then installs no KeyboardInterrupt handler).
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     seen, deadline = b"", time.monotonic() + 120
     while b"evaluate: flights" not in seen and time.monotonic() < deadline:
         chunk = os.read(proc.stderr.fileno(), 4096)  # wait until the flights have started
