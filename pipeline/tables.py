@@ -29,6 +29,7 @@ __all__ = [
     "FLIGHT_COLUMNS",
     "LABEL_SCHEMA",
     "METRICS_SCHEMA",
+    "POSITION_COLUMNS",
     "RUNS_SCHEMA",
     "SPLITS",
     "SUMMARY_SCHEMA",

@@ -24,7 +24,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from aircraft.trail_env import ACTION_NAMES, TrailConfig
+from aircraft.trail_env import ACTION_NAMES
 from ccwnet import Dataset, Explanation, explain, final_references, held_out_metrics, load_model
 from pipeline.artifacts import read_table, require, write_table
 from pipeline.backbone import Backbone
@@ -59,10 +59,10 @@ def run_keys(runs: pd.DataFrame) -> list[RunKey]:
 
 
 def closed_loop(
-    env: TrailConfig, data: Path, runs: pd.DataFrame, seeds: list[int], profile: Profile
+    profile: Profile, data: Path, runs: pd.DataFrame, seeds: list[int]
 ) -> tuple[pd.DataFrame, Kept]:
-    """Every wrapped policy and the expert on the same held-out flights; also the flights of
-    the runs to explain (seeds in profile.evaluate.explain_seeds)."""
+    """Every wrapped policy and the expert on the same held-out flights, in profile.env; also
+    the flights of the runs to explain (seeds in profile.evaluate.explain_seeds)."""
     backbone = Backbone.load(require(data / "expert" / "policy.zip", "expert"))
     pilots: dict[RunKey, Pilot] = {EXPERT_RUN: backbone}
     for key, path in zip(run_keys(runs), runs["path"], strict=True):
@@ -70,7 +70,7 @@ def closed_loop(
     jobs = [(key, seed) for key in pilots for seed in seeds]
     explained = set(profile.evaluate.explain_seeds)
     rows, kept = [], {}
-    with FlightPool(env, profile.evaluate.workers) as pool:
+    with FlightPool(profile.env, profile.evaluate.workers) as pool:
         flights = pool.map(Sortie(seed=seed, backbone=pilots[key]) for key, seed in jobs)
         bar = tqdm(flights, total=len(jobs), desc="evaluate: flights", unit="flight")
         for (key, seed), flight in zip(jobs, bar, strict=True):
@@ -171,7 +171,7 @@ def run(profile: Profile, data: Path) -> None:
     load_split(data)  # fail early, with a clear error, before any flight
     resolved, seeds = resolve(profile, data)
     out = data / "eval"
-    loop, kept = closed_loop(resolved.env, data, runs, seeds, resolved)
+    loop, kept = closed_loop(resolved, data, runs, seeds)
     metrics, flights = offline(data, runs, kept, seeds, resolved)
     write_config(resolved, out / "config.json")
     write_table(loop, out / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
