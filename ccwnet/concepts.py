@@ -70,6 +70,6 @@ class ConceptSpec:
 
     def to_active(self, per_pair: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
         """(B, P, ...) values per pair -> (B, J, ...): on each pair's active block, 0 on the other."""
-        mask = self.active_mask(treatment).view(*treatment.shape[:1], self.num_concepts,
-                                                *([1] * (per_pair.dim() - 2)))  # fmt: skip
+        mask = self.active_mask(treatment)
+        mask = mask.view(*mask.shape, *([1] * (per_pair.dim() - 2)))
         return torch.where(mask, per_pair[:, self.block_pairs], 0.0)

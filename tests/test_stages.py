@@ -363,7 +363,7 @@ def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
     assert not [p for p in left if p.suffix in (".parquet", ".tmp")], left
 
 
-def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke):
+def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke, tmp_path):
     """evaluate and report read the task, the held-out seeds and the lead rule from what the
     expert and labels stages recorded, not from the profile they are run with now."""
     from dataclasses import replace
@@ -380,6 +380,11 @@ def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke):
     inputs = report.load_inputs(smoke)
     assert inputs.evaluated.env == SMOKE.env
     assert report._warmup_epochs(inputs.histories) == SMOKE.ccwnet.train.warmup_epochs
+    # The report built under the other profile still tells the flights as they were flown.
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data)
+    text = report.build(replace(other, name="other"), data).read_text()
+    assert "profile `smoke`" in text and f"held-out {SMOKE.env.episode_s:g}-second flights" in text
 
 
 def test_make_venv_needs_python_3_11(tmp_path):
