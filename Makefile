@@ -8,11 +8,34 @@ MAKEFLAGS += --warn-undefined-variables --no-builtin-rules
 # A Python 3.11 to build the venv with: python3.11 if on PATH, else python3 (checked below).
 PYTHON_BOOT ?= $(shell command -v python3.11 2>/dev/null || echo python3)
 ## Variables: PROFILE (smoke|default|paper), TORCH_SPEC (the CPU torch wheel installed first)
+PROFILES := smoke default paper
 PROFILE ?= default
 TORCH_SPEC ?= torch==2.13.0
 VENV := .venv
 PY := $(VENV)/bin/python
+
+# PROFILE must be exactly one known name: data/$(PROFILE) is what `clean` deletes.
+ifneq ("$(PROFILE)","$(firstword $(filter $(PROFILES),$(PROFILE)))")
+$(error PROFILE='$(PROFILE)' is not a profile; use one of: $(PROFILES))
+endif
+ifeq ($(PROFILE),)
+$(error PROFILE is empty; use one of: $(PROFILES))
+endif
 DATA := data/$(PROFILE)
+
+# Provenance stamps (pipeline/provenance.py): each stage's settings, code and library versions.
+# They are refreshed (rewritten only when their content changes) before Make plans, so that a
+# stage whose settings or code changed is out of date; `make -n` plans with them too.
+STAMP = $(DATA)/provenance/$(1).json
+PIPELINE_GOALS := all expert rollouts labels ccwnet evaluate report data/%
+ifneq ($(filter $(PIPELINE_GOALS),$(MAKECMDGOALS)),)
+ifneq ($(wildcard $(PY)),)
+STAMPED := $(shell $(PY) -m pipeline.provenance --profile $(PROFILE) --data $(DATA) 2>&1 || echo FAILED)
+ifneq ($(filter FAILED,$(STAMPED)),)
+$(error provenance stamps could not be written: $(filter-out FAILED,$(STAMPED)))
+endif
+endif
+endif
 
 EXPERT := $(DATA)/expert/policy.zip
 ROLLOUTS := $(DATA)/rollouts.parquet
@@ -20,7 +43,7 @@ LABELS := $(DATA)/labels.parquet
 CCWNET := $(DATA)/ccwnet/runs.parquet
 EVALUATE := $(DATA)/eval/metrics.parquet
 REPORT := $(DATA)/report/REPORT.md
-STAGE = $(PY) -m pipeline.stages.$(1) --profile $(PROFILE) --data $(DATA)
+STAGE = $(PY) -m pipeline.stages $(1) --profile $(PROFILE) --data $(DATA)
 
 .PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet evaluate report
 
@@ -40,30 +63,34 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels -> ccwnet -> evaluate -> report
-	@$(PY) -m pipeline.stages.report --profile $(PROFILE) --data $(DATA) --show
+	@$(call STAGE,report) --show
+
+# A stamp the refresh above could not write yet (no venv when Make started).
+$(DATA)/provenance/%.json: | $(VENV)/.installed
+	$(PY) -m pipeline.provenance --profile $(PROFILE) --data $(DATA) --stage $*
 
 expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the teacher, then PPO
-$(EXPERT): | $(VENV)/.installed
+$(EXPERT): $(call STAMP,expert) | $(VENV)/.installed
 	$(call STAGE,expert)
 
 rollouts: $(ROLLOUTS) ## Fly the frozen expert and log every step to rollouts.parquet
-$(ROLLOUTS): $(EXPERT) | $(VENV)/.installed
+$(ROLLOUTS): $(EXPERT) $(call STAMP,rollouts) | $(VENV)/.installed
 	$(call STAGE,rollouts)
 
 labels: $(LABELS) ## Label Lead/Lag and Climb/Dive from geometry; split by episode
-$(LABELS): $(ROLLOUTS) | $(VENV)/.installed
+$(LABELS): $(ROLLOUTS) $(call STAMP,labels) | $(VENV)/.installed
 	$(call STAGE,labels)
 
 ccwnet: $(CCWNET) ## Train CCW-Net: every head x regime (baseline, causal) x seed
-$(CCWNET): $(ROLLOUTS) $(LABELS) | $(VENV)/.installed
+$(CCWNET): $(ROLLOUTS) $(LABELS) $(call STAMP,ccwnet) | $(VENV)/.installed
 	$(call STAGE,ccwnet)
 
 evaluate: $(EVALUATE) ## Test metrics of every run; closed-loop flights against the expert, explained
-$(EVALUATE): $(CCWNET) $(EXPERT) | $(VENV)/.installed
+$(EVALUATE): $(CCWNET) $(EXPERT) $(LABELS) $(call STAMP,evaluate) | $(VENV)/.installed
 	$(call STAGE,evaluate)
 
 report: $(REPORT) ## REPORT.md and figures from the parquet files alone (tables 3-4, closed loop, H1-H4)
-$(REPORT): $(EVALUATE) | $(VENV)/.installed
+$(REPORT): $(EVALUATE) $(call STAMP,report) | $(VENV)/.installed
 	$(call STAGE,report)
 
 test: $(VENV)/.installed ## Run the whole test suite
@@ -83,5 +110,5 @@ bench: $(VENV)/.installed ## Env vs bare JSBSim; rollout samples/s, parallel eff
 teacher-eval: $(VENV)/.installed ## Teacher's in-cone fraction over 20 seeded 2-minute flights
 	$(PY) -m aircraft.teacher_eval --episodes 20
 
-clean: ## Remove the artifacts of PROFILE
-	rm -rf $(DATA)
+clean: ## Remove the artifacts of PROFILE (data/<PROFILE>/ only)
+	rm -rf -- data/$(filter $(PROFILES),$(PROFILE))/

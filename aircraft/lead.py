@@ -59,6 +59,11 @@ def _check(cond: bool, index: int, message: str) -> None:
         raise ValueError(f"lead_plan[{index}]: {message}")
 
 
+def _number(value: object) -> bool:
+    """A finite real number (a bool or a string is not one)."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def parse_plan(plan: Iterable[Segment | Mapping]) -> tuple[Segment, ...]:
     """Validate a plan and resolve reversals; ValueError names the bad segment and why."""
     segments: list[Segment] = []
@@ -74,17 +79,18 @@ def parse_plan(plan: Iterable[Segment | Mapping]) -> tuple[Segment, ...]:
             raise ValueError(
                 f"lead_plan[{i}]: expected a Segment or a dict, got {type(item).__name__}"
             )
-        _check(seg.kind in KINDS, i, f"unknown maneuver {seg.kind!r}; known: {', '.join(KINDS)}")
-        _check(
-            isinstance(seg.duration_s, int | float) and math.isfinite(seg.duration_s)
-            and seg.duration_s > 0, i, f"duration_s must be a positive number, got {seg.duration_s!r}",
-        )  # fmt: skip
-        _check(0.0 <= seg.bank_deg <= MAX_BANK_DEG, i, f"bank_deg must be in [0, {MAX_BANK_DEG}]")
-        _check(
-            0.0 <= seg.gamma_deg <= MAX_GAMMA_DEG, i, f"gamma_deg must be in [0, {MAX_GAMMA_DEG}]"
-        )
-        _check(seg.direction in ("left", "right"), i, "direction must be 'left' or 'right'")
-        _check(seg.alt_change_ft is None or seg.alt_change_ft > 0, i, "alt_change_ft must be > 0")
+        _check(isinstance(seg.kind, str) and seg.kind in KINDS, i,
+               f"unknown maneuver {seg.kind!r}; known: {', '.join(KINDS)}")  # fmt: skip
+        _check(_number(seg.duration_s) and seg.duration_s > 0, i,
+               f"duration_s must be a positive number, got {seg.duration_s!r}")  # fmt: skip
+        _check(_number(seg.bank_deg) and 0.0 <= seg.bank_deg <= MAX_BANK_DEG, i,
+               f"bank_deg must be a number in [0, {MAX_BANK_DEG}], got {seg.bank_deg!r}")  # fmt: skip
+        _check(_number(seg.gamma_deg) and 0.0 <= seg.gamma_deg <= MAX_GAMMA_DEG, i,
+               f"gamma_deg must be a number in [0, {MAX_GAMMA_DEG}], got {seg.gamma_deg!r}")  # fmt: skip
+        _check(isinstance(seg.direction, str) and seg.direction in ("left", "right"), i,
+               f"direction must be 'left' or 'right', got {seg.direction!r}")  # fmt: skip
+        _check(seg.alt_change_ft is None or (_number(seg.alt_change_ft) and seg.alt_change_ft > 0),
+               i, f"alt_change_ft must be a number > 0 or None, got {seg.alt_change_ft!r}")  # fmt: skip
         if seg.kind == "reversal":
             previous = next((s for s in reversed(segments) if s.kind in _TURNING), None)
             _check(previous is not None, i, "a reversal needs an earlier turn to reverse")

@@ -15,6 +15,7 @@ from aircraft.geometry import Cone, aspect_deg, band_excursion, flight_path_rad,
 from aircraft.lead import LeadAutopilot, PlanConfig, Segment, parse_plan, random_plan
 
 __all__ = [
+    "ACTION_BOUNDS",
     "ACTION_NAMES",
     "EPISODE_ENDS",
     "OBSERVATIONS",
@@ -35,6 +36,8 @@ FT_PER_RAD_LAT = 20_925_646.0  # WGS84 equatorial radius, ft: placement only, me
 
 ACTION_NAMES = ("pitch", "roll")
 """The two action channels: load-factor and roll-rate target increments, in [-1, 1]."""
+ACTION_BOUNDS = (-1.0, 1.0)
+"""Every action channel's range (the action space is a Box of these)."""
 
 
 class Observation(NamedTuple):
@@ -254,7 +257,8 @@ class TrailEnv(gym.Env):
     terminations `lost_lead` (range > 6,000 ft) and `fuel` (TASK_ENDS), and the SAFETY_ENDS
     `ground`, `collision` (range < 100 ft), `over_g` (load factor outside -4..10 g), `alpha`
     (> 40 deg), `nonfinite` (NaN or inf in the state: the observation is zeroed) and
-    `sim_stopped` (JSBSim refused to run on).
+    `sim_stopped` (JSBSim refused to run on). Stepping an ended episode (or before the first
+    reset) raises RuntimeError: call reset().
 
     ## Info
 
@@ -276,13 +280,14 @@ class TrailEnv(gym.Env):
         self.user_plan = None if lead_plan is None else parse_plan(lead_plan)
         self.observation_names = OBSERVATION_NAMES
         self.render_mode = render_mode
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = gym.spaces.Box(*ACTION_BOUNDS, (len(ACTION_NAMES),), np.float32)
         self.observation_space = gym.spaces.Box(
             -np.inf, np.inf, (len(OBSERVATION_NAMES),), np.float32
         )
         self.lead = F16(self.config.sim_hz, LEAD_GAINS)
         self.chase = F16(self.config.sim_hz)
         self.plan: tuple[Segment, ...] = ()
+        self._ended: str | None = "no episode has started"
         self.autopilot: LeadAutopilot | None = None
 
     # ---------------------------------------------------------------- reset
@@ -323,6 +328,7 @@ class TrailEnv(gym.Env):
         self.autopilot.reset(lead_ic.alt_ft)
         self.frame = self.lead.local_frame()
         self.steps = 0
+        self._ended = None
         self.nz_cmd, self.p_cmd = 1.0, 0.0
         self.chase.set_rate_targets(self.nz_cmd, self.p_cmd)
         self._set_lead_targets()
@@ -332,6 +338,8 @@ class TrailEnv(gym.Env):
 
     # ----------------------------------------------------------------- step
     def step(self, action):
+        if self._ended is not None:
+            raise RuntimeError(f"TrailEnv.step: {self._ended}; call reset() before stepping")
         cfg = self.config
         a_nz, a_p = np.asarray(action, dtype=float).reshape(2).tolist()
         if not (math.isfinite(a_nz) and math.isfinite(a_p)):
@@ -365,6 +373,8 @@ class TrailEnv(gym.Env):
             info["termination"] = termination
         elif truncated:
             info["termination"] = TIME_LIMIT
+        if "termination" in info:
+            self._ended = f"the episode has ended ({info['termination']})"
         return obs, float(reward), termination is not None, truncated, info
 
     # -------------------------------------------------------------- helpers

@@ -28,6 +28,7 @@ from ccwnet.train import (
     final_references,
     held_out_metrics,
     load_model,
+    read_identity,
 )
 
 __all__ = [
@@ -51,4 +52,5 @@ __all__ = [
     "held_out_metrics",
     "interventional_effects",
     "load_model",
+    "read_identity",
 ]

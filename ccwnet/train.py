@@ -13,6 +13,8 @@ refresh the same references, so that both regimes report alignment the same way.
 from __future__ import annotations
 
 import copy
+import json
+import pickle
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -327,13 +329,19 @@ class Trainer:
             out["train_phi_mu"] = float(self.targets.phi_mu.mean())
         return out
 
-    def save(self, path: Path) -> None:
-        """Weights with their config and spec, written atomically."""
+    def save(self, path: Path, identity: dict[str, Any] | None = None) -> None:
+        """Weights with their config, spec and history, and `identity` (plain data saying what
+        the model is, e.g. its run and the data it was trained on), written atomically.
+
+        Everything but the tensors is plain data, so that `load_model` reads it with
+        `weights_only=True`: a model file can never run code on load.
+        """
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
-        torch.save({"config": asdict(self.cfg), "spec": self.spec.pairs,
-                    "model": self.model.settings, "state_dict": self.model.state_dict(),
-                    "history": self.history}, tmp)  # fmt: skip
+        plain = json.loads(json.dumps({"config": asdict(self.cfg), "spec": self.spec.pairs,
+                                       "model": self.model.settings, "history": self.history,
+                                       "identity": identity or {}}, default=float))  # fmt: skip
+        torch.save({**plain, "state_dict": self.model.state_dict()}, tmp)
         tmp.replace(path)
 
 
@@ -463,14 +471,36 @@ def held_out_metrics(
                     generator=torch.Generator(device=device).manual_seed(cfg.seed))  # fmt: skip
 
 
+def _load(path: Path | str, device: str = "cpu") -> dict[str, Any]:
+    """A file saved by Trainer.save: tensors and plain data only (weights_only), or ValueError."""
+    try:
+        saved = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(f"{path}: holds objects other than tensors and plain data; refused, "
+                         f"since loading them could run code") from None  # fmt: skip
+    except Exception as err:  # a damaged file fails in torch's own way
+        raise ValueError(f"{path}: not a complete model file ({type(err).__name__})") from None
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: not a CCW-Net model saved by Trainer.save")
+    return saved
+
+
+def read_identity(path: Path | str) -> dict[str, Any]:
+    """The identity a model file was saved with (see Trainer.save); {} if none."""
+    identity = _load(path).get("identity", {})
+    return identity if isinstance(identity, dict) else {}
+
+
 def load_model(path: Path | str, device: str = "cpu") -> tuple[CCWNet, TrainConfig]:
-    """A CCWNet saved by Trainer.save, in eval mode, with its TrainConfig."""
-    saved = torch.load(path, map_location=device, weights_only=False)
+    """A CCWNet saved by Trainer.save, in eval mode, with its TrainConfig (ValueError if the
+    file is damaged, not a model, or holds anything that loading could execute)."""
+    saved = _load(path, device)
     try:
         cfg = TrainConfig(**{k: tuple(v) if k == "hidden" else v for k, v in saved["config"].items()})
         settings = {**saved["model"], "hidden": tuple(saved["model"]["hidden"])}
         model = CCWNet(spec=ConceptSpec(pairs=saved["spec"]), **settings)
         model.load_state_dict(saved["state_dict"])
-    except (KeyError, TypeError, RuntimeError) as err:
-        raise ValueError(f"{path}: not a CCW-Net model saved by Trainer.save ({err})") from None
+    except (KeyError, TypeError, RuntimeError, ValueError) as err:
+        raise ValueError(f"{path}: not a CCW-Net model saved by Trainer.save "
+                         f"({type(err).__name__})") from None  # fmt: skip
     return model.to(device).eval(), cfg

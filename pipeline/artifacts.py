@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -24,8 +26,12 @@ __all__ = [
     "Schema",
     "TableWriter",
     "atomic_path",
+    "leftovers",
     "read_table",
+    "reading",
+    "replaced",
     "require",
+    "staged_folder",
     "write_table",
 ]
 
@@ -40,7 +46,23 @@ _ARROW_TYPES = {
 
 
 class ArtifactError(Exception):
-    """A missing, incomplete or malformed artifact; the message is one line for the user."""
+    """A missing, incomplete or malformed artifact; the message is one line for the user.
+
+    `target` is the stage (Make target) that makes the file. The stage runner names the command
+    that remakes it and marks that stage out of date, so that the command really remakes it.
+    """
+
+    def __init__(self, path: Path | str, problem: str, target: str = "", missing: bool = False):
+        self.path, self.problem, self.target, self.missing = Path(path), problem, target, missing
+        super().__init__(self.line())
+
+    def line(self, command: str | None = None) -> str:
+        """The message, naming `command` (default `make <target>`) as the remedy."""
+        if not self.target:
+            return f"{self.path}: {self.problem}"
+        command = command or f"make {self.target}"
+        verb = "make it" if self.missing else "remake it"
+        return f"{self.path}: {self.problem} ({verb}: {command})"
 
 
 @dataclass(frozen=True)
@@ -53,10 +75,14 @@ class Column:
     doc: str = ""
     nullable: bool = False
     """Whether NaN / null may appear."""
+    values: tuple[str, ...] | None = None
+    """The allowed values of a categorical (string) column; None: any."""
 
     def __post_init__(self) -> None:
         if self.dtype not in _ARROW_TYPES:
             raise ValueError(f"column {self.name}: unknown dtype {self.dtype!r}")
+        if self.values is not None and self.dtype != "string":
+            raise ValueError(f"column {self.name}: allowed values need a string column")
 
 
 @dataclass(frozen=True)
@@ -66,6 +92,8 @@ class Schema:
     name: str
     columns: tuple[Column, ...]
     target: str = ""
+    nonempty: bool = False
+    """Whether a table without rows is malformed (a table every later stage needs rows of)."""
 
     @property
     def names(self) -> list[str]:
@@ -85,23 +113,36 @@ class Schema:
         return pa.Table.from_pandas(df[self.names], schema=self.arrow, preserve_index=False)
 
     def check(self, df: pd.DataFrame, path: Path | str) -> None:
-        """Raise ArtifactError naming the first missing, mistyped or NaN-holding column."""
+        """Raise ArtifactError naming the first column that is missing, mistyped, holds NaN or
+        inf where none may be, or a value outside its allowed ones; or the empty table."""
+        if self.nonempty and len(df) == 0:
+            raise ArtifactError(path, "has no rows", self.target)
         for col in self.columns:
             if col.name not in df.columns:
-                raise ArtifactError(f"{path}: missing column '{col.name}'{self._remake()}")
-            series = df[col.name]
-            if not _dtype_fits(series, col.dtype):
-                raise ArtifactError(
-                    f"{path}: column '{col.name}' is {series.dtype}, expected {col.dtype}"
-                    f"{self._remake()}"
-                )
-            if not col.nullable and bool(series.isna().any()):
-                raise ArtifactError(
-                    f"{path}: column '{col.name}' holds NaN/null where none may be{self._remake()}"
-                )
+                raise ArtifactError(path, f"missing column '{col.name}'", self.target)
+            problem = _column_problem(df[col.name], col)
+            if problem:
+                raise ArtifactError(path, f"column '{col.name}' {problem}", self.target)
 
-    def _remake(self) -> str:
-        return f" (remake it: make {self.target})" if self.target else ""
+    def select(self, names: Sequence[str]) -> Schema:
+        """The schema of just these columns."""
+        cols = tuple(c for c in self.columns if c.name in set(names))
+        return Schema(self.name, cols, self.target, self.nonempty)
+
+
+def _column_problem(series: pd.Series, col: Column) -> str:
+    """What is wrong with a column's data, or ''."""
+    if not _dtype_fits(series, col.dtype):
+        return f"is {series.dtype}, expected {col.dtype}"
+    if not col.nullable and bool(series.isna().any()):
+        return "holds NaN/null where none may be"
+    if col.dtype.startswith("float") and bool(np.isinf(series.to_numpy(dtype=np.float64)).any()):
+        return "holds inf"
+    if col.values is not None:
+        bad = sorted(set(series.dropna().unique()) - set(col.values))
+        if bad:
+            return f"holds {bad[0]!r}, not one of {', '.join(col.values)}"
+    return ""
 
 
 def _dtype_fits(series: pd.Series, dtype: str) -> bool:
@@ -115,19 +156,79 @@ def _dtype_fits(series: pd.Series, dtype: str) -> bool:
     return pd.api.types.is_string_dtype(kind) or pd.api.types.is_object_dtype(kind)
 
 
+_REPLACED: list[Path] = []  # the files and folders this process has renamed into place
+
+
+def replaced() -> list[Path]:
+    """Every output this process has put in place so far (to say what an interrupt left)."""
+    return list(_REPLACED)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _user_mode() -> int:
+    """The mode a plain new file gets under this process's umask (mkstemp's is 0600)."""
+    return 0o666 & ~_umask()
+
+
+def _temporary(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    os.chmod(name, _user_mode())
+    return Path(name)
+
+
+def leftovers(path: Path | str) -> list[Path]:
+    """What interrupted writes of path left beside it: temporary files (atomic_path,
+    TableWriter) and staging or superseded folders (staged_folder)."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    return sorted(p for kind in ("tmp", "staging", "old")
+                  for p in path.parent.glob(f".{path.name}.*.{kind}"))  # fmt: skip
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path | str) -> Iterator[Path]:
     """Yield a temporary sibling of path; on success rename it to path, on failure delete it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
+    tmp = _temporary(path)
     try:
         yield tmp
         os.replace(tmp, path)
+        _REPLACED.append(path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def staged_folder(folder: Path | str) -> Iterator[Path]:
+    """Yield an empty staging folder beside `folder`; on success it replaces `folder` whole.
+
+    A stage whose outputs are a folder of files writes them all here, so that an interrupted
+    run leaves the folder as it was before the run, not half old and half new.
+    """
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    for stale in leftovers(folder):
+        shutil.rmtree(stale, ignore_errors=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".staging", dir=folder.parent))
+    os.chmod(stage, 0o777 & ~_umask())
+    try:
+        yield stage
+        old = folder.with_name(f".{folder.name}.{stage.name.split('.')[-2]}.old")
+        if folder.exists():
+            os.replace(folder, old)
+        os.replace(stage, folder)
+        _REPLACED.append(folder)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def write_table(df: pd.DataFrame, path: Path | str, schema: Schema) -> None:
@@ -146,10 +247,7 @@ class TableWriter:
 
     def __init__(self, path: Path | str, schema: Schema) -> None:
         self.path, self.schema, self.rows = Path(path), schema, 0
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        os.close(fd)
-        self._tmp = Path(name)
+        self._tmp = _temporary(self.path)
         self._writer = pq.ParquetWriter(self._tmp, schema.arrow)
 
     def write(self, df: pd.DataFrame) -> None:
@@ -164,7 +262,10 @@ class TableWriter:
         try:
             self._writer.close()
             if exc_type is None:
+                if self.schema.nonempty and self.rows == 0:
+                    raise ArtifactError(self.path, "would have no rows; nothing was written")
                 os.replace(self._tmp, self.path)
+                _REPLACED.append(self.path)
         finally:
             self._tmp.unlink(missing_ok=True)
 
@@ -173,26 +274,33 @@ def require(path: Path | str, target: str) -> Path:
     """path, or ArtifactError naming the Make target that makes it."""
     path = Path(path)
     if not path.is_file():
-        raise ArtifactError(f"{path}: not found (make {target} creates it)")
+        raise ArtifactError(path, "not found", target, missing=True)
     return path
+
+
+@contextlib.contextmanager
+def reading(path: Path | str, target: str, what: str) -> Iterator[Path]:
+    """Open-and-parse a file inside this block: any failure to read it becomes one ArtifactError
+    ("not a complete <what>") naming the target that remakes it."""
+    path = require(path, target)
+    try:
+        yield path
+    except ArtifactError:
+        raise
+    except Exception as err:  # a damaged file fails in its reader's own way
+        raise ArtifactError(path, f"not a complete {what} ({type(err).__name__})", target) from None
 
 
 def read_table(
     path: Path | str, schema: Schema, columns: Sequence[str] | None = None
 ) -> pd.DataFrame:
     """The table at path, checked against schema (all columns, or just `columns`)."""
-    path = require(path, schema.target)
-    try:
+    wanted = list(columns) if columns is not None else schema.names
+    with reading(path, schema.target, "parquet file") as path:
         names = pq.read_schema(path).names
-        wanted = list(columns) if columns is not None else schema.names
         missing = [c for c in wanted if c not in names]
         if missing:
-            raise ArtifactError(f"{path}: missing column '{missing[0]}'{schema._remake()}")
+            raise ArtifactError(path, f"missing column '{missing[0]}'", schema.target)
         df = pq.read_table(path, columns=wanted).to_pandas()
-    except (pa.ArrowException, OSError) as err:
-        raise ArtifactError(
-            f"{path}: not a complete parquet file ({type(err).__name__}){schema._remake()}"
-        ) from None
-    sub = Schema(schema.name, tuple(c for c in schema.columns if c.name in wanted), schema.target)
-    sub.check(df, path)
+    schema.select(wanted).check(df, path)
     return df

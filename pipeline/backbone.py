@@ -8,10 +8,18 @@ action mean. SB3 clips the Gaussian's mean to the action bounds when acting dete
 
 from __future__ import annotations
 
+import io
+import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+
+from aircraft.trail_env import ACTION_BOUNDS, ACTION_NAMES
+from pipeline.artifacts import ArtifactError, reading
+from pipeline.config import ExpertConfig
 
 __all__ = ["Backbone"]
 
@@ -84,8 +92,32 @@ class Backbone:
         return cls(layers, head, space.low, space.high)
 
     @classmethod
-    def load(cls, path: Path | str) -> Backbone:
-        """The backbone of the expert saved at path (an SB3 PPO .zip)."""
-        from stable_baselines3 import PPO
+    def load(cls, path: Path | str, expert: ExpertConfig) -> Backbone:
+        """The backbone of the expert saved at path (an SB3 PPO .zip) with the architecture
+        of `expert` (the expert stage's recorded settings); ArtifactError if it does not fit.
 
-        return cls.from_policy(PPO.load(str(path), device="cpu").policy)
+        Only the policy's tensors are read (`policy.pth`, with weights_only): SB3's own loader
+        unpickles the zip's metadata, which can run code from a file someone handed over.
+        """
+        widths = (*expert.hidden, expert.latent_dim)
+        with reading(path, "expert", "expert policy") as path, zipfile.ZipFile(path) as archive:
+            try:
+                state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu",
+                                   weights_only=True)  # fmt: skip
+            except pickle.UnpicklingError:
+                raise ArtifactError(path, "holds objects other than tensors in policy.pth; "
+                                          "refused, since loading them could run code") from None  # fmt: skip
+        as_np = lambda key: state[key].numpy().astype(np.float32)  # noqa: E731
+        try:
+            net = "mlp_extractor.policy_net"
+            layers = [(as_np(f"{net}.{2 * i}.weight"), as_np(f"{net}.{2 * i}.bias"))
+                      for i in range(len(widths))]  # fmt: skip
+            head = (as_np("action_net.weight"), as_np("action_net.bias"))
+        except (KeyError, AttributeError, TypeError):
+            raise ArtifactError(path, "is not a PPO policy of Linear + tanh layers", "expert") from None
+        shapes = tuple(w.shape[0] for w, _ in layers)
+        if shapes != widths or head[0].shape != (len(ACTION_NAMES), widths[-1]):
+            raise ArtifactError(path, f"has layers {shapes}, but the expert stage recorded "
+                                      f"{widths}", "expert")  # fmt: skip
+        low, high = ACTION_BOUNDS
+        return cls(layers, head, np.full(len(ACTION_NAMES), low), np.full(len(ACTION_NAMES), high))

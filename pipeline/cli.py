@@ -1,8 +1,11 @@
-"""What every stage's command line shares: --profile and --data, and one-line errors."""
+"""What every stage's command line shares: --profile and --data, provenance, one-line errors."""
 
 from __future__ import annotations
 
 import argparse
+import errno
+import shutil
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -11,11 +14,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.artifacts import ArtifactError, write_table
+from pipeline.artifacts import ArtifactError, leftovers, replaced, write_table
 from pipeline.config import Profile, get_profile
+from pipeline.provenance import STAGES, check_upstream, invalidate, refresh
 from pipeline.tables import TIMING_SCHEMA
 
-__all__ = ["StageError", "parse_stage_args", "run_stage"]
+__all__ = ["StageError", "parse_stage_args", "remake_command", "run_stage", "show_option"]
 
 
 class StageError(Exception):
@@ -38,22 +42,73 @@ def parse_stage_args(
         profile = get_profile(args.profile)
     except ValueError as err:
         parser.error(str(err))
-    return profile, args.data or Path("data") / profile.name, args
+    data = args.data or Path("data") / profile.name
+    if data.exists() and not data.is_dir():
+        parser.error(f"--data {data}: is a file, not a folder")
+    return profile, data, args
 
 
-def run_stage(name: str, body: Callable[[], None], data: Path | None = None) -> None:
-    """Run a stage's body; known failures and Ctrl-C end it with one line and a non-zero exit.
+def show_option(parser: argparse.ArgumentParser) -> None:
+    """--show: print how the stage's outputs were made and what they hold; change nothing."""
+    parser.add_argument("--show", action="store_true", help=show_option.__doc__.split(": ", 1)[1])
 
-    With data, a successful run records its wall-clock time in <data>/timings/<name>.parquet.
+
+def remake_command(stage: str, profile: Profile, data: Path) -> str:
+    """The command that (re)makes a stage's outputs in data."""
+    if data.resolve() == (Path.cwd() / "data" / profile.name).resolve():
+        return f"make {stage} PROFILE={profile.name}"
+    return f"python -m pipeline.stages {stage} --profile {profile.name} --data {data}"
+
+
+def _disk_problem(err: OSError) -> str:
+    hint = {errno.ENOSPC: "the disk is full", errno.EROFS: "the disk is read-only",
+            errno.EACCES: "no permission", errno.EDQUOT: "over the disk quota"}.get(err.errno)  # fmt: skip
+    what = f"{err.filename}: " if err.filename else ""
+    return f"{what}{err.strerror or err}" + (f" ({hint})" if hint else "")
+
+
+def _interrupted(name: str) -> str:
+    done = replaced()
+    if not done:
+        return f"{name}: interrupted; outputs left as they were before the run"
+    return (f"{name}: interrupted after replacing {', '.join(str(p) for p in done)}; "
+            f"the rest is as before the run, and Make reruns the stage")  # fmt: skip
+
+
+def run_stage(
+    name: str, body: Callable[[], None], profile: Profile, data: Path, writes: bool = True
+) -> None:
+    """Run a stage's body; known failures, Ctrl-C and SIGTERM end it with one line and a
+    non-zero exit, its earlier outputs untouched.
+
+    A writing run first refuses inputs made under another profile or changed since they were
+    made; an error about a file marks the stage that makes it out of date, so that the command
+    it names remakes it. A successful run removes what interrupted runs of its own outputs left
+    and records its wall-clock time in <data>/timings/<name>.parquet.
     """
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # a kill is an interrupt
     start = time.perf_counter()
     try:
+        if writes:
+            check_upstream(profile, data, name)
+            refresh(profile, data, [name])
         body()
-        if data is not None:
+        if writes:
+            for out in STAGES[name].outputs:
+                for left in leftovers(data / out):
+                    left.unlink() if left.is_file() else shutil.rmtree(left, True)
             row = {"stage": name, "seconds": time.perf_counter() - start,
                    "finished_utc": datetime.now(UTC).isoformat(timespec="seconds")}  # fmt: skip
             write_table(pd.DataFrame([row]), data / "timings" / f"{name}.parquet", TIMING_SCHEMA)
-    except (ArtifactError, StageError) as err:
+    except ArtifactError as err:
+        if err.target in STAGES:
+            invalidate(data, err.target)
+            sys.exit(f"{name}: error: {err.line(remake_command(err.target, profile, data))}")
+        sys.exit(f"{name}: error: {err.line()}")
+    except StageError as err:
         sys.exit(f"{name}: error: {err}")
+    except OSError as err:
+        sys.exit(f"{name}: error: {_disk_problem(err)}; earlier outputs are untouched")
     except KeyboardInterrupt:
-        sys.exit(f"{name}: interrupted; outputs left as they were before the run")
+        sys.exit(_interrupted(name))
+

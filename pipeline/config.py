@@ -1,7 +1,8 @@
 """Every setting of every stage, as frozen dataclasses, and the named profiles that bundle them.
 
-`make <stage> PROFILE=name` picks one of PROFILES; each stage writes the settings it ran with
-(`to_json`) next to its outputs, so that an artifact says how it was made.
+`make <stage> PROFILE=name` picks one of PROFILES; each stage records the resolved profile it
+ran with in its provenance record (see pipeline.provenance), so that an artifact says how it
+was made.
 """
 
 from __future__ import annotations
@@ -17,11 +18,12 @@ from typing import Any
 from aircraft.teacher_eval import HELD_OUT_SEED
 from aircraft.trail_env import TrailConfig
 from ccwnet import TrainConfig
-from pipeline.artifacts import ArtifactError, atomic_path, require
+from pipeline.artifacts import ArtifactError, require
 from pipeline.concepts import LEAD_RULES
 
 __all__ = [
     "PROFILES",
+    "REGIMES",
     "CCWNetConfig",
     "EvaluateConfig",
     "ExpertConfig",
@@ -34,8 +36,11 @@ __all__ = [
     "get_profile",
     "read_profile",
     "to_json",
-    "write_config",
 ]
+
+REGIMES = ("baseline", "causal")
+"""The training regimes of CCW-Net runs: alignment weight zero, or the profile's."""
+
 
 @dataclass(frozen=True)
 class PPOConfig:
@@ -190,7 +195,7 @@ class CCWNetConfig:
     @property
     def regimes(self) -> dict[str, float]:
         """Regime name -> lambda_align."""
-        return {"baseline": 0.0, "causal": self.lambda_align}
+        return dict(zip(REGIMES, (0.0, self.lambda_align), strict=True))
 
 
 @dataclass(frozen=True)
@@ -302,12 +307,6 @@ def to_json(config: Any) -> str:
     return json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True) + "\n"
 
 
-def write_config(config: Any, path: Path) -> None:
-    """Write to_json(config) to path atomically."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(to_json(config))
-
-
 def from_dict(cls: type, data: dict[str, Any]) -> Any:
     """The dataclass cls (nested ones included) from its to_json form; ValueError if it does
     not fit."""
@@ -337,10 +336,10 @@ def _typed(tp: Any, value: Any) -> Any:
 
 
 def read_profile(path: Path, target: str) -> Profile:
-    """The profile an earlier stage recorded in `path` (its config.json); ArtifactError naming
-    `target` if it is missing or unreadable."""
+    """The resolved profile an earlier stage recorded in `path` (its provenance record, under
+    "profile"); ArtifactError naming `target` if it is missing or unreadable."""
     require(path, target)
     try:
-        return from_dict(Profile, json.loads(path.read_text()))
+        return from_dict(Profile, json.loads(path.read_text())["profile"])
     except (ValueError, TypeError, KeyError, AttributeError) as err:
-        raise ArtifactError(f"{path}: not a readable profile ({err}) (remake it: make {target})") from None
+        raise ArtifactError(path, f"not a readable profile ({err})", target) from None

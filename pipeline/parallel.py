@@ -7,19 +7,47 @@ identical results.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import multiprocessing as mp
+import os
+import signal
+import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 from tqdm import tqdm
 
-__all__ = ["WorkerPool", "imap_jobs"]
+__all__ = ["WorkerPool", "ignoring_sigint", "imap_jobs"]
 
 _STATE: Any = None  # a worker process's own state
+_PR_SET_PDEATHSIG = 1
 
 
-def _init(make_state: Callable[..., Any] | None, args: tuple) -> None:
+def die_with_parent(parent: int) -> None:
+    """Have the kernel kill this process when its parent dies (Linux), and leave Ctrl-C to the
+    parent: a worker never outlives its stage or prints its own traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:  # the parent died before the line above
+        os._exit(1)
+
+
+@contextlib.contextmanager
+def ignoring_sigint() -> Iterator[None]:
+    """Start processes inside this block with Ctrl-C ignored (Python keeps an ignored SIGINT
+    ignored at start-up), e.g. a library's own worker processes."""
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _init(make_state: Callable[..., Any] | None, args: tuple, parent: int) -> None:
     global _STATE
+    die_with_parent(parent)
     _STATE = make_state(*args) if make_state is not None else None
 
 
@@ -39,7 +67,9 @@ class WorkerPool:
         self, workers: int, make_state: Callable[..., Any] | None = None, args: tuple = ()
     ) -> None:
         if workers > 1:
-            self._pool = mp.get_context("spawn").Pool(workers, _init, (make_state, args))
+            self._pool = mp.get_context("spawn").Pool(
+                workers, _init, (make_state, args, os.getpid())
+            )
         else:
             self._pool = None
             self._state = make_state(*args) if make_state is not None else None

@@ -25,9 +25,7 @@ def load_split(data: Path) -> dict[str, Dataset]:
     labels = read_table(data / "labels.parquet", LABEL_SCHEMA)
     keys = ["episode", "step"]
     if len(labels) != len(rollouts) or not labels[keys].equals(rollouts[keys]):
-        raise ArtifactError(
-            f"{data / 'labels.parquet'}: rows do not match rollouts.parquet (remake it: make labels)"
-        )
+        raise ArtifactError(data / "labels.parquet", "rows do not match rollouts.parquet", "labels")
     out = {}
     for split in SPLITS:
         rows = (labels["split"] == split).to_numpy()

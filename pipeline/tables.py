@@ -11,14 +11,21 @@ from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
 import pyarrow.parquet as pq
 
-from aircraft.trail_env import ACTION_NAMES, OBSERVATION_NAMES, SAFETY_NAMES, STATE_NAMES
-from ccwnet import DIAGNOSTICS
-from pipeline.artifacts import ArtifactError, Column, Schema, read_table, require
+from aircraft.trail_env import (
+    ACTION_NAMES,
+    EPISODE_ENDS,
+    OBSERVATION_NAMES,
+    SAFETY_NAMES,
+    STATE_NAMES,
+)
+from ccwnet import DIAGNOSTICS, HEADS
+from pipeline.artifacts import ArtifactError, Column, Schema, read_table, reading
 from pipeline.concepts import SPEC
+from pipeline.config import REGIMES
 from pipeline.flights import Flight
+from pipeline.provenance import STAGES
 
 __all__ = [
     "BALANCE_SCHEMA",
@@ -46,6 +53,7 @@ SPLITS = ("train", "val", "test")
 """The values of labels.parquet's `split`."""
 
 
+
 class RunKey(NamedTuple):
     """One CCW-Net run (or the frozen expert, EXPERT_RUN): the key of every per-run table."""
 
@@ -70,7 +78,7 @@ FLIGHT_COLUMNS = (
     Column("worst_aspect_deg", "float64", "largest aspect excursion outside the band, deg"),
     Column("safety_violations", "int64", "steps with a soft-limit violation"),
     Column("return", "float64", "episode return"),
-    Column("termination", "string", "how the flight ended"),
+    Column("termination", "string", "how the flight ended", values=EPISODE_ENDS),
 )
 """The per-flight summary columns that every table of flights shares (see Flight.summary)."""
 
@@ -78,7 +86,8 @@ FLIGHT_COLUMNS = (
 TRAINING_SCHEMA = Schema(
     "expert/training",
     (
-        Column("phase", "string", "bc (teacher data), dagger (round k) or ppo"),
+        Column("phase", "string", "bc (teacher data), dagger (round k) or ppo",
+               values=("bc", "dagger", "ppo")),
         Column("update", "int64", "round or PPO update index within the phase"),
         Column("timesteps", "int64", "env steps spent so far in the stage"),
         Column("in_cone", "float64", "in-cone fraction of the steps flown in this update"),
@@ -96,11 +105,12 @@ TRAINING_SCHEMA = Schema(
 EVAL_SCHEMA = Schema(
     "expert/eval",
     (
-        Column("policy", "string", "teacher or expert"),
+        Column("policy", "string", "teacher or expert", values=("teacher", "expert")),
         Column("seed", "int64", "held-out env seed"),
         *FLIGHT_COLUMNS,
     ),
     target="expert",
+    nonempty=True,
 )
 
 
@@ -127,9 +137,10 @@ def rollout_schema(latent_dim: int) -> Schema:
         f64("reward", "reward of the transition from this step"),
         Column("terminated", "bool", "the transition ended the episode at a hard limit"),
         Column("truncated", "bool", "the transition reached the time limit"),
-        Column("termination", "string", "how the episode ended, on its last row; '' before"),
+        Column("termination", "string", "how the episode ended, on its last row; '' before",
+               values=("", *EPISODE_ENDS)),
     ]
-    return Schema("rollouts", tuple(cols), target="rollouts")
+    return Schema("rollouts", tuple(cols), target="rollouts", nonempty=True)
 
 
 def episode_frame(flight: Flight) -> pd.DataFrame:
@@ -161,14 +172,11 @@ def episode_frame(flight: Flight) -> pd.DataFrame:
 
 def read_rollouts(path: Path | str, columns: list[str] | None = None) -> pd.DataFrame:
     """rollouts.parquet, checked against its schema (the latent width read from the file)."""
-    path = require(path, "rollouts")
-    try:
+    with reading(path, "rollouts", "parquet file") as path:
         names = pq.read_schema(path).names
-    except (pa.ArrowException, OSError) as err:
-        raise ArtifactError(f"{path}: not a complete parquet file ({type(err).__name__})") from None
     latent_dim = sum(n.startswith("z_") for n in names)
     if latent_dim == 0:
-        raise ArtifactError(f"{path}: missing column 'z_0' (remake it: make rollouts)")
+        raise ArtifactError(path, "missing column 'z_0'", "rollouts")
     return read_table(path, rollout_schema(latent_dim), columns)
 
 
@@ -182,14 +190,15 @@ LABEL_SCHEMA = Schema(
         Column("flight_path_deg", "float64", "chase flight-path angle: > 0 Climb, else Dive"),
         Column("concept_lead", "bool", "True = Lead pursuit, False = Lag (see lead_rule)"),
         Column("concept_climb", "bool", "True = Climb, False = Dive"),
-        Column("split", "string", "train, val or test"),
+        Column("split", "string", "train, val or test", values=SPLITS),
     ),
     target="labels",
+    nonempty=True,
 )
 BALANCE_SCHEMA = Schema(
     "label_balance",
     (
-        Column("split", "string", "train, val or test"),
+        Column("split", "string", "train, val or test", values=SPLITS),
         Column("concept_lead", "bool", "Lead (True) or Lag"),
         Column("concept_climb", "bool", "Climb (True) or Dive"),
         Column("rows", "int64", "rows of this joint label in the split"),
@@ -202,8 +211,8 @@ BALANCE_SCHEMA = Schema(
 RUNS_SCHEMA = Schema(
     "ccwnet/runs",
     (
-        Column("head", "string", "cbm, capsule or attention"),
-        Column("regime", "string", "baseline or causal"),
+        Column("head", "string", "cbm, capsule or attention", values=HEADS),
+        Column("regime", "string", "baseline or causal", values=REGIMES),
         Column("seed", "int64", "run seed"),
         Column("lambda_align", "float64", "alignment weight after warm-up"),
         Column("path", "string", "run folder, relative to the data folder"),
@@ -217,6 +226,7 @@ RUNS_SCHEMA = Schema(
         Column("seconds", "float64", "training wall-clock seconds"),
     ),
     target="ccwnet",
+    nonempty=True,
 )  # fmt: skip
 
 
@@ -244,8 +254,10 @@ def history_schema() -> Schema:
 
 # ---------------------------------------------------------------- evaluate
 _RUN_KEYS = (
-    Column("head", "string", "cbm, capsule or attention ('expert' for the frozen expert)"),
-    Column("regime", "string", "baseline or causal ('expert' for the frozen expert)"),
+    Column("head", "string", "cbm, capsule or attention ('expert' for the frozen expert)",
+           values=(*HEADS, EXPERT_RUN.head)),
+    Column("regime", "string", "baseline or causal ('expert' for the frozen expert)",
+           values=(*REGIMES, EXPERT_RUN.regime)),
     Column("seed", "int64", "run seed (-1 for the frozen expert)"),
 )
 METRICS_SCHEMA = Schema(
@@ -260,6 +272,7 @@ METRICS_SCHEMA = Schema(
         *(Column(d, "float64", f"overlap diagnostic {d}", True) for d in DIAGNOSTICS),
     ),
     target="evaluate",
+    nonempty=True,
 )
 CLOSED_LOOP_SCHEMA = Schema(
     "eval/closed_loop",
@@ -269,6 +282,7 @@ CLOSED_LOOP_SCHEMA = Schema(
         *FLIGHT_COLUMNS,
     ),
     target="evaluate",
+    nonempty=True,
 )
 POSITION_COLUMNS = tuple(f"{who}_pos_{a}" for who in ("lead", "chase") for a in "ned")
 FLIGHTS_SCHEMA = Schema(
@@ -306,7 +320,8 @@ SUMMARY_SCHEMA = Schema(
     "report/summary",
     (
         Column("table", "string", "table3, table4, closed_loop or explained"),
-        Column("head", "string", "cbm, capsule, attention, or expert"),
+        Column("head", "string", "cbm, capsule, attention, or expert",
+               values=(*HEADS, EXPERT_RUN.head)),
         Column("row", "string", "baseline, causal, delta (causal - baseline), delta_expert "
                                 "(wrapper - expert, paired by flight) or expert"),
         Column("metric", "string", "the metrics column summarised"),
@@ -323,7 +338,7 @@ SUMMARY_SCHEMA = Schema(
 TIMING_SCHEMA = Schema(
     "timings/<stage>",
     (
-        Column("stage", "string", "the stage (its Make target)"),
+        Column("stage", "string", "the stage (its Make target)", values=tuple(STAGES)),
         Column("seconds", "float64", "wall-clock seconds of the stage's last successful run"),
         Column("finished_utc", "string", "when it finished, ISO 8601 UTC"),
     ),

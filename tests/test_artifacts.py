@@ -71,7 +71,7 @@ def test_truncated_and_missing_files(tmp_path):
     path.write_bytes(path.read_bytes()[:-20])
     with pytest.raises(ArtifactError, match="not a complete parquet file"):
         read_table(path, SCHEMA)
-    with pytest.raises(ArtifactError, match=r"not found \(make demo-target"):
+    with pytest.raises(ArtifactError, match=r"not found \(make it: make demo-target"):
         read_table(tmp_path / "nope.parquet", SCHEMA)
 
 
@@ -90,3 +90,70 @@ def test_table_writer_row_groups_and_interruption(tmp_path):
         raise KeyboardInterrupt
     assert path.read_bytes() == before  # the earlier complete file is untouched
     assert list(tmp_path.iterdir()) == [path]
+
+
+CATEGORICAL = Schema(
+    "cats",
+    (Column("split", "string", values=("train", "val", "test")), Column("v", "float64")),
+    target="cats-target",
+    nonempty=True,
+)
+
+
+@pytest.mark.parametrize(
+    ("frame", "words"),
+    [
+        (pd.DataFrame({"split": ["train"], "v": [np.inf]}), "column 'v' holds inf"),
+        (pd.DataFrame({"split": ["train"], "v": [-np.inf]}), "column 'v' holds inf"),
+        (pd.DataFrame({"split": ["tarin"], "v": [1.0]}), "holds 'tarin', not one of train, val, test"),
+        (pd.DataFrame({"split": pd.Series([], dtype=str), "v": pd.Series([], dtype=float)}), "has no rows"),
+    ],
+)  # fmt: skip
+def test_inf_unknown_categories_and_empty_tables_are_refused(tmp_path, frame, words):
+    path = tmp_path / "c.parquet"
+    frame.to_parquet(path)
+    with pytest.raises(ArtifactError) as exc:
+        read_table(path, CATEGORICAL)
+    assert words in str(exc.value) and str(path) in str(exc.value)
+    assert "(remake it: make cats-target)" in str(exc.value)
+    with pytest.raises(ArtifactError, match=words.split("(")[0][:12]):
+        write_table(frame, tmp_path / "w.parquet", CATEGORICAL)  # nor can it be written
+    assert not (tmp_path / "w.parquet").exists()
+
+
+def test_files_get_the_users_mode_not_mkstemps(tmp_path):
+    import os
+    import stat
+
+    path = tmp_path / "t.parquet"
+    old = os.umask(0o022)
+    try:
+        write_table(_frame(), path, SCHEMA)
+        with TableWriter(tmp_path / "w.parquet", SCHEMA) as writer:
+            writer.write(_frame())
+    finally:
+        os.umask(old)
+    for p in (path, tmp_path / "w.parquet"):
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644
+
+
+def test_staged_folder_replaces_whole_or_not_at_all(tmp_path):
+    from pipeline.artifacts import leftovers, staged_folder
+
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / "old.txt").write_text("old")
+    with pytest.raises(KeyboardInterrupt), staged_folder(folder) as stage:
+        (stage / "new.txt").write_text("new")
+        raise KeyboardInterrupt
+    assert [p.name for p in folder.iterdir()] == ["old.txt"] and not leftovers(folder)
+    with staged_folder(folder) as stage:
+        (stage / "new.txt").write_text("new")
+    assert [p.name for p in folder.iterdir()] == ["new.txt"] and not leftovers(folder)
+    # What a killed run leaves (a staging folder, a temporary file) goes at the next run.
+    (tmp_path / ".out.abc.staging").mkdir()
+    (tmp_path / ".out.xyz.tmp").write_text("")
+    assert len(leftovers(folder)) == 2
+    with staged_folder(folder) as stage:
+        (stage / "again.txt").write_text("again")
+    assert [p.name for p in leftovers(folder)] == [".out.xyz.tmp"]  # files: the stage runner's

@@ -1,21 +1,46 @@
-"""The frozen backbone reproduces the SB3 policy's deterministic action, split at the latent."""
+"""The frozen backbone reproduces the SB3 policy's deterministic action, split at the latent,
+and loads a policy.zip without unpickling anything."""
+
+import io
+import os
+import zipfile
 
 import gymnasium
 import numpy as np
 import pytest
+import torch
 import torch.nn as nn
 from stable_baselines3 import PPO
 
+from pipeline.artifacts import ArtifactError
 from pipeline.backbone import Backbone
+from pipeline.config import ExpertConfig
 
 
-def _model(activation=nn.Tanh, seed=3):
-    env = gymnasium.make("Pendulum-v1")  # action bounds +-2: the clipping is not the unit box
+class _Boxes(gymnasium.Env):
+    """The trail task's spaces without its simulator: 24 observations, 2 actions in [-1, 1]."""
+
+    observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (24,), np.float32)
+    action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(24, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(24, np.float32), 0.0, True, False, {}
+
+
+def _model(env=None, activation=nn.Tanh, seed=3):
+    env = env or gymnasium.make("Pendulum-v1")  # bounds +-2: the clipping is not the unit box
     kwargs = {"net_arch": {"pi": [16, 8], "vf": [8]}, "activation_fn": activation}
     return PPO("MlpPolicy", env, policy_kwargs=kwargs, seed=seed, device="cpu", n_steps=64)
 
 
-def test_act_equals_sb3_deterministic_action_and_splits_at_the_latent(tmp_path):
+EXPERT = ExpertConfig(hidden=(16,), latent_dim=8)
+
+
+def test_act_equals_sb3_deterministic_action_and_splits_at_the_latent():
     model = _model()
     # Scale the head so that some actions fall outside the bounds and get clipped.
     model.policy.action_net.weight.data.normal_(0.0, 3.0)
@@ -29,9 +54,59 @@ def test_act_equals_sb3_deterministic_action_and_splits_at_the_latent(tmp_path):
     assert z.shape == (256, 8) and z.dtype == np.float32
     np.testing.assert_allclose(bb.act(x), expected, rtol=0, atol=1e-5)
     np.testing.assert_array_equal(bb.head(z), bb.act(x))
+
+
+@pytest.fixture
+def saved(tmp_path):
+    model = _model(_Boxes())
+    model.policy.action_net.weight.data.normal_(0.0, 3.0)
     path = tmp_path / "policy.zip"
     model.save(path)
-    np.testing.assert_array_equal(Backbone.load(path).act(x), bb.act(x))
+    return model, path
+
+
+def test_load_reads_the_tensors_alone_and_acts_as_sb3(saved):
+    model, path = saved
+    x = np.random.default_rng(1).normal(0.0, 3.0, (128, 24)).astype(np.float32)
+    expected, _ = model.predict(x, deterministic=True)
+    loaded = Backbone.load(path, EXPERT)
+    np.testing.assert_allclose(loaded.act(x), expected, rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(loaded.act(x), Backbone.from_policy(model.policy).act(x))
+
+
+def test_load_checks_the_recorded_architecture(saved):
+    _, path = saved
+    with pytest.raises(ArtifactError, match=r"has layers \(16, 8\), but the expert stage recorded \(32, 8\)"):
+        Backbone.load(path, ExpertConfig(hidden=(32,), latent_dim=8))
+
+
+class _Payload:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_load_refuses_a_pickle_payload_and_never_runs_it(saved, tmp_path):
+    _, path = saved
+    marker = tmp_path / "ran"
+    buffer = io.BytesIO()
+    torch.save({"mlp_extractor.policy_net.0.weight": _Payload(marker)}, buffer)
+    planted = tmp_path / "planted.zip"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(planted, "w") as dst:
+        for name in src.namelist():
+            dst.writestr(name, buffer.getvalue() if name == "policy.pth" else src.read(name))
+    with pytest.raises(ArtifactError, match="refused, since loading them could run code"):
+        Backbone.load(planted, EXPERT)
+    assert not marker.exists()
+
+
+def test_load_of_a_truncated_zip_is_one_line(saved):
+    _, path = saved
+    path.write_bytes(path.read_bytes()[:300])
+    with pytest.raises(ArtifactError, match=r"not a complete expert policy .*remake it: make expert"):
+        Backbone.load(path, EXPERT)
 
 
 def test_rejects_a_policy_branch_that_is_not_tanh():

@@ -115,14 +115,28 @@ def test_nonfinite_state_ends_episode_instead_of_raising():
     env.reset(seed=0)
     env.chase.fdm["ap/nz-target-set"] = float("nan")
     env.chase.fdm["ap/k-nz"] = float("nan")
-    env.step(np.zeros(2))
+    obs, reward, terminated, _, info = env.step(np.zeros(2))
     env.nz_cmd = float("nan")  # what a diverged inner loop would leave behind
     for _ in range(50):
-        obs, reward, terminated, _, info = env.step(np.zeros(2))
         if terminated:
             break
+        obs, reward, terminated, _, info = env.step(np.zeros(2))
     assert terminated and info["termination"] == "nonfinite"
     assert np.all(np.isfinite(obs)) and math.isfinite(reward)
+
+
+def test_stepping_an_ended_episode_asks_for_a_reset():
+    env = TrailEnv(TrailConfig(episode_s=0.3))
+    with pytest.raises(RuntimeError, match="no episode has started; call reset"):
+        env.step(np.zeros(2))
+    env.reset(seed=0)
+    for _ in range(3):
+        *_, terminated, truncated, info = env.step(np.zeros(2))
+    assert truncated and info["termination"] == "time_limit"
+    with pytest.raises(RuntimeError, match=r"the episode has ended \(time_limit\); call reset"):
+        env.step(np.zeros(2))
+    env.reset(seed=1)
+    env.step(np.zeros(2))  # a reset starts a new episode
 
 
 def test_bad_config_rejected():

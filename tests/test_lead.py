@@ -30,6 +30,12 @@ def test_parse_accepts_dicts_and_resolves_reversal():
         ([{"kind": "reversal", "duration_s": 5}], "earlier turn"),
         ([{"kind": "straight"}], "duration_s"),
         ([{"kind": "straight", "duration_s": 5, "speed": 3}], "unknown field"),
+        ([{"kind": "turn", "duration_s": 5, "bank_deg": "45"}], "bank_deg must be a number"),
+        ([{"kind": "straight", "duration_s": True}], "duration_s must be a positive number"),
+        ([{"kind": "climb", "duration_s": 5, "gamma_deg": None}], "gamma_deg must be a number"),
+        ([{"kind": "turn", "duration_s": 5, "direction": 1}], "direction must be"),
+        ([{"kind": ["turn"], "duration_s": 5}], "unknown maneuver"),
+        ([{"kind": "climb", "duration_s": 5, "alt_change_ft": "9"}], "alt_change_ft"),
         ([], "empty"),
     ],
 )

@@ -73,12 +73,12 @@ def test_stages_are_file_targets(project, smoke):
     assert make(project, "-q", report).returncode == 0  # everything is up to date
     _touch(smoke, [smoke / "labels.parquet"])  # touching the labels...
     plan = make(project, "-n", "all").stdout
-    for later in ("stages.ccwnet ", "stages.evaluate ", "stages.report "):
+    for later in ("stages ccwnet ", "stages evaluate ", "stages report "):
         assert later in plan  # ... reruns everything after them
-    for earlier in ("stages.expert ", "stages.rollouts ", "stages.labels "):
+    for earlier in ("stages expert ", "stages rollouts ", "stages labels "):
         assert earlier not in plan  # ... and nothing before
     _touch(smoke, [smoke / "rollouts.parquet"])
-    assert "stages.labels " in make(project, "-n", "all").stdout
+    assert "stages labels " in make(project, "-n", "all").stdout
     # Put the chain back in order for the other tests.
     _touch(smoke, [smoke / "labels.parquet"], smoke.glob("ccwnet/**/*"), smoke.glob("eval/*"),
            smoke.glob("report/*"))  # fmt: skip
@@ -89,8 +89,8 @@ def test_report_alone_redraws_from_the_files(project, smoke, tmp_path):
     before = (smoke / "report" / "summary.parquet").read_bytes()
     shutil.rmtree(smoke / "report")
     plan = make(project, "-n", "all").stdout.splitlines()
-    assert any(line.endswith("stages.report --profile smoke --data data/smoke") for line in plan)
-    assert not any("stages.evaluate" in line for line in plan)
+    assert any(line.endswith("stages report --profile smoke --data data/smoke") for line in plan)
+    assert not any("stages evaluate" in line for line in plan)
     assert make(project, "report").returncode == 0
     assert (smoke / "report" / "summary.parquet").read_bytes() == before  # same inputs, same numbers
 
@@ -98,7 +98,7 @@ def test_report_alone_redraws_from_the_files(project, smoke, tmp_path):
 # ------------------------------------------------------------- each stage
 def test_expert_outputs(smoke):
     out = smoke / "expert"
-    assert json.loads((out / "config.json").read_text()) == json.loads(to_json(SMOKE))
+    assert json.loads((out / "config.json").read_text())["profile"] == json.loads(to_json(SMOKE))
     training = read_table(out / "training.parquet", TRAINING_SCHEMA)
     assert list(training["phase"].unique()) == ["bc", "dagger", "ppo"]
     assert training["timesteps"].is_monotonic_increasing
@@ -120,7 +120,7 @@ def test_rollouts_schema_and_consistency(smoke):
         assert ep["step"].tolist() == list(range(len(ep)))
         assert (ep["termination"].iloc[:-1] == "").all() and ep["termination"].iloc[-1] != ""
         assert ep["terminated"].iloc[-1] or ep["truncated"].iloc[-1]
-    bb = Backbone.load(smoke / "expert" / "policy.zip")
+    bb = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert)
     x = df[[f"x_{n}" for n in OBSERVATION_NAMES]].to_numpy()
     z = df[[f"z_{i}" for i in range(bb.latent_dim)]].to_numpy()
     y = df[["y_pitch", "y_roll"]].to_numpy()
@@ -247,7 +247,7 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     # The capsule causal run's flights, flown again, labelled again, explained again together
     # (as the stage does: the Monte Carlo draws depend on the whole batch).
     one = flights[(flights["head"] == "capsule") & (flights["regime"] == "causal")]
-    bb = Backbone.load(smoke / "expert" / "policy.zip")
+    bb = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert)
     policy = WrappedPolicy.load(bb, smoke / "ccwnet" / "capsule-causal-s0" / "model.pt")
     seeds = sorted(one["flight_seed"].unique())
     with FlightPool(SMOKE.env, 1) as pool:
@@ -306,9 +306,11 @@ def _corrupt(path: Path, how: str) -> None:
     ("how", "expected"),
     [("missing", "missing column 'alignment'"), ("mistyped", "column 'seed'"),
      ("nan", "column 'mse' holds NaN"), ("truncated", "not a complete parquet file"),
-     ("deleted", "not found (make evaluate")],
+     ("deleted", "not found (make it: python -m pipeline.stages evaluate --profile smoke")],
 )  # fmt: skip
 def test_bad_input_stops_the_report_with_one_line(smoke, tmp_path, how, expected):
+    """The report's own reads (with the record's hash check out of the way: the file's record
+    agrees with it) name the file and the column."""
     from pipeline.stages import report
 
     data = tmp_path / "smoke"
@@ -319,11 +321,25 @@ def test_bad_input_stops_the_report_with_one_line(smoke, tmp_path, how, expected
         target.unlink()
     else:
         _corrupt(target, how)
+    _rerecord(data / "eval" / "config.json", target)
     with pytest.raises(SystemExit) as exc:
         report.main(["--profile", "smoke", "--data", str(data)])
     message = _one_line_error(exc)
     assert str(target) in message and expected in message
     assert (data / "report" / "REPORT.md").read_bytes() == before  # outputs untouched
+
+
+def _rerecord(record: Path, file: Path) -> None:
+    """Make the stage record that lists `file` agree with its bytes now (or its absence)."""
+    from pipeline.provenance import digest
+
+    content = json.loads(record.read_text())
+    rel = str(file.relative_to(record.parents[1]))
+    if file.exists():
+        content["outputs"][rel] = digest(file)
+    else:
+        content["outputs"].pop(rel)
+    record.write_text(json.dumps(content))
 
 
 def test_bad_runs_table_stops_evaluate_before_any_flight(smoke, tmp_path):
@@ -336,6 +352,7 @@ def test_bad_runs_table_stops_evaluate_before_any_flight(smoke, tmp_path):
     df = pd.read_parquet(runs)
     df["test_mse"] = df["test_mse"].astype(str)
     df.to_parquet(runs)
+    _rerecord(data / "ccwnet" / "config.json", runs)
     with pytest.raises(SystemExit) as exc:
         evaluate.main(["--profile", "smoke", "--data", str(data)])
     assert "runs.parquet" in _one_line_error(exc) and "test_mse" in str(exc.value.code)
@@ -361,6 +378,7 @@ def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
     assert "evaluate: interrupted" in err.decode() and "Traceback" not in err.decode()
     left = list((data / "eval").rglob("*")) if (data / "eval").exists() else []
     assert not [p for p in left if p.suffix in (".parquet", ".tmp")], left
+    assert not list(data.glob(".eval.*")), "a staging folder was left behind"
 
 
 def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke, tmp_path):

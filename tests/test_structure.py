@@ -40,7 +40,7 @@ def test_lower_packages_import_neither_each_other_nor_pipeline(package, forbidde
 
 def test_each_make_target_is_a_stage_module_and_no_stage_imports_another():
     folder = ROOT / "pipeline" / "stages"
-    assert {p.stem for p in folder.glob("*.py")} - {"__init__"} == set(STAGES)
+    assert {p.stem for p in folder.glob("*.py")} - {"__init__", "__main__"} == set(STAGES)
     makefile = (ROOT / "Makefile").read_text()
     for stage in STAGES:
         assert f"$(call STAGE,{stage})" in makefile

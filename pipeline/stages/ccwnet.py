@@ -3,8 +3,10 @@
 Inputs: rollouts.parquet (the frozen latent Z, the observations X as covariates, the expert's
 action Y) and labels.parquet (the treatment: Lead?, Climb?; the split). Each run trains on the
 train split and logs per-epoch metrics on the validation split, into
-<data>/ccwnet/<head>-<regime>-s<seed>/: model.pt (weights with config and spec), checkpoints,
-history.parquet and config.json. runs.parquet, written last, lists the runs.
+<data>/ccwnet/<head>-<regime>-s<seed>/: model.pt (weights with config, spec and identity: the
+run and the SHA-256 of the rollouts and labels it learnt), checkpoints, history.parquet and
+config.json. runs.parquet lists the runs; config.json is the stage's provenance record. The
+folder is built beside data/ccwnet and replaces it whole when every run is done.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ import numpy as np
 import pandas as pd
 
 from ccwnet import Dataset, NoOverlapError, TrainConfig, Trainer, held_out_metrics
-from pipeline.artifacts import atomic_path, read_table, write_table
-from pipeline.cli import StageError, parse_stage_args, run_stage
+from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
+from pipeline.cli import StageError, parse_stage_args, run_stage, show_option
 from pipeline.concepts import SPEC
-from pipeline.config import Profile, write_config
+from pipeline.config import Profile
 from pipeline.parallel import imap_jobs
+from pipeline.provenance import read_record, status, write_record
 from pipeline.splits import load_split
 from pipeline.tables import RUNS_SCHEMA, RunKey, history_schema
 
@@ -32,13 +35,16 @@ __all__ = ["main"]
 _TEST_METRICS = ("mse", *(f"acc_{p}" for p in SPEC.pair_names), "alignment", "phi_mu")
 
 
-def _train_one(splits: dict[str, Dataset], job: tuple[Path, RunKey, TrainConfig]) -> dict[str, Any]:
-    """One run into its folder; returns its row of runs.parquet."""
+def _train_one(
+    splits: dict[str, Dataset], job: tuple[Path, RunKey, TrainConfig, dict[str, Any]]
+) -> dict[str, Any]:
+    """One run into its folder under the stage's staging folder; returns its row of
+    runs.parquet. identity: what the model file says it is (its run, the data it learnt)."""
     import torch
 
     torch.set_num_threads(1)
-    data, key, cfg = job
-    folder = data / "ccwnet" / key.name
+    staged, key, cfg, identity = job
+    folder = staged / key.name
     start = time.perf_counter()
     trainer = Trainer(SPEC, cfg, splits["train"], splits["val"], checkpoint_dir=folder / "checkpoints")
     history = pd.DataFrame(trainer.fit())
@@ -49,7 +55,7 @@ def _train_one(splits: dict[str, Dataset], job: tuple[Path, RunKey, TrainConfig]
     write_table(history[schema.names], folder / "history.parquet", schema)
     with atomic_path(folder / "config.json") as tmp:
         tmp.write_text(json.dumps({"run": key.name, "train": asdict(cfg)}, indent=2) + "\n")
-    trainer.save(folder / "model.pt")
+    trainer.save(folder / "model.pt", {**identity, **key._asdict(), "run": key.name})
     seconds = time.perf_counter() - start
     test = held_out_metrics(trainer.model, cfg, splits["train"], splits["test"])
     last = history.iloc[-1]
@@ -59,30 +65,39 @@ def _train_one(splits: dict[str, Dataset], job: tuple[Path, RunKey, TrainConfig]
             **{f"test_{k}": float(test[k]) for k in _TEST_METRICS}, "seconds": seconds}  # fmt: skip
 
 
+def trained_on(data: Path) -> dict[str, str]:
+    """The SHA-256 of the rollouts and labels a model is trained on, as their records hold."""
+    return {"rollouts": read_record(data, "rollouts")["outputs"]["rollouts.parquet"],
+            "labels": read_record(data, "labels")["outputs"]["labels.parquet"]}  # fmt: skip
+
+
 def run(profile: Profile, data: Path) -> None:
     cfg = profile.ccwnet
     load_split(data)  # fail early, with a clear error, before any worker starts
-    write_config(profile, data / "ccwnet" / "config.json")
-    jobs = []
-    for head in cfg.heads:
-        for regime, lam in cfg.regimes.items():
-            for seed in cfg.seeds:
-                train_cfg = replace(cfg.train, head=head, seed=seed, lambda_align=lam)
-                jobs.append((data, RunKey(head, regime, seed), train_cfg))
-    try:
-        rows = list(imap_jobs(_train_one, jobs, cfg.workers, desc="ccwnet", unit="run",
-                              make_state=load_split, args=(data,)))  # fmt: skip
-    except NoOverlapError as err:
-        raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
-    table = pd.DataFrame(rows)[RUNS_SCHEMA.names]
-    write_table(table, data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
+    identity = trained_on(data)
+    with staged_folder(data / "ccwnet") as staged:
+        jobs = []
+        for head in cfg.heads:
+            for regime, lam in cfg.regimes.items():
+                for seed in cfg.seeds:
+                    train_cfg = replace(cfg.train, head=head, seed=seed, lambda_align=lam)
+                    jobs.append((staged, RunKey(head, regime, seed), train_cfg, identity))
+        try:
+            rows = list(imap_jobs(_train_one, jobs, cfg.workers, desc="ccwnet", unit="run",
+                                  make_state=load_split, args=(data,)))  # fmt: skip
+        except NoOverlapError as err:
+            raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
+        table = pd.DataFrame(rows)[RUNS_SCHEMA.names]
+        write_table(table, staged / "runs.parquet", RUNS_SCHEMA)
+        write_record(profile, profile, data, "ccwnet", staged=staged)
     summary = table.groupby(["head", "regime"])[[f"test_{k}" for k in _TEST_METRICS]].mean()
     print(f"ccwnet: {len(table)} runs -> {data / 'ccwnet' / 'runs.parquet'}")
     print(summary.round(4).to_string())
 
 
-def show(data: Path) -> None:
+def show(profile: Profile, data: Path) -> None:
     """Print the test-split figures of a finished stage, from runs.parquet alone."""
+    print(status(profile, data, "ccwnet"))
     table = read_table(data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
     cols = [f"test_{k}" for k in _TEST_METRICS]
     grouped = table.groupby(["head", "regime"])[cols]
@@ -97,15 +112,11 @@ def show(data: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(
-        __doc__.splitlines()[0],
-        argv,
-        lambda p: p.add_argument("--show", action="store_true", help="print the saved figures"),
-    )
+    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
     if args.show:
-        run_stage("ccwnet", lambda: show(data))
+        run_stage("ccwnet", lambda: show(profile, data), profile, data, writes=False)
     else:
-        run_stage("ccwnet", lambda: run(profile, data), data)
+        run_stage("ccwnet", lambda: run(profile, data), profile, data)
 
 
 if __name__ == "__main__":

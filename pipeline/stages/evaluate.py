@@ -25,14 +25,32 @@ import torch
 from tqdm import tqdm
 
 from aircraft.trail_env import ACTION_NAMES
-from ccwnet import Dataset, Explanation, explain, final_references, held_out_metrics, load_model
-from pipeline.artifacts import read_table, require, write_table
+from ccwnet import (
+    CCWNet,
+    Dataset,
+    Explanation,
+    TrainConfig,
+    explain,
+    final_references,
+    held_out_metrics,
+    load_model,
+    read_identity,
+)
+from pipeline.artifacts import (
+    ArtifactError,
+    read_table,
+    reading,
+    require,
+    staged_folder,
+    write_table,
+)
 from pipeline.backbone import Backbone
-from pipeline.cli import parse_stage_args, run_stage
+from pipeline.cli import parse_stage_args, run_stage, show_option
 from pipeline.concepts import SPEC, TREATMENT_COLUMNS, label
-from pipeline.config import Profile, read_profile, write_config
+from pipeline.config import Profile, read_profile
 from pipeline.flights import Flight, FlightPool, Pilot, Sortie
 from pipeline.parallel import imap_jobs
+from pipeline.provenance import read_record, status, write_record
 from pipeline.splits import X_COLUMNS, load_split
 from pipeline.tables import (
     CLOSED_LOOP_SCHEMA,
@@ -53,6 +71,29 @@ Kept = dict[tuple[RunKey, int], Flight]
 """The flights to explain, by (run, flight seed)."""
 
 
+def load_run(data: Path, key: RunKey, path: str, backbone: Backbone) -> tuple[CCWNet, TrainConfig]:
+    """The run's model, checked to be that run's (its identity against runs.parquet and the
+    rollouts the stage was given) and to read the expert's latent; ArtifactError otherwise."""
+    file = data / path / "model.pt"
+    with reading(file, "ccwnet", "model file"):
+        try:
+            identity = read_identity(file)
+            model, cfg = load_model(file)
+        except ValueError as err:
+            raise ArtifactError(file, str(err).removeprefix(f"{file}: "), "ccwnet") from None
+    said = {k: identity.get(k) for k in ("head", "regime", "seed")}
+    if said != key._asdict():
+        raise ArtifactError(file, f"is the model of run {identity.get('run', '?')}, "
+                                  f"not {key.name} as runs.parquet says", "ccwnet")  # fmt: skip
+    rollouts = read_record(data, "rollouts")["outputs"]["rollouts.parquet"]
+    if identity.get("rollouts") != rollouts:
+        raise ArtifactError(file, "was trained on other rollouts than rollouts.parquet", "ccwnet")
+    if model.latent_dim != backbone.latent_dim:
+        raise ArtifactError(file, f"reads a latent of width {model.latent_dim}, the expert's is "
+                                  f"{backbone.latent_dim}", "ccwnet")  # fmt: skip
+    return model, cfg
+
+
 def run_keys(runs: pd.DataFrame) -> list[RunKey]:
     """The runs of runs.parquet, in its order."""
     return [RunKey(r.head, r.regime, int(r.seed)) for r in runs.itertuples()]
@@ -63,10 +104,10 @@ def closed_loop(
 ) -> tuple[pd.DataFrame, Kept]:
     """Every wrapped policy and the expert on the same held-out flights, in profile.env; also
     the flights of the runs to explain (seeds in profile.evaluate.explain_seeds)."""
-    backbone = Backbone.load(require(data / "expert" / "policy.zip", "expert"))
+    backbone = Backbone.load(data / "expert" / "policy.zip", profile.expert)
     pilots: dict[RunKey, Pilot] = {EXPERT_RUN: backbone}
     for key, path in zip(run_keys(runs), runs["path"], strict=True):
-        pilots[key] = WrappedPolicy.load(backbone, require(data / path / "model.pt", "ccwnet"))
+        pilots[key] = WrappedPolicy(backbone, *load_run(data, key, path, backbone))
     jobs = [(key, seed) for key in pilots for seed in seeds]
     explained = set(profile.evaluate.explain_seeds)
     rows, kept = [], {}
@@ -170,23 +211,35 @@ def run(profile: Profile, data: Path) -> None:
     runs = read_table(data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
     load_split(data)  # fail early, with a clear error, before any flight
     resolved, seeds = resolve(profile, data)
-    out = data / "eval"
     loop, kept = closed_loop(resolved, data, runs, seeds)
     metrics, flights = offline(data, runs, kept, seeds, resolved)
-    write_config(resolved, out / "config.json")
-    write_table(loop, out / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
-    write_table(flights, out / "flights.parquet", FLIGHTS_SCHEMA)
-    write_table(metrics, out / "metrics.parquet", METRICS_SCHEMA)  # the Make target, last
+    with staged_folder(data / "eval") as out:
+        write_table(loop, out / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
+        write_table(flights, out / "flights.parquet", FLIGHTS_SCHEMA)
+        write_table(metrics, out / "metrics.parquet", METRICS_SCHEMA)
+        write_record(profile, resolved, data, "evaluate", staged=out)
     print(f"evaluate: {len(metrics)} runs, {len(loop)} flights, {len(flights)} explained steps "
-          f"-> {out}")  # fmt: skip
+          f"-> {data / 'eval'}")  # fmt: skip
+    print(in_cone_table(loop))
+
+
+def in_cone_table(loop: pd.DataFrame) -> str:
     table = loop.groupby(["head", "regime"])["in_cone"].mean().round(3)
-    print("closed-loop in-cone fraction (mean over runs and flights):")
-    print(table.to_string())
+    return "closed-loop in-cone fraction (mean over runs and flights):\n" + table.to_string()
+
+
+def show(profile: Profile, data: Path) -> None:
+    """Print how the finished stage's outputs were made and their closed-loop figures."""
+    print(status(profile, data, "evaluate"))
+    print(in_cone_table(read_table(data / "eval" / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)))
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, _ = parse_stage_args(__doc__.splitlines()[0], argv)
-    run_stage("evaluate", lambda: run(profile, data), data)
+    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
+    if args.show:
+        run_stage("evaluate", lambda: show(profile, data), profile, data, writes=False)
+    else:
+        run_stage("evaluate", lambda: run(profile, data), profile, data)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,8 @@
 3. Model selection on validation seeds among the warm start and PPO checkpoints, and a final
    side-by-side evaluation of teacher and expert on held-out seeds.
 
-Outputs in <data>/expert/: policy.zip (SB3 PPO), training.parquet, eval.parquet, config.json.
+Outputs in <data>/expert/ (replaced whole at the end): policy.zip (SB3 PPO), training.parquet,
+eval.parquet and config.json (the provenance record).
 """
 
 from __future__ import annotations
@@ -29,11 +30,13 @@ import torch.nn as nn
 from tqdm import tqdm
 
 from aircraft.trail_env import TIME_LIMIT
-from pipeline.artifacts import atomic_path, read_table, write_table
+from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
 from pipeline.backbone import Backbone
-from pipeline.cli import parse_stage_args, run_stage
-from pipeline.config import ExpertConfig, Profile, write_config
+from pipeline.cli import parse_stage_args, run_stage, show_option
+from pipeline.config import ExpertConfig, Profile
 from pipeline.flights import Flight, FlightPool, Sortie, summary_frame
+from pipeline.parallel import ignoring_sigint
+from pipeline.provenance import status, write_record
 from pipeline.tables import EVAL_SCHEMA, TRAINING_SCHEMA
 
 __all__ = ["main", "train_expert"]
@@ -266,13 +269,23 @@ def held_out_flights(pool: FlightPool, backbone: Backbone, cfg: ExpertConfig) ->
     return pd.concat(frames, ignore_index=True)[EVAL_SCHEMA.names]
 
 
-def train_expert(profile: Profile, out: Path) -> pd.DataFrame:
-    """Run the whole stage into out/ (policy.zip last, so that Make sees it only when all is done)."""
+def train_expert(profile: Profile, data: Path) -> pd.DataFrame:
+    """Run the whole stage into data/expert/, which it replaces whole when all is done."""
+    with staged_folder(data / "expert") as out:
+        evaluation, best, log = _train(profile, out)
+        write_table(log.frame(), out / "training.parquet", TRAINING_SCHEMA)
+        write_table(evaluation, out / "eval.parquet", EVAL_SCHEMA)
+        write_record(profile, profile, data, "expert", staged=out)
+    _print_summary(evaluation, best, log)
+    return evaluation
+
+
+def _train(profile: Profile, out: Path) -> tuple[pd.DataFrame, dict[str, Any], _Log]:
+    """Warm start, fine-tuning and selection; saves out/policy.zip; the held-out flights."""
     cfg = profile.expert
     log = _Log(start=time.perf_counter(), rows=[])
-    out.mkdir(parents=True, exist_ok=True)
-    write_config(profile, out / "config.json")
-    vec_env = make_vec_env(profile, cfg.n_envs, cfg.seed)
+    with ignoring_sigint():  # the env processes leave Ctrl-C to this one
+        vec_env = make_vec_env(profile, cfg.n_envs, cfg.seed)
     try:
         model = build_model(profile, vec_env)
         with FlightPool(profile.env, cfg.n_envs) as pool:
@@ -282,12 +295,9 @@ def train_expert(profile: Profile, out: Path) -> pd.DataFrame:
             evaluation = held_out_flights(pool, Backbone.from_policy(model.policy), cfg)
     finally:
         vec_env.close()
-    write_table(log.frame(), out / "training.parquet", TRAINING_SCHEMA)
-    write_table(evaluation, out / "eval.parquet", EVAL_SCHEMA)
     with atomic_path(out / "policy.zip") as tmp:
         model.save(tmp)
-    _print_summary(evaluation, best, log)
-    return evaluation
+    return evaluation, best, log
 
 
 def _print_summary(evaluation: pd.DataFrame, best: dict[str, Any], log: _Log) -> None:
@@ -312,8 +322,10 @@ def side_by_side(evaluation: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def show(out: Path) -> None:
+def show(profile: Profile, data: Path) -> None:
     """Print what a finished stage measured, from its files alone."""
+    out = data / "expert"
+    print(status(profile, data, "expert"))
     evaluation = read_table(out / "eval.parquet", EVAL_SCHEMA)
     training = read_table(out / "training.parquet", TRAINING_SCHEMA)
     print(f"{out}: trained in {training['seconds'].max():.0f} s over "
@@ -322,16 +334,12 @@ def show(out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(
-        __doc__.splitlines()[0],
-        argv,
-        lambda p: p.add_argument("--show", action="store_true", help="print the saved figures"),
-    )
+    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
     torch.set_num_threads(1)
     if args.show:
-        run_stage("expert", lambda: show(data / "expert"))
+        run_stage("expert", lambda: show(profile, data), profile, data, writes=False)
     else:
-        run_stage("expert", lambda: train_expert(profile, data / "expert"), data)
+        run_stage("expert", lambda: train_expert(profile, data), profile, data)
 
 
 if __name__ == "__main__":

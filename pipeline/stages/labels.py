@@ -7,7 +7,7 @@ flight-path angle is positive. Then a train/val/test split stratified over the j
 `split_by="sample"` splits rows (the paper's protocol).
 
 Outputs: <data>/labels.parquet keyed by (episode, step), label_balance.parquet (rows and shares
-of each joint label per split) and labels.json (the profile).
+of each joint label per split) and labels.json (the provenance record, with the profile).
 """
 
 from __future__ import annotations
@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.artifacts import write_table
-from pipeline.cli import StageError, parse_stage_args, run_stage
+from pipeline.artifacts import read_table, write_table
+from pipeline.cli import StageError, parse_stage_args, run_stage, show_option
 from pipeline.concepts import GEOMETRY_COLUMNS, JOINT_LABELS, joint_name, label
-from pipeline.config import LabelConfig, Profile, write_config
+from pipeline.config import LabelConfig, Profile
+from pipeline.provenance import status, write_record
 from pipeline.tables import BALANCE_SCHEMA, LABEL_SCHEMA, SPLITS, read_rollouts
 
 __all__ = ["balance", "main", "split"]
@@ -80,10 +81,10 @@ def run(profile: Profile, data: Path) -> None:
     rollouts = read_rollouts(data / "rollouts.parquet", columns=list(GEOMETRY_COLUMNS))
     labels = label(rollouts, profile.labels.lead_rule)
     labels["split"] = split(labels, profile.labels)
-    write_config(profile, data / "labels.json")
     table = balance(labels)
     write_table(table, data / "label_balance.parquet", BALANCE_SCHEMA)
     write_table(labels, data / "labels.parquet", LABEL_SCHEMA)
+    write_record(profile, profile, data, "labels")
     print(f"labels: {len(labels)} rows ({profile.labels.split_by} split) -> {data / 'labels.parquet'}")
     for name in SPLITS:
         part = table[table["split"] == name]
@@ -93,9 +94,24 @@ def run(profile: Profile, data: Path) -> None:
         print(f"  {name}: {int(part['rows'].sum())} rows; {shares}")
 
 
+def show(profile: Profile, data: Path) -> None:
+    """Print how the finished stage's outputs were made and what they hold."""
+    print(status(profile, data, "labels"))
+    table = read_table(data / "label_balance.parquet", BALANCE_SCHEMA)
+    for name in SPLITS:
+        part = table[table["split"] == name]
+        shares = ", ".join(
+            f"{joint_name(r.concept_lead, r.concept_climb)} {r.share:.2f}" for r in part.itertuples()
+        )
+        print(f"  {name}: {int(part['rows'].sum())} rows; {shares}")
+
+
 def main(argv: list[str] | None = None) -> None:
-    profile, data, _ = parse_stage_args(__doc__.splitlines()[0], argv)
-    run_stage("labels", lambda: run(profile, data), data)
+    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
+    if args.show:
+        run_stage("labels", lambda: show(profile, data), profile, data, writes=False)
+    else:
+        run_stage("labels", lambda: run(profile, data), profile, data)
 
 
 if __name__ == "__main__":

@@ -2,9 +2,10 @@
 
 Inputs: eval/metrics.parquet, eval/closed_loop.parquet, eval/flights.parquet, ccwnet/runs.parquet
 and each run's history.parquet, expert/eval.parquet, label_balance.parquet and timings/*.parquet.
-Outputs in <data>/report/: the PNG figures, summary.parquet (every number of the tables, with
-its interval and test) and REPORT.md, written last (the Make target). Nothing is retrained or
-re-estimated: rerunning the stage redraws everything in seconds.
+Outputs in <data>/report/ (built beside it and put in place whole): the PNG figures,
+summary.parquet (every number of the tables, with its interval and test), REPORT.md (the Make
+target, with the provenance of every stage) and config.json (the stage's provenance record).
+Nothing is retrained or re-estimated: rerunning the stage redraws everything in seconds.
 """
 
 from __future__ import annotations
@@ -18,10 +19,11 @@ import pandas as pd
 
 from aircraft.trail_env import SAFETY_ENDS
 from pipeline import figures
-from pipeline.artifacts import atomic_path, read_table, write_table
-from pipeline.cli import StageError, parse_stage_args, run_stage
+from pipeline.artifacts import read_table, require, staged_folder, write_table
+from pipeline.cli import StageError, parse_stage_args, run_stage, show_option
 from pipeline.concepts import JOINT_LABELS, SPEC, joint_name
 from pipeline.config import Profile, ReportConfig, read_profile
+from pipeline.provenance import STAGES, stamp, status, write_record
 from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
 from pipeline.tables import (
     BALANCE_SCHEMA,
@@ -397,13 +399,23 @@ def build(profile: Profile, data: Path) -> Path:
     summary = pd.concat([table3(inputs.metrics, alpha), table4(inputs.metrics, alpha),
                          closed_loop_table(inputs.loop, alpha),
                          explained_table(inputs.flights, alpha)], ignore_index=True)  # fmt: skip
-    out = data / "report"
-    seed = draw(inputs, summary, profile.report, out)
-    write_table(summary, out / "summary.parquet", SUMMARY_SCHEMA)
-    text = render(inputs, summary, profile, seed, data)
-    with atomic_path(out / "REPORT.md") as tmp:  # the Make target, last
-        tmp.write_text(text)
-    return out / "REPORT.md"
+    with staged_folder(data / "report") as out:
+        seed = draw(inputs, summary, profile.report, out)
+        write_table(summary, out / "summary.parquet", SUMMARY_SCHEMA)
+        text = render(inputs, summary, profile, seed, data)
+        (out / "REPORT.md").write_text(text)
+        write_record(profile, profile, data, "report", staged=out)
+    return data / "report" / "REPORT.md"
+
+
+def provenance_lines(profile: Profile, data: Path) -> list[str]:
+    """Per stage: the stamp its outputs were made with and whether it is still current (the
+    report's own: the one it is being made with)."""
+    lines = [status(profile, data, stage) for stage in STAGES if stage != "report"]
+    made = stamp(profile, "report")
+    lines.append(f"report: made under profile '{profile.name}', stamp {made['id']} (settings "
+                 f"{made['settings_id']}, code {made['code_id']})")  # fmt: skip
+    return lines
 
 
 def render(inputs: Inputs, summary: pd.DataFrame, profile: Profile, track_seed: int,
@@ -473,6 +485,14 @@ def render(inputs: Inputs, summary: pd.DataFrame, profile: Profile, track_seed: 
         "",
         _md_timings(inputs.timings),
         "",
+        "## Provenance",
+        "",
+        "The stamp each stage's outputs were made with: its settings (its part of the profile and "
+        "everything upstream), the code it runs and the library versions (see "
+        "`data/<profile>/provenance/`). `make` reruns a stage whose stamp changed.",
+        "",
+        *(f"- {line}" for line in provenance_lines(profile, data)),
+        "",
         "## Figures",
         "",
         *(f"- `{name}`: {what}" for name, what in _FIGURES.items()),
@@ -488,25 +508,21 @@ def headline(report: Path) -> str:
     return text[start + len(HEADLINE[0]) : end].strip()
 
 
-def show(data: Path) -> None:
-    path = data / "report" / "REPORT.md"
-    if not path.is_file():
-        raise StageError(f"{path}: not found (make report creates it)")
+def show(profile: Profile, data: Path) -> None:
+    path = require(data / "report" / "REPORT.md", "report")
     print(f"Report: {path}\n")
     print(headline(path))
+    print("\nProvenance:")
+    for stage in STAGES:
+        print(f"  {status(profile, data, stage)}")
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(
-        __doc__.splitlines()[0],
-        argv,
-        lambda p: p.add_argument("--show", action="store_true",
-                                 help="print the path and headline of the written report"),
-    )  # fmt: skip
+    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
     if args.show:
-        run_stage("report", lambda: show(data))
+        run_stage("report", lambda: show(profile, data), profile, data, writes=False)
     else:
-        run_stage("report", lambda: print(f"report: {build(profile, data)}"), data)
+        run_stage("report", lambda: print(f"report: {build(profile, data)}"), profile, data)
 
 
 if __name__ == "__main__":

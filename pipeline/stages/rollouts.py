@@ -17,12 +17,13 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from pipeline.artifacts import TableWriter, require
+from pipeline.artifacts import TableWriter
 from pipeline.backbone import Backbone
-from pipeline.cli import StageError, parse_stage_args, run_stage
-from pipeline.config import Profile, read_profile, write_config
+from pipeline.cli import StageError, parse_stage_args, run_stage, show_option
+from pipeline.config import Profile, read_profile
 from pipeline.flights import FlightPool, Sortie
-from pipeline.tables import episode_frame, rollout_schema
+from pipeline.provenance import status, write_record
+from pipeline.tables import episode_frame, read_rollouts, rollout_schema
 
 __all__ = ["collect", "main"]
 
@@ -67,24 +68,34 @@ def collect(
 
 
 def run(profile: Profile, data: Path) -> None:
-    policy = require(data / "expert" / "policy.zip", "expert")
-    # The task and the seeds the expert stage used, as it recorded them.
+    # The task, the seeds and the network the expert stage used, as it recorded them.
     trained = read_profile(data / "expert" / "config.json", "expert")
     resolved = replace(profile, env=trained.env, expert=trained.expert)
-    backbone = Backbone.load(policy)
-    write_config(resolved, data / "rollouts.json")
+    backbone = Backbone.load(data / "expert" / "policy.zip", trained.expert)
     start = time.perf_counter()
     rows = collect(resolved, backbone, data / "rollouts.parquet")
     seconds = time.perf_counter() - start
+    write_record(profile, resolved, data, "rollouts")
     print(
         f"rollouts: {rows} samples in {seconds:.1f} s ({rows / seconds:.0f} samples/s, "
         f"{profile.rollouts.n_workers} workers) -> {data / 'rollouts.parquet'}"
     )
 
 
+def show(profile: Profile, data: Path) -> None:
+    """Print how the finished stage's outputs were made and what they hold."""
+    print(status(profile, data, "rollouts"))
+    table = read_rollouts(data / "rollouts.parquet", columns=["episode", "in_cone"])
+    print(f"{data / 'rollouts.parquet'}: {len(table)} samples over {table['episode'].nunique()} "
+          f"episodes, in-cone {table['in_cone'].mean():.3f}")
+
+
 def main(argv: list[str] | None = None) -> None:
-    profile, data, _ = parse_stage_args(__doc__.splitlines()[0], argv)
-    run_stage("rollouts", lambda: run(profile, data), data)
+    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
+    if args.show:
+        run_stage("rollouts", lambda: show(profile, data), profile, data, writes=False)
+    else:
+        run_stage("rollouts", lambda: run(profile, data), profile, data)
 
 
 if __name__ == "__main__":

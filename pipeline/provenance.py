@@ -1,0 +1,361 @@
+"""What made each artifact: the stamps Make depends on and the record each stage keeps.
+
+A stage's *stamp* (`<data>/provenance/<stage>.json`) holds everything its outputs depend on
+besides its input files: its resolved settings (its own part of the profile and that of every
+stage upstream of it), a hash of each source module it runs and the versions of the libraries
+that compute it. `python -m pipeline.provenance` (run by Make before it plans) rewrites a stamp
+only when that content changed, and each stage's Make target depends on its stamp, so Make
+reruns exactly the stages whose inputs, settings or code changed.
+
+A stage's *record* (its config.json, rollouts.json or labels.json) is the stamp it was made
+with, the resolved profile it ran and the SHA-256 of every file it read and wrote. A stage
+refuses inputs whose record names another profile or whose files no longer match their record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import hashlib
+import importlib.metadata
+import json
+import os
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from pipeline.artifacts import ArtifactError, atomic_path, reading, require
+from pipeline.config import Profile, get_profile
+
+__all__ = [
+    "STAGES",
+    "Stage",
+    "check_upstream",
+    "code_hashes",
+    "digest",
+    "invalidate",
+    "read_record",
+    "refresh",
+    "stamp",
+    "stamp_path",
+    "status",
+    "write_record",
+]
+
+ROOT = Path(__file__).resolve().parents[1]
+_PACKAGES_OF_PROJECT = ("aircraft", "ccwnet", "pipeline")
+LIBRARIES = ("jsbsim", "numpy", "pandas", "pyarrow", "torch", "gymnasium", "stable_baselines3")
+"""Third-party libraries whose version is part of every stamp."""
+RESULT_FREE = frozenset({"workers", "n_workers"})
+"""Settings that change how fast a stage runs, never what it computes: not in the stamps."""
+NOT_CODE = frozenset({"pipeline.config", "pipeline.provenance"})
+"""Modules whose hash is left out of the code hashes: the profiles' values are the stamps'
+settings already (editing one stage's settings must not rerun every stage), and provenance
+only records how outputs were made."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage as Make and the provenance checks see it (paths relative to the data folder)."""
+
+    name: str
+    settings: tuple[str, ...]
+    """The Profile fields the stage reads itself."""
+    upstream: tuple[str, ...]
+    """The stages whose outputs it reads."""
+    target: str
+    """Its Make target: written last."""
+    record: str
+    """Its provenance record."""
+    outputs: tuple[str, ...]
+    """What it writes: files, or one folder it replaces whole."""
+
+
+STAGES: dict[str, Stage] = {
+    s.name: s
+    for s in (
+        Stage("expert", ("env", "expert"), (), "expert/policy.zip", "expert/config.json",
+              ("expert",)),
+        Stage("rollouts", ("rollouts",), ("expert",), "rollouts.parquet", "rollouts.json",
+              ("rollouts.parquet", "rollouts.json")),
+        Stage("labels", ("labels",), ("rollouts",), "labels.parquet", "labels.json",
+              ("label_balance.parquet", "labels.parquet", "labels.json")),
+        Stage("ccwnet", ("ccwnet",), ("rollouts", "labels"), "ccwnet/runs.parquet",
+              "ccwnet/config.json", ("ccwnet",)),
+        Stage("evaluate", ("evaluate",), ("expert", "labels", "ccwnet"), "eval/metrics.parquet",
+              "eval/config.json", ("eval",)),
+        Stage("report", ("report",), ("expert", "ccwnet", "evaluate"), "report/REPORT.md",
+              "report/config.json", ("report",)),
+    )
+}  # fmt: skip
+
+
+def _closure(stage: str) -> list[str]:
+    """The stage and every stage upstream of it, upstream first."""
+    out: list[str] = []
+    for up in STAGES[stage].upstream:
+        out += [s for s in _closure(up) if s not in out]
+    return [*out, stage]
+
+
+def _without_result_free(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _without_result_free(v) for k, v in value.items() if k not in RESULT_FREE}
+    return value
+
+
+def settings(profile: Profile, stage: str) -> dict[str, Any]:
+    """The parts of the profile the stage's outputs depend on: its own and those upstream."""
+    fields = sorted({f for s in _closure(stage) for f in STAGES[s].settings})
+    return {"name": profile.name,
+            **{f: _without_result_free(dataclasses.asdict(getattr(profile, f))) for f in fields}}  # fmt: skip
+
+
+# ------------------------------------------------------------------- code
+def _module_file(module: str) -> Path | None:
+    base = ROOT.joinpath(*module.split("."))
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def _imports(module: str, tree: ast.Module) -> set[str]:
+    """The project modules `module` imports (at any depth of its code), with their packages."""
+    found: set[str] = set()
+    package = module if _module_file(module).name == "__init__.py" else module.rpartition(".")[0]
+    for node in ast.walk(tree):
+        names: list[str] = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*parts, base]) if base else ".".join(parts)
+            names = [base, *(f"{base}.{a.name}" for a in node.names)]
+        for name in names:
+            parts = name.split(".")
+            if parts[0] not in _PACKAGES_OF_PROJECT:
+                continue
+            for k in range(1, len(parts) + 1):  # a package's __init__ runs on import too
+                prefix = ".".join(parts[:k])
+                if _module_file(prefix) is not None:
+                    found.add(prefix)
+    return found - {module}
+
+
+def _strip_docstrings(tree: ast.Module) -> ast.Module:
+    """The tree without its bare string statements: docs are not code."""
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(body, list):
+            kept = [s for s in body
+                    if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant)
+                            and isinstance(s.value.value, str))]  # fmt: skip
+            node.body = kept or [ast.Pass()]
+    return tree
+
+
+@cache
+def code_hashes(module: str) -> dict[str, str]:
+    """SHA-256 of the code (comments and docstrings aside) of `module` and of every project
+    module it imports, transitively, by module name."""
+    hashes: dict[str, str] = {}
+    todo = [module]
+    while todo:
+        name = todo.pop()
+        if name in hashes:
+            continue
+        tree = ast.parse(_module_file(name).read_text(), filename=name)
+        todo += sorted(_imports(name, tree))
+        hashes[name] = hashlib.sha256(ast.dump(_strip_docstrings(tree)).encode()).hexdigest()
+    return {k: v for k, v in sorted(hashes.items()) if k not in NOT_CODE}
+
+
+def _libraries() -> dict[str, str]:
+    out = {"python": ".".join(map(str, sys.version_info[:2]))}
+    for lib in LIBRARIES:
+        try:
+            out[lib] = importlib.metadata.version(lib.replace("_", "-"))
+        except importlib.metadata.PackageNotFoundError:
+            out[lib] = "absent"
+    return out
+
+
+def _short(content: Any) -> str:
+    text = json.dumps(content, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+# ----------------------------------------------------------------- stamps
+def stamp(profile: Profile, stage: str) -> dict[str, Any]:
+    """What the stage's outputs depend on besides its input files, with short hashes."""
+    wanted = settings(profile, stage)
+    code = code_hashes(f"pipeline.stages.{stage}")
+    libraries = _libraries()
+    return {
+        "stage": stage,
+        "profile": profile.name,
+        "id": _short([wanted, code, libraries]),
+        "settings_id": _short(wanted),
+        "code_id": _short(code),
+        "settings": wanted,
+        "code": code,
+        "libraries": libraries,
+    }
+
+
+def stamp_path(data: Path, stage: str) -> Path:
+    return data / "provenance" / f"{stage}.json"
+
+
+def _dumps(content: Any) -> str:
+    return json.dumps(content, indent=2, sort_keys=True) + "\n"
+
+
+def refresh(profile: Profile, data: Path, stages: Iterable[str] = STAGES) -> list[str]:
+    """Rewrite each stage's stamp whose content changed (only those: Make reads their times);
+    returns the stages whose stamp was rewritten."""
+    changed = []
+    for stage in stages:
+        path, content = stamp_path(data, stage), stamp(profile, stage)
+        text = _dumps(content)
+        if not path.is_file() or path.read_text() != text:
+            with atomic_path(path) as tmp:
+                tmp.write_text(text)
+            _date_back_if_made_with(data, stage, content["id"])
+            changed.append(stage)
+    return changed
+
+
+def _date_back_if_made_with(data: Path, stage: str, stamp_id: str) -> None:
+    """Back to a stamp the outputs were made with (a setting edited, then undone): date the
+    stamp before the stage's target, so that Make does not rerun the stage for nothing."""
+    target = data / STAGES[stage].target
+    try:
+        made_with = read_record(data, stage)["stamp"]["id"]
+    except (ArtifactError, KeyError, TypeError):
+        return
+    if made_with == stamp_id and target.is_file():
+        before = target.stat().st_mtime_ns - 1_000_000
+        os.utime(stamp_path(data, stage), ns=(before, before))
+
+
+def invalidate(data: Path, stage: str) -> None:
+    """Mark the stage out of date for Make (its stamp newer than its outputs)."""
+    path = stamp_path(data, stage)
+    if path.is_file():
+        os.utime(path)
+
+
+# ---------------------------------------------------------------- records
+def digest(path: Path) -> str:
+    """SHA-256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _outputs(data: Path, spec: Stage, staged: Path | None) -> tuple[list[tuple[str, Path]], Path]:
+    """The stage's output files (name relative to data, where they are now) and where its
+    record goes: in data, or in the staging folder that will replace its one output folder."""
+    if staged is None:
+        files = [(rel, data / rel) for rel in spec.outputs if (data / rel).is_file()]
+        return files, data / spec.record
+    (folder,) = spec.outputs
+    files = [(f"{folder}/{p.relative_to(staged)}", p) for p in sorted(staged.rglob("*"))
+             if p.is_file() and not p.name.startswith(".")]  # fmt: skip
+    return files, staged / Path(spec.record).relative_to(folder)
+
+
+def write_record(
+    profile: Profile, resolved: Profile, data: Path, stage: str, staged: Path | None = None
+) -> dict[str, Any]:
+    """Write the stage's record: its stamp, the resolved profile it ran, the stamps of the
+    upstream outputs it read and the SHA-256 of each of its outputs (found in `staged` when the
+    stage writes one folder through a staging folder). Call it last, after every output."""
+    spec = STAGES[stage]
+    files, path = _outputs(data, spec, staged)
+    record = {
+        "stage": stage,
+        "made_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "stamp": stamp(profile, stage),
+        "inputs": {up: read_record(data, up)["stamp"]["id"] for up in spec.upstream},
+        "outputs": {rel: digest(p) for rel, p in files if rel != spec.record},
+        "profile": dataclasses.asdict(resolved),
+    }
+    with atomic_path(path) as tmp:
+        tmp.write_text(_dumps(record))
+    return record
+
+
+def read_record(data: Path, stage: str) -> dict[str, Any]:
+    """The stage's record; ArtifactError naming the stage if it is missing or unreadable."""
+    spec = STAGES[stage]
+    with reading(data / spec.record, stage, "provenance record") as path:
+        record = json.loads(path.read_text())
+        if not isinstance(record, dict) or not {"stamp", "outputs", "profile"} <= set(record):
+            raise ValueError("not a record")
+    return record
+
+
+def check_upstream(profile: Profile, data: Path, stage: str) -> None:
+    """Refuse inputs made under another profile or changed since the stage that made them
+    recorded them: ArtifactError naming the stage that remakes them."""
+    for up in STAGES[stage].upstream:
+        require(data / STAGES[up].target, up)
+        record = read_record(data, up)
+        made = record["stamp"].get("profile")
+        path = data / STAGES[up].record
+        if made != profile.name:
+            raise ArtifactError(path, f"made under profile '{made}', not '{profile.name}'", up)
+        for rel, sha in record["outputs"].items():
+            file = data / rel
+            if not file.is_file():
+                raise ArtifactError(file, f"not found, though {path.name} lists it", up)
+            if digest(file) != sha:
+                raise ArtifactError(file, f"is not the file {up} wrote (its SHA-256 differs "
+                                          f"from {path})", up)  # fmt: skip
+
+
+def status(profile: Profile, data: Path, stage: str) -> str:
+    """One line: the stamp the stage's outputs were made with, and whether it is current."""
+    record = read_record(data, stage)
+    made, now = record["stamp"], stamp(profile, stage)
+    if made["id"] == now["id"]:
+        state = "current"
+    else:
+        what = [k for k, key in (("settings", "settings_id"), ("code", "code_id"))
+                if made[key] != now[key]] or ["libraries"]  # fmt: skip
+        state = f"out of date: {' and '.join(what)} changed since"
+    return (f"{stage}: made {record['made_utc']} under profile '{made['profile']}', stamp "
+            f"{made['id']} (settings {made['settings_id']}, code {made['code_id']}); {state}")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Refresh the stamps of a profile's stages (Make runs this before it plans)."""
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--profile", default="default")
+    parser.add_argument("--data", type=Path, default=None)
+    parser.add_argument("--stage", choices=list(STAGES), action="append")
+    args = parser.parse_args(argv)
+    try:
+        profile = get_profile(args.profile)
+    except ValueError as err:
+        parser.error(str(err))
+    try:
+        refresh(profile, args.data or Path("data") / profile.name, args.stage or list(STAGES))
+    except OSError as err:
+        sys.exit(f"provenance: error: {err.filename}: {err.strerror}")
+
+
+if __name__ == "__main__":
+    main()

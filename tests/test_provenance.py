@@ -1,0 +1,113 @@
+"""Provenance: stamps that change exactly with a stage's settings or code, records that say
+how each artifact was made, and the refusal of inputs made under another profile."""
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from pipeline import provenance
+from pipeline.artifacts import ArtifactError
+from pipeline.config import get_profile
+from pipeline.provenance import STAGES, check_upstream, refresh, stamp, stamp_path
+
+SMOKE = get_profile("smoke")
+
+
+def _changed(edited) -> list[str]:
+    return [s for s in STAGES if stamp(edited, s)["id"] != stamp(SMOKE, s)["id"]]
+
+
+def test_a_setting_changes_the_stamps_of_its_stage_and_those_after_it():
+    rollouts = replace(SMOKE, rollouts=replace(SMOKE.rollouts, samples=1_100))
+    assert _changed(rollouts) == ["rollouts", "labels", "ccwnet", "evaluate", "report"]
+    report = replace(SMOKE, report=replace(SMOKE.report, alpha=0.1))
+    assert _changed(report) == ["report"]
+    evaluate = replace(SMOKE, evaluate=replace(SMOKE.evaluate, explain_seeds=(1,)))
+    assert _changed(evaluate) == ["evaluate", "report"]
+    assert _changed(replace(SMOKE, env=replace(SMOKE.env, episode_s=21.0))) == list(STAGES)
+
+
+def test_parallelism_is_not_a_setting_of_the_results():
+    faster = replace(SMOKE, rollouts=replace(SMOKE.rollouts, n_workers=7),
+                     ccwnet=replace(SMOKE.ccwnet, workers=5))  # fmt: skip
+    assert _changed(faster) == []
+
+
+def test_code_hashes_follow_the_imports_and_ignore_docs(tmp_path, monkeypatch):
+    hashes = provenance.code_hashes("pipeline.stages.labels")
+    assert "pipeline.concepts" in hashes and "aircraft.geometry" in hashes
+    assert "pipeline.stages.ccwnet" not in hashes and "pipeline.config" not in hashes
+    root = tmp_path / "root"
+    shutil.copytree(provenance.ROOT / "pipeline", root / "pipeline")
+    shutil.copytree(provenance.ROOT / "aircraft", root / "aircraft")
+    shutil.copytree(provenance.ROOT / "ccwnet", root / "ccwnet")
+    monkeypatch.setattr(provenance, "ROOT", root)
+
+    def hashes_now():
+        provenance.code_hashes.cache_clear()
+        return provenance.code_hashes("pipeline.stages.labels")
+
+    concepts = root / "pipeline" / "concepts.py"
+    text = concepts.read_text()
+    concepts.write_text(text.replace('"""', '"""Edited. ', 1) + "\n# a comment\n")
+    assert hashes_now() == hashes  # docs and comments are not code
+    concepts.write_text(text + "\nEXTRA = 1\n")
+    assert hashes_now()["pipeline.concepts"] != hashes["pipeline.concepts"]
+    provenance.code_hashes.cache_clear()
+
+
+def test_refresh_writes_only_what_changed(tmp_path):
+    assert refresh(SMOKE, tmp_path) == list(STAGES)
+    times = {s: stamp_path(tmp_path, s).stat().st_mtime_ns for s in STAGES}
+    assert refresh(SMOKE, tmp_path) == []
+    assert {s: stamp_path(tmp_path, s).stat().st_mtime_ns for s in STAGES} == times
+    edited = replace(SMOKE, labels=replace(SMOKE.labels, seed=5))
+    assert refresh(edited, tmp_path) == ["labels", "ccwnet", "evaluate", "report"]
+
+
+def test_records_refuse_another_profiles_inputs_and_changed_files(smoke, tmp_path):
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data)
+    check_upstream(SMOKE, data, "report")  # as made: accepted
+    default = get_profile("default")
+    with pytest.raises(ArtifactError, match="made under profile 'smoke', not 'default'") as exc:
+        check_upstream(default, data, "labels")
+    assert exc.value.target == "rollouts"
+    labels = data / "labels.parquet"
+    labels.write_bytes(labels.read_bytes()[:-1] + b"\0")
+    with pytest.raises(ArtifactError, match="is not the file labels wrote") as exc:
+        check_upstream(SMOKE, data, "ccwnet")
+    assert exc.value.target == "labels"
+
+
+def test_every_record_holds_its_stamp_profile_and_hashes(smoke):
+    for stage, spec in STAGES.items():
+        record = json.loads((smoke / spec.record).read_text())
+        assert record["stamp"]["id"] == stamp(SMOKE, stage)["id"]
+        assert record["profile"]["name"] == "smoke"
+        assert spec.target in record["outputs"]
+        for rel, sha in record["outputs"].items():
+            assert provenance.digest(smoke / rel) == sha
+    assert set(json.loads((smoke / "ccwnet" / "config.json").read_text())["inputs"]) == {
+        "rollouts", "labels"}
+
+
+def test_show_and_the_report_print_the_stamps(project, smoke):
+    text = (smoke / "report" / "REPORT.md").read_text()
+    section = text[text.index("## Provenance"):]
+    for stage in STAGES:
+        assert f"- {stage}: made" in section
+        assert stamp(SMOKE, stage)["id"] in section
+    log = (project / "make_all.log").read_text()
+    assert "Provenance:" in log and "evaluate: made" in log and "; current" in log
+
+
+def test_profile_names_agree_with_the_makefile():
+    from pipeline.config import PROFILES
+
+    makefile = (Path(__file__).parents[1] / "Makefile").read_text()
+    line = next(x for x in makefile.splitlines() if x.startswith("PROFILES :="))
+    assert line.split(":=")[1].split() == list(PROFILES)
