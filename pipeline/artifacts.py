@@ -11,7 +11,7 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -231,11 +231,19 @@ def staged_folder(folder: Path | str) -> Iterator[Path]:
         shutil.rmtree(stage, ignore_errors=True)
 
 
-def write_table(df: pd.DataFrame, path: Path | str, schema: Schema) -> None:
-    """Write df (checked against schema) to path as parquet, atomically."""
+def write_table(
+    df: pd.DataFrame,
+    path: Path | str,
+    schema: Schema,
+    before_replace: Callable[[Path], None] | None = None,
+) -> None:
+    """Write df (checked against schema) to path as parquet, atomically (before_replace: as
+    for TableWriter)."""
     table = schema.to_arrow(df, path)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
+        if before_replace is not None:
+            before_replace(tmp)
 
 
 class TableWriter:
@@ -245,8 +253,16 @@ class TableWriter:
     partial file and leaves any earlier file at path untouched.
     """
 
-    def __init__(self, path: Path | str, schema: Schema) -> None:
+    def __init__(
+        self,
+        path: Path | str,
+        schema: Schema,
+        before_replace: Callable[[Path], None] | None = None,
+    ) -> None:
+        """before_replace(tmp): called with the complete temporary file just before it is
+        renamed into place (e.g. to record its hash first)."""
         self.path, self.schema, self.rows = Path(path), schema, 0
+        self._before_replace = before_replace
         self._tmp = _temporary(self.path)
         self._writer = pq.ParquetWriter(self._tmp, schema.arrow)
 
@@ -264,6 +280,8 @@ class TableWriter:
             if exc_type is None:
                 if self.schema.nonempty and self.rows == 0:
                     raise ArtifactError(self.path, "would have no rows; nothing was written")
+                if self._before_replace is not None:
+                    self._before_replace(self._tmp)
                 os.replace(self._tmp, self.path)
                 _REPLACED.append(self.path)
         finally:

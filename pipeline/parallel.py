@@ -67,9 +67,10 @@ class WorkerPool:
         self, workers: int, make_state: Callable[..., Any] | None = None, args: tuple = ()
     ) -> None:
         if workers > 1:
-            self._pool = mp.get_context("spawn").Pool(
-                workers, _init, (make_state, args, os.getpid())
-            )
+            with ignoring_sigint():  # from their first instruction, not from _init on
+                self._pool = mp.get_context("spawn").Pool(
+                    workers, _init, (make_state, args, os.getpid())
+                )
         else:
             self._pool = None
             self._state = make_state(*args) if make_state is not None else None

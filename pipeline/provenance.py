@@ -277,13 +277,24 @@ def _outputs(data: Path, spec: Stage, staged: Path | None) -> tuple[list[tuple[s
 
 
 def write_record(
-    profile: Profile, resolved: Profile, data: Path, stage: str, staged: Path | None = None
+    profile: Profile,
+    resolved: Profile,
+    data: Path,
+    stage: str,
+    staged: Path | None = None,
+    pending: dict[str, Path] | None = None,
 ) -> dict[str, Any]:
     """Write the stage's record: its stamp, the resolved profile it ran, the stamps of the
-    upstream outputs it read and the SHA-256 of each of its outputs (found in `staged` when the
-    stage writes one folder through a staging folder). Call it last, after every output."""
+    upstream outputs it read and the SHA-256 of each of its outputs.
+
+    Outputs are found in `staged` when the stage writes one folder through a staging folder;
+    `pending` maps outputs not yet renamed into place (the Make target, written last, so that
+    a stage killed before it is rerun) to their temporary files.
+    """
     spec = STAGES[stage]
     files, path = _outputs(data, spec, staged)
+    files = [(rel, p) for rel, p in files if rel not in (pending or {})]
+    files += sorted((pending or {}).items())
     record = {
         "stage": stage,
         "made_utc": datetime.now(UTC).isoformat(timespec="seconds"),

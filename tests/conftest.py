@@ -32,6 +32,24 @@ def make(project: Path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
 
 
+def rerecord(data: Path, file: Path) -> None:
+    """Make the record of the stage that wrote `file` agree with its bytes now (or with its
+    absence): a corruption that gets past the record's hash check to the reader's own."""
+    import json
+
+    from pipeline.provenance import STAGES, digest
+
+    rel = str(file.relative_to(data))
+    stage = next(s for s in STAGES.values() if rel in s.outputs or rel.split("/")[0] in s.outputs)
+    record = data / stage.record
+    content = json.loads(record.read_text())
+    if file.exists():
+        content["outputs"][rel] = digest(file)
+    else:
+        content["outputs"].pop(rel)
+    record.write_text(json.dumps(content))
+
+
 @pytest.fixture(scope="session")
 def project(tmp_path_factory) -> Path:
     """A copy of the project in which `make all PROFILE=smoke` has run."""

@@ -131,7 +131,7 @@ def test_stepping_an_ended_episode_asks_for_a_reset():
         env.step(np.zeros(2))
     env.reset(seed=0)
     for _ in range(3):
-        *_, terminated, truncated, info = env.step(np.zeros(2))
+        *_, truncated, info = env.step(np.zeros(2))
     assert truncated and info["termination"] == "time_limit"
     with pytest.raises(RuntimeError, match=r"the episode has ended \(time_limit\); call reset"):
         env.step(np.zeros(2))

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import make
+from conftest import make, rerecord
 
 from aircraft.trail_env import OBSERVATION_NAMES
 from pipeline.artifacts import read_table
@@ -321,25 +321,12 @@ def test_bad_input_stops_the_report_with_one_line(smoke, tmp_path, how, expected
         target.unlink()
     else:
         _corrupt(target, how)
-    _rerecord(data / "eval" / "config.json", target)
+    rerecord(data, target)
     with pytest.raises(SystemExit) as exc:
         report.main(["--profile", "smoke", "--data", str(data)])
     message = _one_line_error(exc)
     assert str(target) in message and expected in message
     assert (data / "report" / "REPORT.md").read_bytes() == before  # outputs untouched
-
-
-def _rerecord(record: Path, file: Path) -> None:
-    """Make the stage record that lists `file` agree with its bytes now (or its absence)."""
-    from pipeline.provenance import digest
-
-    content = json.loads(record.read_text())
-    rel = str(file.relative_to(record.parents[1]))
-    if file.exists():
-        content["outputs"][rel] = digest(file)
-    else:
-        content["outputs"].pop(rel)
-    record.write_text(json.dumps(content))
 
 
 def test_bad_runs_table_stops_evaluate_before_any_flight(smoke, tmp_path):
@@ -352,7 +339,7 @@ def test_bad_runs_table_stops_evaluate_before_any_flight(smoke, tmp_path):
     df = pd.read_parquet(runs)
     df["test_mse"] = df["test_mse"].astype(str)
     df.to_parquet(runs)
-    _rerecord(data / "ccwnet" / "config.json", runs)
+    rerecord(data, runs)
     with pytest.raises(SystemExit) as exc:
         evaluate.main(["--profile", "smoke", "--data", str(data)])
     assert "runs.parquet" in _one_line_error(exc) and "test_mse" in str(exc.value.code)

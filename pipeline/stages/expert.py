@@ -16,6 +16,7 @@ eval.parquet and config.json (the provenance record).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
 from dataclasses import dataclass
@@ -294,7 +295,8 @@ def _train(profile: Profile, out: Path) -> tuple[pd.DataFrame, dict[str, Any], _
             model.policy.load_state_dict(best["state"])
             evaluation = held_out_flights(pool, Backbone.from_policy(model.policy), cfg)
     finally:
-        vec_env.close()
+        with contextlib.suppress(BrokenPipeError, EOFError):  # env processes killed already
+            vec_env.close()
     with atomic_path(out / "policy.zip") as tmp:
         model.save(tmp)
     return evaluation, best, log

@@ -83,8 +83,9 @@ def run(profile: Profile, data: Path) -> None:
     labels["split"] = split(labels, profile.labels)
     table = balance(labels)
     write_table(table, data / "label_balance.parquet", BALANCE_SCHEMA)
-    write_table(labels, data / "labels.parquet", LABEL_SCHEMA)
-    write_record(profile, profile, data, "labels")
+    # The record first, the Make target last: a stage killed in between is rerun by Make.
+    write_table(labels, data / "labels.parquet", LABEL_SCHEMA, before_replace=lambda tmp:
+                write_record(profile, profile, data, "labels", pending={"labels.parquet": tmp}))  # fmt: skip
     print(f"labels: {len(labels)} rows ({profile.labels.split_by} split) -> {data / 'labels.parquet'}")
     for name in SPLITS:
         part = table[table["split"] == name]

@@ -11,7 +11,9 @@ noise (for coverage of nearby states); `y_*` is always the expert's own action.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import pandas as pd
@@ -29,12 +31,16 @@ __all__ = ["collect", "main"]
 
 
 def collect(
-    profile: Profile, backbone: Backbone, path: Path, workers: int | None = None
+    profile: Profile,
+    backbone: Backbone,
+    path: Path,
+    workers: int | None = None,
+    before_replace: Callable[[Path], None] | None = None,
 ) -> int:
     """Fly and log episodes until profile.rollouts.samples rows; returns the rows written.
 
     profile.env is the task the expert was trained on; the seeds stay below the expert's
-    validation and held-out seeds.
+    validation and held-out seeds. before_replace: see TableWriter.
     """
     cfg = profile.rollouts
     schema = rollout_schema(backbone.latent_dim)
@@ -44,7 +50,7 @@ def collect(
     episode, rows = 0, 0
     with (
         FlightPool(profile.env, workers) as pool,
-        TableWriter(path, schema) as writer,
+        TableWriter(path, schema, before_replace) as writer,
         tqdm(total=cfg.samples, desc="rollouts", unit="sample") as bar,
     ):
         while rows < cfg.samples:
@@ -73,9 +79,11 @@ def run(profile: Profile, data: Path) -> None:
     resolved = replace(profile, env=trained.env, expert=trained.expert)
     backbone = Backbone.load(data / "expert" / "policy.zip", trained.expert)
     start = time.perf_counter()
-    rows = collect(resolved, backbone, data / "rollouts.parquet")
+    # The record first, the Make target last: a stage killed in between is rerun by Make.
+    record = partial(write_record, profile, resolved, data, "rollouts")
+    rows = collect(resolved, backbone, data / "rollouts.parquet",
+                   before_replace=lambda tmp: record(pending={"rollouts.parquet": tmp}))  # fmt: skip
     seconds = time.perf_counter() - start
-    write_record(profile, resolved, data, "rollouts")
     print(
         f"rollouts: {rows} samples in {seconds:.1f} s ({rows / seconds:.0f} samples/s, "
         f"{profile.rollouts.n_workers} workers) -> {data / 'rollouts.parquet'}"

@@ -1,0 +1,366 @@
+"""Nothing lost, nothing stale, nothing silently wrong: bad command lines, corrupt or foreign
+inputs, interrupts and kills, each on a copy of the smoke chain."""
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import VENV, copy_project, make, rerecord
+
+from pipeline.backbone import Backbone
+from pipeline.config import get_profile
+from pipeline.provenance import check_upstream
+
+pytestmark = pytest.mark.slow
+SMOKE = get_profile("smoke")
+ROOT = Path(__file__).parents[1]
+_DEFAULT_SIGINT = {"preexec_fn": lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)}
+
+
+def _copy(project: Path, dest: Path) -> Path:
+    """A copy of the project with its smoke data (file times kept: Make sees it up to date)."""
+    copy = copy_project(dest / "ccw")
+    shutil.copytree(project / "data" / "smoke", copy / "data" / "smoke")
+    return copy
+
+
+def _files(data: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(data)): p.read_bytes() for p in sorted(data.rglob("*")) if p.is_file()}
+
+
+def _error_line(done: subprocess.CompletedProcess) -> str:
+    lines = [x for x in done.stderr.splitlines() if not x.startswith(("make:", "make["))]
+    assert "Traceback" not in done.stderr, done.stderr[-3000:]
+    return lines[-1]
+
+
+# ------------------------------------------------------------- PROFILE
+@pytest.fixture(scope="module")
+def untouched(project, tmp_path_factory) -> Path:
+    """One copy for the tests that must change nothing."""
+    return _copy(project, tmp_path_factory.mktemp("untouched"))
+
+
+@pytest.mark.parametrize("profile", ["", " ", "smoke ", "../..", "nope", "smoke default"])
+@pytest.mark.parametrize("target", ["clean", "all", "labels", "test", "help"])
+def test_a_bad_profile_is_refused_before_anything_runs(untouched, profile, target):
+    copy = untouched
+    before = _files(copy / "data")
+    done = subprocess.run(["make", "-C", str(copy), f"VENV={VENV}", f"PROFILE={profile}", target],
+                          capture_output=True, text=True)  # fmt: skip
+    assert done.returncode != 0
+    errors = [x for x in done.stderr.splitlines() if "***" in x]
+    assert len(errors) == 1 and "use one of: smoke default paper" in errors[0]
+    assert _files(copy / "data") == before and (copy / "data" / "README.md").is_file()
+
+
+def test_clean_deletes_only_its_profiles_folder(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    (copy / "data" / "default").mkdir()
+    (copy / "data" / "default" / "keep.txt").write_text("keep")
+    assert "rm -rf -- data/smoke/\n" in make(copy, "-n", "clean").stdout
+    assert make(copy, "clean").returncode == 0
+    assert sorted(p.name for p in (copy / "data").iterdir()) == ["README.md", "default"]
+
+
+# ---------------------------------------------------------- provenance
+def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    config = copy / "pipeline" / "config.py"
+    original = config.read_text()
+
+    def planned() -> list[str]:
+        plan = make(copy, "-n", "data/smoke/report/REPORT.md").stdout
+        return re.findall(r"-m pipeline\.stages (\w+) ", plan)
+
+    assert planned() == []
+    config.write_text(original.replace("samples=1_000", "samples=1_100", 1))
+    assert planned() == ["rollouts", "labels", "ccwnet", "evaluate", "report"]
+    config.write_text(original)  # undone: nothing to redo
+    assert planned() == []
+    smoke = 'Profile(\n    name="smoke",'
+    config.write_text(original.replace(smoke, smoke + "\n    report=ReportConfig(alpha=0.1),", 1))
+    assert planned() == ["report"]
+    config.write_text(original)
+    assert planned() == []
+    stage = copy / "pipeline" / "stages" / "evaluate.py"
+    stage.write_text(stage.read_text() + "\n# a comment is not code\n")
+    assert planned() == []
+    stage.write_text(stage.read_text() + "\nTWEAK = 1\n")
+    assert planned() == ["evaluate", "report"]
+
+
+# ------------------------------------------------------- corrupt inputs
+@pytest.mark.parametrize(
+    ("file", "reader", "maker"),
+    [
+        ("labels.parquet", "ccwnet", "labels"),
+        ("rollouts.parquet", "labels", "rollouts"),
+        ("ccwnet/runs.parquet", "evaluate", "ccwnet"),
+        ("eval/metrics.parquet", "report", "evaluate"),
+        ("expert/policy.zip", "rollouts", "expert"),
+    ],
+)  # fmt: skip
+def test_the_command_a_corrupt_input_names_repairs_it(project, tmp_path, file, reader, maker):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    path = data / file
+    path.write_bytes(np.random.default_rng(0).bytes(path.stat().st_size))
+    done = make(copy, reader)
+    assert done.returncode != 0
+    line = _error_line(done)
+    assert line.startswith(f"{reader}: error: data/smoke/{file}")
+    command = re.search(r"\(remake it: (make [^)]+)\)$", line).group(1)
+    assert command == f"make {maker} PROFILE=smoke"
+    repaired = make(copy, *command.split()[1:])  # exactly what the message says
+    assert repaired.returncode == 0, repaired.stderr[-2000:]
+    assert f"pipeline.stages {maker} " in repaired.stdout
+    clean = project / "data" / "smoke" / file
+    if file.endswith(".parquet"):  # as the clean run's, wall-clock seconds aside
+        mine, theirs = (pd.read_parquet(p).drop(columns="seconds", errors="ignore")
+                        for p in (data / file, clean))  # fmt: skip
+        pd.testing.assert_frame_equal(mine, theirs, check_exact=True)
+    else:  # a zip holds its write times: compare the policy it holds
+        mine, theirs = (Backbone.load(p, SMOKE.expert) for p in (data / file, clean))
+        for (w, b), (w0, b0) in zip(mine.layers, theirs.layers, strict=True):
+            np.testing.assert_array_equal(w, w0)
+            np.testing.assert_array_equal(b, b0)
+        np.testing.assert_array_equal(mine.head_weight, theirs.head_weight)
+
+
+def _stage(copy: Path, stage: str, *extra: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "pipeline.stages", stage, "--profile", "smoke", *extra]
+    return subprocess.run(cmd, cwd=copy, capture_output=True, text=True, timeout=600)
+
+
+def _frame_edit(path: Path, edit) -> None:
+    df = pd.read_parquet(path)
+    edited = edit(df)
+    (df if edited is None else edited).to_parquet(path)
+
+
+@pytest.mark.parametrize(
+    ("file", "stage", "edit", "words"),
+    [
+        ("labels.parquet", "ccwnet", lambda df: df.__setitem__("pursuit_angle_deg", np.inf),
+         "column 'pursuit_angle_deg' holds inf"),
+        ("labels.parquet", "ccwnet", lambda df: df.loc.__setitem__((0, "split"), "tset"),
+         "column 'split' holds 'tset', not one of train, val, test"),
+        ("rollouts.parquet", "labels", lambda df: df.loc.__setitem__((3, "lead_pos_n"), np.inf),
+         "column 'lead_pos_n' holds inf"),
+        ("ccwnet/runs.parquet", "evaluate", lambda df: df.loc.__setitem__((0, "head"), "cmb"),
+         "column 'head' holds 'cmb'"),
+        ("ccwnet/runs.parquet", "evaluate", lambda df: df.iloc[:0], "has no rows"),
+        ("eval/metrics.parquet", "report", lambda df: df.iloc[:0], "has no rows"),
+        ("expert/eval.parquet", "evaluate", lambda df: df.iloc[:0], "has no rows"),
+    ],
+)  # fmt: skip
+def test_values_that_used_to_pass_are_refused(project, tmp_path, file, stage, edit, words):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    _frame_edit(data / file, edit)
+    rerecord(data, data / file)
+    before = _files(data)
+    done = _stage(copy, stage)
+    assert done.returncode == 1
+    line = _error_line(done)
+    assert f"data/smoke/{file}" in line and words in line, line
+    assert _files(data) == before  # outputs untouched
+
+
+@pytest.mark.parametrize("how", ["copied", "truncated", "pickle"])
+def test_evaluate_checks_each_model_file(project, tmp_path, how):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    target = data / "ccwnet" / "cbm-causal-s0" / "model.pt"
+    marker = tmp_path / "payload-ran"
+    if how == "copied":
+        shutil.copy(data / "ccwnet" / "capsule-causal-s0" / "model.pt", target)
+        words = "is the model of run capsule-causal-s0, not cbm-causal-s0"
+    elif how == "truncated":
+        target.write_bytes(target.read_bytes()[:1000])
+        words = "not a complete model file"
+    else:
+        subprocess.run([sys.executable, "-c", (
+            "import os, torch\n"
+            "class P:\n"
+            f"    def __reduce__(self): return (os.system, ('touch {marker}',))\n"
+            f"torch.save({{'state_dict': P()}}, '{target}')\n")], check=True)  # fmt: skip
+        words = "refused, since loading them could run code"
+    rerecord(data, target)
+    before = _files(data)
+    done = _stage(copy, "evaluate")
+    assert done.returncode == 1
+    line = _error_line(done)
+    assert "cbm-causal-s0/model.pt" in line and words in line, line
+    assert "(remake it: make ccwnet PROFILE=smoke)" in line
+    assert _files(data) == before and not marker.exists()
+
+
+def test_inputs_made_under_another_profile_are_refused(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    shutil.copytree(copy / "data" / "smoke", copy / "data" / "default")
+    done = subprocess.run([sys.executable, "-m", "pipeline.stages", "labels", "--profile", "default"],
+                          cwd=copy, capture_output=True, text=True)  # fmt: skip
+    assert done.returncode == 1
+    line = _error_line(done)
+    assert "data/default/rollouts.json: made under profile 'smoke', not 'default'" in line
+    assert "(remake it: make rollouts PROFILE=default)" in line
+
+
+def test_bad_data_folders_and_disks_get_one_line(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    (copy / "afile").write_text("")
+    done = _stage(copy, "labels", "--data", "afile")
+    assert done.returncode == 2 and "--data afile: is a file, not a folder" in done.stderr
+    # A disk that refuses writes (full, read-only): one line, earlier outputs untouched.
+    script = (
+        "import errno, os, sys\n"
+        "from pipeline.stages import labels\n"
+        "def refuse(*a, **k): raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), 'data/smoke/x')\n"
+        "labels.write_table = refuse\n"
+        "labels.main(['--profile', 'smoke'])\n"
+    )  # fmt: skip
+    data = copy / "data" / "smoke"
+    before = _files(data)
+    done = subprocess.run([sys.executable, "-c", script], cwd=copy, capture_output=True, text=True)
+    assert done.returncode == 1
+    assert _error_line(done) == ("labels: error: data/smoke/x: No space left on device (the disk "
+                                 "is full); earlier outputs are untouched")  # fmt: skip
+    after = _files(data)
+    assert {k: v for k, v in after.items() if not k.startswith("provenance")} == {
+        k: v for k, v in before.items() if not k.startswith("provenance")}
+
+
+# ---------------------------------------------------- interrupts, kills
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _wait_for(proc: subprocess.Popen, text: bytes, seconds: float = 180) -> bytes:
+    seen, deadline = b"", time.monotonic() + seconds
+    while text not in seen and time.monotonic() < deadline:
+        chunk = os.read(proc.stderr.fileno(), 4096)
+        assert chunk, f"the stage ended before {text!r}: {seen.decode()[-2000:]}"
+        seen += chunk
+    return seen
+
+
+def test_workers_die_with_a_killed_stage_and_write_nothing(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    before = _files(data / "ccwnet")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.stages", "ccwnet", "--profile", "smoke"],
+                            cwd=copy, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    _wait_for(proc, b"ccwnet:")  # its progress bar: the workers are starting
+    deadline = time.monotonic() + 30
+    while len(_children(proc.pid)) < SMOKE.ccwnet.workers and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # training
+    workers = _children(proc.pid)
+    assert len(workers) >= SMOKE.ccwnet.workers, "no worker processes"
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(w) for w in workers), "a worker outlived its stage"
+    time.sleep(1.0)
+    assert _files(data / "ccwnet") == before  # the run folders are as they were
+
+
+@pytest.mark.parametrize(("stage", "started"), [("expert", b"expert: warm start"),
+                                                ("ccwnet", b"ccwnet:"),
+                                                ("evaluate", b"evaluate: flights")])  # fmt: skip
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupt_is_one_line_and_leaves_nothing_behind(project, tmp_path, stage, started, sig):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    before = _files(data)
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.stages", stage, "--profile", "smoke"],
+                            cwd=copy, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True, **_DEFAULT_SIGINT)  # fmt: skip
+    _wait_for(proc, started)
+    time.sleep(0.5)
+    os.killpg(proc.pid, sig)  # as a terminal's Ctrl-C: to every process of the stage
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1
+    text = err.decode()
+    assert "Traceback" not in text, text[-3000:]
+    assert text.strip().splitlines()[-1] == f"{stage}: interrupted; outputs left as they were before the run"
+    after = _files(data)
+    assert {k: v for k, v in after.items() if not k.startswith("provenance")} == {
+        k: v for k, v in before.items() if not k.startswith("provenance")}
+    assert not [p for p in data.rglob(".*")], "a temporary file or staging folder was left"
+
+
+def test_an_interrupt_while_starting_is_one_line(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.stages", "ccwnet", "--profile", "smoke"],
+                            cwd=copy, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            **_DEFAULT_SIGINT)  # fmt: skip
+    time.sleep(0.4)  # inside the imports of torch and the project
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    text = err.decode()
+    assert proc.returncode == 1 and "Traceback" not in text, text[-3000:]
+    assert text.strip().splitlines()[-1].startswith("ccwnet: interrupted")
+
+
+def _tables(data: Path) -> dict[str, pd.DataFrame]:
+    out = {}
+    for path in sorted(data.rglob("*.parquet")):
+        rel = str(path.relative_to(data))
+        if rel.startswith("timings"):
+            continue
+        df = pd.read_parquet(path)
+        out[rel] = df.drop(columns=[c for c in df.columns if c == "seconds"])
+    return out
+
+
+def test_make_all_recovers_from_interrupts_and_kills_at_random_moments(project, tmp_path):
+    copy = copy_project(tmp_path / "ccw")
+    rng = np.random.default_rng(2026)
+    cmd = ["make", "-C", str(copy), f"VENV={VENV}", "-o", f"{VENV}/.installed", "PROFILE=smoke", "all"]
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True, **_DEFAULT_SIGINT)  # fmt: skip
+        try:
+            proc.wait(timeout=float(rng.uniform(3.0, 35.0)))
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, sig)
+            proc.wait(timeout=120)
+        time.sleep(0.5)  # a killed group's last processes go
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    data, clean = copy / "data" / "smoke", project / "data" / "smoke"
+    mine, theirs = _tables(data), _tables(clean)
+    assert sorted(mine) == sorted(theirs)
+    for name, df in theirs.items():
+        pd.testing.assert_frame_equal(mine[name], df, check_exact=True, obj=name)
+    assert not [p for p in data.rglob(".*")], "a temporary file or staging folder was left"
+    check_upstream(SMOKE, data, "report")  # every record still matches its files
