@@ -67,8 +67,8 @@ def _disk_problem(err: OSError) -> str:
     return f"{what}{err.strerror or err}" + (f" ({hint})" if hint else "")
 
 
-def _interrupted(name: str) -> str:
-    done = replaced()
+def _interrupted(name: str, since: int) -> str:
+    done = replaced()[since:]
     if not done:
         return f"{name}: interrupted; outputs left as they were before the run"
     return (f"{name}: interrupted after replacing {', '.join(str(p) for p in done)}; "
@@ -87,11 +87,12 @@ def run_stage(
     and records its wall-clock time in <data>/timings/<name>.parquet.
     """
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # a kill is an interrupt
-    start = time.perf_counter()
+    start, since = time.perf_counter(), len(replaced())
     try:
         if writes:
             check_upstream(profile, data, name)
             refresh(profile, data, [name])
+            since = len(replaced())  # a refreshed stamp is not an output
         body()
         if writes:
             for out in STAGES[name].outputs:
@@ -110,5 +111,5 @@ def run_stage(
     except OSError as err:
         sys.exit(f"{name}: error: {_disk_problem(err)}; earlier outputs are untouched")
     except KeyboardInterrupt:
-        sys.exit(_interrupted(name))
+        sys.exit(_interrupted(name, since))
 

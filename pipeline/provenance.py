@@ -328,6 +328,10 @@ def check_upstream(profile: Profile, data: Path, stage: str) -> None:
         path = data / STAGES[up].record
         if made != profile.name:
             raise ArtifactError(path, f"made under profile '{made}', not '{profile.name}'", up)
+        for source, made_from in record.get("inputs", {}).items():
+            if read_record(data, source)["stamp"]["id"] != made_from:
+                raise ArtifactError(path, f"was made from other {source} outputs than those in "
+                                          f"{data / STAGES[source].record}", up)  # fmt: skip
         for rel, sha in record["outputs"].items():
             file = data / rel
             if not file.is_file():

@@ -45,6 +45,7 @@ __all__ = [
     "RunKey",
     "episode_frame",
     "history_schema",
+    "latent_width",
     "read_rollouts",
     "rollout_schema",
 ]
@@ -170,14 +171,19 @@ def episode_frame(flight: Flight) -> pd.DataFrame:
     return pd.DataFrame(cols)
 
 
-def read_rollouts(path: Path | str, columns: list[str] | None = None) -> pd.DataFrame:
-    """rollouts.parquet, checked against its schema (the latent width read from the file)."""
+def latent_width(path: Path | str) -> int:
+    """The number of latent columns z_* of rollouts.parquet (ArtifactError if none)."""
     with reading(path, "rollouts", "parquet file") as path:
         names = pq.read_schema(path).names
-    latent_dim = sum(n.startswith("z_") for n in names)
-    if latent_dim == 0:
+    width = sum(n.startswith("z_") for n in names)
+    if width == 0:
         raise ArtifactError(path, "missing column 'z_0'", "rollouts")
-    return read_table(path, rollout_schema(latent_dim), columns)
+    return width
+
+
+def read_rollouts(path: Path | str, columns: list[str] | None = None) -> pd.DataFrame:
+    """rollouts.parquet, checked against its schema (the latent width read from the file)."""
+    return read_table(path, rollout_schema(latent_width(path)), columns)
 
 
 # ------------------------------------------------------------------ labels

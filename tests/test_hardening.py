@@ -49,7 +49,7 @@ def untouched(project, tmp_path_factory) -> Path:
     return _copy(project, tmp_path_factory.mktemp("untouched"))
 
 
-@pytest.mark.parametrize("profile", ["", " ", "smoke ", "../..", "nope", "smoke default"])
+@pytest.mark.parametrize("profile", ["", " ", "smoke ", os.path.join("..", ".."), "nope", "smoke default"])
 @pytest.mark.parametrize("target", ["clean", "all", "labels", "test", "help"])
 def test_a_bad_profile_is_refused_before_anything_runs(untouched, profile, target):
     copy = untouched
@@ -364,3 +364,31 @@ def test_make_all_recovers_from_interrupts_and_kills_at_random_moments(project, 
         pd.testing.assert_frame_equal(mine[name], df, check_exact=True, obj=name)
     assert not [p for p in data.rglob(".*")], "a temporary file or staging folder was left"
     check_upstream(SMOKE, data, "report")  # every record still matches its files
+
+
+def test_inputs_made_from_other_upstream_outputs_are_refused(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    record = data / "rollouts.json"
+    content = json.loads(record.read_text())
+    content["inputs"]["expert"] = "0123456789ab"  # flown by another expert than today's
+    record.write_text(json.dumps(content))
+    done = _stage(copy, "labels")
+    assert done.returncode == 1
+    assert _error_line(done) == (
+        "labels: error: data/smoke/rollouts.json: was made from other expert outputs than those "
+        "in data/smoke/expert/config.json (remake it: make rollouts PROFILE=smoke)")
+
+
+def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    last = f"z_{SMOKE.expert.latent_dim - 1}"
+    _frame_edit(data / "rollouts.parquet", lambda df: df.drop(columns=last))
+    rerecord(data, data / "rollouts.parquet")
+    done = _stage(copy, "evaluate")
+    assert done.returncode == 1
+    assert _error_line(done) == (
+        f"evaluate: error: data/smoke/rollouts.parquet: holds latents of width "
+        f"{SMOKE.expert.latent_dim - 1}, the expert's are {SMOKE.expert.latent_dim} "
+        f"(remake it: make rollouts PROFILE=smoke)")

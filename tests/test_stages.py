@@ -159,7 +159,8 @@ def test_missing_expert_names_its_target(tmp_path):
     done = _stage("rollouts", tmp_path)
     assert done.returncode == 1
     last = done.stderr.strip().splitlines()[-1]
-    assert "policy.zip: not found (make expert" in last and "Traceback" not in done.stderr
+    assert "policy.zip: not found (make it: python -m pipeline.stages expert --profile smoke" in last
+    assert "Traceback" not in done.stderr
 
 
 def test_labels_key_every_rollout_row(smoke):

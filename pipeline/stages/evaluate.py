@@ -62,6 +62,7 @@ from pipeline.tables import (
     RUNS_SCHEMA,
     RunKey,
     episode_frame,
+    latent_width,
 )
 from pipeline.wrapped import WrappedPolicy
 
@@ -105,6 +106,10 @@ def closed_loop(
     """Every wrapped policy and the expert on the same held-out flights, in profile.env; also
     the flights of the runs to explain (seeds in profile.evaluate.explain_seeds)."""
     backbone = Backbone.load(data / "expert" / "policy.zip", profile.expert)
+    width = latent_width(data / "rollouts.parquet")
+    if width != backbone.latent_dim:
+        raise ArtifactError(data / "rollouts.parquet", f"holds latents of width {width}, the "
+                            f"expert's are {backbone.latent_dim}", "rollouts")  # fmt: skip
     pilots: dict[RunKey, Pilot] = {EXPERT_RUN: backbone}
     for key, path in zip(run_keys(runs), runs["path"], strict=True):
         pilots[key] = WrappedPolicy(backbone, *load_run(data, key, path, backbone))
