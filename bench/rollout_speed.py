@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.backbone import Backbone
-from pipeline.config import get_profile
+from pipeline.config import get_profile, read_profile
 from pipeline.stages.rollouts import collect
 
 
@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> None:
     base = get_profile("default")
     profile = replace(base, rollouts=replace(base.rollouts, samples=args.samples))
     if args.policy.is_file():
-        backbone, which = Backbone.load(args.policy), str(args.policy)
+        trained = read_profile(args.policy.parent / "config.json", "expert").expert
+        backbone, which = Backbone.load(args.policy, trained), str(args.policy)
     else:
         from aircraft.trail_env import OBSERVATION_NAMES
 

@@ -1,6 +1,7 @@
 """Nothing lost, nothing stale, nothing silently wrong: bad command lines, corrupt or foreign
 inputs, interrupts and kills, each on a copy of the smoke chain."""
 
+import json
 import os
 import re
 import shutil
