@@ -102,12 +102,13 @@ test-unit: $(VENV)/.installed ## Run the fast tests only (no slow flights)
 lint: $(VENV)/.installed ## ruff
 	$(VENV)/bin/ruff check .
 
-bench: $(VENV)/.installed ## Env vs bare JSBSim; rollout samples/s, parallel efficiency; CCW-Net step costs
+bench: $(VENV)/.installed ## Env vs bare JSBSim; rollout samples/s, parallel efficiency; CCW-Net step costs; planner decisions/s
 	$(PY) -m bench.env_speed
 	$(PY) -m bench.rollout_speed
 	$(PY) -m bench.ccwnet_speed
+	$(PY) -m bench.planner_speed
 
-teacher-eval: $(VENV)/.installed ## Teacher's in-cone fraction over 20 seeded 2-minute flights
+teacher-eval: $(VENV)/.installed ## Teacher's and lookahead planner's in-cone fractions over 20 held-out 2-minute flights
 	$(PY) -m aircraft.teacher_eval --episodes 20
 
 clean: ## Remove the artifacts of PROFILE (data/<PROFILE>/ only)

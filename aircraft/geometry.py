@@ -41,6 +41,14 @@ class Cone:
     max_range_ft: float = 1500.0
     """Largest range, ft."""
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_aspect_deg < self.max_aspect_deg <= 180.0:
+            raise ValueError(f"Cone.min_aspect_deg ({self.min_aspect_deg}) must be below "
+                             f"max_aspect_deg ({self.max_aspect_deg}), both in [0, 180]")  # fmt: skip
+        if not 0.0 <= self.min_range_ft < self.max_range_ft:
+            raise ValueError(f"Cone.min_range_ft ({self.min_range_ft}) must be below "
+                             f"max_range_ft ({self.max_range_ft}), both >= 0")  # fmt: skip
+
     @property
     def center_aspect_deg(self) -> float:
         """Aspect at the middle of the band."""

@@ -18,6 +18,7 @@ __all__ = [
     "ACTION_BOUNDS",
     "ACTION_NAMES",
     "EPISODE_ENDS",
+    "HELD_OUT_SEED",
     "OBSERVATIONS",
     "OBSERVATION_NAMES",
     "SAFETY_ENDS",
@@ -31,6 +32,8 @@ __all__ = [
     "state_index",
 ]
 
+HELD_OUT_SEED = 10_000
+"""Evaluation seeds start here; training never uses them."""
 G_FPS2 = 32.174
 FT_PER_RAD_LAT = 20_925_646.0  # WGS84 equatorial radius, ft: placement only, measured after
 
@@ -319,6 +322,7 @@ class TrailEnv(gym.Env):
             psi_deg=lead_ic.psi_deg,
             vt_fps=lead_ic.vt_fps + u(cfg.speed_offset_fps),
         )
+        self.lead_ic = lead_ic  # with the plan, all a privileged teacher needs of the lead
         self.plan = self.user_plan or random_plan(rng, lead_ic.alt_ft, cfg.plan)
         self.autopilot = LeadAutopilot(self.plan)
         self.lead.reset(

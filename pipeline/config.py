@@ -15,8 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from aircraft.teacher_eval import HELD_OUT_SEED
-from aircraft.trail_env import TrailConfig
+from aircraft.trail_env import HELD_OUT_SEED, TrailConfig
 from ccwnet import TrainConfig
 from pipeline.artifacts import ArtifactError, require
 from pipeline.concepts import LEAD_RULES

@@ -1,0 +1,409 @@
+"""A privileged lookahead teacher: MPPI over a point-mass chase against the lead's known future.
+
+The lead's flight does not depend on the chase: its plan is data and its autopilot is
+deterministic. `LeadForecast` flies a twin of the lead through the plan once per episode, from
+the same initial condition, and so knows where the lead will be at every later step. `Planner`
+then chooses the chase's next action by model-predictive control over `ChaseModel`, a fast
+point mass whose load factor and roll rate follow the env's command integrators with lags
+fitted to JSBSim's F-16 under the project's control laws. Sampling-based (MPPI), vectorised in
+numpy over all candidate sequences at once.
+
+The planner sees the two aircraft's current states, the commands and the lead's plan, nothing
+else. It is a teacher only: the student learns from the env's observations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from aircraft.f16 import F16, InitialCondition
+from aircraft.geometry import band_excursion
+from aircraft.lead import LeadAutopilot, Segment
+from aircraft.teacher import Teacher
+from aircraft.trail_env import G_FPS2, LEAD_GAINS, STATE_NAMES, TrailConfig, state_index
+
+__all__ = ["ChaseModel", "LeadForecast", "Planner", "PlannerConfig"]
+
+_POS = state_index("pos_n", "pos_e", "pos_d")
+_VEL = state_index("vel_n", "vel_e", "vel_d")
+_EULER = state_index("phi", "theta", "psi")
+_NZ = int(state_index("nz")[0])
+
+
+@dataclass(frozen=True)
+class ChaseModel:
+    """A point mass flying the env's commands: nz a second-order lag, roll rate a first-order
+    lag, speed from a fitted thrust-minus-drag law at the fixed throttle."""
+
+    nz_wn: float = 6.0
+    """Natural frequency of the load factor's response to its target, rad/s."""
+    nz_zeta: float = 0.6
+    """Damping ratio of that response."""
+    roll_lag: float = 0.6
+    """Share of the roll-rate error closed per agent step (0.1 s)."""
+    thrust: float = 2.27
+    """Along-track acceleration at nz = 0 (thrust minus zero-lift drag), ft/s^2."""
+    induced: float = 1.23
+    """Induced-drag coefficient: deceleration per g^2 of load factor, ft/s^2."""
+    substeps: int = 2
+    """Integration steps per agent step."""
+
+    def __post_init__(self) -> None:
+        for name in ("nz_wn", "nz_zeta", "roll_lag", "substeps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ChaseModel.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """The planner's search and its cost."""
+
+    horizon_s: float = 10.0
+    """How far ahead each candidate is flown, s."""
+    knot_s: float = 1.0
+    """Spacing of the control knots (nz and bank targets held between them), s."""
+    samples: int = 256
+    """Candidate sequences per decision."""
+    teacher_share: float = 0.5
+    """Share of the samples drawn around the reactive teacher's plan (the rest around the
+    previous decision's)."""
+    teacher_every_s: float = 0.5
+    """How often the teacher's plan is flown anew on the model, s (in between it is reused)."""
+    nz_sigma: float = 1.0
+    """Sampling spread of the nz targets, g."""
+    bank_sigma_deg: float = 25.0
+    """Sampling spread of the bank targets, deg."""
+    temperature: float = 0.05
+    """MPPI temperature, as a share of the spread of the candidates' costs."""
+    nz_range: tuple[float, float] = (0.0, 6.5)
+    """Load-factor targets the planner may ask for, g (negative g is outside the model)."""
+    k_bank: float = 2.0
+    """Roll-rate target per radian of bank error, 1/s (the low-level law, as the teacher's)."""
+    shrink: float = 0.15
+    """Share of each band's half-width the planner keeps clear of the cone's edges."""
+    w_outside: float = 1.0
+    """Cost per step outside the (shrunk) cone."""
+    w_excursion: float = 4.0
+    """Cost per step per squared excursion (in half band widths)."""
+    w_center: float = 0.05
+    """Cost per step per squared distance from the cone's centre (half band widths)."""
+    w_action: float = 0.01
+    """Cost per step per squared action."""
+    w_energy: float = 0.002
+    """Terminal cost per ft of specific-energy deficit to the lead."""
+    w_floor: float = 1.0
+    """Cost per step per 100 ft below the altitude floor."""
+    seed: int = 0
+    """Seed of the sampling noise (one stream per episode: seed + episode seed)."""
+    model: ChaseModel = field(default_factory=ChaseModel)
+    """The chase model the candidates are flown on."""
+
+    def __post_init__(self) -> None:
+        if not self.horizon_s > 0:
+            raise ValueError(f"PlannerConfig.horizon_s must be > 0, got {self.horizon_s!r}")
+        if not 0 < self.knot_s <= self.horizon_s:
+            raise ValueError(f"PlannerConfig.knot_s must be in (0, horizon_s], got {self.knot_s!r}")
+        if self.samples < 2:
+            raise ValueError(f"PlannerConfig.samples must be >= 2, got {self.samples!r}")
+        if not 0.0 <= self.teacher_share <= 1.0:
+            raise ValueError(f"PlannerConfig.teacher_share must be in [0, 1], got {self.teacher_share!r}")
+        if not self.teacher_every_s > 0:
+            raise ValueError(f"PlannerConfig.teacher_every_s must be > 0, got {self.teacher_every_s!r}")
+        if not self.temperature > 0:
+            raise ValueError(f"PlannerConfig.temperature must be > 0, got {self.temperature!r}")
+        if not self.nz_range[0] < self.nz_range[1]:
+            raise ValueError(f"PlannerConfig.nz_range must be (low, high), got {self.nz_range!r}")
+        if not 0.0 <= self.shrink < 1.0:
+            raise ValueError(f"PlannerConfig.shrink must be in [0, 1), got {self.shrink!r}")
+
+    def steps(self, agent_hz: int) -> int:
+        """Agent steps in the horizon."""
+        return max(1, round(self.horizon_s * agent_hz))
+
+    def knot_steps(self, agent_hz: int) -> int:
+        """Agent steps per control knot."""
+        return max(1, round(self.knot_s * agent_hz))
+
+    def knots(self, agent_hz: int) -> int:
+        """Control knots a horizon can touch (knots sit at fixed times, so one more)."""
+        return math.ceil(self.steps(agent_hz) / self.knot_steps(agent_hz)) + 1
+
+
+class LeadForecast:
+    """The lead's whole flight, known ahead: a twin flown through the plan from the lead's
+    initial condition, exactly as the env flies the lead."""
+
+    def __init__(self, config: TrailConfig) -> None:
+        self.config = config
+        self.twin = F16(config.sim_hz, LEAD_GAINS)
+        self.pos = np.zeros((0, 3))
+        self.vel = np.zeros((0, 3))
+        self.energy = np.zeros(0)
+
+    def fly(self, plan: tuple[Segment, ...], ic: InitialCondition, steps: int) -> None:
+        """Fly the twin for `steps` agent steps; positions and velocities in the env's frame."""
+        cfg, dt = self.config, 1.0 / self.config.agent_hz
+        twin = self.twin
+        twin.reset(ic, throttle_margin=cfg.lead_throttle_margin, autothrottle=cfg.lead_autothrottle)
+        autopilot = LeadAutopilot(plan)
+        autopilot.reset(ic.alt_ft)
+        frame = twin.local_frame()
+        pos, vel, energy = [], [], []
+
+        def targets(t_s: float) -> None:
+            phi, gamma = autopilot.targets(t_s, twin.value("position/h-sl-ft"),
+                                           twin.value("velocities/vt-fps"), dt)  # fmt: skip
+            twin.set_attitude_targets(phi, gamma)
+
+        targets(0.0)  # as TrailEnv.reset
+        for k in range(steps + 1):
+            s = twin.state(frame)
+            pos.append(s.pos)
+            vel.append(s.vel)
+            energy.append(s.alt_ft + s.vt_fps**2 / (2 * G_FPS2))
+            targets(k * dt)  # as TrailEnv.step, before the aircraft run
+            if not twin.run(cfg.substeps):
+                break
+        self.pos, self.vel, self.energy = np.array(pos), np.array(vel), np.array(energy)
+
+    def window(self, step: int, length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The lead's position, velocity and specific energy at steps step+1 .. step+length
+        (the last known state repeated past the end of the forecast)."""
+        idx = np.minimum(np.arange(step + 1, step + 1 + length), len(self.pos) - 1)
+        return self.pos[idx], self.vel[idx], self.energy[idx]
+
+
+class Planner:
+    """MPPI over ChaseModel against the lead's forecast; `act(info)` like the Teacher's.
+
+    Call `reset(plan, lead_ic, seed)` at the start of each episode (what `TrailEnv.reset` drew:
+    `env.plan`, `env.lead_ic`). `fallbacks` counts the decisions where no candidate stayed
+    finite and the reactive teacher's action was used instead.
+    """
+
+    def __init__(self, env_config: TrailConfig | None = None, config: PlannerConfig | None = None):
+        self.env_config = env_config or TrailConfig()
+        self.config = config or PlannerConfig()
+        self.teacher = Teacher(self.env_config)
+        self.forecast = LeadForecast(self.env_config)
+        self.fallbacks = 0
+        self.decisions = 0
+        self._rng = np.random.default_rng(self.config.seed)
+        self._mean: np.ndarray | None = None  # the last decision's knots, at fixed times
+        self._teacher: np.ndarray | None = None  # the teacher's plan, likewise
+
+    def reset(self, plan: tuple[Segment, ...], lead_ic: InitialCondition, seed: int = 0) -> None:
+        """Forecast the lead's flight and start a new episode's search."""
+        cfg = self.env_config
+        self.forecast.fly(plan, lead_ic, cfg.max_steps + self.config.steps(cfg.agent_hz))
+        self._rng = np.random.default_rng([self.config.seed, seed])
+        self._mean = self._teacher = None
+        self.fallbacks = self.decisions = 0
+
+    # ----------------------------------------------------------- decision
+    def act(self, info: dict[str, Any]) -> np.ndarray:
+        """The action for the state described by the env's `info`."""
+        cfg, pc = self.env_config, self.config
+        self.decisions += 1
+        step = round(info["t_s"] * cfg.agent_hz)
+        chase, (nz_cmd, p_cmd) = info["chase"], info["cmd"]
+        every = max(1, round(pc.teacher_every_s * cfg.agent_hz))
+        if self._teacher is None or step % every == 0:
+            self._teacher = self._teacher_knots(info, step)
+        candidates = self._sample(self._teacher)
+        cost = self._rollout(chase, nz_cmd, p_cmd, candidates, step)
+        finite = np.isfinite(cost)
+        if not finite.any():
+            self.fallbacks += 1
+            self._mean = self._teacher = None
+            return self.teacher.act(info)
+        cost = np.where(finite, cost, np.inf)
+        spread = max(float(np.ptp(cost[finite])), 1e-9)
+        weights = np.exp(-(cost - cost[finite].min()) / (pc.temperature * spread))
+        weights /= weights.sum()
+        mean = np.tensordot(weights, candidates, axes=1)
+        action = self._first_action(chase, nz_cmd, p_cmd, mean[0])
+        self._mean = mean
+        if (step + 1) % pc.knot_steps(cfg.agent_hz) == 0:  # the next decision starts a knot
+            self._mean, self._teacher = _shift(self._mean), _shift(self._teacher)
+        return action
+
+    def _first_action(self, chase: np.ndarray, nz_cmd: float, p_cmd: float, knot: np.ndarray):
+        cfg = self.env_config
+        nz_t, bank_t = float(knot[0]), float(knot[1])
+        p_want = np.clip(self.config.k_bank * _wrap(bank_t - chase[_EULER][0]),
+                         -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps)  # fmt: skip
+        action = ((nz_t - nz_cmd) / cfg.max_delta_nz, (p_want - p_cmd) / cfg.max_delta_p_rps)
+        return np.clip(np.array(action, dtype=np.float32), -1.0, 1.0)
+
+    def _sample(self, teacher_knots: np.ndarray) -> np.ndarray:
+        """(samples, knots, 2) candidate (nz, bank) targets: around the teacher's plan and
+        around the previous decision's, with both centres themselves among them."""
+        pc = self.config
+        n_teacher = round(pc.samples * pc.teacher_share)
+        centres = np.empty((pc.samples, *teacher_knots.shape))
+        centres[:n_teacher] = teacher_knots
+        centres[n_teacher:] = teacher_knots if self._mean is None else self._mean
+        sigma = np.array((pc.nz_sigma, math.radians(pc.bank_sigma_deg)))
+        noise = self._rng.standard_normal(centres.shape) * sigma
+        noise[0] = 0.0
+        if n_teacher < pc.samples:
+            noise[n_teacher] = 0.0
+        out = centres + noise
+        out[..., 0] = np.clip(out[..., 0], *pc.nz_range)
+        out[..., 1] = _wrap(out[..., 1])
+        return out
+
+    def _teacher_knots(self, info: dict[str, Any], step: int) -> np.ndarray:
+        """The reactive teacher's (nz, bank) plan over the horizon, flown on the model, at the
+        knots' fixed times: one candidate path the search starts from."""
+        cfg, pc = self.env_config, self.config
+        per_knot, phase = pc.knot_steps(cfg.agent_hz), step % pc.knot_steps(cfg.agent_hz)
+        knots = pc.knots(cfg.agent_hz)
+        state = _ModelState.of(info["chase"], *info["cmd"], batch=1)
+        lead_pos, lead_vel, _ = self.forecast.window(step - 1, pc.steps(cfg.agent_hz) + 1)
+        out = np.zeros((knots, 2))
+        lead_nz, lead_phi = float(info["lead"][_NZ]), float(info["lead"][_EULER][0])
+        lead = np.zeros_like(info["lead"])
+        for k in range((knots - 1) * per_knot - phase):
+            j = min(k, len(lead_pos) - 1)
+            lead[_POS], lead[_VEL] = lead_pos[j], lead_vel[j]
+            lead[_EULER] = _euler_of(lead_vel[j], lead_phi)
+            lead[_NZ] = lead_nz
+            action = self.teacher.act({"lead": lead, "chase": state.as_state(0),
+                                       "cmd": (float(state.nz_cmd[0]), float(state.p_cmd[0]))})  # fmt: skip
+            if k == 0 or (phase + k) % per_knot == 0:
+                nz_t = float(np.clip(state.nz_cmd[0] + action[0] * cfg.max_delta_nz, *pc.nz_range))
+                out[(phase + k) // per_knot] = (nz_t, float(state.phi[0]))
+            state.step(np.array([action], np.float64), cfg, pc.model)
+        out[-1] = out[-2]
+        return out
+
+    def _rollout(
+        self, chase: np.ndarray, nz_cmd: float, p_cmd: float, knots: np.ndarray, step: int
+    ) -> np.ndarray:
+        """Each candidate's cost over the horizon."""
+        cfg, pc = self.env_config, self.config
+        n, steps = len(knots), pc.steps(cfg.agent_hz)
+        per_knot = pc.knot_steps(cfg.agent_hz)
+        phase = step % per_knot
+        lead_pos, lead_vel, lead_energy = self.forecast.window(step, steps)
+        state = _ModelState.of(chase, nz_cmd, p_cmd, batch=n)
+        cone = _shrunk(cfg, pc.shrink)
+        half_asp = 0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
+        half_rng = 0.5 * (cone.max_range_ft - cone.min_range_ft)
+        cost = np.zeros(n)
+        for k in range(steps):
+            nz_t, bank_t = knots[:, (phase + k) // per_knot].T
+            p_want = np.clip(pc.k_bank * _wrap(bank_t - state.phi), -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps)
+            action = np.stack([np.clip((nz_t - state.nz_cmd) / cfg.max_delta_nz, -1, 1),
+                               np.clip((p_want - state.p_cmd) / cfg.max_delta_p_rps, -1, 1)], 1)  # fmt: skip
+            state.step(action, cfg, pc.model)
+            rel = state.pos - lead_pos[k]
+            rng_ft = np.linalg.norm(rel, axis=1)
+            vhat = lead_vel[k] / max(float(np.linalg.norm(lead_vel[k])), 1e-6)
+            cos_asp = np.clip(-(rel @ vhat) / np.maximum(rng_ft, 1e-6), -1.0, 1.0)
+            asp = np.degrees(np.arccos(cos_asp))
+            excursion = band_excursion(asp, rng_ft, cone)
+            d_asp = (asp - cone.center_aspect_deg) / half_asp
+            d_rng = (rng_ft - cone.center_range_ft) / half_rng
+            floor = np.maximum(cfg.altitude_floor_ft - state.altitude(), 0.0) / 100.0
+            cost += (pc.w_outside * (excursion > 0) + pc.w_excursion * excursion**2
+                     + pc.w_center * (d_asp**2 + d_rng**2)
+                     + pc.w_action * (action**2).sum(1) + pc.w_floor * floor)  # fmt: skip
+        deficit = np.maximum(lead_energy[-1] - state.energy(), 0.0)
+        cost += pc.w_energy * deficit
+        return cost
+
+
+def _shrunk(cfg: TrailConfig, share: float):
+    cone = cfg.cone
+    da = share * 0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
+    dr = share * 0.5 * (cone.max_range_ft - cone.min_range_ft)
+    return type(cone)(cone.min_aspect_deg + da, cone.max_aspect_deg - da,
+                      cone.min_range_ft + dr, cone.max_range_ft - dr)  # fmt: skip
+
+
+def _shift(knots: np.ndarray | None) -> np.ndarray | None:
+    """Knots one knot later: the first dropped, the last repeated."""
+    return None if knots is None else np.concatenate([knots[1:], knots[-1:]])
+
+
+def _wrap(angle):
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def _euler_of(vel: np.ndarray, phi: float) -> np.ndarray:
+    """Roll, pitch, yaw of a point mass flying along vel with bank phi (no angle of attack)."""
+    speed = max(float(np.linalg.norm(vel)), 1e-6)
+    return np.array((phi, math.asin(-vel[2] / speed), math.atan2(vel[1], vel[0])))
+
+
+class _ModelState:
+    """A batch of ChaseModel states, stepped with the env's command integrators."""
+
+    def __init__(self, pos, speed, gamma, psi, phi, nz, nz_rate, p, nz_cmd, p_cmd, alt0):
+        self.pos, self.speed, self.gamma, self.psi = pos, speed, gamma, psi
+        self.phi, self.nz, self.nz_rate, self.p = phi, nz, nz_rate, p
+        self.nz_cmd, self.p_cmd = nz_cmd, p_cmd
+        self._alt_ref = alt0  # altitude + pos_d: the frame's origin height
+
+    @classmethod
+    def of(cls, chase: np.ndarray, nz_cmd: float, p_cmd: float, batch: int) -> _ModelState:
+        pos, vel = chase[_POS], chase[_VEL]
+        speed = float(np.linalg.norm(vel))
+        gamma = math.asin(-vel[2] / max(speed, 1e-6))
+        psi = math.atan2(vel[1], vel[0])
+        full = lambda v: np.full(batch, float(v))  # noqa: E731
+        alt = float(chase[state_index("alt_ft")[0]])
+        p = p_cmd  # the state holds no roll rate; it follows its target within ~0.2 s
+        return cls(np.tile(pos, (batch, 1)).astype(float), full(speed), full(gamma), full(psi),
+                   full(chase[_EULER][0]), full(chase[_NZ]), full(0.0), full(p),
+                   full(nz_cmd), full(p_cmd), alt + float(pos[2]))  # fmt: skip
+
+    def step(self, action: np.ndarray, cfg: TrailConfig, model: ChaseModel) -> None:
+        lo, hi = cfg.nz_cmd_range
+        self.nz_cmd = np.clip(self.nz_cmd + action[:, 0] * cfg.max_delta_nz, lo, hi)
+        self.p_cmd = np.clip(self.p_cmd + action[:, 1] * cfg.max_delta_p_rps,
+                             -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps)  # fmt: skip
+        self.p = self.p + model.roll_lag * (self.p_cmd - self.p)
+        h = 1.0 / (cfg.agent_hz * model.substeps)
+        wn, zeta = model.nz_wn, model.nz_zeta
+        for _ in range(model.substeps):
+            acc = wn * wn * (self.nz_cmd - self.nz) - 2 * zeta * wn * self.nz_rate
+            self.nz_rate = self.nz_rate + h * acc
+            self.nz = self.nz + h * self.nz_rate
+            self.phi = _wrap(self.phi + h * self.p)
+            cg, sg = np.cos(self.gamma), np.sin(self.gamma)
+            v = np.maximum(self.speed, 100.0)
+            self.speed = self.speed + h * (-G_FPS2 * sg + model.thrust - model.induced * self.nz**2)
+            self.gamma = self.gamma + h * G_FPS2 / v * (self.nz * np.cos(self.phi) - cg)
+            self.psi = self.psi + h * G_FPS2 * self.nz * np.sin(self.phi) / (v * np.maximum(cg, 1e-3))
+            step = np.stack([cg * np.cos(self.psi), cg * np.sin(self.psi), -sg], 1) * v[:, None]
+            self.pos = self.pos + h * step
+
+    def altitude(self) -> np.ndarray:
+        """Altitude above sea level, ft."""
+        return self._alt_ref - self.pos[:, 2]
+
+    def energy(self) -> np.ndarray:
+        """Specific energy, ft."""
+        return self.altitude() + self.speed**2 / (2 * G_FPS2)
+
+    def as_state(self, i: int) -> np.ndarray:
+        """Sample i as an env state vector (STATE_NAMES) for the teacher."""
+        out = np.zeros(len(STATE_NAMES))
+        cg = math.cos(self.gamma[i])
+        vel = self.speed[i] * np.array((cg * math.cos(self.psi[i]), cg * math.sin(self.psi[i]),
+                                        -math.sin(self.gamma[i])))  # fmt: skip
+        out[_POS], out[_VEL] = self.pos[i], vel
+        out[_EULER] = (self.phi[i], self.gamma[i], self.psi[i])
+        out[_NZ] = self.nz[i]
+        out[state_index("alt_ft")[0]] = self._alt_ref - self.pos[i, 2]
+        out[state_index("vt_fps")[0]] = self.speed[i]
+        return out
+

@@ -1,0 +1,99 @@
+"""The lookahead planner: an exact forecast of the lead, inputs it may see, a checked config."""
+
+import numpy as np
+import pytest
+
+from aircraft.geometry import Cone
+from aircraft.planner import ChaseModel, LeadForecast, Planner, PlannerConfig
+from aircraft.teacher import Teacher
+from aircraft.trail_env import TrailConfig, TrailEnv
+
+SHORT = TrailConfig(episode_s=3.0)
+FAST = PlannerConfig(horizon_s=2.0, knot_s=1.0, samples=16)
+
+
+def test_the_forecast_is_the_leads_own_flight():
+    env = TrailEnv(SHORT)
+    _, info = env.reset(seed=3)
+    forecast = LeadForecast(SHORT)
+    forecast.fly(env.plan, env.lead_ic, SHORT.max_steps)
+    teacher = Teacher(SHORT)
+    for step in range(SHORT.max_steps):
+        np.testing.assert_array_equal(forecast.pos[step], info["lead"][:3])
+        np.testing.assert_array_equal(forecast.vel[step], info["lead"][3:6])
+        _, _, _, truncated, info = env.step(teacher.act(info))
+        if truncated:
+            break
+
+
+def _flown(seed: int, steps: int, **config) -> tuple[TrailEnv, dict]:
+    env = TrailEnv(TrailConfig(episode_s=3.0, **config))
+    _, info = env.reset(seed=seed)
+    teacher = Teacher(env.config)
+    for _ in range(steps):
+        _, _, _, _, info = env.step(teacher.act(info))
+    return env, info
+
+
+def test_same_states_and_plan_same_decision_whatever_else_differs():
+    a_env, a_info = _flown(5, 4)
+    b_env, b_info = _flown(5, 4, w_in_cone=3.0, w_action=0.5)  # reward terms it must not see
+    for name in ("lead", "chase", "cmd", "t_s"):
+        np.testing.assert_array_equal(a_info[name], b_info[name])
+    decisions = []
+    for env, info in ((a_env, a_info), (b_env, b_info)):
+        planner = Planner(SHORT, FAST)
+        planner.reset(env.plan, env.lead_ic, seed=5)
+        seen = {k: info[k] for k in ("lead", "chase", "cmd", "t_s")}  # nothing else
+        decisions.append(planner.act(seen))
+    np.testing.assert_array_equal(*decisions)
+    assert decisions[0].shape == (2,) and np.all(np.abs(decisions[0]) <= 1.0)
+
+
+def test_no_feasible_candidate_falls_back_to_the_teacher(monkeypatch):
+    env, info = _flown(2, 2)
+    planner = Planner(SHORT, FAST)
+    planner.reset(env.plan, env.lead_ic, seed=2)
+    monkeypatch.setattr(planner, "_rollout", lambda *a: np.full(FAST.samples, np.nan))
+    np.testing.assert_array_equal(planner.act(info), Teacher(SHORT).act(info))
+    assert planner.fallbacks == 1 and planner.decisions == 1
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (lambda: PlannerConfig(horizon_s=0.0), "horizon_s"),
+        (lambda: PlannerConfig(horizon_s=-1.0), "horizon_s"),
+        (lambda: PlannerConfig(knot_s=20.0), "knot_s"),
+        (lambda: PlannerConfig(samples=0), "samples"),
+        (lambda: PlannerConfig(teacher_share=1.5), "teacher_share"),
+        (lambda: PlannerConfig(temperature=0.0), "temperature"),
+        (lambda: PlannerConfig(nz_range=(3.0, 1.0)), "nz_range"),
+        (lambda: ChaseModel(nz_wn=0.0), "nz_wn"),
+        (lambda: Cone(min_aspect_deg=50.0, max_aspect_deg=40.0), "min_aspect_deg"),
+        (lambda: Cone(min_range_ft=2000.0), "min_range_ft"),
+    ],
+)  # fmt: skip
+def test_a_config_that_makes_no_sense_names_its_field(make, field):
+    with pytest.raises(ValueError, match=field):
+        make()
+
+
+@pytest.mark.slow
+def test_the_planner_beats_the_teacher_on_a_few_seeds():
+    config = TrailConfig(episode_s=30.0)
+    env = TrailEnv(config)
+    scores = {"teacher": [], "planner": []}
+    for seed in (10000, 10001):
+        for name, policy in (("teacher", Teacher(config)), ("planner", Planner(config))):
+            _, info = env.reset(seed=seed)
+            if name == "planner":
+                policy.reset(env.plan, env.lead_ic, seed)
+            inside = 0
+            for _ in range(config.max_steps):
+                _, _, terminated, truncated, info = env.step(policy.act(info))
+                inside += bool(info["in_cone"])
+                if terminated or truncated:
+                    break
+            scores[name].append(inside / config.max_steps)
+    assert np.mean(scores["planner"]) > np.mean(scores["teacher"]) + 0.1, scores
