@@ -1,5 +1,6 @@
-"""The teacher's and the lookahead planner's in-cone fractions over seeded 2-minute flights:
-`python -m aircraft.teacher_eval [--policy teacher|planner|both] [--workers N]`."""
+"""The teacher's and the lookahead planner's in-cone fractions over seeded 2-minute flights,
+on generated lead plans and on the hand-written ones (`aircraft.hand_plans`):
+`python -m aircraft.teacher_eval [--policy teacher|planner|both] [--hand-seeds K] [--workers N]`."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from aircraft.hand_plans import HAND_PLANS
 from aircraft.planner import Planner
 from aircraft.teacher import Teacher
 from aircraft.trail_env import HELD_OUT_SEED, TrailConfig, TrailEnv
@@ -36,11 +38,13 @@ def fly(env: TrailEnv, policy: Teacher | Planner, seed: int) -> dict[str, Any]:
     return row
 
 
-def _fly_job(job: tuple[str, int]) -> dict[str, Any]:
-    name, seed = job
+def _fly_job(job: tuple[str, int, str]) -> dict[str, Any]:
+    """One flight: (policy name, seed, hand-written plan name or "generated")."""
+    name, seed, plan = job
     config = TrailConfig()
     policy = Planner(config) if name == "planner" else Teacher(config)
-    return {"policy": name, **fly(TrailEnv(config), policy, seed)}
+    env = TrailEnv(config, lead_plan=None if plan == "generated" else HAND_PLANS[plan])
+    return {"policy": name, "plan": plan, **fly(env, policy, seed)}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -48,10 +52,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="first seed")
     parser.add_argument("--policy", choices=[*POLICIES, "both"], default="both")
+    parser.add_argument("--hand-seeds", type=int, default=3,
+                        help="seeds (initial conditions) per hand-written plan")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     names = POLICIES if args.policy == "both" else (args.policy,)
-    jobs = [(name, args.seed + i) for name in names for i in range(args.episodes)]
+    plans = [("generated", args.seed + i) for i in range(args.episodes)]
+    plans += [(plan, args.seed + i) for plan in HAND_PLANS for i in range(args.hand_seeds)]
+    jobs = [(name, seed, plan) for name in names for plan, seed in plans]
     if args.workers > 1:
         with mp.get_context("spawn").Pool(args.workers) as pool:
             rows = pool.map(_fly_job, jobs, chunksize=1)
@@ -59,12 +67,16 @@ def main(argv: list[str] | None = None) -> None:
         rows = [_fly_job(job) for job in jobs]
     for r in rows:
         extra = f", {r['fallbacks']} fallbacks" if "fallbacks" in r else ""
-        print(f"{r['policy']} seed {r['seed']}: in cone {r['in_cone']:.3f}, {r['steps']} steps, "
-              f"{r['termination']}{extra}")  # fmt: skip
+        print(f"{r['policy']} {r['plan']} seed {r['seed']}: in cone {r['in_cone']:.3f}, "
+              f"{r['steps']} steps, {r['termination']}{extra}")  # fmt: skip
     for name in names:
-        fractions = np.array([r["in_cone"] for r in rows if r["policy"] == name])
-        print(f"{name} in-cone fraction over {len(fractions)} flights: mean {fractions.mean():.3f}, "
-              f"min {fractions.min():.3f}, max {fractions.max():.3f}")  # fmt: skip
+        for group, keep in (("generated plans", lambda r: r["plan"] == "generated"),
+                            ("hand-written plans", lambda r: r["plan"] != "generated")):  # fmt: skip
+            fractions = np.array([r["in_cone"] for r in rows if r["policy"] == name and keep(r)])
+            if len(fractions):
+                print(f"{name} in-cone fraction over {len(fractions)} flights, {group}: "
+                      f"mean {fractions.mean():.3f}, min {fractions.min():.3f}, "
+                      f"max {fractions.max():.3f}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -97,3 +97,56 @@ def test_the_planner_beats_the_teacher_on_a_few_seeds():
                     break
             scores[name].append(inside / config.max_steps)
     assert np.mean(scores["planner"]) > np.mean(scores["teacher"]) + 0.1, scores
+
+
+def test_the_chase_model_follows_jsbsim_for_a_few_seconds():
+    """Replayed commands on the point mass stay close to the F-16's own track (the fit)."""
+    from aircraft.planner import _ModelState
+
+    config = TrailConfig(episode_s=40.0)
+    env, teacher = TrailEnv(config), Teacher(config)
+    rng = np.random.default_rng(0)
+    _, info = env.reset(seed=7)
+    infos, actions = [info], []
+    for _ in range(config.max_steps):
+        action = np.clip(teacher.act(info) + rng.normal(0.0, 0.2, 2), -1, 1).astype(np.float32)
+        _, _, terminated, truncated, info = env.step(action)
+        infos.append(info)
+        actions.append(action)
+        if terminated or truncated:
+            break
+    errors = []
+    for start in range(20, len(actions) - 30, 25):
+        state = _ModelState.of(infos[start]["chase"], *infos[start]["cmd"], batch=1)
+        for k in range(30):  # 3 s
+            state.step(np.array([actions[start + k]], np.float64), config, ChaseModel())
+        errors.append(float(np.linalg.norm(state.pos[0] - infos[start + 30]["chase"][:3])))
+    assert np.median(errors) < 20.0 and max(errors) < 60.0, errors  # measured: 12 ft, 35 ft
+
+
+def test_the_hand_written_plans_go_outside_the_generators_ranges():
+    from aircraft.hand_plans import HAND_PLANS
+    from aircraft.lead import PlanConfig, parse_plan
+
+    ranges = PlanConfig()
+    for name, plan in HAND_PLANS.items():
+        segments = parse_plan(plan)
+        assert sum(s.duration_s for s in segments) >= TrailConfig().episode_s, name
+        outside = [s for s in segments
+                   if s.bank_deg > ranges.bank_deg[1] or s.gamma_deg > ranges.gamma_deg[1]
+                   or s.duration_s > ranges.segment_s[1]]  # fmt: skip
+        assert outside, f"{name} stays inside the generator's ranges"
+
+
+def test_teacher_eval_flies_the_generated_and_the_hand_written_plans(capsys):
+    from aircraft import teacher_eval
+    from aircraft.hand_plans import HAND_PLANS
+
+    teacher_eval.main(["--policy", "teacher", "--episodes", "1", "--hand-seeds", "1",
+                       "--workers", "1"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert "teacher generated seed 10000: in cone" in out
+    for name in HAND_PLANS:
+        assert f"teacher {name} seed 10000: in cone" in out
+    assert "over 1 flights, generated plans" in out
+    assert f"over {len(HAND_PLANS)} flights, hand-written plans" in out
