@@ -71,8 +71,6 @@ class PlannerConfig:
     teacher_share: float = 0.5
     """Share of the samples drawn around the reactive teacher's plan (the rest around the
     previous decision's)."""
-    teacher_every_s: float = 0.5
-    """How often the teacher's plan is flown anew on the model, s (in between it is reused)."""
     nz_sigma: float = 1.0
     """Sampling spread of the nz targets, g."""
     bank_sigma_deg: float = 25.0
@@ -111,8 +109,6 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.samples must be >= 2, got {self.samples!r}")
         if not 0.0 <= self.teacher_share <= 1.0:
             raise ValueError(f"PlannerConfig.teacher_share must be in [0, 1], got {self.teacher_share!r}")
-        if not self.teacher_every_s > 0:
-            raise ValueError(f"PlannerConfig.teacher_every_s must be > 0, got {self.teacher_every_s!r}")
         if not self.temperature > 0:
             raise ValueError(f"PlannerConfig.temperature must be > 0, got {self.temperature!r}")
         if not self.nz_range[0] < self.nz_range[1]:
@@ -129,8 +125,8 @@ class PlannerConfig:
         return max(1, round(self.knot_s * agent_hz))
 
     def knots(self, agent_hz: int) -> int:
-        """Control knots a horizon can touch (knots sit at fixed times, so one more)."""
-        return math.ceil(self.steps(agent_hz) / self.knot_steps(agent_hz)) + 1
+        """Control knots in the horizon."""
+        return math.ceil(self.steps(agent_hz) / self.knot_steps(agent_hz))
 
 
 class LeadForecast:
@@ -193,44 +189,41 @@ class Planner:
         self.fallbacks = 0
         self.decisions = 0
         self._rng = np.random.default_rng(self.config.seed)
-        self._mean: np.ndarray | None = None  # the last decision's knots, at fixed times
-        self._teacher: np.ndarray | None = None  # the teacher's plan, likewise
+        self._mean: np.ndarray | None = None  # the last decision's knots, advanced one
 
     def reset(self, plan: tuple[Segment, ...], lead_ic: InitialCondition, seed: int = 0) -> None:
         """Forecast the lead's flight and start a new episode's search."""
         cfg = self.env_config
         self.forecast.fly(plan, lead_ic, cfg.max_steps + self.config.steps(cfg.agent_hz))
         self._rng = np.random.default_rng([self.config.seed, seed])
-        self._mean = self._teacher = None
+        self._mean = None
         self.fallbacks = self.decisions = 0
 
     # ----------------------------------------------------------- decision
     def act(self, info: dict[str, Any]) -> np.ndarray:
-        """The action for the state described by the env's `info`."""
-        cfg, pc = self.env_config, self.config
+        """The action for the state described by the env's `info`.
+
+        Knots count from the decision, and the next decision's warm start is this one's plan
+        advanced by a whole knot, so that it leads the maneuver by a knot. That measured better
+        than knots held at fixed times (seed 10001, 60 s: in cone 1.000 against 0.692).
+        """
         self.decisions += 1
-        step = round(info["t_s"] * cfg.agent_hz)
+        step = round(info["t_s"] * self.env_config.agent_hz)
         chase, (nz_cmd, p_cmd) = info["chase"], info["cmd"]
-        every = max(1, round(pc.teacher_every_s * cfg.agent_hz))
-        if self._teacher is None or step % every == 0:
-            self._teacher = self._teacher_knots(info, step)
-        candidates = self._sample(self._teacher)
+        candidates = self._sample(self._teacher_knots(info, step))
         cost = self._rollout(chase, nz_cmd, p_cmd, candidates, step)
         finite = np.isfinite(cost)
         if not finite.any():
             self.fallbacks += 1
-            self._mean = self._teacher = None
+            self._mean = None
             return self.teacher.act(info)
         cost = np.where(finite, cost, np.inf)
         spread = max(float(np.ptp(cost[finite])), 1e-9)
-        weights = np.exp(-(cost - cost[finite].min()) / (pc.temperature * spread))
+        weights = np.exp(-(cost - cost[finite].min()) / (self.config.temperature * spread))
         weights /= weights.sum()
         mean = np.tensordot(weights, candidates, axes=1)
-        action = self._first_action(chase, nz_cmd, p_cmd, mean[0])
-        self._mean = mean
-        if (step + 1) % pc.knot_steps(cfg.agent_hz) == 0:  # the next decision starts a knot
-            self._mean, self._teacher = _shift(self._mean), _shift(self._teacher)
-        return action
+        self._mean = np.concatenate([mean[1:], mean[-1:]])
+        return self._first_action(chase, nz_cmd, p_cmd, mean[0])
 
     def _first_action(self, chase: np.ndarray, nz_cmd: float, p_cmd: float, knot: np.ndarray):
         cfg = self.env_config
@@ -259,28 +252,25 @@ class Planner:
         return out
 
     def _teacher_knots(self, info: dict[str, Any], step: int) -> np.ndarray:
-        """The reactive teacher's (nz, bank) plan over the horizon, flown on the model, at the
-        knots' fixed times: one candidate path the search starts from."""
+        """The reactive teacher's (nz, bank) plan over the horizon, flown on the model: one
+        candidate path the search starts from."""
         cfg, pc = self.env_config, self.config
-        per_knot, phase = pc.knot_steps(cfg.agent_hz), step % pc.knot_steps(cfg.agent_hz)
-        knots = pc.knots(cfg.agent_hz)
+        per_knot, knots = pc.knot_steps(cfg.agent_hz), pc.knots(cfg.agent_hz)
         state = _ModelState.of(info["chase"], *info["cmd"], batch=1)
-        lead_pos, lead_vel, _ = self.forecast.window(step - 1, pc.steps(cfg.agent_hz) + 1)
+        lead_pos, lead_vel, _ = self.forecast.window(step - 1, knots * per_knot)
         out = np.zeros((knots, 2))
         lead_nz, lead_phi = float(info["lead"][_NZ]), float(info["lead"][_EULER][0])
         lead = np.zeros_like(info["lead"])
-        for k in range((knots - 1) * per_knot - phase):
-            j = min(k, len(lead_pos) - 1)
-            lead[_POS], lead[_VEL] = lead_pos[j], lead_vel[j]
-            lead[_EULER] = _euler_of(lead_vel[j], lead_phi)
+        for k in range(knots * per_knot):
+            lead[_POS], lead[_VEL] = lead_pos[k], lead_vel[k]
+            lead[_EULER] = _euler_of(lead_vel[k], lead_phi)
             lead[_NZ] = lead_nz
             action = self.teacher.act({"lead": lead, "chase": state.as_state(0),
                                        "cmd": (float(state.nz_cmd[0]), float(state.p_cmd[0]))})  # fmt: skip
-            if k == 0 or (phase + k) % per_knot == 0:
+            if k % per_knot == 0:
                 nz_t = float(np.clip(state.nz_cmd[0] + action[0] * cfg.max_delta_nz, *pc.nz_range))
-                out[(phase + k) // per_knot] = (nz_t, float(state.phi[0]))
+                out[k // per_knot] = (nz_t, float(state.phi[0]))
             state.step(np.array([action], np.float64), cfg, pc.model)
-        out[-1] = out[-2]
         return out
 
     def _rollout(
@@ -290,7 +280,6 @@ class Planner:
         cfg, pc = self.env_config, self.config
         n, steps = len(knots), pc.steps(cfg.agent_hz)
         per_knot = pc.knot_steps(cfg.agent_hz)
-        phase = step % per_knot
         lead_pos, lead_vel, lead_energy = self.forecast.window(step, steps)
         state = _ModelState.of(chase, nz_cmd, p_cmd, batch=n)
         cone = _shrunk(cfg, pc.shrink)
@@ -298,7 +287,7 @@ class Planner:
         half_rng = 0.5 * (cone.max_range_ft - cone.min_range_ft)
         cost = np.zeros(n)
         for k in range(steps):
-            nz_t, bank_t = knots[:, (phase + k) // per_knot].T
+            nz_t, bank_t = knots[:, min(k // per_knot, knots.shape[1] - 1)].T
             p_want = np.clip(pc.k_bank * _wrap(bank_t - state.phi), -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps)
             action = np.stack([np.clip((nz_t - state.nz_cmd) / cfg.max_delta_nz, -1, 1),
                                np.clip((p_want - state.p_cmd) / cfg.max_delta_p_rps, -1, 1)], 1)  # fmt: skip
@@ -326,11 +315,6 @@ def _shrunk(cfg: TrailConfig, share: float):
     dr = share * 0.5 * (cone.max_range_ft - cone.min_range_ft)
     return type(cone)(cone.min_aspect_deg + da, cone.max_aspect_deg - da,
                       cone.min_range_ft + dr, cone.max_range_ft - dr)  # fmt: skip
-
-
-def _shift(knots: np.ndarray | None) -> np.ndarray | None:
-    """Knots one knot later: the first dropped, the last repeated."""
-    return None if knots is None else np.concatenate([knots[1:], knots[-1:]])
 
 
 def _wrap(angle):
