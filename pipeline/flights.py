@@ -157,11 +157,11 @@ class FlightPool:
         """Fly the sorties; their flights in the same order."""
         return self._pool.imap(_fly_with, sorties)
 
-    def close(self) -> None:
-        self._pool.close()
+    def close(self, graceful: bool = True) -> None:
+        self._pool.close(graceful)
 
     def __enter__(self) -> FlightPool:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(graceful=exc_type is None)

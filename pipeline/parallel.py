@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from multiprocessing.pool import TERMINATE
 from typing import Any
 
 from tqdm import tqdm
@@ -81,17 +82,33 @@ class WorkerPool:
             return (fn(self._state, job) for job in jobs)
         return self._pool.imap(_call, ((fn, job) for job in jobs))
 
-    def close(self) -> None:
-        """Stop the workers (at once: results not yet taken are dropped)."""
-        if self._pool is not None:
-            self._pool.terminate()
+    def close(self, graceful: bool = True) -> None:
+        """Stop the workers: gracefully when every job is done, at once otherwise (results
+        not yet taken are dropped)."""
+        if self._pool is None:
+            return
+        if graceful:
+            self._pool.close()
             self._pool.join()
+            return
+        # Pool.terminate() can wait forever: an idle worker holds the task queue's lock, and
+        # one that a signal killed never gives it back. Stop the pool's upkeep (no respawns),
+        # drop its exit handler (it would wait on that lock too) and kill every worker.
+        pool = self._pool
+        pool._state = pool._worker_handler._state = TERMINATE
+        pool._change_notifier.put(None)
+        pool._terminate.cancel()
+        workers = list(pool._pool)
+        for worker in workers:
+            worker.kill()
+        for worker in workers:
+            worker.join(timeout=5)
 
     def __enter__(self) -> WorkerPool:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(graceful=exc_type is None)
 
 
 def imap_jobs(

@@ -1,0 +1,48 @@
+"""The one process pool: job order, and an interrupt that never hangs on killed workers."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+from pipeline.parallel import WorkerPool, imap_jobs
+
+ROOT = Path(__file__).parents[1]
+
+
+def _square(state, job):
+    return (state or 0) + job * job
+
+
+def test_results_come_in_job_order_with_one_worker_or_two():
+    jobs = list(range(12))
+    assert list(imap_jobs(_square, jobs, 1, "t", "job")) == [j * j for j in jobs]
+    assert list(imap_jobs(_square, jobs, 2, "t", "job")) == [j * j for j in jobs]
+
+
+def test_an_interrupt_after_workers_were_killed_still_ends_the_pool():
+    """Pool.terminate() waits forever on the queue lock an idle worker held when it was
+    killed (as a SIGTERM to a stage's process group kills them); WorkerPool must not."""
+    script = (
+        "import os, signal, time\n"
+        "from pipeline.parallel import WorkerPool\n"
+        "from tests.test_parallel import _square\n"
+        "try:\n"
+        "    with WorkerPool(2) as pool:\n"
+        "        assert list(pool.imap(_square, [1, 2, 3])) == [1, 4, 9]\n"
+        "        time.sleep(0.5)  # idle: one worker waits on the queue, holding its lock\n"
+        "        for worker in pool._pool._pool:\n"
+        "            os.kill(worker.pid, signal.SIGKILL)\n"
+        "        time.sleep(0.5)\n"
+        "        raise KeyboardInterrupt\n"
+        "except KeyboardInterrupt:\n"
+        "    print('ended')\n"
+    )  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)  # fmt: skip
+    assert done.returncode == 0 and done.stdout.strip() == "ended", done.stderr[-2000:]
+
+
+def test_a_pool_closes_gracefully_when_all_is_done():
+    with WorkerPool(2, None) as pool:
+        assert list(pool.imap(_square, [4, 5])) == [16, 25]
+    assert all(not w.is_alive() for w in pool._pool._pool)
