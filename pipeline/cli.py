@@ -19,7 +19,14 @@ from pipeline.config import Profile, get_profile
 from pipeline.provenance import STAGES, check_upstream, invalidate, refresh
 from pipeline.tables import TIMING_SCHEMA
 
-__all__ = ["StageError", "parse_stage_args", "remake_command", "run_stage", "show_option"]
+__all__ = [
+    "StageError",
+    "parse_stage_args",
+    "remake_command",
+    "run_stage",
+    "show_option",
+    "stage_main",
+]
 
 
 class StageError(Exception):
@@ -113,3 +120,18 @@ def run_stage(
     except KeyboardInterrupt:
         sys.exit(_interrupted(name, since))
 
+
+
+def stage_main(
+    name: str,
+    description: str,
+    run: Callable[[Profile, Path], object],
+    show: Callable[[Profile, Path], None],
+    argv: list[str] | None = None,
+) -> None:
+    """A stage's command line: `run(profile, data)`, or with --show `show(profile, data)`."""
+    profile, data, args = parse_stage_args(description, argv, show_option)
+    if args.show:
+        run_stage(name, lambda: show(profile, data), profile, data, writes=False)
+    else:
+        run_stage(name, lambda: run(profile, data), profile, data)

@@ -22,7 +22,7 @@ import pandas as pd
 
 from ccwnet import Dataset, NoOverlapError, TrainConfig, Trainer, held_out_metrics
 from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
-from pipeline.cli import StageError, parse_stage_args, run_stage, show_option
+from pipeline.cli import StageError, stage_main
 from pipeline.concepts import SPEC
 from pipeline.config import Profile
 from pipeline.parallel import imap_jobs
@@ -112,11 +112,7 @@ def show(profile: Profile, data: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
-    if args.show:
-        run_stage("ccwnet", lambda: show(profile, data), profile, data, writes=False)
-    else:
-        run_stage("ccwnet", lambda: run(profile, data), profile, data)
+    stage_main("ccwnet", __doc__.splitlines()[0], run, show, argv)
 
 
 if __name__ == "__main__":

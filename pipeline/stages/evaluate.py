@@ -45,7 +45,7 @@ from pipeline.artifacts import (
     write_table,
 )
 from pipeline.backbone import Backbone
-from pipeline.cli import parse_stage_args, run_stage, show_option
+from pipeline.cli import stage_main
 from pipeline.concepts import SPEC, TREATMENT_COLUMNS, label
 from pipeline.config import Profile, read_profile
 from pipeline.flights import Flight, FlightPool, Pilot, Sortie
@@ -240,11 +240,7 @@ def show(profile: Profile, data: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
-    if args.show:
-        run_stage("evaluate", lambda: show(profile, data), profile, data, writes=False)
-    else:
-        run_stage("evaluate", lambda: run(profile, data), profile, data)
+    stage_main("evaluate", __doc__.splitlines()[0], run, show, argv)
 
 
 if __name__ == "__main__":

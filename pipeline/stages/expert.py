@@ -33,7 +33,7 @@ from tqdm import tqdm
 from aircraft.trail_env import TIME_LIMIT
 from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
 from pipeline.backbone import Backbone
-from pipeline.cli import parse_stage_args, run_stage, show_option
+from pipeline.cli import stage_main
 from pipeline.config import ExpertConfig, Profile
 from pipeline.flights import Flight, FlightPool, Sortie, summary_frame
 from pipeline.parallel import ignoring_sigint
@@ -336,12 +336,8 @@ def show(profile: Profile, data: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
     torch.set_num_threads(1)
-    if args.show:
-        run_stage("expert", lambda: show(profile, data), profile, data, writes=False)
-    else:
-        run_stage("expert", lambda: train_expert(profile, data), profile, data)
+    stage_main("expert", __doc__.splitlines()[0], train_expert, show, argv)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.artifacts import read_table, write_table
-from pipeline.cli import StageError, parse_stage_args, run_stage, show_option
+from pipeline.cli import StageError, stage_main
 from pipeline.concepts import GEOMETRY_COLUMNS, JOINT_LABELS, joint_name, label
 from pipeline.config import LabelConfig, Profile
 from pipeline.provenance import status, write_record
@@ -108,11 +108,7 @@ def show(profile: Profile, data: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
-    if args.show:
-        run_stage("labels", lambda: show(profile, data), profile, data, writes=False)
-    else:
-        run_stage("labels", lambda: run(profile, data), profile, data)
+    stage_main("labels", __doc__.splitlines()[0], run, show, argv)
 
 
 if __name__ == "__main__":

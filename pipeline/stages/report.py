@@ -20,7 +20,7 @@ import pandas as pd
 from aircraft.trail_env import SAFETY_ENDS
 from pipeline import figures
 from pipeline.artifacts import read_table, require, staged_folder, write_table
-from pipeline.cli import StageError, parse_stage_args, run_stage, show_option
+from pipeline.cli import StageError, stage_main
 from pipeline.concepts import JOINT_LABELS, SPEC, joint_name
 from pipeline.config import Profile, ReportConfig, read_profile
 from pipeline.provenance import STAGES, stamp, status, write_record
@@ -518,11 +518,8 @@ def show(profile: Profile, data: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
-    if args.show:
-        run_stage("report", lambda: show(profile, data), profile, data, writes=False)
-    else:
-        run_stage("report", lambda: print(f"report: {build(profile, data)}"), profile, data)
+    stage_main("report", __doc__.splitlines()[0],
+               lambda profile, data: print(f"report: {build(profile, data)}"), show, argv)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from pipeline.artifacts import TableWriter
 from pipeline.backbone import Backbone
-from pipeline.cli import StageError, parse_stage_args, run_stage, show_option
+from pipeline.cli import StageError, stage_main
 from pipeline.config import Profile, read_profile
 from pipeline.flights import FlightPool, Sortie
 from pipeline.provenance import status, write_record
@@ -99,11 +99,7 @@ def show(profile: Profile, data: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, show_option)
-    if args.show:
-        run_stage("rollouts", lambda: show(profile, data), profile, data, writes=False)
-    else:
-        run_stage("rollouts", lambda: run(profile, data), profile, data)
+    stage_main("rollouts", __doc__.splitlines()[0], run, show, argv)
 
 
 if __name__ == "__main__":
