@@ -15,13 +15,13 @@ else. It is a teacher only: the student learns from the env's observations.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from aircraft.f16 import F16, InitialCondition
-from aircraft.geometry import band_excursion
+from aircraft.geometry import Cone, band_excursion
 from aircraft.lead import LeadAutopilot, Segment
 from aircraft.teacher import Teacher
 from aircraft.trail_env import G_FPS2, LEAD_GAINS, STATE_NAMES, TrailConfig, state_index
@@ -309,12 +309,14 @@ class Planner:
         return cost
 
 
-def _shrunk(cfg: TrailConfig, share: float):
+def _shrunk(cfg: TrailConfig, share: float) -> Cone:
+    """The cone with `share` of each band's half-width taken off both edges."""
     cone = cfg.cone
     da = share * 0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
     dr = share * 0.5 * (cone.max_range_ft - cone.min_range_ft)
-    return type(cone)(cone.min_aspect_deg + da, cone.max_aspect_deg - da,
-                      cone.min_range_ft + dr, cone.max_range_ft - dr)  # fmt: skip
+    return replace(cone, min_aspect_deg=cone.min_aspect_deg + da,
+                   max_aspect_deg=cone.max_aspect_deg - da,
+                   min_range_ft=cone.min_range_ft + dr, max_range_ft=cone.max_range_ft - dr)  # fmt: skip
 
 
 def _wrap(angle):
