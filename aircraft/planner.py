@@ -20,18 +20,23 @@ from typing import Any
 
 import numpy as np
 
+from aircraft import point_mass
 from aircraft.f16 import F16, InitialCondition
-from aircraft.geometry import Cone, band_excursion
+from aircraft.geometry import Cone
 from aircraft.lead import LeadAutopilot, Segment
 from aircraft.teacher import Teacher
 from aircraft.trail_env import G_FPS2, LEAD_GAINS, STATE_NAMES, TrailConfig, state_index
 
-__all__ = ["ChaseModel", "LeadForecast", "Planner", "PlannerConfig"]
+__all__ = ["COACHES", "ChaseModel", "LeadForecast", "Planner", "PlannerConfig"]
+
+COACHES = ("teacher", "planner")
+"""The privileged policies that can fly alone and label states: the reactive Teacher, the Planner."""
 
 _POS = state_index("pos_n", "pos_e", "pos_d")
 _VEL = state_index("vel_n", "vel_e", "vel_d")
 _EULER = state_index("phi", "theta", "psi")
 _NZ = int(state_index("nz")[0])
+_ALT = int(state_index("alt_ft")[0])
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,8 @@ class PlannerConfig:
     teacher_share: float = 0.5
     """Share of the samples drawn around the reactive teacher's plan (the rest around the
     previous decision's)."""
+    teacher_refresh_s: float = 1.0
+    """How often the teacher's plan is flown afresh on the model, s (reused, shifted, between)."""
     nz_sigma: float = 1.0
     """Sampling spread of the nz targets, g."""
     bank_sigma_deg: float = 25.0
@@ -105,10 +112,16 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.horizon_s must be > 0, got {self.horizon_s!r}")
         if not 0 < self.knot_s <= self.horizon_s:
             raise ValueError(f"PlannerConfig.knot_s must be in (0, horizon_s], got {self.knot_s!r}")
+        if not self.teacher_refresh_s > 0:
+            raise ValueError(
+                f"PlannerConfig.teacher_refresh_s must be > 0, got {self.teacher_refresh_s!r}"
+            )
         if self.samples < 2:
             raise ValueError(f"PlannerConfig.samples must be >= 2, got {self.samples!r}")
         if not 0.0 <= self.teacher_share <= 1.0:
-            raise ValueError(f"PlannerConfig.teacher_share must be in [0, 1], got {self.teacher_share!r}")
+            raise ValueError(
+                f"PlannerConfig.teacher_share must be in [0, 1], got {self.teacher_share!r}"
+            )
         if not self.temperature > 0:
             raise ValueError(f"PlannerConfig.temperature must be > 0, got {self.temperature!r}")
         if not self.nz_range[0] < self.nz_range[1]:
@@ -190,13 +203,16 @@ class Planner:
         self.decisions = 0
         self._rng = np.random.default_rng(self.config.seed)
         self._mean: np.ndarray | None = None  # the last decision's knots, advanced one
+        self._teacher_plan: tuple[int, np.ndarray] | None = None  # (step flown, knots)
+        self._dynamics = _dynamics(self.env_config, self.config)
+        self._weights = _weights(self.env_config, self.config)
 
     def reset(self, plan: tuple[Segment, ...], lead_ic: InitialCondition, seed: int = 0) -> None:
         """Forecast the lead's flight and start a new episode's search."""
         cfg = self.env_config
         self.forecast.fly(plan, lead_ic, cfg.max_steps + self.config.steps(cfg.agent_hz))
         self._rng = np.random.default_rng([self.config.seed, seed])
-        self._mean = None
+        self._mean = self._teacher_plan = None
         self.fallbacks = self.decisions = 0
 
     # ----------------------------------------------------------- decision
@@ -252,11 +268,23 @@ class Planner:
         return out
 
     def _teacher_knots(self, info: dict[str, Any], step: int) -> np.ndarray:
-        """The reactive teacher's (nz, bank) plan over the horizon, flown on the model: one
-        candidate path the search starts from."""
+        """The reactive teacher's (nz, bank) plan over the horizon: one candidate path the
+        search starts from. Flown afresh every teacher_refresh_s; between, the last one is reused with
+        its knots shifted to the nearest times (the plan changes little within a knot, and
+        flying the teacher's Python law is most of a decision's cost)."""
+        hz = self.env_config.agent_hz
+        per_knot = self.config.knot_steps(hz)
+        refresh = max(1, round(self.config.teacher_refresh_s * hz))
+        if self._teacher_plan is None or step - self._teacher_plan[0] >= refresh:
+            self._teacher_plan = (step, self._fly_teacher(info, step))
+        shift = round((step - self._teacher_plan[0]) / per_knot)
+        knots = self._teacher_plan[1]
+        return np.concatenate([knots[shift:], np.repeat(knots[-1:], shift, axis=0)])
+
+    def _fly_teacher(self, info: dict[str, Any], step: int) -> np.ndarray:
         cfg, pc = self.env_config, self.config
         per_knot, knots = pc.knot_steps(cfg.agent_hz), pc.knots(cfg.agent_hz)
-        state = _ModelState.of(info["chase"], *info["cmd"], batch=1)
+        s, alt_ref = _model_state(info["chase"], *info["cmd"])
         lead_pos, lead_vel, _ = self.forecast.window(step - 1, knots * per_knot)
         out = np.zeros((knots, 2))
         lead_nz, lead_phi = float(info["lead"][_NZ]), float(info["lead"][_EULER][0])
@@ -265,12 +293,12 @@ class Planner:
             lead[_POS], lead[_VEL] = lead_pos[k], lead_vel[k]
             lead[_EULER] = _euler_of(lead_vel[k], lead_phi)
             lead[_NZ] = lead_nz
-            action = self.teacher.act({"lead": lead, "chase": state.as_state(0),
-                                       "cmd": (float(state.nz_cmd[0]), float(state.p_cmd[0]))})  # fmt: skip
+            action = self.teacher.act({"lead": lead, "chase": _env_state(s, alt_ref),
+                                       "cmd": (float(s[_S_NZC]), float(s[_S_PC]))})  # fmt: skip
             if k % per_knot == 0:
-                nz_t = float(np.clip(state.nz_cmd[0] + action[0] * cfg.max_delta_nz, *pc.nz_range))
-                out[k // per_knot] = (nz_t, float(state.phi[0]))
-            state.step(np.array([action], np.float64), cfg, pc.model)
+                nz_t = float(np.clip(s[_S_NZC] + action[0] * cfg.max_delta_nz, *pc.nz_range))
+                out[k // per_knot] = (nz_t, float(s[_S_PHI]))
+            point_mass.step(s, float(action[0]), float(action[1]), self._dynamics)
         return out
 
     def _rollout(
@@ -278,35 +306,37 @@ class Planner:
     ) -> np.ndarray:
         """Each candidate's cost over the horizon."""
         cfg, pc = self.env_config, self.config
-        n, steps = len(knots), pc.steps(cfg.agent_hz)
-        per_knot = pc.knot_steps(cfg.agent_hz)
-        lead_pos, lead_vel, lead_energy = self.forecast.window(step, steps)
-        state = _ModelState.of(chase, nz_cmd, p_cmd, batch=n)
-        cone = _shrunk(cfg, pc.shrink)
-        half_asp = 0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
-        half_rng = 0.5 * (cone.max_range_ft - cone.min_range_ft)
-        cost = np.zeros(n)
-        for k in range(steps):
-            nz_t, bank_t = knots[:, min(k // per_knot, knots.shape[1] - 1)].T
-            p_want = np.clip(pc.k_bank * _wrap(bank_t - state.phi), -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps)
-            action = np.stack([np.clip((nz_t - state.nz_cmd) / cfg.max_delta_nz, -1, 1),
-                               np.clip((p_want - state.p_cmd) / cfg.max_delta_p_rps, -1, 1)], 1)  # fmt: skip
-            state.step(action, cfg, pc.model)
-            rel = state.pos - lead_pos[k]
-            rng_ft = np.linalg.norm(rel, axis=1)
-            vhat = lead_vel[k] / max(float(np.linalg.norm(lead_vel[k])), 1e-6)
-            cos_asp = np.clip(-(rel @ vhat) / np.maximum(rng_ft, 1e-6), -1.0, 1.0)
-            asp = np.degrees(np.arccos(cos_asp))
-            excursion = band_excursion(asp, rng_ft, cone)
-            d_asp = (asp - cone.center_aspect_deg) / half_asp
-            d_rng = (rng_ft - cone.center_range_ft) / half_rng
-            floor = np.maximum(cfg.altitude_floor_ft - state.altitude(), 0.0) / 100.0
-            cost += (pc.w_outside * (excursion > 0) + pc.w_excursion * excursion**2
-                     + pc.w_center * (d_asp**2 + d_rng**2)
-                     + pc.w_action * (action**2).sum(1) + pc.w_floor * floor)  # fmt: skip
-        deficit = np.maximum(lead_energy[-1] - state.energy(), 0.0)
-        cost += pc.w_energy * deficit
-        return cost
+        lead_pos, lead_vel, lead_energy = self.forecast.window(step, pc.steps(cfg.agent_hz))
+        lead_dir = lead_vel / np.maximum(np.linalg.norm(lead_vel, axis=1, keepdims=True), 1e-6)
+        s, alt_ref = _model_state(chase, nz_cmd, p_cmd)
+        weights = self._weights.copy()
+        weights[point_mass.COST.index("alt_ref")] = alt_ref
+        return point_mass.horizon_costs(
+            s, np.ascontiguousarray(knots), pc.knot_steps(cfg.agent_hz), lead_pos, lead_dir,
+            float(lead_energy[-1]), self._dynamics, weights,
+        )  # fmt: skip
+
+
+def _dynamics(cfg: TrailConfig, pc: PlannerConfig) -> np.ndarray:
+    """The point-mass dynamics vector (point_mass.DYNAMICS) of these configs."""
+    m = pc.model
+    values = {"max_delta_nz": cfg.max_delta_nz, "nz_cmd_low": cfg.nz_cmd_range[0],
+              "nz_cmd_high": cfg.nz_cmd_range[1], "max_delta_p": cfg.max_delta_p_rps,
+              "p_cmd_max": cfg.p_cmd_max_rps, "roll_lag": m.roll_lag, "nz_wn": m.nz_wn,
+              "nz_zeta": m.nz_zeta, "thrust": m.thrust, "induced": m.induced,
+              "substeps": m.substeps, "agent_hz": cfg.agent_hz, "g": G_FPS2, "k_bank": pc.k_bank}  # fmt: skip
+    return np.array([float(values[name]) for name in point_mass.DYNAMICS])
+
+
+def _weights(cfg: TrailConfig, pc: PlannerConfig) -> np.ndarray:
+    """The cost vector (point_mass.COST) of these configs; alt_ref is set per decision."""
+    cone = _shrunk(cfg, pc.shrink)
+    values = {"min_aspect": cone.min_aspect_deg, "max_aspect": cone.max_aspect_deg,
+              "min_range": cone.min_range_ft, "max_range": cone.max_range_ft,
+              "w_outside": pc.w_outside, "w_excursion": pc.w_excursion, "w_center": pc.w_center,
+              "w_action": pc.w_action, "w_floor": pc.w_floor, "w_energy": pc.w_energy,
+              "floor_ft": cfg.altitude_floor_ft, "alt_ref": 0.0}  # fmt: skip
+    return np.array([float(values[name]) for name in point_mass.COST])
 
 
 def _shrunk(cfg: TrailConfig, share: float) -> Cone:
@@ -329,67 +359,30 @@ def _euler_of(vel: np.ndarray, phi: float) -> np.ndarray:
     return np.array((phi, math.asin(-vel[2] / speed), math.atan2(vel[1], vel[0])))
 
 
-class _ModelState:
-    """A batch of ChaseModel states, stepped with the env's command integrators."""
+_S_PHI, _S_NZC, _S_PC = (point_mass.STATE.index(n) for n in ("phi", "nz_cmd", "p_cmd"))
 
-    def __init__(self, pos, speed, gamma, psi, phi, nz, nz_rate, p, nz_cmd, p_cmd, alt0):
-        self.pos, self.speed, self.gamma, self.psi = pos, speed, gamma, psi
-        self.phi, self.nz, self.nz_rate, self.p = phi, nz, nz_rate, p
-        self.nz_cmd, self.p_cmd = nz_cmd, p_cmd
-        self._alt_ref = alt0  # altitude + pos_d: the frame's origin height
 
-    @classmethod
-    def of(cls, chase: np.ndarray, nz_cmd: float, p_cmd: float, batch: int) -> _ModelState:
-        pos, vel = chase[_POS], chase[_VEL]
-        speed = float(np.linalg.norm(vel))
-        gamma = math.asin(-vel[2] / max(speed, 1e-6))
-        psi = math.atan2(vel[1], vel[0])
-        full = lambda v: np.full(batch, float(v))  # noqa: E731
-        alt = float(chase[state_index("alt_ft")[0]])
-        p = p_cmd  # the state holds no roll rate; it follows its target within ~0.2 s
-        return cls(np.tile(pos, (batch, 1)).astype(float), full(speed), full(gamma), full(psi),
-                   full(chase[_EULER][0]), full(chase[_NZ]), full(0.0), full(p),
-                   full(nz_cmd), full(p_cmd), alt + float(pos[2]))  # fmt: skip
+def _model_state(chase: np.ndarray, nz_cmd: float, p_cmd: float) -> tuple[np.ndarray, float]:
+    """The point-mass state (point_mass.STATE) of an env chase state and its commands, and the
+    frame's origin height (altitude + pos_d)."""
+    pos, vel = chase[_POS], chase[_VEL]
+    speed = float(np.linalg.norm(vel))
+    alt = float(chase[_ALT])
+    # The env state holds no roll rate; it follows its target within ~0.2 s.
+    values = (*pos, speed, math.asin(-vel[2] / max(speed, 1e-6)), math.atan2(vel[1], vel[0]),
+              chase[_EULER][0], chase[_NZ], 0.0, p_cmd, nz_cmd, p_cmd)  # fmt: skip
+    return np.array(values, dtype=np.float64), alt + float(pos[2])
 
-    def step(self, action: np.ndarray, cfg: TrailConfig, model: ChaseModel) -> None:
-        lo, hi = cfg.nz_cmd_range
-        self.nz_cmd = np.clip(self.nz_cmd + action[:, 0] * cfg.max_delta_nz, lo, hi)
-        self.p_cmd = np.clip(self.p_cmd + action[:, 1] * cfg.max_delta_p_rps,
-                             -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps)  # fmt: skip
-        self.p = self.p + model.roll_lag * (self.p_cmd - self.p)
-        h = 1.0 / (cfg.agent_hz * model.substeps)
-        wn, zeta = model.nz_wn, model.nz_zeta
-        for _ in range(model.substeps):
-            acc = wn * wn * (self.nz_cmd - self.nz) - 2 * zeta * wn * self.nz_rate
-            self.nz_rate = self.nz_rate + h * acc
-            self.nz = self.nz + h * self.nz_rate
-            self.phi = _wrap(self.phi + h * self.p)
-            cg, sg = np.cos(self.gamma), np.sin(self.gamma)
-            v = np.maximum(self.speed, 100.0)
-            self.speed = self.speed + h * (-G_FPS2 * sg + model.thrust - model.induced * self.nz**2)
-            self.gamma = self.gamma + h * G_FPS2 / v * (self.nz * np.cos(self.phi) - cg)
-            self.psi = self.psi + h * G_FPS2 * self.nz * np.sin(self.phi) / (v * np.maximum(cg, 1e-3))
-            step = np.stack([cg * np.cos(self.psi), cg * np.sin(self.psi), -sg], 1) * v[:, None]
-            self.pos = self.pos + h * step
 
-    def altitude(self) -> np.ndarray:
-        """Altitude above sea level, ft."""
-        return self._alt_ref - self.pos[:, 2]
-
-    def energy(self) -> np.ndarray:
-        """Specific energy, ft."""
-        return self.altitude() + self.speed**2 / (2 * G_FPS2)
-
-    def as_state(self, i: int) -> np.ndarray:
-        """Sample i as an env state vector (STATE_NAMES) for the teacher."""
-        out = np.zeros(len(STATE_NAMES))
-        cg = math.cos(self.gamma[i])
-        vel = self.speed[i] * np.array((cg * math.cos(self.psi[i]), cg * math.sin(self.psi[i]),
-                                        -math.sin(self.gamma[i])))  # fmt: skip
-        out[_POS], out[_VEL] = self.pos[i], vel
-        out[_EULER] = (self.phi[i], self.gamma[i], self.psi[i])
-        out[_NZ] = self.nz[i]
-        out[state_index("alt_ft")[0]] = self._alt_ref - self.pos[i, 2]
-        out[state_index("vt_fps")[0]] = self.speed[i]
-        return out
-
+def _env_state(s: np.ndarray, alt_ref: float) -> np.ndarray:
+    """A point-mass state as an env state vector (STATE_NAMES), for the teacher."""
+    n, e, d, speed, gamma, psi, phi, nz = s[:8]
+    out = np.zeros(len(STATE_NAMES))
+    cg = math.cos(gamma)
+    out[_POS] = (n, e, d)
+    out[_VEL] = speed * np.array((cg * math.cos(psi), cg * math.sin(psi), -math.sin(gamma)))
+    out[_EULER] = (phi, gamma, psi)
+    out[_NZ] = nz
+    out[_ALT] = alt_ref - d
+    out[state_index("vt_fps")[0]] = speed
+    return out

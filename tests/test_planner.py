@@ -1,5 +1,7 @@
 """The lookahead planner: an exact forecast of the lead, inputs it may see, a checked config."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -68,6 +70,7 @@ def test_no_feasible_candidate_falls_back_to_the_teacher(monkeypatch):
         (lambda: PlannerConfig(samples=0), "samples"),
         (lambda: PlannerConfig(teacher_share=1.5), "teacher_share"),
         (lambda: PlannerConfig(temperature=0.0), "temperature"),
+        (lambda: PlannerConfig(teacher_refresh_s=0.0), "teacher_refresh_s"),
         (lambda: PlannerConfig(nz_range=(3.0, 1.0)), "nz_range"),
         (lambda: ChaseModel(nz_wn=0.0), "nz_wn"),
         (lambda: Cone(min_aspect_deg=50.0, max_aspect_deg=40.0), "min_aspect_deg"),
@@ -101,7 +104,8 @@ def test_the_planner_beats_the_teacher_on_a_few_seeds():
 
 def test_the_chase_model_follows_jsbsim_for_a_few_seconds():
     """Replayed commands on the point mass stay close to the F-16's own track (the fit)."""
-    from aircraft.planner import _ModelState
+    from aircraft import point_mass
+    from aircraft.planner import _dynamics, _model_state
 
     config = TrailConfig(episode_s=40.0)
     env, teacher = TrailEnv(config), Teacher(config)
@@ -116,11 +120,12 @@ def test_the_chase_model_follows_jsbsim_for_a_few_seconds():
         if terminated or truncated:
             break
     errors = []
+    dynamics = _dynamics(config, PlannerConfig(model=ChaseModel()))
     for start in range(20, len(actions) - 30, 25):
-        state = _ModelState.of(infos[start]["chase"], *infos[start]["cmd"], batch=1)
+        state, _ = _model_state(infos[start]["chase"], *infos[start]["cmd"])
         for k in range(30):  # 3 s
-            state.step(np.array([actions[start + k]], np.float64), config, ChaseModel())
-        errors.append(float(np.linalg.norm(state.pos[0] - infos[start + 30]["chase"][:3])))
+            point_mass.step(state, *map(float, actions[start + k]), dynamics)
+        errors.append(float(np.linalg.norm(state[:3] - infos[start + 30]["chase"][:3])))
     assert np.median(errors) < 20.0 and max(errors) < 60.0, errors  # measured: 12 ft, 35 ft
 
 
@@ -150,3 +155,58 @@ def test_teacher_eval_flies_the_generated_and_the_hand_written_plans(capsys):
         assert f"teacher {name} seed 10000: in cone" in out
     assert "over 1 flights, generated plans" in out
     assert f"over {len(HAND_PLANS)} flights, hand-written plans" in out
+
+
+def _held_state(chase_pos, speed=600.0):
+    """A point-mass state flying north level at wings level, its commands at rest (1 g, 0)."""
+    from aircraft import point_mass
+
+    s = dict.fromkeys(point_mass.STATE, 0.0)
+    s.update(pos_n=chase_pos[0], pos_e=chase_pos[1], pos_d=chase_pos[2], speed=speed, nz=1.0,
+             nz_cmd=1.0)  # fmt: skip
+    return np.array([s[n] for n in point_mass.STATE])
+
+
+@pytest.mark.parametrize(
+    "offset", [(-1000.0, 600.0, 0.0), (-3000.0, 200.0, -100.0), (-400.0, 0, 0)]
+)
+def test_the_compiled_cost_is_the_cone_geometry_of_the_stepped_state(offset):
+    """One step of the compiled cost against geometry.py's own range, aspect and excursion."""
+    from aircraft import point_mass
+    from aircraft.geometry import aspect_deg, band_excursion, range_ft
+    from aircraft.planner import _dynamics, _shrunk, _weights
+
+    env_cfg, pc = TrailConfig(), PlannerConfig()
+    dyn, w = _dynamics(env_cfg, pc), _weights(env_cfg, pc)
+    w[point_mass.COST.index("alt_ref")] = 15_000.0
+    state = _held_state(offset)
+    knots = np.array([[[1.0, 0.0]]])  # hold 1 g, wings level: action zero
+    lead_pos, lead_vel = np.array([[0.0, 0.0, 0.0]]), np.array([[600.0, 0.0, 0.0]])
+    cost = point_mass.horizon_costs(state, knots, 10, lead_pos, lead_vel / 600.0, 0.0, dyn, w)[0]
+    stepped = state.copy()
+    point_mass.step(stepped, 0.0, 0.0, dyn)
+    pos = stepped[:3]
+    rng, asp = range_ft(lead_pos[0], pos), aspect_deg(lead_pos[0], lead_vel[0], pos)
+    cone = _shrunk(env_cfg, pc.shrink)
+    exc = float(band_excursion(asp, rng, cone))
+    half_a = 0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
+    half_r = 0.5 * (cone.max_range_ft - cone.min_range_ft)
+    expected = (pc.w_outside * (exc > 0) + pc.w_excursion * exc**2
+                + pc.w_center * (((asp - cone.center_aspect_deg) / half_a) ** 2
+                                 + ((rng - cone.center_range_ft) / half_r) ** 2))  # fmt: skip
+    assert cost == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    # Level flight at 1 g and wings level: the step is straight ahead at speed / agent_hz.
+    np.testing.assert_allclose(pos - state[:3], (60.0, 0.0, 0.0), atol=0.05)
+
+
+def test_the_teachers_plan_is_flown_once_per_refresh():
+    """Flying the teacher's Python law is most of a decision's cost: once per teacher_refresh_s."""
+    env, info = _flown(3, 1)
+    planner = Planner(SHORT, replace(FAST, teacher_refresh_s=1.0))
+    planner.reset(env.plan, env.lead_ic, seed=3)
+    calls = []
+    original = planner._fly_teacher
+    planner._fly_teacher = lambda *a: calls.append(1) or original(*a)
+    for k in range(10):
+        planner.act({**info, "t_s": info["t_s"] + k / SHORT.agent_hz})
+    assert len(calls) == 1
