@@ -288,6 +288,10 @@ class F16:
         self._set["ap/nz-target-set"](nz)
         self._set["ap/p-target-set-rps"](p_rps)
 
+    def set_speed_target(self, vt_fps: float) -> None:
+        """The airspeed the autothrottle holds (when reset with autothrottle=True), ft/s."""
+        self._set["ap/vt-target-fps"](vt_fps)
+
     def set_attitude_targets(self, phi_rad: float, gamma_rad: float) -> None:
         """Attitude mode: hold bank `phi_rad` and flight-path angle `gamma_rad`."""
         self._set["ap/mode"](1)

@@ -42,7 +42,8 @@ _ALT = int(state_index("alt_ft")[0])
 @dataclass(frozen=True)
 class ChaseModel:
     """A point mass flying the env's commands: nz a second-order lag, roll rate a first-order
-    lag, speed from a fitted thrust-minus-drag law at the fixed throttle."""
+    lag, speed from a fitted thrust-minus-drag law at the fixed throttle (or, with the env's
+    chase autothrottle, a throttle that chases the autothrottle's speed within its authority)."""
 
     nz_wn: float = 6.0
     """Natural frequency of the load factor's response to its target, rad/s."""
@@ -54,11 +55,21 @@ class ChaseModel:
     """Along-track acceleration at nz = 0 (thrust minus zero-lift drag), ft/s^2."""
     induced: float = 1.23
     """Induced-drag coefficient: deceleration per g^2 of load factor, ft/s^2."""
+    throttle_gain: float = 1.5
+    """With the chase autothrottle: along-track acceleration per ft/s of speed error, 1/s (the
+    autothrottle's throttle gain times the thrust per unit throttle)."""
+    throttle_accel: tuple[float, float] = (-15.0, 10.0)
+    """With the chase autothrottle: the throttle's authority, ft/s^2 of along-track
+    acceleration at idle and at military power (thrust minus zero-lift drag)."""
     substeps: int = 2
     """Integration steps per agent step."""
 
     def __post_init__(self) -> None:
-        for name in ("nz_wn", "nz_zeta", "roll_lag", "substeps"):
+        if not self.throttle_accel[0] < 0 < self.throttle_accel[1]:
+            raise ValueError(
+                f"ChaseModel.throttle_accel must be (< 0, > 0), got {self.throttle_accel!r}"
+            )
+        for name in ("nz_wn", "nz_zeta", "roll_lag", "substeps", "throttle_gain"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ChaseModel.{name} must be > 0, got {getattr(self, name)!r}")
 
@@ -285,7 +296,7 @@ class Planner:
         cfg, pc = self.env_config, self.config
         per_knot, knots = pc.knot_steps(cfg.agent_hz), pc.knots(cfg.agent_hz)
         s, alt_ref = _model_state(info["chase"], *info["cmd"])
-        lead_pos, lead_vel, _ = self.forecast.window(step - 1, knots * per_knot)
+        lead_pos, lead_vel, lead_energy = self.forecast.window(step - 1, knots * per_knot)
         out = np.zeros((knots, 2))
         lead_nz, lead_phi = float(info["lead"][_NZ]), float(info["lead"][_EULER][0])
         lead = np.zeros_like(info["lead"])
@@ -298,7 +309,11 @@ class Planner:
             if k % per_knot == 0:
                 nz_t = float(np.clip(s[_S_NZC] + action[0] * cfg.max_delta_nz, *pc.nz_range))
                 out[k // per_knot] = (nz_t, float(s[_S_PHI]))
-            point_mass.step(s, float(action[0]), float(action[1]), self._dynamics)
+            rng = float(np.linalg.norm(s[:3] - lead_pos[k]))
+            v_t = point_mass.speed_target(s, float(np.linalg.norm(lead_vel[k])),
+                                          float(lead_energy[k]), rng, alt_ref - s[2],
+                                          self._dynamics)  # fmt: skip
+            point_mass.step(s, float(action[0]), float(action[1]), self._dynamics, v_t)
         return out
 
     def _rollout(
@@ -307,13 +322,12 @@ class Planner:
         """Each candidate's cost over the horizon."""
         cfg, pc = self.env_config, self.config
         lead_pos, lead_vel, lead_energy = self.forecast.window(step, pc.steps(cfg.agent_hz))
-        lead_dir = lead_vel / np.maximum(np.linalg.norm(lead_vel, axis=1, keepdims=True), 1e-6)
         s, alt_ref = _model_state(chase, nz_cmd, p_cmd)
         weights = self._weights.copy()
         weights[point_mass.COST.index("alt_ref")] = alt_ref
         return point_mass.horizon_costs(
-            s, np.ascontiguousarray(knots), pc.knot_steps(cfg.agent_hz), lead_pos, lead_dir,
-            float(lead_energy[-1]), self._dynamics, weights,
+            s, np.ascontiguousarray(knots), pc.knot_steps(cfg.agent_hz), lead_pos, lead_vel,
+            lead_energy, self._dynamics, weights,
         )  # fmt: skip
 
 
@@ -324,7 +338,11 @@ def _dynamics(cfg: TrailConfig, pc: PlannerConfig) -> np.ndarray:
               "nz_cmd_high": cfg.nz_cmd_range[1], "max_delta_p": cfg.max_delta_p_rps,
               "p_cmd_max": cfg.p_cmd_max_rps, "roll_lag": m.roll_lag, "nz_wn": m.nz_wn,
               "nz_zeta": m.nz_zeta, "thrust": m.thrust, "induced": m.induced,
-              "substeps": m.substeps, "agent_hz": cfg.agent_hz, "g": G_FPS2, "k_bank": pc.k_bank}  # fmt: skip
+              "substeps": m.substeps, "agent_hz": cfg.agent_hz, "g": G_FPS2, "k_bank": pc.k_bank,
+              "autothrottle": float(cfg.chase_autothrottle), "throttle_gain": m.throttle_gain,
+              "throttle_accel_low": m.throttle_accel[0], "throttle_accel_high": m.throttle_accel[1],
+              "at_k_range": cfg.autothrottle_k_range, "at_max_offset": cfg.autothrottle_max_offset_fps,
+              "center_range": cfg.cone.center_range_ft}  # fmt: skip
     return np.array([float(values[name]) for name in point_mass.DYNAMICS])
 
 

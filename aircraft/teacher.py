@@ -62,6 +62,9 @@ class Teacher:
         self.config = config or TrailConfig()
         self.gains = gains or TeacherGains()
 
+    def reset(self, plan: Any, lead_ic: Any, seed: int = 0) -> None:
+        """Start an episode (as Planner.reset): a reactive law keeps no episode state."""
+
     def act(self, info: dict[str, Any]) -> np.ndarray:
         """The action for the state described by `info`."""
         cfg, k = self.config, self.gains

@@ -139,6 +139,14 @@ class TrailConfig:
     lead_throttle_margin: float = 0.03
     """Lead throttle above its trim value, when it has no autothrottle. Equal margins give both
     aircraft the same excess power, so neither out-runs the other by energy alone."""
+    chase_autothrottle: bool = False
+    """Beyond the paper, whose chase flies a fixed throttle: an energy autothrottle on the chase
+    that holds the speed matching the lead's specific energy at the chase's height, plus
+    autothrottle_k_range per ft of range past the cone's centre. The actions are unchanged."""
+    autothrottle_k_range: float = 0.05
+    """Chase autothrottle: speed-target increase per ft of range past the cone's centre, 1/s."""
+    autothrottle_max_offset_fps: float = 100.0
+    """Chase autothrottle: largest speed-target difference to the lead's airspeed, ft/s."""
     lead_autothrottle: bool = False
     """Whether the lead holds its initial airspeed (then the margin is only its starting point)."""
     max_delta_nz: float = 0.4
@@ -204,7 +212,8 @@ class TrailEnv(gym.Env):
     """Fly the chase F-16 in the lead's extended-trail cone for one episode.
 
     Both aircraft are JSBSim's bundled F-16, each built once and reset cheaply; the lead flies a
-    plan of segments (random per reset, or `lead_plan`) under its own autopilot, independently
+    plan of segments (random per reset, or `lead_plan`, or `reset(options={"lead_plan": ...})`
+    for one episode) under its own autopilot, independently
     of the chase. All positions, velocities and angles are in one local north-east-down frame
     fixed at reset (ft, ft/s, rad).
 
@@ -250,7 +259,8 @@ class TrailEnv(gym.Env):
 
     Per step: w_in_cone (1.0) inside the cone; w_center (0.5) times a Gaussian of the distance
     to the cone's centre (aspect and range, each in half band widths); minus w_action (0.02)
-    times the squared action; minus w_safety (1.0) times the sum of the positive soft-limit
+    times the squared action; minus the weighted sum (`safety_weights`, each w_safety = 1.0
+    until `set_safety_weights` changes them) of the positive soft-limit
     values (SAFETY_NAMES: altitude floor, separation, load factor, alpha); minus
     termination_penalty (20) on an episode end at a hard limit.
 
@@ -290,8 +300,19 @@ class TrailEnv(gym.Env):
         self.lead = F16(self.config.sim_hz, LEAD_GAINS)
         self.chase = F16(self.config.sim_hz)
         self.plan: tuple[Segment, ...] = ()
+        self.safety_weights = np.full(len(SAFETY_NAMES), self.config.w_safety)
         self._ended: str | None = "no episode has started"
         self.autopilot: LeadAutopilot | None = None
+
+    def set_safety_weights(self, weights: Iterable[float]) -> None:
+        """Penalty per unit of each soft-limit violation (SAFETY_NAMES order), from now on:
+        a constrained trainer's Lagrange multipliers. Starts at w_safety for each."""
+        w = np.asarray(list(weights), dtype=np.float64)
+        if w.shape != (len(SAFETY_NAMES),) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(
+                f"safety weights must be {len(SAFETY_NAMES)} finite values >= 0, got {w}"
+            )
+        self.safety_weights = w
 
     # ---------------------------------------------------------------- reset
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -323,12 +344,16 @@ class TrailEnv(gym.Env):
             vt_fps=lead_ic.vt_fps + u(cfg.speed_offset_fps),
         )
         self.lead_ic = lead_ic  # with the plan, all a privileged teacher needs of the lead
-        self.plan = self.user_plan or random_plan(rng, lead_ic.alt_ft, cfg.plan)
+        override = (options or {}).get("lead_plan")
+        plan = self.user_plan if override is None else parse_plan(override)
+        self.plan = plan or random_plan(rng, lead_ic.alt_ft, cfg.plan)
         self.autopilot = LeadAutopilot(self.plan)
         self.lead.reset(
             lead_ic, throttle_margin=cfg.lead_throttle_margin, autothrottle=cfg.lead_autothrottle
         )
-        self.chase.reset(chase_ic, throttle_margin=cfg.chase_throttle_margin)
+        self.chase.reset(
+            chase_ic, throttle_margin=cfg.chase_throttle_margin, autothrottle=cfg.chase_autothrottle
+        )
         self.autopilot.reset(lead_ic.alt_ft)
         self.frame = self.lead.local_frame()
         self.steps = 0
@@ -355,6 +380,8 @@ class TrailEnv(gym.Env):
             self.p_cmd + a_p * cfg.max_delta_p_rps, -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps
         )
         self.chase.set_rate_targets(self.nz_cmd, self.p_cmd)
+        if cfg.chase_autothrottle:
+            self.chase.set_speed_target(self._chase_speed_target())
         self._set_lead_targets()
         ran = self.lead.run(cfg.substeps) and self.chase.run(cfg.substeps)
         self.steps += 1
@@ -382,6 +409,16 @@ class TrailEnv(gym.Env):
         return obs, float(reward), termination is not None, truncated, info
 
     # -------------------------------------------------------------- helpers
+    def _chase_speed_target(self) -> float:
+        """The chase autothrottle's speed: the lead's specific energy at the chase's height,
+        faster while the range is long (TrailConfig.chase_autothrottle)."""
+        cfg, L, C = self.config, self.lead_state, self.chase_state
+        e_lead = L.alt_ft + L.vt_fps**2 / (2 * G_FPS2)
+        v_energy = math.sqrt(max(2 * G_FPS2 * (e_lead - C.alt_ft), 0.0))
+        v = v_energy + cfg.autothrottle_k_range * (self._range - cfg.cone.center_range_ft)
+        return _clip(v, L.vt_fps - cfg.autothrottle_max_offset_fps,
+                     L.vt_fps + cfg.autothrottle_max_offset_fps)  # fmt: skip
+
     @property
     def t_s(self) -> float:
         """Seconds since reset."""
@@ -465,12 +502,12 @@ class TrailEnv(gym.Env):
         )
         dr = (self._range - cone.center_range_ft) / (0.5 * (cone.max_range_ft - cone.min_range_ft))
         in_cone = self._excursion == 0.0
-        safety_cost = float(np.sum(np.maximum(self._safety_values, 0.0)))
+        safety_cost = float(self.safety_weights @ np.maximum(self._safety_values, 0.0))
         return (
             cfg.w_in_cone * in_cone
             + cfg.w_center * math.exp(-0.5 * (da * da + dr * dr))
             - cfg.w_action * action_sq
-            - cfg.w_safety * safety_cost
+            - safety_cost
         )
 
     def _info(self) -> dict[str, Any]:

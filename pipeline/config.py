@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from aircraft.trail_env import HELD_OUT_SEED, TrailConfig
+from aircraft.planner import COACHES, PlannerConfig
+from aircraft.trail_env import HELD_OUT_SEED, SAFETY_NAMES, TrailConfig
 from ccwnet import TrainConfig
 from pipeline.artifacts import ArtifactError, require
 from pipeline.concepts import LEAD_RULES
@@ -45,7 +46,7 @@ REGIMES = ("baseline", "causal")
 class PPOConfig:
     """PPO fine-tuning of the warm-started expert (stable-baselines3 names)."""
 
-    timesteps: int = 1_200_000
+    timesteps: int = 200_000
     """Environment steps of PPO, all processes together."""
     n_steps: int = 256
     """Steps per process between updates."""
@@ -74,10 +75,26 @@ class PPOConfig:
     value_warmup_updates: int = 10
     """First updates that train only the value network, so that an untrained critic cannot
     tear down the warm-started policy."""
+    lagrangian: bool = True
+    """Constrained PPO (PPO-Lagrangian): each soft-limit penalty weight is a Lagrange
+    multiplier, updated after every rollout from the rollout's mean constraint cost against
+    its limit. False: the env's fixed w_safety for every term."""
+    cost_limits: tuple[float, ...] = (1e-4, 1e-4, 1e-4, 1e-4)
+    """Allowed mean cost per step of each soft-limit term (SAFETY_NAMES order; the cost is the
+    term's positive part, in the env's safety units)."""
+    multiplier_lr: float = 5.0
+    """Multiplier step per unit of (mean cost - limit), per update."""
+    multiplier_init: float = 1.0
+    """Every multiplier's value before the first update (the env's w_safety)."""
 
     def __post_init__(self) -> None:
         if self.timesteps < 0 or self.n_steps < 1 or self.batch_size < 2:
             raise ValueError("PPO needs timesteps >= 0, n_steps >= 1 and batch_size >= 2")
+        if len(self.cost_limits) != len(SAFETY_NAMES) or min(self.cost_limits) < 0:
+            raise ValueError(f"PPOConfig.cost_limits must be {len(SAFETY_NAMES)} values >= 0 "
+                             f"({', '.join(SAFETY_NAMES)}), got {self.cost_limits!r}")  # fmt: skip
+        if self.multiplier_lr < 0 or self.multiplier_init < 0:
+            raise ValueError("PPOConfig.multiplier_lr and multiplier_init must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -86,23 +103,31 @@ class ExpertConfig:
 
     seed: int = 0
     """Seed of everything in the stage; training episodes use seeds from here up."""
+    coach: str = "planner"
+    """Who flies the warm start's first episodes and labels every state the student visits:
+    `planner` (the lookahead planner, aircraft.planner) or `teacher` (the reactive law)."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    """The lookahead planner (the coach, and the ceiling shown beside the expert)."""
+    hand_plan_seeds: int = 3
+    """Initial conditions (seeds held_out_seed up) flown per hand-written lead plan in the
+    held-out evaluation."""
     n_envs: int = 8
     """Simulator processes. More than the 2 cores on purpose: PPO's per-step overhead in the
     main process is shared by more envs (measured 1,078 steps/s with 2, 1,548 with 8)."""
-    hidden: tuple[int, ...] = (128,)
+    hidden: tuple[int, ...] = (256, 256)
     """Widths of the policy's hidden layers before the latent."""
     latent_dim: int = 64
     """Width of the latent Z, the input of the policy's last (linear) layer."""
     value_hidden: tuple[int, ...] = (128, 128)
     """Widths of the value network's hidden layers (separate from the policy)."""
     bc_episodes: int = 24
-    """Teacher-flown episodes that seed the imitation dataset."""
-    dagger_rounds: int = 3
-    """DAgger rounds: fly the current policy, label its states with the teacher, refit."""
+    """Coach-flown episodes that seed the imitation dataset."""
+    dagger_rounds: int = 5
+    """DAgger rounds: fly the current policy, label its states with the coach, refit."""
     dagger_episodes: int = 16
     """Episodes flown per DAgger round."""
     dagger_beta: float = 0.3
-    """Probability per step that the teacher, not the policy, flies during DAgger rounds."""
+    """Probability per step that the coach, not the policy, flies during DAgger rounds."""
     bc_epochs: int = 20
     """Supervised epochs over the aggregated dataset after each round."""
     bc_batch_size: int = 512
@@ -124,6 +149,12 @@ class ExpertConfig:
             raise ValueError("n_envs, latent_dim and eval_episodes must be positive")
         if not 0.0 <= self.dagger_beta <= 1.0:
             raise ValueError(f"dagger_beta must be in [0, 1], got {self.dagger_beta}")
+        if self.coach not in COACHES:
+            raise ValueError(f"ExpertConfig.coach must be one of {COACHES}, got {self.coach!r}")
+        if self.hand_plan_seeds < 0:
+            raise ValueError(
+                f"ExpertConfig.hand_plan_seeds must be >= 0, got {self.hand_plan_seeds}"
+            )
 
 
 @dataclass(frozen=True)
@@ -270,6 +301,8 @@ _SMOKE = Profile(
         dagger_episodes=2,
         bc_epochs=3,
         eval_episodes=2,
+        planner=PlannerConfig(horizon_s=3.0, samples=32),
+        hand_plan_seeds=1,
         ppo=PPOConfig(
             timesteps=1_024, n_steps=256, batch_size=128, n_epochs=2, value_warmup_updates=1
         ),

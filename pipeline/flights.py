@@ -15,11 +15,24 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from aircraft.geometry import aspect_overshoot_deg, range_overshoot_ft
+from aircraft.hand_plans import HAND_PLANS
+from aircraft.planner import COACHES, Planner, PlannerConfig
 from aircraft.teacher import Teacher
 from aircraft.trail_env import TrailConfig, TrailEnv
 from pipeline.parallel import WorkerPool
 
-__all__ = ["Flight", "FlightPool", "Pilot", "Sortie", "fly", "summary_frame"]
+__all__ = ["COACHES", "GENERATED", "Coach", "Flight", "FlightPool", "Pilot", "Sortie", "fly",
+           "summary_frame"]  # fmt: skip
+
+GENERATED = "generated"
+"""The `plan` of a sortie whose lead plan the env draws from its seed (else a HAND_PLANS name)."""
+
+
+class Coach(Protocol):
+    """A privileged policy over the env's info: the Teacher or the Planner."""
+
+    def reset(self, plan: Any, lead_ic: Any, seed: int = 0) -> None: ...
+    def act(self, info: dict[str, Any]) -> np.ndarray: ...
 
 
 class Pilot(Protocol):
@@ -45,13 +58,25 @@ class Sortie:
     """Record the teacher's action at every visited state."""
     episode: int = 0
     """The episode's index in its dataset (carried through to the trace)."""
+    coach: str = "teacher"
+    """Who flies when the backbone does not and labels states: one of COACHES."""
+    plan: str = GENERATED
+    """The lead's plan: drawn from the seed (GENERATED) or a HAND_PLANS name."""
+
+    def __post_init__(self) -> None:
+        if self.coach not in COACHES:
+            raise ValueError(f"Sortie.coach must be one of {COACHES}, got {self.coach!r}")
+        if self.plan != GENERATED and self.plan not in HAND_PLANS:
+            raise ValueError(f"Sortie.plan must be {GENERATED!r} or one of {sorted(HAND_PLANS)}, "
+                             f"got {self.plan!r}")  # fmt: skip
 
 
 class Flight(NamedTuple):
     """What one sortie produced."""
 
     summary: dict[str, Any]
-    """seed, episode, steps, in_cone, time_outside_s, worst_range_ft, worst_aspect_deg,
+    """seed, episode, plan, fallbacks (the planner's decisions that fell back to the teacher),
+    steps, in_cone, time_outside_s, worst_range_ft, worst_aspect_deg,
     safety_violations, return, termination."""
     trace: dict[str, np.ndarray]
     """Per step t (the state the action was chosen in): obs, z, y (the expert's action, NaN
@@ -60,10 +85,14 @@ class Flight(NamedTuple):
     terminated, truncated."""
 
 
-def fly(env: TrailEnv, teacher: Teacher, sortie: Sortie) -> Flight:
-    """Fly one sortie to its end (termination or the time limit)."""
+def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
+    """Fly one sortie to its end (termination or the time limit); `teacher` is the sortie's
+    coach. Where the coach is asked at all it is asked at every step, so that a planner's
+    warm start follows the flight."""
     rng = np.random.default_rng((sortie.seed, 0x5EED))
-    obs, info = env.reset(seed=sortie.seed)
+    options = None if sortie.plan == GENERATED else {"lead_plan": HAND_PLANS[sortie.plan]}
+    obs, info = env.reset(seed=sortie.seed, options=options)
+    teacher.reset(env.plan, env.lead_ic, sortie.seed)
     cfg, bb = env.config, sortie.backbone
     rows: dict[str, list] = {k: [] for k in _STEP_KEYS}
     nan2 = np.full(2, np.nan, np.float32)
@@ -85,7 +114,9 @@ def fly(env: TrailEnv, teacher: Teacher, sortie: Sortie) -> Flight:
         ret += reward
         info = next_info
     trace = {k: np.asarray(v) for k, v in rows.items() if v and v[0] is not None}
-    return Flight(_summary(sortie, cfg, trace, ret, info["termination"]), trace)
+    summary = _summary(sortie, cfg, trace, ret, info["termination"])
+    summary["fallbacks"] = int(getattr(teacher, "fallbacks", 0))
+    return Flight(summary, trace)
 
 
 _STEP_KEYS = (
@@ -113,6 +144,7 @@ def _summary(
     return {
         "seed": sortie.seed,
         "episode": sortie.episode,
+        "plan": sortie.plan,
         "steps": steps,
         "in_cone": in_cone / cfg.max_steps,
         "time_outside_s": (cfg.max_steps - in_cone) / cfg.agent_hz,
@@ -134,24 +166,35 @@ def summary_frame(flights: Iterable[Flight]):
 
 
 # ------------------------------------------------------------------ workers
-def _flight_kit(config: TrailConfig) -> tuple[TrailEnv, Teacher]:
-    """What a worker builds once: one env and one teacher."""
-    return TrailEnv(config), Teacher(config)
+def _flight_kit(
+    config: TrailConfig, planner: PlannerConfig | None
+) -> tuple[TrailEnv, dict[str, Coach]]:
+    """What a worker builds once: one env, the teacher and (when configured) the planner."""
+    coaches: dict[str, Coach] = {"teacher": Teacher(config)}
+    if planner is not None:
+        coaches["planner"] = Planner(config, planner)
+    return TrailEnv(config), coaches
 
 
-def _fly_with(kit: tuple[TrailEnv, Teacher], sortie: Sortie) -> Flight:
-    return fly(*kit, sortie)
+def _fly_with(kit: tuple[TrailEnv, dict[str, Coach]], sortie: Sortie) -> Flight:
+    env, coaches = kit
+    if sortie.coach not in coaches:
+        raise ValueError(f"this FlightPool has no {sortie.coach}: pass its config to FlightPool")
+    return fly(env, coaches[sortie.coach], sortie)
 
 
 class FlightPool:
-    """Processes that each hold one env and one teacher, built once; `map` keeps sortie order.
+    """Processes that each hold one env, the teacher and optionally the planner, built once;
+    `map` keeps sortie order.
 
     With one worker everything runs in this process (no pickling), with identical results.
     """
 
-    def __init__(self, config: TrailConfig, workers: int) -> None:
+    def __init__(
+        self, config: TrailConfig, workers: int, planner: PlannerConfig | None = None
+    ) -> None:
         self.config, self.workers = config, workers
-        self._pool = WorkerPool(workers, _flight_kit, (config,))
+        self._pool = WorkerPool(workers, _flight_kit, (config, planner))
 
     def map(self, sorties: Iterable[Sortie]) -> Iterator[Flight]:
         """Fly the sorties; their flights in the same order."""

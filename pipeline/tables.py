@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
+from aircraft.hand_plans import HAND_PLANS
 from aircraft.trail_env import (
     ACTION_NAMES,
     EPISODE_ENDS,
@@ -24,7 +25,7 @@ from ccwnet import DIAGNOSTICS, HEADS
 from pipeline.artifacts import ArtifactError, Column, Schema, read_table, reading
 from pipeline.concepts import SPEC
 from pipeline.config import REGIMES
-from pipeline.flights import Flight
+from pipeline.flights import GENERATED, Flight
 from pipeline.provenance import STAGES
 
 __all__ = [
@@ -52,7 +53,6 @@ __all__ = [
 
 SPLITS = ("train", "val", "test")
 """The values of labels.parquet's `split`."""
-
 
 
 class RunKey(NamedTuple):
@@ -87,8 +87,12 @@ FLIGHT_COLUMNS = (
 TRAINING_SCHEMA = Schema(
     "expert/training",
     (
-        Column("phase", "string", "bc (teacher data), dagger (round k) or ppo",
-               values=("bc", "dagger", "ppo")),
+        Column(
+            "phase",
+            "string",
+            "bc (coach-flown data), dagger (round k) or ppo",
+            values=("bc", "dagger", "ppo"),
+        ),
         Column("update", "int64", "round or PPO update index within the phase"),
         Column("timesteps", "int64", "env steps spent so far in the stage"),
         Column("in_cone", "float64", "in-cone fraction of the steps flown in this update"),
@@ -99,6 +103,33 @@ TRAINING_SCHEMA = Schema(
         Column("loss", "float64", "BC: imitation MSE; PPO: total loss of the update", True),
         Column("value_loss", "float64", "PPO value loss", True),
         Column("approx_kl", "float64", "PPO approximate KL of the update", True),
+        *(
+            Column(
+                f"cost_{n}",
+                "float64",
+                f"PPO: mean {n} constraint cost per step of the "
+                "rollout (the soft limit's positive part)",
+                True,
+            )
+            for n in SAFETY_NAMES
+        ),
+        *(
+            Column(
+                f"multiplier_{n}",
+                "float64",
+                f"PPO: the {n} penalty weight the rollout was "
+                "flown with (the Lagrange multiplier when lagrangian)",
+                True,
+            )
+            for n in SAFETY_NAMES
+        ),
+        Column(
+            "validation",
+            "float64",
+            "in-cone fraction on the validation seeds, where the "
+            "checkpoint was validated (after the warm start, then every few PPO updates)",
+            True,
+        ),
         Column("seconds", "float64", "wall-clock seconds since the stage started"),
     ),
     target="expert",
@@ -106,9 +137,23 @@ TRAINING_SCHEMA = Schema(
 EVAL_SCHEMA = Schema(
     "expert/eval",
     (
-        Column("policy", "string", "teacher or expert", values=("teacher", "expert")),
+        Column(
+            "policy",
+            "string",
+            "who flew: the planner, the reactive teacher or the expert",
+            values=("planner", "teacher", "expert"),
+        ),
+        Column(
+            "plan",
+            "string",
+            "the lead's plan: generated (from the seed) or a hand-written "
+            "plan's name (aircraft.hand_plans)",
+            values=(GENERATED, *HAND_PLANS),
+        ),
         Column("seed", "int64", "held-out env seed"),
         *FLIGHT_COLUMNS,
+        Column("fallbacks", "int64", "the planner's decisions that found no finite candidate "
+               "and flew the reactive teacher's action (0 for other policies)"),
     ),
     target="expert",
     nonempty=True,
@@ -128,7 +173,10 @@ def rollout_schema(latent_dim: int) -> Schema:
         *(f32(f"x_{n}", f"observation {n} (see aircraft.trail_env)") for n in OBSERVATION_NAMES),
         *(f32(f"z_{i}", f"expert latent unit {i}") for i in range(latent_dim)),
         *(f32(f"y_{n}", f"expert action, {n} channel, [-1, 1]") for n in ACTION_NAMES),
-        *(f32(f"a_{n}", f"flown action, {n} channel (y plus noise, clipped)") for n in ACTION_NAMES),
+        *(
+            f32(f"a_{n}", f"flown action, {n} channel (y plus noise, clipped)")
+            for n in ACTION_NAMES
+        ),
         *(f64(f"lead_{n}", f"lead {n} (NED ft, ft/s, rad, g)") for n in STATE_NAMES),
         *(f64(f"chase_{n}", f"chase {n} (NED ft, ft/s, rad, g)") for n in STATE_NAMES),
         f64("range_ft", "range chase-lead, ft"),
@@ -138,8 +186,12 @@ def rollout_schema(latent_dim: int) -> Schema:
         f64("reward", "reward of the transition from this step"),
         Column("terminated", "bool", "the transition ended the episode at a hard limit"),
         Column("truncated", "bool", "the transition reached the time limit"),
-        Column("termination", "string", "how the episode ended, on its last row; '' before",
-               values=("", *EPISODE_ENDS)),
+        Column(
+            "termination",
+            "string",
+            "how the episode ended, on its last row; '' before",
+            values=("", *EPISODE_ENDS),
+        ),
     ]
     return Schema("rollouts", tuple(cols), target="rollouts", nonempty=True)
 
@@ -260,10 +312,18 @@ def history_schema() -> Schema:
 
 # ---------------------------------------------------------------- evaluate
 _RUN_KEYS = (
-    Column("head", "string", "cbm, capsule or attention ('expert' for the frozen expert)",
-           values=(*HEADS, EXPERT_RUN.head)),
-    Column("regime", "string", "baseline or causal ('expert' for the frozen expert)",
-           values=(*REGIMES, EXPERT_RUN.regime)),
+    Column(
+        "head",
+        "string",
+        "cbm, capsule or attention ('expert' for the frozen expert)",
+        values=(*HEADS, EXPERT_RUN.head),
+    ),
+    Column(
+        "regime",
+        "string",
+        "baseline or causal ('expert' for the frozen expert)",
+        values=(*REGIMES, EXPERT_RUN.regime),
+    ),
     Column("seed", "int64", "run seed (-1 for the frozen expert)"),
 )
 METRICS_SCHEMA = Schema(
@@ -273,7 +333,10 @@ METRICS_SCHEMA = Schema(
         Column("mse", "float64", "test imitation MSE"),
         *(Column(f"acc_{a}_{b}", "float64", f"test accuracy, {a}/{b}") for a, b in SPEC.pairs),
         Column("alignment", "float64", "test mean active cos(Da_j, IE_j)"),
-        *(Column(f"cos_{n}", "float64", f"test cos for {n} where active", True) for n in SPEC.names),
+        *(
+            Column(f"cos_{n}", "float64", f"test cos for {n} where active", True)
+            for n in SPEC.names
+        ),
         Column("phi_mu", "float64", "test mean interaction share"),
         *(Column(d, "float64", f"overlap diagnostic {d}", True) for d in DIAGNOSTICS),
     ),
@@ -326,10 +389,15 @@ SUMMARY_SCHEMA = Schema(
     "report/summary",
     (
         Column("table", "string", "table3, table4, closed_loop or explained"),
-        Column("head", "string", "cbm, capsule, attention, or expert",
-               values=(*HEADS, EXPERT_RUN.head)),
-        Column("row", "string", "baseline, causal, delta (causal - baseline), delta_expert "
-                                "(wrapper - expert, paired by flight) or expert"),
+        Column(
+            "head", "string", "cbm, capsule, attention, or expert", values=(*HEADS, EXPERT_RUN.head)
+        ),
+        Column(
+            "row",
+            "string",
+            "baseline, causal, delta (causal - baseline), delta_expert "
+            "(wrapper - expert, paired by flight) or expert",
+        ),
         Column("metric", "string", "the metrics column summarised"),
         Column("mean", "float64", "mean over seeds (table3, table4) or flights (closed_loop)"),
         Column("low", "float64", "lower bound of the t interval (NaN when n < 2)", True),

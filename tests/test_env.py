@@ -194,3 +194,37 @@ def test_episode_ends_come_from_one_vocabulary():
     assert set(TASK_ENDS) | set(SAFETY_ENDS) == set(EPISODE_ENDS)
     assert not set(TASK_ENDS) & set(SAFETY_ENDS)
     assert TIME_LIMIT in TASK_ENDS and "lost_lead" in TASK_ENDS and "ground" in SAFETY_ENDS
+
+
+def test_a_plan_in_reset_options_holds_for_that_episode_only():
+    from aircraft.hand_plans import HAND_PLANS
+    from aircraft.lead import parse_plan
+
+    env = TrailEnv(TrailConfig(episode_s=2.0))
+    env.reset(seed=4)
+    drawn = env.plan
+    env.reset(seed=4, options={"lead_plan": HAND_PLANS["long_steep_turns"]})
+    assert env.plan == parse_plan(HAND_PLANS["long_steep_turns"]) != drawn
+    env.reset(seed=4)
+    assert env.plan == drawn
+
+
+def test_safety_weights_price_each_soft_limit_term():
+    """Reward = the unweighted reward minus sum_i w_i * max(safety_i, 0), whatever the w_i."""
+    config = TrailConfig(episode_s=3.0, altitude_floor_ft=30_000.0)  # floor violated at once
+    actions = np.zeros((10, 2), np.float32)
+    flights = {}
+    for weights in ((0.0, 0.0, 0.0, 0.0), (3.0, 0.5, 2.0, 7.0)):
+        env = TrailEnv(config)
+        env.set_safety_weights(weights)
+        env.reset(seed=2)
+        rows = [env.step(a) for a in actions]
+        flights[weights] = [(r[1], r[4]["safety"]) for r in rows]
+    for (r0, s0), (r1, s1) in zip(*flights.values(), strict=True):
+        np.testing.assert_array_equal(s0, s1)
+        expected = r0 - float(np.dot((3.0, 0.5, 2.0, 7.0), np.maximum(s0, 0.0)))
+        assert r1 == pytest.approx(expected, abs=1e-9)
+    assert any(s[0] > 0 for _, s in flights[(0.0, 0.0, 0.0, 0.0)])
+    with pytest.raises(ValueError, match="safety weights"):
+        TrailEnv(config).set_safety_weights((1.0, -1.0, 0.0, 0.0))
+    assert np.all(TrailEnv(config).safety_weights == config.w_safety)

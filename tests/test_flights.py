@@ -1,7 +1,11 @@
 """Flights: worker count never changes results; summaries agree with the traces."""
 
 import numpy as np
+import pytest
 
+from aircraft.hand_plans import HAND_PLANS
+from aircraft.lead import parse_plan
+from aircraft.planner import Planner, PlannerConfig
 from aircraft.teacher import Teacher
 from aircraft.trail_env import TrailConfig, TrailEnv
 from pipeline.backbone import Backbone
@@ -42,3 +46,34 @@ def test_trace_and_summary_agree():
     teacher_flight = fly(env, teacher, Sortie(seed=4))
     np.testing.assert_array_equal(teacher_flight.trace["flown"], teacher_flight.trace["teacher"])
     assert np.isnan(teacher_flight.trace["y"]).all()
+
+
+PLANNER = PlannerConfig(horizon_s=2.0, samples=16)
+
+
+def test_a_planner_sortie_labels_every_state_as_the_planner_flown_alone_would():
+    """The coach is asked at every step, so its labels are its own flight's decisions."""
+    env = TrailEnv(CONFIG)
+    planner = Planner(CONFIG, PLANNER)
+    flight = fly(env, planner, Sortie(seed=6, coach="planner", plan="hard_reversals"))
+    assert env.plan == parse_plan(HAND_PLANS["hard_reversals"])
+    np.testing.assert_array_equal(flight.trace["flown"], flight.trace["teacher"])
+    assert flight.summary["plan"] == "hard_reversals"
+    again = Planner(CONFIG, PLANNER)
+    _, info = TrailEnv(CONFIG).reset(seed=6, options={"lead_plan": HAND_PLANS["hard_reversals"]})
+    again.reset(env.plan, env.lead_ic, 6)
+    np.testing.assert_array_equal(again.act(info), flight.trace["teacher"][0])
+
+
+def test_a_pool_flies_the_planner_only_when_given_its_config():
+    with FlightPool(CONFIG, 1, PLANNER) as pool:
+        (flight,) = pool.map([Sortie(seed=2, coach="planner")])
+    assert flight.summary["termination"] == "time_limit"
+    with FlightPool(CONFIG, 1) as pool, pytest.raises(ValueError, match="no planner"):
+        list(pool.map([Sortie(seed=2, coach="planner")]))
+
+
+@pytest.mark.parametrize(("field", "value"), [("coach", "oracle"), ("plan", "barrel_roll")])
+def test_a_sortie_names_its_bad_field(field, value):
+    with pytest.raises(ValueError, match=f"Sortie.{field}"):
+        Sortie(seed=0, **{field: value})

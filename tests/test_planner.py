@@ -124,7 +124,7 @@ def test_the_chase_model_follows_jsbsim_for_a_few_seconds():
     for start in range(20, len(actions) - 30, 25):
         state, _ = _model_state(infos[start]["chase"], *infos[start]["cmd"])
         for k in range(30):  # 3 s
-            point_mass.step(state, *map(float, actions[start + k]), dynamics)
+            point_mass.step(state, *map(float, actions[start + k]), dynamics, 0.0)
         errors.append(float(np.linalg.norm(state[:3] - infos[start + 30]["chase"][:3])))
     assert np.median(errors) < 20.0 and max(errors) < 60.0, errors  # measured: 12 ft, 35 ft
 
@@ -182,9 +182,9 @@ def test_the_compiled_cost_is_the_cone_geometry_of_the_stepped_state(offset):
     state = _held_state(offset)
     knots = np.array([[[1.0, 0.0]]])  # hold 1 g, wings level: action zero
     lead_pos, lead_vel = np.array([[0.0, 0.0, 0.0]]), np.array([[600.0, 0.0, 0.0]])
-    cost = point_mass.horizon_costs(state, knots, 10, lead_pos, lead_vel / 600.0, 0.0, dyn, w)[0]
+    cost = point_mass.horizon_costs(state, knots, 10, lead_pos, lead_vel, np.zeros(1), dyn, w)[0]
     stepped = state.copy()
-    point_mass.step(stepped, 0.0, 0.0, dyn)
+    point_mass.step(stepped, 0.0, 0.0, dyn, 0.0)
     pos = stepped[:3]
     rng, asp = range_ft(lead_pos[0], pos), aspect_deg(lead_pos[0], lead_vel[0], pos)
     cone = _shrunk(env_cfg, pc.shrink)

@@ -14,7 +14,8 @@ import pandas as pd
 import pytest
 from conftest import make, rerecord
 
-from aircraft.trail_env import OBSERVATION_NAMES
+from aircraft.hand_plans import HAND_PLANS
+from aircraft.trail_env import OBSERVATION_NAMES, SAFETY_NAMES
 from pipeline.artifacts import read_table
 from pipeline.backbone import Backbone
 from pipeline.config import get_profile, to_json
@@ -92,7 +93,9 @@ def test_report_alone_redraws_from_the_files(project, smoke, tmp_path):
     assert any(line.endswith("stages report --profile smoke --data data/smoke") for line in plan)
     assert not any("stages evaluate" in line for line in plan)
     assert make(project, "report").returncode == 0
-    assert (smoke / "report" / "summary.parquet").read_bytes() == before  # same inputs, same numbers
+    assert (
+        smoke / "report" / "summary.parquet"
+    ).read_bytes() == before  # same inputs, same numbers
 
 
 # ------------------------------------------------------------- each stage
@@ -102,11 +105,33 @@ def test_expert_outputs(smoke):
     training = read_table(out / "training.parquet", TRAINING_SCHEMA)
     assert list(training["phase"].unique()) == ["bc", "dagger", "ppo"]
     assert training["timesteps"].is_monotonic_increasing
+    ppo = training[training["phase"] == "ppo"]
+    multipliers = ppo[[f"multiplier_{n}" for n in SAFETY_NAMES]]
+    assert multipliers.notna().all().all() and (multipliers >= 0).all().all()
+    assert training["validation"].notna().sum() >= 2  # the warm start, then PPO checkpoints
     evaluation = read_table(out / "eval.parquet", EVAL_SCHEMA)
-    assert sorted(evaluation["policy"].unique()) == ["expert", "teacher"]
-    assert len(evaluation) == 2 * SMOKE.expert.eval_episodes
+    cfg = SMOKE.expert
+    per_policy = cfg.eval_episodes + len(HAND_PLANS) * cfg.hand_plan_seeds
+    assert evaluation["policy"].value_counts().to_dict() == dict.fromkeys(
+        ("planner", "teacher", "expert"), per_policy
+    )
+    hand = evaluation[evaluation["plan"] != "generated"]
+    assert set(hand["plan"]) == set(HAND_PLANS)
+    # The same flights for every policy: generated plans on the held-out seeds, then each plan.
+    keys = {
+        p: sorted(zip(g["plan"], g["seed"], strict=True)) for p, g in evaluation.groupby("policy")
+    }
+    assert keys["planner"] == keys["teacher"] == keys["expert"]
     # The smoke expert need not fly well: only that it flies and is measured.
     assert evaluation["in_cone"].between(0.0, 1.0).all()
+
+
+def test_the_student_sees_only_observations(smoke):
+    bb = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert)
+    x = np.zeros((1, len(OBSERVATION_NAMES)), np.float32)
+    assert bb.head(bb.latent(x)).shape == (1, 2)
+    with pytest.raises(ValueError):  # one value more (say, a peek at the plan) does not fit
+        bb.latent(np.zeros((1, len(OBSERVATION_NAMES) + 1), np.float32))
 
 
 def test_rollouts_schema_and_consistency(smoke):
@@ -159,7 +184,9 @@ def test_missing_expert_names_its_target(tmp_path):
     done = _stage("rollouts", tmp_path)
     assert done.returncode == 1
     last = done.stderr.strip().splitlines()[-1]
-    assert "policy.zip: not found (make it: python -m pipeline.stages expert --profile smoke" in last
+    assert (
+        "policy.zip: not found (make it: python -m pipeline.stages expert --profile smoke" in last
+    )
     assert "Traceback" not in done.stderr
 
 
@@ -206,7 +233,8 @@ def test_evaluate_agrees_with_the_stages_before_it(smoke):
     assert len(loop) == (len(runs) + 1) * SMOKE.expert.eval_episodes
     expert = loop[loop["head"] == "expert"].set_index("flight_seed")["in_cone"]
     stage = read_table(smoke / "expert" / "eval.parquet", EVAL_SCHEMA)
-    mine = stage[stage["policy"] == "expert"].set_index("seed")["in_cone"]
+    mine = stage[(stage["policy"] == "expert") & (stage["plan"] == "generated")]
+    mine = mine.set_index("seed")["in_cone"]
     pd.testing.assert_series_equal(expert.sort_index(), mine.sort_index(), check_names=False)
 
 
@@ -238,8 +266,12 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     steps = flights.groupby(keys).size().rename("n").reset_index().merge(loop, on=keys)
     assert len(steps) == 6 * SMOKE.expert.eval_episodes and (steps["n"] == steps["steps"]).all()
     # IE only where the geometric label makes a concept active; cos NaN elsewhere.
-    for name, first, col in (("Lead", True, "concept_lead"), ("Lag", False, "concept_lead"),
-                             ("Climb", True, "concept_climb"), ("Dive", False, "concept_climb")):
+    for name, first, col in (
+        ("Lead", True, "concept_lead"),
+        ("Lag", False, "concept_lead"),
+        ("Climb", True, "concept_climb"),
+        ("Dive", False, "concept_climb"),
+    ):
         inactive = flights[col] != first
         assert (flights.loc[inactive, [f"ie_{name}_pitch", f"ie_{name}_roll"]] == 0).all().all()
         assert flights.loc[inactive, f"cos_{name}"].isna().all()
@@ -350,11 +382,24 @@ def test_bad_runs_table_stops_evaluate_before_any_flight(smoke, tmp_path):
 def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
     data = tmp_path / "smoke"
     shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("eval", "report"))
-    cmd = [sys.executable, "-m", "pipeline.stages.evaluate", "--profile", "smoke", "--data", str(data)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.stages.evaluate",
+        "--profile",
+        "smoke",
+        "--data",
+        str(data),
+    ]
     # SIGINT at its default, even when the suite itself runs in the background (where the
     # shell starts it ignored, and Python then installs no KeyboardInterrupt handler).
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     seen, deadline = b"", time.monotonic() + 120
     while b"evaluate: flights" not in seen and time.monotonic() < deadline:
         chunk = os.read(proc.stderr.fileno(), 4096)  # wait until the flights have started

@@ -48,7 +48,7 @@ from pipeline.backbone import Backbone
 from pipeline.cli import stage_main
 from pipeline.concepts import SPEC, TREATMENT_COLUMNS, label
 from pipeline.config import Profile, read_profile
-from pipeline.flights import Flight, FlightPool, Pilot, Sortie
+from pipeline.flights import GENERATED, Flight, FlightPool, Pilot, Sortie
 from pipeline.parallel import imap_jobs
 from pipeline.provenance import read_record, status, write_record
 from pipeline.splits import X_COLUMNS, load_split
@@ -207,7 +207,8 @@ def resolve(profile: Profile, data: Path) -> tuple[Profile, list[int]]:
     trained = read_profile(data / "expert" / "config.json", "expert")
     labelled = read_profile(data / "labels.json", "labels")
     held_out = read_table(data / "expert" / "eval.parquet", EVAL_SCHEMA)
-    seeds = sorted(int(s) for s in held_out.loc[held_out["policy"] == "expert", "seed"])
+    mine = (held_out["policy"] == "expert") & (held_out["plan"] == GENERATED)
+    seeds = sorted(int(s) for s in held_out.loc[mine, "seed"])
     resolved = replace(profile, env=trained.env, expert=trained.expert, labels=labelled.labels)
     return resolved, seeds
 

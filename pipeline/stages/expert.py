@@ -1,14 +1,18 @@
 """Stage `expert`: train the RL expert that flies extended trail (`make expert`).
 
-1. Warm start from the teacher: behaviour cloning on teacher-flown episodes, then DAgger rounds
-   (fly the current policy, mixed per step with the teacher; label every visited state with the
-   teacher's action; refit on everything gathered).
-2. PPO fine-tuning (stable-baselines3) on the env's reward (in-cone bonus, cone-centre shaping,
-   action and soft-safety penalties, a penalty on hard-limit terminations), the first updates
-   fitting only the value network so that the warm-started policy is not torn down by an
-   untrained critic.
+1. Warm start from the coach (by default the lookahead planner, aircraft.planner, which knows
+   the lead's future; or the reactive teacher): behaviour cloning on coach-flown episodes, then
+   DAgger rounds (fly the current policy, mixed per step with the coach; label every visited
+   state with the coach's action; refit on everything gathered). The student sees only the
+   env's observations: "learning by cheating".
+2. Constrained PPO fine-tuning (stable-baselines3, PPO-Lagrangian): the env's reward (in-cone
+   bonus, cone-centre shaping, action penalty, a penalty on hard-limit terminations) minus one
+   Lagrange multiplier per soft-safety term times its cost, each multiplier updated after every
+   rollout from the rollout's mean cost against its limit. The first updates fit only the
+   value network, so that the warm-started policy is not torn down by an untrained critic.
 3. Model selection on validation seeds among the warm start and PPO checkpoints, and a final
-   side-by-side evaluation of teacher and expert on held-out seeds.
+   side-by-side evaluation of planner, teacher and expert on held-out seeds and on the
+   hand-written lead plans (aircraft.hand_plans).
 
 Outputs in <data>/expert/ (replaced whole at the end): policy.zip (SB3 PPO), training.parquet,
 eval.parquet and config.json (the provenance record).
@@ -19,7 +23,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -30,14 +34,16 @@ import torch
 import torch.nn as nn
 from tqdm import tqdm
 
-from aircraft.trail_env import TIME_LIMIT
+from aircraft.hand_plans import HAND_PLANS
+from aircraft.trail_env import SAFETY_NAMES, TIME_LIMIT
 from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
 from pipeline.backbone import Backbone
 from pipeline.cli import stage_main
-from pipeline.config import ExpertConfig, Profile
-from pipeline.flights import Flight, FlightPool, Sortie, summary_frame
+from pipeline.config import ExpertConfig, PPOConfig, Profile
+from pipeline.flights import GENERATED, Flight, FlightPool, Sortie, summary_frame
 from pipeline.parallel import ignoring_sigint
 from pipeline.provenance import status, write_record
+from pipeline.stats import mean_ci, paired
 from pipeline.tables import EVAL_SCHEMA, TRAINING_SCHEMA
 
 __all__ = ["main", "train_expert"]
@@ -147,7 +153,7 @@ def _fit(policy, obs: np.ndarray, target: np.ndarray, cfg: ExpertConfig, seed: i
 
 
 def warm_start(model, pool: FlightPool, profile: Profile, log: _Log) -> None:
-    """Behaviour cloning on teacher flights, then DAgger rounds, all into model.policy."""
+    """Behaviour cloning on coach flights, then DAgger rounds, all into model.policy."""
     cfg = profile.expert
     rounds = [(None, cfg.bc_episodes)] + [("dagger", cfg.dagger_episodes)] * cfg.dagger_rounds
     obs_all: list[np.ndarray] = []
@@ -157,7 +163,13 @@ def warm_start(model, pool: FlightPool, profile: Profile, log: _Log) -> None:
     for k, (kind, episodes) in enumerate(rounds):
         backbone = None if kind is None else Backbone.from_policy(model.policy)
         sorties = [
-            Sortie(seed=next_seed + i, backbone=backbone, beta=cfg.dagger_beta, label=True)
+            Sortie(
+                seed=next_seed + i,
+                backbone=backbone,
+                beta=cfg.dagger_beta,
+                label=True,
+                coach=cfg.coach,
+            )
             for i in range(episodes)
         ]
         next_seed += episodes
@@ -168,7 +180,9 @@ def warm_start(model, pool: FlightPool, profile: Profile, log: _Log) -> None:
         obs_all += [f.trace["obs"] for f in flights]
         act_all += [f.trace["teacher"] for f in flights]
         log.timesteps += sum(f.summary["steps"] for f in flights)
-        loss = _fit(model.policy, np.concatenate(obs_all), np.concatenate(act_all), cfg, cfg.seed + k)
+        loss = _fit(
+            model.policy, np.concatenate(obs_all), np.concatenate(act_all), cfg, cfg.seed + k
+        )
         log.add(phase=kind or "bc", update=k, loss=loss, **_flight_stats(flights))
         bar.set_postfix(in_cone=f"{log.rows[-1]['in_cone']:.2f}", mse=f"{loss:.4f}")
     bar.close()
@@ -181,22 +195,54 @@ def _validation_score(pool: FlightPool, backbone: Backbone, cfg: ExpertConfig) -
     return float(np.mean([f.summary["in_cone"] for f in pool.map(sorties)]))
 
 
+class Multipliers:
+    """PPO-Lagrangian's multipliers, one per soft-safety term (SAFETY_NAMES): after each
+    rollout, lambda <- max(0, lambda + lr * (mean cost - limit)). Fixed at the env's w_safety
+    when the profile is not lagrangian."""
+
+    def __init__(self, ppo: PPOConfig, w_safety: float) -> None:
+        self.enabled = ppo.lagrangian
+        self.limits = np.asarray(ppo.cost_limits, np.float64)
+        self.lr = ppo.multiplier_lr
+        init = ppo.multiplier_init if ppo.lagrangian else w_safety
+        self.values = np.full(len(SAFETY_NAMES), float(init))
+
+    def update(self, mean_costs: np.ndarray) -> None:
+        """One dual step from a rollout's mean cost per step of each term."""
+        if self.enabled:
+            self.values = np.maximum(0.0, self.values + self.lr * (mean_costs - self.limits))
+
+    def columns(self, mean_costs: np.ndarray) -> dict[str, float]:
+        """The training-table columns of one update: its costs and the multipliers it used."""
+        out = {f"cost_{n}": float(c) for n, c in zip(SAFETY_NAMES, mean_costs, strict=True)}
+        out |= {f"multiplier_{n}": float(v) for n, v in zip(SAFETY_NAMES, self.values, strict=True)}
+        return out
+
+
 def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str, Any]:
-    """PPO on the warm-started model; returns the state dict of the best validated checkpoint."""
+    """PPO(-Lagrangian) on the warm-started model; the state dict of the best validated
+    checkpoint (the warm start itself when no PPO checkpoint beats it)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     cfg, ppo = profile.expert, profile.expert.ppo
     best = {"score": _validation_score(pool, Backbone.from_policy(model.policy), cfg),
             "state": copy.deepcopy(model.policy.state_dict()), "at": 0}  # fmt: skip
+    log.rows[-1]["validation"] = best["score"]
     base_steps = log.timesteps
     updates_between_checks = max(1, (ppo.timesteps // (ppo.n_steps * cfg.n_envs)) // 6)
     actor = [*_actor_parameters(model.policy), model.policy.log_std]
+    multipliers = Multipliers(ppo, profile.env.w_safety)
 
     class Monitor(BaseCallback):
         def _on_training_start(self) -> None:
             self.bar = tqdm(total=ppo.timesteps, desc="expert: PPO", unit="step")
             self.update = 0
             self._set_actor_trainable(ppo.value_warmup_updates == 0)
+            self._push_multipliers()
+
+        def _push_multipliers(self) -> None:
+            if multipliers.enabled:
+                self.training_env.env_method("set_safety_weights", multipliers.values)
 
         def _set_actor_trainable(self, trainable: bool) -> None:
             for p in actor:
@@ -204,6 +250,7 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
 
         def _on_rollout_start(self) -> None:
             self.steps = self.in_cone = self.unsafe = self.terms = 0
+            self.costs = np.zeros(len(SAFETY_NAMES))
             self.returns: list[float] = []
             self.lengths: list[int] = []
             if self.update > 0:
@@ -214,6 +261,7 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
                 self.steps += 1
                 self.in_cone += bool(info["in_cone"])
                 self.unsafe += bool((info["safety"] > 0.0).any())
+                self.costs += np.maximum(info["safety"], 0.0)
                 if done:
                     self.returns.append(info["episode"]["r"])
                     self.lengths.append(info["episode"]["l"])
@@ -223,12 +271,16 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
 
         def _on_rollout_end(self) -> None:
             log.timesteps = base_steps + self.model.num_timesteps
+            mean_costs = self.costs / self.steps
             log.add(
                 phase="ppo", update=self.update, in_cone=self.in_cone / self.steps,
                 mean_return=np.mean(self.returns) if self.returns else np.nan,
                 episode_len=np.mean(self.lengths) if self.lengths else np.nan,
                 terminations=self.terms, safety_violations=self.unsafe / self.steps,
+                **multipliers.columns(mean_costs),
             )  # fmt: skip
+            multipliers.update(mean_costs)
+            self._push_multipliers()
             self.update += 1
             self._set_actor_trainable(self.update > ppo.value_warmup_updates)
             self.bar.set_postfix(in_cone=f"{self.in_cone / self.steps:.2f}")
@@ -245,6 +297,7 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
 
         def _check(self) -> None:
             score = _validation_score(pool, Backbone.from_policy(self.model.policy), cfg)
+            log.rows[-1]["validation"] = score
             if score > best["score"]:
                 best.update(score=score, state=copy.deepcopy(self.model.policy.state_dict()),
                             at=self.model.num_timesteps)  # fmt: skip
@@ -260,14 +313,32 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
 
 
 # ------------------------------------------------------------- evaluation
+POLICIES = ("planner", "teacher", "expert")
+"""Who flies the held-out evaluation, in the order the tables list them."""
+
+
+def held_out_sorties(cfg: ExpertConfig) -> list[tuple[str, Sortie]]:
+    """Every held-out flight as (policy, sortie): generated plans on the held-out seeds, then
+    each hand-written plan from hand_plan_seeds initial conditions, for every policy."""
+    plans = [(GENERATED, cfg.held_out_seed + i) for i in range(cfg.eval_episodes)]
+    plans += [(p, cfg.held_out_seed + i) for p in HAND_PLANS for i in range(cfg.hand_plan_seeds)]
+    coach = {"planner": "planner", "teacher": "teacher", "expert": cfg.coach}
+    return [(name, Sortie(seed=seed, plan=plan, coach=coach[name]))
+            for name in POLICIES for plan, seed in plans]  # fmt: skip
+
+
 def held_out_flights(pool: FlightPool, backbone: Backbone, cfg: ExpertConfig) -> pd.DataFrame:
-    """Teacher and expert on the same held-out seeds: one row per policy and flight."""
-    frames = []
-    for name, bb in (("teacher", None), ("expert", backbone)):
-        sorties = [Sortie(seed=cfg.held_out_seed + i, backbone=bb) for i in range(cfg.eval_episodes)]
-        df = summary_frame(pool.map(sorties)).drop(columns="episode")
-        frames.append(df.assign(policy=name))
-    return pd.concat(frames, ignore_index=True)[EVAL_SCHEMA.names]
+    """Planner, teacher and expert on the same held-out flights: one row per policy and flight."""
+    jobs = held_out_sorties(cfg)
+    sorties = [s if name != "expert" else replace(s, backbone=backbone) for name, s in jobs]
+    bar = tqdm(total=len(sorties), desc="expert: held-out flights", unit="flight")
+    flights = []
+    for flight in pool.map(sorties):
+        flights.append(flight)
+        bar.update()
+    bar.close()
+    df = summary_frame(flights).drop(columns="episode")
+    return df.assign(policy=[name for name, _ in jobs])[EVAL_SCHEMA.names]
 
 
 def train_expert(profile: Profile, data: Path) -> pd.DataFrame:
@@ -289,7 +360,7 @@ def _train(profile: Profile, out: Path) -> tuple[pd.DataFrame, dict[str, Any], _
         vec_env = make_vec_env(profile, cfg.n_envs, cfg.seed)
     try:
         model = build_model(profile, vec_env)
-        with FlightPool(profile.env, cfg.n_envs) as pool:
+        with FlightPool(profile.env, cfg.n_envs, cfg.planner) as pool:
             warm_start(model, pool, profile, log)
             best = fine_tune(model, pool, profile, log)
             model.policy.load_state_dict(best["state"])
@@ -309,18 +380,40 @@ def _print_summary(evaluation: pd.DataFrame, best: dict[str, Any], log: _Log) ->
 
 
 def side_by_side(evaluation: pd.DataFrame) -> str:
-    """Teacher and expert per held-out seed, and their means, as text."""
-    table = evaluation.pivot(index="seed", columns="policy", values="in_cone")
-    ends = evaluation.pivot(index="seed", columns="policy", values="termination")
-    lines = ["  seed   teacher  expert"]
-    for seed, row in table.iterrows():
-        note = "" if ends.loc[seed, "expert"] == TIME_LIMIT else f"  ({ends.loc[seed, 'expert']})"
-        lines.append(f"  {seed}  {row['teacher']:.3f}    {row['expert']:.3f}{note}")
-    for name in ("teacher", "expert"):
-        col = table[name]
-        early = int((ends[name] != TIME_LIMIT).sum())
-        lines.append(f"held-out in-cone fraction, {name}: mean {col.mean():.3f}, min {col.min():.3f}, "
-                     f"max {col.max():.3f}, early ends {early}")  # fmt: skip
+    """Planner, teacher and expert per held-out flight, their means with 95% intervals, and
+    the expert's paired difference to the teacher, as text."""
+    present = [p for p in POLICIES if p in set(evaluation["policy"])]
+    table = evaluation.pivot(index=["plan", "seed"], columns="policy", values="in_cone")[present]
+    order = {plan: i for i, plan in enumerate((GENERATED, *HAND_PLANS))}
+    table = table.sort_index(key=lambda idx: idx.map(order) if idx.name == "plan" else idx)
+    ends = evaluation.pivot(index=["plan", "seed"], columns="policy", values="termination")
+    lines = ["  plan                            seed  " + "  ".join(f"{p:>7}" for p in present)]
+    for (plan, seed), row in table.iterrows():
+        early = [f"{p}: {ends.loc[(plan, seed), p]}" for p in present
+                 if ends.loc[(plan, seed), p] != TIME_LIMIT]  # fmt: skip
+        note = f"  ({', '.join(early)})" if early else ""
+        lines.append(
+            f"  {plan:<30}  {seed}  " + "  ".join(f"{row[p]:7.3f}" for p in present) + note
+        )
+    for group, keep in (("held-out seeds", table.index.get_level_values("plan") == GENERATED),
+                        ("hand-written plans", table.index.get_level_values("plan") != GENERATED)):  # fmt: skip
+        part = table[keep]
+        if part.empty:
+            continue
+        lines.append(f"{group}, in-cone fraction over {len(part)} flights:")
+        for name in present:
+            est, early = mean_ci(part[name]), int((ends[keep][name] != TIME_LIMIT).sum())
+            lines.append(f"  {name:>7}: mean {est.mean:.3f} [95% CI {est.low:.3f}, {est.high:.3f}], "
+                         f"min {part[name].min():.3f}, early ends {early}")  # fmt: skip
+        if {"expert", "teacher"} <= set(present):
+            d = paired(part["expert"], part["teacher"])
+            test = f"paired t-test p = {d.p:.2g}" if d.tested else "too few pairs for a test"
+            lines.append(f"  expert - teacher: {d.mean:+.3f} [95% CI {d.low:+.3f}, {d.high:+.3f}], "
+                         f"{test}")  # fmt: skip
+    planner = evaluation[evaluation["policy"] == "planner"]
+    if len(planner):
+        lines.append(f"planner fallbacks to the teacher: {int(planner['fallbacks'].sum())} "
+                     f"decisions in {len(planner)} flights")  # fmt: skip
     return "\n".join(lines)
 
 

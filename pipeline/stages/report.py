@@ -17,12 +17,13 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from aircraft.trail_env import SAFETY_ENDS
+from aircraft.trail_env import SAFETY_ENDS, TIME_LIMIT
 from pipeline import figures
 from pipeline.artifacts import read_table, require, staged_folder, write_table
 from pipeline.cli import StageError, stage_main
 from pipeline.concepts import JOINT_LABELS, SPEC, joint_name
 from pipeline.config import Profile, ReportConfig, read_profile
+from pipeline.flights import GENERATED
 from pipeline.provenance import STAGES, stamp, status, write_record
 from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
 from pipeline.tables import (
@@ -145,8 +146,15 @@ def explained_table(flights: pd.DataFrame, alpha: float) -> pd.DataFrame:
         values = {"acc_Lead_Lag": acc_ll, "acc_Climb_Dive": acc_cd,
                   "alignment": np.nanmean(cos), "phi_mu": g["phi_mu"].mean()}  # fmt: skip
         for metric, value in values.items():
-            rows.append(_row("explained", head, regime, metric, Estimate(float(value), math.nan,
-                                                                         math.nan, len(g))))
+            rows.append(
+                _row(
+                    "explained",
+                    head,
+                    regime,
+                    metric,
+                    Estimate(float(value), math.nan, math.nan, len(g)),
+                )
+            )
     return pd.DataFrame(rows)
 
 
@@ -161,7 +169,11 @@ def _get(summary: pd.DataFrame, table: str, head: str, row: str, metric: str) ->
 def _p(est: Estimate) -> str:
     if est.tested:
         return f"p={est.p:.3g}{stars(est.p)}"
-    return f"no test, n={est.n} < {MIN_TEST_N}" if est.n < MIN_TEST_N else "no test: all differences equal"
+    return (
+        f"no test, n={est.n} < {MIN_TEST_N}"
+        if est.n < MIN_TEST_N
+        else "no test: all differences equal"
+    )
 
 
 def _overall(results: list[bool], partial: list[bool] | None = None) -> str:
@@ -195,7 +207,9 @@ def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> li
     ok = [d.mean > 0 and (not d.tested or d.p < cfg.alpha) for d in deltas]
     cells = [f"{head} {d.mean:+.3f} ({_p(d)})" for head, d in zip(heads, deltas, strict=True)]
     untested = not any(d.tested for d in deltas)
-    verdict = _overall(ok, up) + (" (direction only: no test was run)" if untested and all(ok) else "")
+    verdict = _overall(ok, up) + (
+        " (direction only: no test was run)" if untested and all(ok) else ""
+    )
     lines.append(f"**H1** causal alignment rises under CCW-Net for every head: **{verdict}**. "
                  f"Δ alignment: {', '.join(cells)}.")  # fmt: skip
     # H2: closed-loop flying no worse than the frozen expert: the task (in-cone fraction, in
@@ -274,8 +288,10 @@ def _md_table4(summary: pd.DataFrame) -> str:
 def _same_matches(metrics: pd.DataFrame) -> str:
     diag = metrics[[m for m, _ in TABLE4]].round(12)
     if len(diag.drop_duplicates()) == 1:
-        return ("Matching reads only covariates and treatments, not the model, so every run "
-                "has the same matches and the same diagnostics.")
+        return (
+            "Matching reads only covariates and treatments, not the model, so every run "
+            "has the same matches and the same diagnostics."
+        )
     return ""
 
 
@@ -310,11 +326,10 @@ def _md_explained(summary: pd.DataFrame) -> str:
 
 
 def _md_context(inputs: Inputs) -> str:
-    ev = inputs.expert_eval.groupby("policy")["in_cone"].agg(["mean", "min", "max", "count"])
-    lines = ["Expert and teacher on the held-out flights (expert/eval.parquet):", "",
-             _table(["policy", "flights", "in-cone mean", "min", "max"],
-                    [[p, str(int(r["count"])), f"{r['mean']:.3f}", f"{r['min']:.3f}",
-                      f"{r['max']:.3f}"] for p, r in ev.iterrows()]), "",
+    lines = ["Planner, teacher and expert on the held-out flights (expert/eval.parquet): "
+             "generated lead plans on the held-out seeds, and the hand-written plans "
+             "(aircraft.hand_plans) outside the generator's ranges.", "",
+             _md_expert_eval(inputs.expert_eval), "",
              "Joint concept labels per split (label_balance.parquet):", ""]  # fmt: skip
     bal = inputs.balance
     rows = []
@@ -323,6 +338,27 @@ def _md_context(inputs: Inputs) -> str:
         rows.append([split, str(int(g["rows"].sum())), *(f"{shares[j]:.3f}" for j in JOINT_LABELS)])
     lines.append(_table(["split", "rows", *(joint_name(*j) for j in JOINT_LABELS)], rows))
     return "\n".join(lines)
+
+
+def _md_expert_eval(ev: pd.DataFrame) -> str:
+    """In-cone means with 95% intervals per policy and kind of plan, and the expert's paired
+    difference to the teacher."""
+    rows = []
+    kinds = np.where(ev["plan"] == GENERATED, "held-out seeds", "hand-written plans")
+    for (kind, policy), g in ev.groupby([kinds, "policy"], sort=False):
+        est = mean_ci(g["in_cone"])
+        early = int((g["termination"] != TIME_LIMIT).sum())
+        rows.append([kind, policy, str(len(g)), _cell(est, 3), f"{g['in_cone'].min():.3f}",
+                     str(early)])  # fmt: skip
+    for kind in dict.fromkeys(kinds):
+        part = ev[kinds == kind].pivot(index=["plan", "seed"], columns="policy", values="in_cone")
+        if {"expert", "teacher"} <= set(part.columns):
+            d = paired(part["expert"], part["teacher"])
+            test = f" (paired p = {d.p:.2g})" if d.tested else ""
+            rows.append(
+                [kind, "expert - teacher", str(d.n), _cell(d, 3, signed=True) + test, "", ""]
+            )
+    return _table(["flights", "policy", "n", "in-cone mean ± 95% CI", "min", "early ends"], rows)
 
 
 def _md_timings(timings: pd.DataFrame) -> str:
@@ -378,7 +414,9 @@ def draw(inputs: Inputs, summary: pd.DataFrame, cfg: ReportConfig, out: Path) ->
     figures.save(fig, out / "training.png")
     figures.save(figures.phi_mu(inputs.metrics, alpha), out / "phi_mu.png")
     seed = _track_flight(inputs, cfg)
-    shown = inputs.flights[(inputs.flights["regime"] == "causal") & (inputs.flights["flight_seed"] == seed)]
+    shown = inputs.flights[
+        (inputs.flights["regime"] == "causal") & (inputs.flights["flight_seed"] == seed)
+    ]
     run_seed = int(shown["seed"].min())
     panels_by_head = {f"{h} causal s{run_seed}": g for h, g in
                       shown[shown["seed"] == run_seed].groupby("head", sort=False)}  # fmt: skip
@@ -393,8 +431,10 @@ def build(profile: Profile, data: Path) -> Path:
     """Write the report of the data folder; returns the path of REPORT.md."""
     inputs = load_inputs(data)
     if inputs.flights.empty:
-        raise StageError(f"{data / 'eval' / 'flights.parquet'}: no explained flights "
-                         f"(evaluate.explain_seeds names no trained seed; remake it: make evaluate)")
+        raise StageError(
+            f"{data / 'eval' / 'flights.parquet'}: no explained flights "
+            f"(evaluate.explain_seeds names no trained seed; remake it: make evaluate)"
+        )
     alpha = profile.report.alpha
     summary = pd.concat([table3(inputs.metrics, alpha), table4(inputs.metrics, alpha),
                          closed_loop_table(inputs.loop, alpha),
@@ -418,8 +458,9 @@ def provenance_lines(profile: Profile, data: Path) -> list[str]:
     return lines
 
 
-def render(inputs: Inputs, summary: pd.DataFrame, profile: Profile, track_seed: int,
-           data: Path) -> str:
+def render(
+    inputs: Inputs, summary: pd.DataFrame, profile: Profile, track_seed: int, data: Path
+) -> str:
     """REPORT.md's text."""
     cfg = profile.report
     n_seeds = inputs.metrics.groupby(["head", "regime"]).size().min()

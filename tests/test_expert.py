@@ -1,0 +1,42 @@
+"""The expert stage's parts that need no flight: PPO-Lagrangian's multipliers, its settings."""
+
+import numpy as np
+import pytest
+
+from aircraft.trail_env import SAFETY_NAMES
+from pipeline.config import ExpertConfig, PPOConfig
+from pipeline.stages.expert import Multipliers
+
+
+def test_multipliers_rise_over_their_limit_and_fall_to_zero_under_it():
+    ppo = PPOConfig(cost_limits=(0.1, 0.1, 0.0, 0.0), multiplier_lr=2.0, multiplier_init=1.0)
+    lam = Multipliers(ppo, w_safety=1.0)
+    lam.update(np.array([0.6, 0.0, 0.0, 0.25]))
+    np.testing.assert_allclose(lam.values, [1.0 + 2 * 0.5, 1.0 - 2 * 0.1, 1.0, 1.0 + 2 * 0.25])
+    for _ in range(20):
+        lam.update(np.zeros(4))
+    np.testing.assert_allclose(lam.values, [0.0, 0.0, 1.0, 1.5])  # clamped at zero, at limit 0 held
+    row = lam.columns(np.array([0.5, 0.0, 0.0, 0.0]))
+    assert row == {**{f"cost_{n}": c for n, c in zip(SAFETY_NAMES, (0.5, 0, 0, 0), strict=True)},
+                   **{f"multiplier_{n}": v for n, v in zip(SAFETY_NAMES, lam.values, strict=True)}}  # fmt: skip
+
+
+def test_fixed_penalties_when_not_lagrangian():
+    lam = Multipliers(PPOConfig(lagrangian=False), w_safety=2.5)
+    lam.update(np.full(4, 10.0))
+    np.testing.assert_array_equal(lam.values, np.full(4, 2.5))
+
+
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda: PPOConfig(cost_limits=(0.0, 0.0)), "cost_limits"),
+        (lambda: PPOConfig(cost_limits=(-1.0, 0.0, 0.0, 0.0)), "cost_limits"),
+        (lambda: PPOConfig(multiplier_lr=-1.0), "multiplier_lr"),
+        (lambda: ExpertConfig(coach="oracle"), "coach"),
+        (lambda: ExpertConfig(hand_plan_seeds=-1), "hand_plan_seeds"),
+    ],
+)
+def test_bad_expert_settings_name_their_field(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
