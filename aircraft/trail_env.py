@@ -75,6 +75,7 @@ OBSERVATIONS = (
     Observation("speed_diff", "ft/s", 100.0, "lead minus chase true airspeed"),
     Observation("lead_bank", "rad", 1.0, "the lead's bank angle"),
     Observation("lead_load_factor", "g", 3.0, "the lead's normal load factor minus 1 g"),
+    Observation("lead_roll_rate", "rad/s", 1.0, "the lead's body roll rate"),
     Observation("cmd_load_factor", "g", 3.0, "the chase's load-factor target minus 1 g"),
     Observation("cmd_roll_rate", "rad/s", 1.0, "the chase's roll-rate target"),
 )
@@ -230,7 +231,7 @@ class TrailEnv(gym.Env):
 
     ## Observation space
 
-    `Box(-inf, inf, (24,), float32)`: OBSERVATIONS, each a physical quantity divided by a scale
+    `Box(-inf, inf, (25,), float32)`: OBSERVATIONS, each a physical quantity divided by a scale
     so that it is roughly of unit size:
 
     | index | name | unit | scale | quantity |
@@ -252,8 +253,13 @@ class TrailEnv(gym.Env):
     | 19 | speed_diff | ft/s | 100 | lead minus chase true airspeed |
     | 20 | lead_bank | rad | 1 | the lead's bank angle |
     | 21 | lead_load_factor | g | 3 | the lead's normal load factor minus 1 g |
-    | 22 | cmd_load_factor | g | 3 | the chase's load-factor target minus 1 g |
-    | 23 | cmd_roll_rate | rad/s | 1 | the chase's roll-rate target |
+    | 22 | lead_roll_rate | rad/s | 1 | the lead's body roll rate |
+    | 23 | cmd_load_factor | g | 3 | the chase's load-factor target minus 1 g |
+    | 24 | cmd_roll_rate | rad/s | 1 | the chase's roll-rate target |
+
+    The lead's bank, load factor and roll rate are what a pilot in trail sees of the lead's
+    maneuver (its lift vector and where it is rolling to); the student of the lookahead planner
+    needs them to act as the planner does without its forecast.
 
     ## Reward
 
@@ -460,7 +466,7 @@ class TrailEnv(gym.Env):
             math.sin(C.euler[0]), math.cos(C.euler[0]), C.nz - 1.0, C.p_rps,
             C.alpha_rad, C.vt_fps - _SPEED_REF_FPS, gamma,
             C.alt_ft - _ALTITUDE_REF_FT, e_lead - e_chase, L.vt_fps - C.vt_fps,
-            L.euler[0], L.nz - 1.0, self.nz_cmd - 1.0, self.p_cmd,
+            L.euler[0], L.nz - 1.0, L.p_rps, self.nz_cmd - 1.0, self.p_cmd,
         )  # fmt: skip
         return (np.array(quantities, dtype=np.float64) / _OBS_SCALES).astype(np.float32)
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from aircraft.lead import PlanConfig
 from aircraft.planner import COACHES, PlannerConfig
 from aircraft.trail_env import HELD_OUT_SEED, SAFETY_NAMES, TrailConfig
 from ccwnet import TrainConfig
@@ -108,6 +109,10 @@ class ExpertConfig:
     `planner` (the lookahead planner, aircraft.planner) or `teacher` (the reactive law)."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """The lookahead planner (the coach, and the ceiling shown beside the expert)."""
+    train_plan: PlanConfig | None = None
+    """Random lead plans of the warm start's episodes (BC and DAgger); None: the task's own
+    (env.plan). Wider ranges teach the student maneuvers past the task's generator; PPO,
+    validation and the held-out flights always fly the task's."""
     hand_plan_seeds: int = 3
     """Initial conditions (seeds held_out_seed up) flown per hand-written lead plan in the
     held-out evaluation."""
@@ -316,7 +321,7 @@ _SMOKE = Profile(
 _DEFAULT = Profile(name="default")
 _PAPER = Profile(
     name="paper",
-    expert=ExpertConfig(dagger_rounds=4, ppo=PPOConfig(timesteps=3_000_000)),
+    expert=ExpertConfig(dagger_rounds=8, ppo=PPOConfig(timesteps=1_000_000)),
     rollouts=RolloutConfig(samples=500_000),
     ccwnet=CCWNetConfig(
         seeds=(0, 1, 2, 3, 4),

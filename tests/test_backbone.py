@@ -12,23 +12,24 @@ import torch
 import torch.nn as nn
 from stable_baselines3 import PPO
 
+from aircraft.trail_env import OBSERVATION_NAMES
 from pipeline.artifacts import ArtifactError
 from pipeline.backbone import Backbone
 from pipeline.config import ExpertConfig
 
 
 class _Boxes(gymnasium.Env):
-    """The trail task's spaces without its simulator: 24 observations, 2 actions in [-1, 1]."""
+    """The trail task's spaces without its simulator: its observations, 2 actions in [-1, 1]."""
 
-    observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (24,), np.float32)
+    observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (len(OBSERVATION_NAMES),), np.float32)
     action_space = gymnasium.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        return np.zeros(24, np.float32), {}
+        return np.zeros(len(OBSERVATION_NAMES), np.float32), {}
 
     def step(self, action):
-        return np.zeros(24, np.float32), 0.0, True, False, {}
+        return np.zeros(len(OBSERVATION_NAMES), np.float32), 0.0, True, False, {}
 
 
 def _model(env=None, activation=nn.Tanh, seed=3):
@@ -67,7 +68,7 @@ def saved(tmp_path):
 
 def test_load_reads_the_tensors_alone_and_acts_as_sb3(saved):
     model, path = saved
-    x = np.random.default_rng(1).normal(0.0, 3.0, (128, 24)).astype(np.float32)
+    x = np.random.default_rng(1).normal(0.0, 3.0, (128, len(OBSERVATION_NAMES))).astype(np.float32)
     expected, _ = model.predict(x, deterministic=True)
     loaded = Backbone.load(path, EXPERT)
     np.testing.assert_allclose(loaded.act(x), expected, rtol=0, atol=1e-5)

@@ -40,3 +40,17 @@ def test_fixed_penalties_when_not_lagrangian():
 def test_bad_expert_settings_name_their_field(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_the_warm_start_flies_the_training_plans_and_nothing_else_changes():
+    from dataclasses import replace
+
+    from aircraft.lead import PlanConfig
+    from pipeline.config import get_profile
+    from pipeline.stages.expert import training_task
+
+    profile = get_profile("smoke")
+    assert training_task(profile) == profile.env
+    wide = PlanConfig(bank_deg=(20.0, 75.0))
+    task = training_task(replace(profile, expert=replace(profile.expert, train_plan=wide)))
+    assert task.plan == wide and replace(task, plan=profile.env.plan) == profile.env

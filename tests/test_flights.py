@@ -7,7 +7,7 @@ from aircraft.hand_plans import HAND_PLANS
 from aircraft.lead import parse_plan
 from aircraft.planner import Planner, PlannerConfig
 from aircraft.teacher import Teacher
-from aircraft.trail_env import TrailConfig, TrailEnv
+from aircraft.trail_env import OBSERVATION_NAMES, TrailConfig, TrailEnv
 from pipeline.backbone import Backbone
 from pipeline.flights import FlightPool, Sortie, fly
 
@@ -16,7 +16,7 @@ CONFIG = TrailConfig(episode_s=5.0)
 
 def _tiny_backbone(seed=0):
     rng = np.random.default_rng(seed)
-    layers = [(rng.normal(0, 0.3, (8, 24)), np.zeros(8))]
+    layers = [(rng.normal(0, 0.3, (8, len(OBSERVATION_NAMES))), np.zeros(8))]
     return Backbone(layers, (rng.normal(0, 0.3, (2, 8)), np.zeros(2)), -np.ones(2), np.ones(2))
 
 

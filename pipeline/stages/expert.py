@@ -35,7 +35,7 @@ import torch.nn as nn
 from tqdm import tqdm
 
 from aircraft.hand_plans import HAND_PLANS
-from aircraft.trail_env import SAFETY_NAMES, TIME_LIMIT
+from aircraft.trail_env import SAFETY_NAMES, TIME_LIMIT, TrailConfig
 from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
 from pipeline.backbone import Backbone
 from pipeline.cli import stage_main
@@ -352,6 +352,13 @@ def train_expert(profile: Profile, data: Path) -> pd.DataFrame:
     return evaluation
 
 
+def training_task(profile: Profile) -> TrailConfig:
+    """The task the warm start's episodes fly: the profile's, with the lead plans drawn from
+    ExpertConfig.train_plan when it is set."""
+    plan = profile.expert.train_plan
+    return profile.env if plan is None else replace(profile.env, plan=plan)
+
+
 def _train(profile: Profile, out: Path) -> tuple[pd.DataFrame, dict[str, Any], _Log]:
     """Warm start, fine-tuning and selection; saves out/policy.zip; the held-out flights."""
     cfg = profile.expert
@@ -360,8 +367,9 @@ def _train(profile: Profile, out: Path) -> tuple[pd.DataFrame, dict[str, Any], _
         vec_env = make_vec_env(profile, cfg.n_envs, cfg.seed)
     try:
         model = build_model(profile, vec_env)
-        with FlightPool(profile.env, cfg.n_envs, cfg.planner) as pool:
+        with FlightPool(training_task(profile), cfg.n_envs, cfg.planner) as pool:
             warm_start(model, pool, profile, log)
+        with FlightPool(profile.env, cfg.n_envs, cfg.planner) as pool:
             best = fine_tune(model, pool, profile, log)
             model.policy.load_state_dict(best["state"])
             evaluation = held_out_flights(pool, Backbone.from_policy(model.policy), cfg)
