@@ -50,6 +50,8 @@ def main(argv: list[str] | None = None) -> None:
                              (base.horizon_s / 2, base.samples)):  # fmt: skip
         planner = Planner(config, replace(base, horizon_s=horizon, samples=samples))
         planner.reset(env.plan, env.lead_ic, 10_000)
+        planner.act(states[0])  # load the compiled kernels (numba's cache) outside the timing
+        planner.reset(env.plan, env.lead_ic, 10_000)
         rate = _rate(planner.act, states)
         print(f"  planner, {horizon:g} s horizon, {samples} samples: {rate:.1f} decisions/s "
               f"({teacher / rate:.0f}x the teacher's time; a 2-minute flight "

@@ -162,6 +162,21 @@ def test_same_seed_same_file(smoke, tmp_path):
     pd.testing.assert_frame_equal(a, b)
 
 
+def test_same_seed_same_expert(smoke, tmp_path):
+    """The whole expert stage again: the same weights, training table and held-out flights."""
+    done = _stage("expert", tmp_path)
+    assert done.returncode == 0, done.stderr
+    a = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert)
+    b = Backbone.load(tmp_path / "expert" / "policy.zip", SMOKE.expert)
+    for (wa, ba), (wb, bb) in zip(a.layers, b.layers, strict=True):
+        np.testing.assert_array_equal(wa, wb)
+        np.testing.assert_array_equal(ba, bb)
+    for name, schema in (("eval", EVAL_SCHEMA), ("training", TRAINING_SCHEMA)):
+        mine, again = (read_table(d / "expert" / f"{name}.parquet", schema) for d in (smoke, tmp_path))
+        pd.testing.assert_frame_equal(mine.drop(columns="seconds", errors="ignore"),
+                                      again.drop(columns="seconds", errors="ignore"))  # fmt: skip
+
+
 def test_interrupted_rollouts_leave_no_file(smoke, tmp_path, monkeypatch):
     shutil.copytree(smoke / "expert", tmp_path / "expert")
     calls = []
