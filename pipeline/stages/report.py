@@ -345,12 +345,12 @@ def _md_expert_eval(ev: pd.DataFrame) -> str:
     difference to the teacher."""
     rows = []
     kinds = np.where(ev["plan"] == GENERATED, "held-out seeds", "hand-written plans")
-    for (kind, policy), g in ev.groupby([kinds, "policy"], sort=False):
-        est = mean_ci(g["in_cone"])
-        early = int((g["termination"] != TIME_LIMIT).sum())
-        rows.append([kind, policy, str(len(g)), _cell(est, 3), f"{g['in_cone'].min():.3f}",
-                     str(early)])  # fmt: skip
     for kind in dict.fromkeys(kinds):
+        for policy, g in ev[kinds == kind].groupby("policy", sort=False):
+            est = mean_ci(g["in_cone"])
+            early = int((g["termination"] != TIME_LIMIT).sum())
+            rows.append([kind, policy, str(len(g)), _cell(est, 3), f"{g['in_cone'].min():.3f}",
+                         str(early)])  # fmt: skip
         part = ev[kinds == kind].pivot(index=["plan", "seed"], columns="policy", values="in_cone")
         if {"expert", "teacher"} <= set(part.columns):
             d = paired(part["expert"], part["teacher"])
