@@ -88,12 +88,14 @@ class Flight(NamedTuple):
 def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
     """Fly one sortie to its end (termination or the time limit); `teacher` is the sortie's
     coach. Where the coach is asked at all it is asked at every step, so that a planner's
-    warm start follows the flight."""
+    warm start follows the flight; where it is never asked it is not reset either."""
     rng = np.random.default_rng((sortie.seed, 0x5EED))
     options = None if sortie.plan == GENERATED else {"lead_plan": HAND_PLANS[sortie.plan]}
     obs, info = env.reset(seed=sortie.seed, options=options)
-    teacher.reset(env.plan, env.lead_ic, sortie.seed)
     cfg, bb = env.config, sortie.backbone
+    coached = bb is None or sortie.beta > 0.0 or sortie.label
+    if coached:  # a planner's reset flies the lead ahead: only when it will be asked
+        teacher.reset(env.plan, env.lead_ic, sortie.seed)
     rows: dict[str, list] = {k: [] for k in _STEP_KEYS}
     nan2 = np.full(2, np.nan, np.float32)
     ret, terminated, truncated = 0.0, False, False
@@ -115,7 +117,7 @@ def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
         info = next_info
     trace = {k: np.asarray(v) for k, v in rows.items() if v and v[0] is not None}
     summary = _summary(sortie, cfg, trace, ret, info["termination"])
-    summary["fallbacks"] = int(getattr(teacher, "fallbacks", 0))
+    summary["fallbacks"] = int(getattr(teacher, "fallbacks", 0)) if coached else 0
     return Flight(summary, trace)
 
 

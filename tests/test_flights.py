@@ -77,3 +77,13 @@ def test_a_pool_flies_the_planner_only_when_given_its_config():
 def test_a_sortie_names_its_bad_field(field, value):
     with pytest.raises(ValueError, match=f"Sortie.{field}"):
         Sortie(seed=0, **{field: value})
+
+
+def test_a_coach_that_is_never_asked_is_not_reset_and_counts_no_fallbacks():
+    env, planner = TrailEnv(CONFIG), Planner(CONFIG, PLANNER)
+    planner.fallbacks = 7  # left from an earlier flight
+    resets = []
+    planner.reset = lambda *a: resets.append(a)
+    flight = fly(env, planner, Sortie(seed=3, backbone=_tiny_backbone(), coach="planner"))
+    assert resets == [] and flight.summary["fallbacks"] == 0
+    assert np.isnan(flight.trace["teacher"]).all()

@@ -322,8 +322,7 @@ def held_out_sorties(cfg: ExpertConfig) -> list[tuple[str, Sortie]]:
     each hand-written plan from hand_plan_seeds initial conditions, for every policy."""
     plans = [(GENERATED, cfg.held_out_seed + i) for i in range(cfg.eval_episodes)]
     plans += [(p, cfg.held_out_seed + i) for p in HAND_PLANS for i in range(cfg.hand_plan_seeds)]
-    coach = {"planner": "planner", "teacher": "teacher", "expert": cfg.coach}
-    return [(name, Sortie(seed=seed, plan=plan, coach=coach[name]))
+    return [(name, Sortie(seed=seed, plan=plan, coach="planner" if name == "planner" else "teacher"))
             for name in POLICIES for plan, seed in plans]  # fmt: skip
 
 
