@@ -5,8 +5,8 @@ deterministic. `LeadForecast` flies a twin of the lead through the plan once per
 the same initial condition, and so knows where the lead will be at every later step. `Planner`
 then chooses the chase's next action by model-predictive control over `ChaseModel`, a fast
 point mass whose load factor and roll rate follow the env's command integrators with lags
-fitted to JSBSim's F-16 under the project's control laws. Sampling-based (MPPI), vectorised in
-numpy over all candidate sequences at once.
+fitted to JSBSim's F-16 under the project's control laws. Sampling-based (MPPI); the
+candidates' rollouts and costs are compiled (aircraft.point_mass).
 
 The planner sees the two aircraft's current states, the commands and the lead's plan, nothing
 else. It is a teacher only: the student learns from the env's observations.

@@ -122,7 +122,8 @@ def horizon_costs(
         for k in range(steps):
             kk = min(k // per_knot, n_knots - 1)
             a0, a1 = knot_action(s, knots[i, kk, 0], knots[i, kk, 1], dyn)
-            v_t = speed_target(s, lead_speed[k], lead_energy[k], rng, w[11] - s[_D], dyn)
+            v_t = (speed_target(s, lead_speed[k], lead_energy[k], rng, w[11] - s[_D], dyn)
+                   if dyn[14] > 0.0 else 0.0)  # fmt: skip
             step(s, a0, a1, dyn, v_t)
             rn, re, rd = s[_N] - lead_pos[k, 0], s[_E] - lead_pos[k, 1], s[_D] - lead_pos[k, 2]
             rng = math.sqrt(rn * rn + re * re + rd * rd)

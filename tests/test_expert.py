@@ -54,3 +54,17 @@ def test_the_warm_start_flies_the_training_plans_and_nothing_else_changes():
     wide = PlanConfig(bank_deg=(20.0, 75.0))
     task = training_task(replace(profile, expert=replace(profile.expert, train_plan=wide)))
     assert task.plan == wide and replace(task, plan=profile.env.plan) == profile.env
+
+
+def test_the_multipliers_reach_the_env_processes_reward():
+    """The callback pushes multipliers with env_method through SB3's wrappers: they must land."""
+    from pipeline.config import get_profile
+    from pipeline.stages.expert import make_vec_env
+
+    vec_env = make_vec_env(get_profile("smoke"), 1, seed=0)
+    try:
+        vec_env.env_method("set_safety_weights", np.array([0.5, 2.0, 0.0, 3.0]))
+        (weights,) = vec_env.get_attr("safety_weights")
+        np.testing.assert_array_equal(weights, [0.5, 2.0, 0.0, 3.0])
+    finally:
+        vec_env.close()

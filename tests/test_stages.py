@@ -108,6 +108,12 @@ def test_expert_outputs(smoke):
     ppo = training[training["phase"] == "ppo"]
     multipliers = ppo[[f"multiplier_{n}" for n in SAFETY_NAMES]]
     assert multipliers.notna().all().all() and (multipliers >= 0).all().all()
+    # Each update's multipliers are the last one's after its dual step on the logged costs.
+    costs = ppo[[f"cost_{n}" for n in SAFETY_NAMES]].to_numpy()
+    lam, cfg_ppo = multipliers.to_numpy(), SMOKE.expert.ppo
+    np.testing.assert_allclose(lam[0], cfg_ppo.multiplier_init)
+    expected = np.maximum(0.0, lam[:-1] + cfg_ppo.multiplier_lr * (costs[:-1] - cfg_ppo.cost_limits))
+    np.testing.assert_allclose(lam[1:], expected)
     assert training["validation"].notna().sum() >= 2  # the warm start, then PPO checkpoints
     evaluation = read_table(out / "eval.parquet", EVAL_SCHEMA)
     cfg = SMOKE.expert
