@@ -8,9 +8,13 @@ MAKEFLAGS += --warn-undefined-variables --no-builtin-rules
 # A Python 3.11 to build the venv with: python3.11 if on PATH, else python3 (checked below).
 PYTHON_BOOT ?= $(shell command -v python3.11 2>/dev/null || echo python3)
 ## Variables: PROFILE (smoke|default|paper), TORCH_SPEC (the CPU torch wheel installed first)
+## make debrief: RUN=<head>-<regime>-s<seed>, FLIGHT=<held-out seed>, WHATIF="Lag@40:10,Dive@70:5"
 PROFILES := smoke default paper
 PROFILE ?= default
 TORCH_SPEC ?= torch==2.13.0
+RUN ?=
+FLIGHT ?=
+WHATIF ?=
 VENV := .venv
 PY := $(VENV)/bin/python
 
@@ -27,7 +31,7 @@ DATA := data/$(PROFILE)
 # They are refreshed (rewritten only when their content changes) before Make plans, so that a
 # stage whose settings or code changed is out of date; `make -n` plans with them too.
 STAMP = $(DATA)/provenance/$(1).json
-PIPELINE_GOALS := all expert rollouts labels ccwnet evaluate report data/%
+PIPELINE_GOALS := all expert rollouts labels ccwnet evaluate report debrief data/%
 ifneq ($(filter $(PIPELINE_GOALS),$(MAKECMDGOALS)),)
 ifneq ($(wildcard $(PY)),)
 STAMPED := $(shell $(PY) -m pipeline.provenance --profile $(PROFILE) --data $(DATA) 2>&1 || echo FAILED)
@@ -45,7 +49,7 @@ EVALUATE := $(DATA)/eval/metrics.parquet
 REPORT := $(DATA)/report/REPORT.md
 STAGE = $(PY) -m pipeline.stages $(1) --profile $(PROFILE) --data $(DATA)
 
-.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet evaluate report
+.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet evaluate report debrief
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -92,6 +96,9 @@ $(EVALUATE): $(CCWNET) $(EXPERT) $(LABELS) $(call STAMP,evaluate) | $(VENV)/.ins
 report: $(REPORT) ## REPORT.md and figures from the parquet files alone (tables 3-4, closed loop, H1-H4)
 $(REPORT): $(EVALUATE) $(call STAMP,report) | $(VENV)/.installed
 	$(call STAGE,report)
+
+debrief: $(EVALUATE) | $(VENV)/.installed ## One explained flight as a Tacview replay (flight.acmi) and a debrief, with what-if flights
+	$(call STAGE,debrief) $(if $(RUN),--run '$(RUN)') $(if $(FLIGHT),--flight '$(FLIGHT)') $(if $(WHATIF),--whatif '$(WHATIF)')
 
 test: $(VENV)/.installed ## Run the whole test suite
 	$(PY) -m pytest -q

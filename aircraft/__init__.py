@@ -7,6 +7,7 @@ from aircraft.lead import Segment
 from aircraft.trail_env import (
     ACTION_NAMES,
     EPISODE_ENDS,
+    GEODETIC_NAMES,
     OBSERVATION_NAMES,
     OBSERVATIONS,
     SAFETY_ENDS,
@@ -22,6 +23,7 @@ __all__ = [
     "ACTION_NAMES",
     "ENV_ID",
     "EPISODE_ENDS",
+    "GEODETIC_NAMES",
     "OBSERVATIONS",
     "OBSERVATION_NAMES",
     "SAFETY_ENDS",

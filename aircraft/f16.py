@@ -17,13 +17,16 @@ import numpy as np
 
 from aircraft.frames import LocalFrame, dcm_to_euler, euler_to_dcm, ned_from_ecef
 
-__all__ = ["F16", "AircraftState", "ControlGains", "InitialCondition", "TrimError"]
+__all__ = ["F16", "GEODETIC_NAMES", "AircraftState", "ControlGains", "InitialCondition", "TrimError"]
 
 _AUTOPILOT_XML = Path(__file__).with_name("models") / "ccw_autopilot.xml"
 _MODEL = "f16ccw"
 # JSBSim prints a banner when an FDM is built unless told otherwise before that.
 os.environ.setdefault("JSBSIM_DEBUG", "0")
 _FULL_TANKS_LBS = (1500.0, 1500.0)
+_M_PER_FT = 0.3048
+GEODETIC_NAMES = ("lon_deg", "lat_deg", "alt_m", "roll_deg", "pitch_deg", "yaw_deg")
+"""What `F16.geodetic` gives, in order."""
 
 
 # What `state` reads, in the order it unpacks them.
@@ -324,6 +327,17 @@ class F16:
         g = self.value
         pos, _ = self.ecef()
         return LocalFrame(pos, ned_from_ecef(g("position/lat-geod-rad"), g("position/long-gc-rad")))
+
+    def geodetic(self) -> np.ndarray:
+        """JSBSim's own geodetic position and attitude, as a replay wants them (GEODETIC_NAMES):
+        longitude and latitude in degrees, altitude above sea level in metres, roll, pitch and
+        yaw (true heading, 0-360) of the body relative to the local horizon, degrees."""
+        g = self.value
+        return np.array((
+            math.degrees(g("position/long-gc-rad")), math.degrees(g("position/lat-geod-rad")),
+            g("position/h-sl-ft") * _M_PER_FT, math.degrees(g("attitude/phi-rad")),
+            math.degrees(g("attitude/theta-rad")), math.degrees(g("attitude/psi-rad")) % 360.0,
+        ))  # fmt: skip
 
     def state(self, frame: LocalFrame) -> AircraftState:
         """The state with vectors and Euler angles expressed in `frame`."""

@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from aircraft.f16 import F16, AircraftState, ControlGains, InitialCondition
+from aircraft.f16 import F16, GEODETIC_NAMES, AircraftState, ControlGains, InitialCondition
 from aircraft.geometry import Cone, aspect_deg, band_excursion, flight_path_rad, range_ft
 from aircraft.lead import LeadAutopilot, PlanConfig, Segment, parse_plan, random_plan
 
@@ -18,6 +18,7 @@ __all__ = [
     "ACTION_BOUNDS",
     "ACTION_NAMES",
     "EPISODE_ENDS",
+    "GEODETIC_NAMES",
     "HELD_OUT_SEED",
     "OBSERVATIONS",
     "OBSERVATION_NAMES",
@@ -282,7 +283,9 @@ class TrailEnv(gym.Env):
     ## Info
 
     t_s, range_ft, aspect_deg, in_cone, cone_excursion, the safety vector (> 0 = violated),
-    both aircraft's states (STATE_NAMES) and the current targets `cmd` (nz, p).
+    both aircraft's states (STATE_NAMES), the current targets `cmd` (nz, p), and each
+    aircraft's geodetic position and attitude straight from JSBSim (`lead_geodetic`,
+    `chase_geodetic`, GEODETIC_NAMES: degrees, metres above sea level), for replays.
     """
 
     metadata = {"render_modes": []}  # noqa: RUF012
@@ -528,6 +531,8 @@ class TrailEnv(gym.Env):
             "lead": _state_vector(L),
             "chase": _state_vector(C),
             "cmd": (self.nz_cmd, self.p_cmd),
+            "lead_geodetic": self.lead.geodetic(),
+            "chase_geodetic": self.chase.geodetic(),
         }
 
 

@@ -14,6 +14,7 @@ from ccwnet.mediation import (
     NoOverlapError,
     References,
     ReferenceSet,
+    intervene,
     interventional_effects,
 )
 from ccwnet.model import HEADS, CCWNet, Forward
@@ -50,6 +51,7 @@ __all__ = [
     "explain",
     "final_references",
     "held_out_metrics",
+    "intervene",
     "interventional_effects",
     "load_model",
     "read_identity",

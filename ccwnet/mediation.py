@@ -33,6 +33,7 @@ __all__ = [
     "References",
     "draw_pool",
     "effects_from_pool",
+    "intervene",
     "interventional_effects",
     "treatment_codes",
 ]
@@ -183,8 +184,18 @@ def _draw_all(
     generator: torch.Generator | None,
 ) -> tuple[torch.Tensor, list[Matches]]:
     """Donors (B, S) from each query's group with bit `flip` toggled."""
-    targets = codes ^ (1 << flip)
-    donors = torch.empty(len(codes), samples, dtype=torch.long, device=codes.device)
+    return _draw_from(reference, covariates, codes ^ (1 << flip), samples, generator)
+
+
+def _draw_from(
+    reference: ReferenceSet,
+    covariates: torch.Tensor,
+    targets: torch.Tensor,
+    samples: int,
+    generator: torch.Generator | None,
+) -> tuple[torch.Tensor, list[Matches]]:
+    """Donors (B, S) for each query from its target group (codes)."""
+    donors = torch.empty(len(targets), samples, dtype=torch.long, device=targets.device)
     matches = []
     for g in torch.unique(targets).tolist():
         idx = torch.nonzero(targets == g).flatten()
@@ -305,6 +316,30 @@ def effects_from_pool(
     ie_mu = te - ie.sum(dim=1)
     phi_mu = (ie_mu * te).sum(-1) / ((te * te).sum(-1) + _TINY)
     return Effects(te, ie, ie_mu, phi_mu, pool.diagnostics)
+
+
+@torch.no_grad()
+def intervene(
+    spec: ConceptSpec,
+    references: References,
+    covariates: torch.Tensor,
+    mediators: torch.Tensor,
+    target: torch.Tensor,
+    pair: int,
+    samples: int = 8,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Y_{p<-target}: the action with pair p's blocks swapped for donors' (the swap behind
+    IE_j), (B, A).
+
+    For each query row (covariates, its (B, J, d) mediators), `samples` donors are matched in
+    the group `target` (B, P) names; the result is the mean over them of the decoder's action
+    on the mediators with pair p's two blocks taken from the donor. Flying it is intervening
+    on the pair in closed loop.
+    """
+    reference, decoder = references
+    donors, _ = _draw_from(reference, covariates, treatment_codes(target), samples, generator)
+    return _hybrid_mean(spec, decoder, mediators, reference.mediators, {pair: donors})
 
 
 @torch.no_grad()

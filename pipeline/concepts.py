@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from aircraft.geometry import flight_path_deg, nose_vector, pursuit_angle_deg
+from aircraft.trail_env import state_index
 from ccwnet import ConceptSpec
 
 __all__ = [
@@ -27,6 +28,7 @@ __all__ = [
     "joint_name",
     "label",
     "lead",
+    "treatment_of",
 ]
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
@@ -64,17 +66,24 @@ def lead(pursuit_deg: np.ndarray, aspect: np.ndarray, rule: str = "track") -> np
     return (pursuit_deg > 0.0) & (pursuit_deg < aspect)  # pure pursuit and parallel both Lag
 
 
-def label(steps: pd.DataFrame, lead_rule: str = "track") -> pd.DataFrame:
-    """The angles and boolean concepts of every step (rows with GEOMETRY_COLUMNS).
+def _angles(
+    lead_pos: np.ndarray, lead_vel: np.ndarray, chase_pos: np.ndarray, chase_vel: np.ndarray,
+    chase_euler: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pursuit angle and flight-path angle, deg, of (N, 3) vectors and (N, 3) Euler angles.
 
     The lead's own velocity makes the angle `aspect` with the line of sight, in the same plane
     as the pursuit angle: a nose at 0 points at the lead, at `aspect` it flies parallel.
     """
-    nose = nose_vector(*(steps[f"chase_{a}"].to_numpy() for a in ("phi", "theta", "psi")))
-    pursuit = pursuit_angle_deg(
-        _xyz(steps, "lead_pos"), _xyz(steps, "lead_vel"), _xyz(steps, "chase_pos"), nose
-    )
-    gamma = flight_path_deg(_xyz(steps, "chase_vel"))
+    nose = nose_vector(*chase_euler.T)
+    return pursuit_angle_deg(lead_pos, lead_vel, chase_pos, nose), flight_path_deg(chase_vel)
+
+
+def label(steps: pd.DataFrame, lead_rule: str = "track") -> pd.DataFrame:
+    """The angles and boolean concepts of every step (rows with GEOMETRY_COLUMNS)."""
+    euler = steps[[f"chase_{a}" for a in ("phi", "theta", "psi")]].to_numpy(np.float64)
+    pursuit, gamma = _angles(_xyz(steps, "lead_pos"), _xyz(steps, "lead_vel"),
+                             _xyz(steps, "chase_pos"), _xyz(steps, "chase_vel"), euler)  # fmt: skip
     return pd.DataFrame({
         "episode": steps["episode"].to_numpy(np.int64),
         "step": steps["step"].to_numpy(np.int64),
@@ -83,3 +92,16 @@ def label(steps: pd.DataFrame, lead_rule: str = "track") -> pd.DataFrame:
         "concept_lead": lead(pursuit, steps["aspect_deg"].to_numpy(), lead_rule),
         "concept_climb": gamma > 0.0,
     })  # fmt: skip
+
+
+def treatment_of(
+    lead_state: np.ndarray, chase_state: np.ndarray, aspect: np.ndarray, lead_rule: str = "track"
+) -> np.ndarray:
+    """(N, P) treatment (TREATMENT_COLUMNS) of (N, STATE_NAMES) states and their aspect, deg:
+    the same labels `label` gives, for states read straight from a flight."""
+    lead_state, chase_state = np.atleast_2d(lead_state), np.atleast_2d(chase_state)
+    pos, vel, euler = state_index("pos_n", "pos_e", "pos_d"), state_index(
+        "vel_n", "vel_e", "vel_d"), state_index("phi", "theta", "psi")  # fmt: skip
+    pursuit, gamma = _angles(lead_state[:, pos], lead_state[:, vel], chase_state[:, pos],
+                             chase_state[:, vel], chase_state[:, euler])  # fmt: skip
+    return np.stack([lead(pursuit, np.atleast_1d(aspect), lead_rule), gamma > 0.0], axis=1)

@@ -26,6 +26,7 @@ __all__ = [
     "PROFILES",
     "REGIMES",
     "CCWNetConfig",
+    "DebriefConfig",
     "EvaluateConfig",
     "ExpertConfig",
     "LabelConfig",
@@ -242,10 +243,35 @@ class EvaluateConfig:
     regime (each explained run costs one interventional estimate per flown step)."""
     workers: int = 2
     """Processes for the flights and for the per-run estimates (one torch thread each)."""
+    interventions: int = 200
+    """H5: cases (held-out flight, start time, concept pair) flown per explained run, the same
+    cases for every run; 0 = no H5."""
+    intervention_window_s: float = 5.0
+    """H5: how long each case's intervention is flown, s; its outcome is read at the end."""
+    intervention_seed: int = 0
+    """H5: seed of the cases' draw."""
 
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise ValueError("workers must be positive")
+        if self.interventions < 0:
+            raise ValueError("interventions must be >= 0")
+        if not self.intervention_window_s > 0.0:
+            raise ValueError("intervention_window_s must be positive")
+
+
+@dataclass(frozen=True)
+class DebriefConfig:
+    """`make debrief`: one explained flight as a Tacview replay and a debrief, with what-ifs."""
+
+    run: str = "cbm-causal-s0"
+    """The explained run whose flight is debriefed, <head>-<regime>-s<seed>."""
+    flight: int = -1
+    """The held-out flight seed; -1 = the report's track flight (ReportConfig.track_flight)."""
+    whatif: tuple[str, ...] = ()
+    """What-if flights, each Concept@start_s:duration_s (e.g. Lag@40:10)."""
+    reference_time: str = "2026-01-01T12:00:00Z"
+    """The replay's clock at t = 0 (the simulation has no date of its own), ISO 8601 UTC."""
 
 
 @dataclass(frozen=True)
@@ -291,6 +317,8 @@ class Profile:
     """Stage `evaluate`."""
     report: ReportConfig = field(default_factory=ReportConfig)
     """Stage `report`."""
+    debrief: DebriefConfig = field(default_factory=DebriefConfig)
+    """`make debrief`."""
 
 
 _SMOKE = Profile(
@@ -313,6 +341,7 @@ _SMOKE = Profile(
         ),
     ),
     rollouts=RolloutConfig(samples=1_000, episodes_per_batch=2),
+    evaluate=EvaluateConfig(interventions=8, intervention_window_s=2.0),
     ccwnet=CCWNetConfig(
         seeds=(0,),
         train=TrainConfig(concept_dim=4, hidden=(16,), epochs=3, warmup_epochs=1, batch_size=128),

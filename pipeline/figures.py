@@ -113,6 +113,27 @@ def phi_mu(metrics: pd.DataFrame, alpha: float) -> plt.Figure:
     return fig
 
 
+H5_PANELS = (("cos_da", "action: cos(dy, -Δâ_j)"), ("sign_da", "action: sign agreement with -Δâ_j"),
+             ("outcome_agrees", "outcome: share with the concept's sign"))  # fmt: skip
+
+
+def h5(cases: pd.DataFrame, alpha: float) -> plt.Figure:
+    """H5: per head and regime, how well explanations predict in-flight interventions, mean ±
+    the t interval over cases."""
+    heads = list(dict.fromkeys(cases["head"]))
+    fig, axes = plt.subplots(1, len(H5_PANELS), figsize=(4.4 * len(H5_PANELS), 3.4),
+                             squeeze=False)  # fmt: skip
+    for ax, (col, title) in zip(axes[0], H5_PANELS, strict=True):
+        series = {r: [g.loc[g["head"] == h, col].dropna().to_numpy() for h in heads]
+                  for r, g in cases.groupby("regime")}  # fmt: skip
+        _bars(ax, heads, series, alpha)
+        ax.set_title(title, fontsize=10)
+    axes[0, 0].legend()
+    fig.suptitle("H5: do explanations predict what an intervention on a concept does in flight?")
+    fig.tight_layout()
+    return fig
+
+
 def track(flights: dict[str, pd.DataFrame], suptitle: str) -> plt.Figure:
     """3-D tracks of both aircraft, one panel per policy; the chase coloured by its active
     concepts (the wrapper's own scores), cone violations marked."""
@@ -176,5 +197,47 @@ def timeline(flights: dict[str, pd.DataFrame], cone, concepts: list[str]) -> plt
     axes[1, 0].legend(fontsize=7, loc="lower left")
     axes[2, 0].legend(fontsize=7, loc="lower left", markerscale=3)
     fig.suptitle("Why the wrapper flew what it flew: geometry, concepts and their causal alignment")
+    fig.tight_layout()
+    return fig
+
+
+def whatif(
+    factual: pd.DataFrame, whatifs: dict[str, pd.DataFrame], windows: dict[str, tuple[float, float]],
+    cone,
+) -> plt.Figure:
+    """Factual and what-if flights of one seed together: the tracks from above and in height,
+    and range and aspect over time against the cone, each what-if's window shaded."""
+    fig, axes = plt.subplots(2, 2, figsize=(11.0, 7.5))
+    (plan, height), (rng, asp) = axes
+    t = factual["t_s"].to_numpy()
+    plan.plot(factual["lead_pos_e"], factual["lead_pos_n"], color="black", lw=1.2, label="lead")
+    plan.plot(factual["chase_pos_e"], factual["chase_pos_n"], color="tab:blue", lw=1.2,
+              label="chase, as flown")  # fmt: skip
+    height.plot(t, -factual["chase_pos_d"], color="tab:blue", lw=1.2)
+    height.plot(t, -factual["lead_pos_d"], color="black", lw=1.0)
+    rng.plot(t, factual["range_ft"], color="tab:blue", lw=1.2)
+    asp.plot(t, factual["aspect_deg"], color="tab:blue", lw=1.2)
+    for k, (name, f) in enumerate(whatifs.items()):
+        colour = f"C{k + 1}"
+        t0, t1 = windows[name]
+        after = f["t_s"] >= t0
+        plan.plot(f.loc[after, "chase_pos_e"], f.loc[after, "chase_pos_n"], color=colour, lw=1.0,
+                  ls="--", label=f"what-if {name}")  # fmt: skip
+        for ax, col, sign in ((height, "chase_pos_d", -1.0), (rng, "range_ft", 1.0),
+                              (asp, "aspect_deg", 1.0)):  # fmt: skip
+            ax.plot(f.loc[after, "t_s"], sign * f.loc[after, col], color=colour, lw=1.0, ls="--")
+            ax.axvspan(t0, t1, color=colour, alpha=0.12, lw=0)
+    rng.axhspan(cone.min_range_ft, cone.max_range_ft, color="grey", alpha=0.15)
+    asp.axhspan(cone.min_aspect_deg, cone.max_aspect_deg, color="grey", alpha=0.15)
+    plan.set_xlabel("east, ft")
+    plan.set_ylabel("north, ft")
+    plan.set_aspect("equal", adjustable="datalim")
+    plan.legend(fontsize=7)
+    height.set_ylabel("height, ft (lead black)")
+    rng.set_ylabel("range, ft (cone grey)")
+    asp.set_ylabel("aspect, deg (cone grey)")
+    for ax in (height, rng, asp):
+        ax.set_xlabel("time, s")
+    fig.suptitle("What if: the flight as flown and with a concept swapped in (windows shaded)")
     fig.tight_layout()
     return fig

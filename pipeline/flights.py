@@ -9,7 +9,7 @@ result never depends on the number of workers.
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -21,9 +21,11 @@ from aircraft.teacher import Teacher
 from aircraft.trail_env import TrailConfig, TrailEnv
 from pipeline.parallel import WorkerPool
 
-__all__ = ["COACHES", "GENERATED", "Coach", "Flight", "FlightPool", "Pilot", "Sortie", "fly",
+__all__ = ["COACHES", "GENERATED", "UNTIL", "Coach", "Flight", "FlightPool", "Pilot", "Sortie", "fly",
            "summary_frame"]  # fmt: skip
 
+UNTIL = "until"
+"""The end of a flight that its sortie's `until_s` cut short."""
 GENERATED = "generated"
 """The `plan` of a sortie whose lead plan the env draws from its seed (else a HAND_PLANS name)."""
 
@@ -36,7 +38,11 @@ class Coach(Protocol):
 
 
 class Pilot(Protocol):
-    """What can fly a sortie: the expert's Backbone, or a CCW-Net wrapped around it."""
+    """What can fly a sortie: the expert's Backbone, or a CCW-Net wrapped around it.
+
+    A pilot that steers by the step itself (a what-if flight, `pipeline.whatif`) also has
+    `head_at(z, obs, info)`, which `fly` then asks instead of `head`.
+    """
 
     def latent(self, x: np.ndarray) -> np.ndarray: ...
     def head(self, z: np.ndarray) -> np.ndarray: ...
@@ -62,6 +68,12 @@ class Sortie:
     """Who flies when the backbone does not and labels states: one of COACHES."""
     plan: str = GENERATED
     """The lead's plan: drawn from the seed (GENERATED) or a HAND_PLANS name."""
+    prefix: np.ndarray | None = field(default=None, compare=False)
+    """(K, 2) actions flown open-loop for the first K steps, unrecorded: the replay of a
+    recorded flight up to a what-if's start (the env is deterministic, so it lands on the
+    recorded state). The trace and summary then start at step K."""
+    until_s: float | None = None
+    """End the flight (truncated) once the time since reset reaches this: what-if windows."""
 
     def __post_init__(self) -> None:
         if self.coach not in COACHES:
@@ -81,8 +93,8 @@ class Flight(NamedTuple):
     trace: dict[str, np.ndarray]
     """Per step t (the state the action was chosen in): obs, z, y (the expert's action, NaN
     when the teacher flies alone), flown, teacher (NaN where it was not asked), t_s, range_ft,
-    aspect_deg, in_cone, safety, lead, chase; and of the step's transition: reward,
-    terminated, truncated."""
+    aspect_deg, in_cone, safety, lead, chase (STATE_NAMES), lead_geodetic, chase_geodetic
+    (GEODETIC_NAMES); and of the step's transition: reward, terminated, truncated."""
 
 
 def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
@@ -99,11 +111,17 @@ def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
     rows: dict[str, list] = {k: [] for k in _STEP_KEYS}
     nan2 = np.full(2, np.nan, np.float32)
     ret, terminated, truncated = 0.0, False, False
+    for action in () if sortie.prefix is None else sortie.prefix:
+        obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32))
+        if terminated or truncated:
+            raise ValueError(f"the prefix of sortie {sortie.seed} ends its flight "
+                             f"({info['termination']}): nothing is left to fly")  # fmt: skip
+    until = np.inf if sortie.until_s is None else sortie.until_s
     while not (terminated or truncated):
         use_teacher = bb is None or (sortie.beta > 0.0 and rng.random() < sortie.beta)
         teach = teacher.act(info) if (use_teacher or sortie.label) else nan2
         z = None if bb is None else bb.latent(obs[None])[0]
-        y = nan2 if z is None else bb.head(z[None])[0]
+        y = nan2 if z is None else _head(bb, z, obs, info)
         flown = teach if use_teacher else y
         if sortie.noise > 0.0:
             flown = np.clip(flown + rng.normal(0.0, sortie.noise, 2), -1.0, 1.0)
@@ -112,19 +130,25 @@ def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
         obs, reward, terminated, truncated, next_info = env.step(flown)
         rows["reward"].append(reward)
         rows["terminated"].append(terminated)
+        truncated = truncated or next_info["t_s"] >= until - 1e-9
         rows["truncated"].append(truncated)
         ret += reward
         info = next_info
     trace = {k: np.asarray(v) for k, v in rows.items() if v and v[0] is not None}
-    summary = _summary(sortie, cfg, trace, ret, info["termination"])
+    summary = _summary(sortie, cfg, trace, ret, info.get("termination", UNTIL))
     summary["fallbacks"] = int(getattr(teacher, "fallbacks", 0)) if coached else 0
     return Flight(summary, trace)
 
 
 _STEP_KEYS = (
     "obs", "z", "y", "flown", "teacher", "t_s", "range_ft", "aspect_deg", "in_cone", "safety",
-    "lead", "chase", "reward", "terminated", "truncated",
+    "lead", "chase", "lead_geodetic", "chase_geodetic", "reward", "terminated", "truncated",
 )  # fmt: skip
+
+
+def _head(pilot: Pilot, z: np.ndarray, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    at = getattr(pilot, "head_at", None)
+    return pilot.head(z[None])[0] if at is None else at(z, obs, info)
 
 
 def _append(rows: dict[str, list], obs, z, y, flown, teach, info) -> None:
@@ -132,7 +156,8 @@ def _append(rows: dict[str, list], obs, z, y, flown, teach, info) -> None:
         ("obs", obs), ("z", z), ("y", y), ("flown", flown), ("teacher", teach),
         ("t_s", info["t_s"]), ("range_ft", info["range_ft"]), ("aspect_deg", info["aspect_deg"]),
         ("in_cone", info["in_cone"]), ("safety", info["safety"]), ("lead", info["lead"]),
-        ("chase", info["chase"]),
+        ("chase", info["chase"]), ("lead_geodetic", info["lead_geodetic"]),
+        ("chase_geodetic", info["chase_geodetic"]),
     ):  # fmt: skip
         rows[key].append(value)
 
@@ -142,14 +167,19 @@ def _summary(
 ) -> dict[str, Any]:
     steps = len(trace["reward"])
     in_cone = int(trace["in_cone"].sum())
-    # Steps lost to an early termination count as outside: the fraction is over the full flight.
+    # Steps lost to an early termination count as outside: the fraction is over the full flight
+    # (of the part a prefix or until_s leaves to fly).
+    start = 0 if sortie.prefix is None else len(sortie.prefix)
+    stop = cfg.max_steps if sortie.until_s is None else min(cfg.max_steps,
+                                                            round(sortie.until_s * cfg.agent_hz))
+    planned = max(1, stop - start)
     return {
         "seed": sortie.seed,
         "episode": sortie.episode,
         "plan": sortie.plan,
         "steps": steps,
-        "in_cone": in_cone / cfg.max_steps,
-        "time_outside_s": (cfg.max_steps - in_cone) / cfg.agent_hz,
+        "in_cone": in_cone / planned,
+        "time_outside_s": (planned - in_cone) / cfg.agent_hz,
         "worst_range_ft": float(max(0.0, range_overshoot_ft(trace["range_ft"], cfg.cone).max())),
         "worst_aspect_deg": float(
             max(0.0, aspect_overshoot_deg(trace["aspect_deg"], cfg.cone).max())

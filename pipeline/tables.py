@@ -35,6 +35,7 @@ __all__ = [
     "EXPERT_RUN",
     "FLIGHTS_SCHEMA",
     "FLIGHT_COLUMNS",
+    "INTERVENTIONS_SCHEMA",
     "LABEL_SCHEMA",
     "METRICS_SCHEMA",
     "POSITION_COLUMNS",
@@ -43,6 +44,7 @@ __all__ = [
     "SUMMARY_SCHEMA",
     "TIMING_SCHEMA",
     "TRAINING_SCHEMA",
+    "WHATIF_SCHEMA",
     "RunKey",
     "episode_frame",
     "history_schema",
@@ -384,11 +386,60 @@ FLIGHTS_SCHEMA = Schema(
     target="evaluate",
 )  # fmt: skip
 
+INTERVENTIONS_SCHEMA = Schema(
+    "eval/interventions",
+    (
+        *_RUN_KEYS,
+        Column("case", "int64", "the case's index: the same case for every run"),
+        Column("flight_seed", "int64", "held-out env seed"),
+        Column("step", "int64", "t0 as an agent step"),
+        Column("t0_s", "float64", "t0, s since reset"),
+        Column("pair", "string", "the concept pair swapped", values=SPEC.pair_names),
+        Column("from_concept", "string", "the pair's concept at t0 in the factual flight",
+               values=SPEC.names),
+        Column("to_concept", "string", "the concept it is swapped to", values=SPEC.names),
+        *(Column(f"dy_{a}", "float64", f"what-if minus factual action at t0, {a}")
+          for a in ACTION_NAMES),
+        *(Column(f"pred_ie_{a}", "float64", f"-IE of from_concept at t0, {a}: the data's "
+                 f"prediction of dy") for a in ACTION_NAMES),
+        *(Column(f"pred_da_{a}", "float64", f"-Da of from_concept at t0, {a}: the wrapper's "
+                 f"explanation's prediction of dy") for a in ACTION_NAMES),
+        Column("cos_ie", "float64", "cos(dy, -IE)"),
+        Column("cos_da", "float64", "cos(dy, -Da): H5 at the action level"),
+        Column("sign_ie", "float64", "share of action channels where sign(dy) = sign(-IE)"),
+        Column("sign_da", "float64", "share of action channels where sign(dy) = sign(-Da)"),
+        Column("d_range_ft", "float64", "what-if minus factual range at the window's end, ft; "
+               "NaN if the what-if ended early", True),
+        Column("d_alt_ft", "float64", "what-if minus factual altitude at the window's end, ft; "
+               "NaN if the what-if ended early", True),
+        Column("expected", "string", "what to_concept should do: range closes (Lead), range "
+               "opens (Lag), ends higher (Climb), ends lower (Dive)"),
+        Column("outcome_agrees", "float64", "1 if the flown outcome has the expected sign, else "
+               "0; NaN if the what-if ended early: H5 at the outcome level", True),
+        Column("swapped_steps", "int64", "steps of the window flown under the swap"),
+        Column("already_steps", "int64", "of them, steps the geometry already labelled "
+               "to_concept"),
+    ),
+    target="evaluate",
+)  # fmt: skip
+
+# ------------------------------------------------------------------ debrief
+WHATIF_SCHEMA = Schema(
+    "debrief/<run>/<flight>/whatif",
+    (
+        Column("whatif", "string", "the what-if, Concept@start_s:duration_s"),
+        *FLIGHTS_SCHEMA.columns,
+    ),
+    target="debrief",
+    nonempty=True,
+)
+"""The what-if flights of a debrief: eval/flights.parquet's columns, per what-if."""
+
 # ------------------------------------------------------------------ report
 SUMMARY_SCHEMA = Schema(
     "report/summary",
     (
-        Column("table", "string", "table3, table4, closed_loop or explained"),
+        Column("table", "string", "table3, table4, closed_loop, explained or h5"),
         Column(
             "head", "string", "cbm, capsule, attention, or expert", values=(*HEADS, EXPERT_RUN.head)
         ),

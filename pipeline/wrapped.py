@@ -13,10 +13,22 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ccwnet import CCWNet, Dataset, Explanation, References, TrainConfig, explain, load_model
+from ccwnet import (
+    CCWNet,
+    Dataset,
+    Explanation,
+    References,
+    TrainConfig,
+    explain,
+    load_model,
+    read_identity,
+)
+from pipeline.artifacts import ArtifactError, reading
 from pipeline.backbone import Backbone
+from pipeline.provenance import read_record
+from pipeline.tables import RunKey
 
-__all__ = ["WrappedPolicy"]
+__all__ = ["WrappedPolicy", "load_run"]
 
 
 class WrappedPolicy:
@@ -59,3 +71,26 @@ class WrappedPolicy:
         z = self.latent(x)
         data = Dataset.from_numpy(z, x, treatment, np.zeros((len(x), self.model.action_dim)))
         return explain(self.model, data, self.config, references, generator)
+
+
+def load_run(data: Path, key: RunKey, path: str, backbone: Backbone) -> tuple[CCWNet, TrainConfig]:
+    """The run's model, checked to be that run's (its identity against runs.parquet and the
+    rollouts the stage was given) and to read the expert's latent; ArtifactError otherwise."""
+    file = data / path / "model.pt"
+    with reading(file, "ccwnet", "model file"):
+        try:
+            identity = read_identity(file)
+            model, cfg = load_model(file)
+        except ValueError as err:
+            raise ArtifactError(file, str(err).removeprefix(f"{file}: "), "ccwnet") from None
+    said = {k: identity.get(k) for k in ("head", "regime", "seed")}
+    if said != key._asdict():
+        raise ArtifactError(file, f"is the model of run {identity.get('run', '?')}, "
+                                  f"not {key.name} as runs.parquet says", "ccwnet")  # fmt: skip
+    rollouts = read_record(data, "rollouts")["outputs"]["rollouts.parquet"]
+    if identity.get("rollouts") != rollouts:
+        raise ArtifactError(file, "was trained on other rollouts than rollouts.parquet", "ccwnet")
+    if model.latent_dim != backbone.latent_dim:
+        raise ArtifactError(file, f"reads a latent of width {model.latent_dim}, the expert's is "
+                                  f"{backbone.latent_dim}", "ccwnet")  # fmt: skip
+    return model, cfg

@@ -51,6 +51,7 @@ def test_every_table_column_is_documented_in_data_readme():
         history_schema,
         rollout_schema,
     )
+    from pipeline.tables import INTERVENTIONS_SCHEMA, WHATIF_SCHEMA
 
     text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
     documented = set(re.findall(r"`([A-Za-z0-9_<>]+)`", text))
@@ -58,7 +59,7 @@ def test_every_table_column_is_documented_in_data_readme():
     patterns = [re.compile(re.sub(r"<[a-z]+>", "[A-Za-z0-9_]+", d)) for d in documented if "<" in d]
     schemas = (TRAINING_SCHEMA, EVAL_SCHEMA, rollout_schema(2), LABEL_SCHEMA, BALANCE_SCHEMA,
                RUNS_SCHEMA, history_schema(), METRICS_SCHEMA, CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA,
-               SUMMARY_SCHEMA, TIMING_SCHEMA)  # fmt: skip
+               SUMMARY_SCHEMA, TIMING_SCHEMA, INTERVENTIONS_SCHEMA, WHATIF_SCHEMA)  # fmt: skip
     for schema in schemas:
         for name in schema.names:
             assert name in documented or any(p.fullmatch(name) for p in patterns), (

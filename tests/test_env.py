@@ -8,7 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import aircraft
-from aircraft import OBSERVATION_NAMES, SAFETY_NAMES, TrailConfig, TrailEnv
+from aircraft import OBSERVATION_NAMES, SAFETY_NAMES, STATE_NAMES, TrailConfig, TrailEnv
 from aircraft.f16 import F16, InitialCondition, TrimError
 
 
@@ -228,3 +228,19 @@ def test_safety_weights_price_each_soft_limit_term():
     with pytest.raises(ValueError, match="safety weights"):
         TrailEnv(config).set_safety_weights((1.0, -1.0, 0.0, 0.0))
     assert np.all(TrailEnv(config).safety_weights == config.w_safety)
+
+
+def test_geodetic_info_is_jsbsims_own_position_and_attitude_in_degrees_and_metres():
+    env = TrailEnv()
+    env.reset(seed=3)
+    for _ in range(20):
+        _, _, _, _, info = env.step(np.array([0.4, 0.3]))
+    assert aircraft.GEODETIC_NAMES == ("lon_deg", "lat_deg", "alt_m", "roll_deg", "pitch_deg",
+                                       "yaw_deg")  # fmt: skip
+    for name, f16 in (("lead", env.lead), ("chase", env.chase)):
+        fdm, geo = f16.fdm, info[f"{name}_geodetic"]
+        expect = [fdm["position/long-gc-deg"], fdm["position/lat-geod-deg"],
+                  fdm["position/h-sl-meters"], fdm["attitude/phi-deg"], fdm["attitude/theta-deg"],
+                  fdm["attitude/psi-deg"] % 360.0]  # fmt: skip
+        np.testing.assert_allclose(geo, expect, rtol=0, atol=1e-6)
+        assert geo[2] == pytest.approx(info[name][STATE_NAMES.index("alt_ft")] * 0.3048)

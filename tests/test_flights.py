@@ -87,3 +87,46 @@ def test_a_coach_that_is_never_asked_is_not_reset_and_counts_no_fallbacks():
     flight = fly(env, planner, Sortie(seed=3, backbone=_tiny_backbone(), coach="planner"))
     assert resets == [] and flight.summary["fallbacks"] == 0
     assert np.isnan(flight.trace["teacher"]).all()
+
+
+def test_a_replayed_prefix_lands_on_the_recorded_state_and_until_cuts_the_flight():
+    env, teacher = TrailEnv(CONFIG), Teacher(CONFIG)
+    bb = _tiny_backbone()
+    whole = fly(env, teacher, Sortie(seed=5, backbone=bb))
+    k, until = 17, 3.0
+    part = fly(env, teacher, Sortie(seed=5, backbone=bb, prefix=whole.trace["flown"][:k],
+                                    until_s=until))  # fmt: skip
+    steps = round(until * CONFIG.agent_hz) - k
+    assert part.summary["steps"] == len(part.trace["t_s"]) == steps
+    assert part.summary["termination"] == "until" and part.trace["truncated"][-1]
+    for key in ("obs", "chase", "lead", "chase_geodetic", "y", "range_ft"):
+        np.testing.assert_array_equal(part.trace[key], whole.trace[key][k : k + steps])
+    assert part.summary["in_cone"] == part.trace["in_cone"].mean()
+
+
+def test_a_pilot_that_steers_by_the_step_is_asked_with_obs_and_info():
+    class Steering:
+        def __init__(self):
+            self.seen = []
+
+        def latent(self, x):
+            return np.zeros((len(x), 1))
+
+        def head(self, z):
+            raise AssertionError("head_at must be asked instead")
+
+        def head_at(self, z, obs, info):
+            self.seen.append((obs.copy(), info["t_s"]))
+            return np.array([0.5, -0.5], np.float32)
+
+    pilot = Steering()
+    flight = fly(TrailEnv(CONFIG), Teacher(CONFIG), Sortie(seed=1, backbone=pilot, until_s=0.5))
+    np.testing.assert_array_equal(flight.trace["flown"], np.tile([0.5, -0.5], (5, 1)))
+    assert [t for _, t in pilot.seen] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4])
+    np.testing.assert_array_equal(np.stack([o for o, _ in pilot.seen]), flight.trace["obs"])
+
+
+def test_a_prefix_that_ends_the_flight_is_refused():
+    with pytest.raises(ValueError, match="nothing is left to fly"):
+        fly(TrailEnv(CONFIG), Teacher(CONFIG),
+            Sortie(seed=1, backbone=_tiny_backbone(), prefix=np.zeros((CONFIG.max_steps, 2))))

@@ -149,3 +149,22 @@ def test_pooled_fast_path_agrees_with_direct_draws(data):
     shifted = effects_from_pool(SPEC, linear, reference.mediators + 1.0, T, M + 1.0, pool, 8, gen)
     assert torch.allclose(shifted.ie.abs().mean(), fast.ie.abs().mean(), rtol=0.05)
     assert shifted.diagnostics == pool.diagnostics
+
+
+def test_intervening_on_a_pair_moves_the_action_by_the_known_effect(data):
+    """Flying the swap: Y_obs - Y_{p<-flipped} is pair p's known effect; swapping a pair to the
+    concept it already has changes the action only by the donors' noise."""
+    from ccwnet import References, intervene
+
+    ref, (C, T, M) = data
+    references = References(ReferenceSet.build(*ref, tau=0.05), linear)
+    for p in (0, 1):
+        flipped = T.clone()
+        flipped[:, p] = ~T[:, p]
+        y = intervene(SPEC, references, C, M, flipped, p, samples=32,
+                      generator=torch.Generator().manual_seed(p))  # fmt: skip
+        truth = linear(_true_delta(p, T))
+        err = ((linear(M) - y - truth).norm(dim=1).mean() / truth.norm(dim=1).mean()).item()
+        assert err < 0.2, f"pair {p}: relative error {err:.3f}"
+        same = intervene(SPEC, references, C, M, T, p, samples=32)
+        assert (linear(M) - same).norm(dim=1).mean() < 0.2 * truth.norm(dim=1).mean()

@@ -12,6 +12,11 @@ target).
 Explanations: for the runs of `evaluate.explain_seeds`, every step of their closed-loop flights
 with its geometric concepts, the wrapper's concept scores and lengths, Da_j, and IE_j matched
 against the same training references -> eval/flights.parquet.
+
+H5 (beyond the paper): for the same runs, `evaluate.interventions` cases (flight, t0, concept
+pair), the same for every run, each flown as a what-if from t0 for the window with the pair
+swapped to its other concept, scored against the explanation at t0 and the factual flight
+(`pipeline.interventions`) -> eval/interventions.parquet.
 """
 
 from __future__ import annotations
@@ -26,73 +31,46 @@ from tqdm import tqdm
 
 from aircraft.trail_env import ACTION_NAMES
 from ccwnet import (
-    CCWNet,
     Dataset,
-    Explanation,
-    TrainConfig,
     explain,
     final_references,
     held_out_metrics,
     load_model,
-    read_identity,
 )
 from pipeline.artifacts import (
     ArtifactError,
     read_table,
-    reading,
     require,
     staged_folder,
     write_table,
 )
 from pipeline.backbone import Backbone
 from pipeline.cli import stage_main
-from pipeline.concepts import SPEC, TREATMENT_COLUMNS, label
+from pipeline.concepts import TREATMENT_COLUMNS
 from pipeline.config import Profile, read_profile
+from pipeline.explained import explanation_columns, flight_frame
 from pipeline.flights import GENERATED, Flight, FlightPool, Pilot, Sortie
+from pipeline.interventions import CaseJob, case_kit, draw_cases, fly_cases, score_cases, targets_of
 from pipeline.parallel import imap_jobs
-from pipeline.provenance import read_record, status, write_record
+from pipeline.provenance import status, write_record
 from pipeline.splits import X_COLUMNS, load_split
 from pipeline.tables import (
     CLOSED_LOOP_SCHEMA,
     EVAL_SCHEMA,
     EXPERT_RUN,
     FLIGHTS_SCHEMA,
+    INTERVENTIONS_SCHEMA,
     METRICS_SCHEMA,
-    POSITION_COLUMNS,
     RUNS_SCHEMA,
     RunKey,
-    episode_frame,
     latent_width,
 )
-from pipeline.wrapped import WrappedPolicy
+from pipeline.wrapped import WrappedPolicy, load_run
 
 __all__ = ["main"]
 
 Kept = dict[tuple[RunKey, int], Flight]
 """The flights to explain, by (run, flight seed)."""
-
-
-def load_run(data: Path, key: RunKey, path: str, backbone: Backbone) -> tuple[CCWNet, TrainConfig]:
-    """The run's model, checked to be that run's (its identity against runs.parquet and the
-    rollouts the stage was given) and to read the expert's latent; ArtifactError otherwise."""
-    file = data / path / "model.pt"
-    with reading(file, "ccwnet", "model file"):
-        try:
-            identity = read_identity(file)
-            model, cfg = load_model(file)
-        except ValueError as err:
-            raise ArtifactError(file, str(err).removeprefix(f"{file}: "), "ccwnet") from None
-    said = {k: identity.get(k) for k in ("head", "regime", "seed")}
-    if said != key._asdict():
-        raise ArtifactError(file, f"is the model of run {identity.get('run', '?')}, "
-                                  f"not {key.name} as runs.parquet says", "ccwnet")  # fmt: skip
-    rollouts = read_record(data, "rollouts")["outputs"]["rollouts.parquet"]
-    if identity.get("rollouts") != rollouts:
-        raise ArtifactError(file, "was trained on other rollouts than rollouts.parquet", "ccwnet")
-    if model.latent_dim != backbone.latent_dim:
-        raise ArtifactError(file, f"reads a latent of width {model.latent_dim}, the expert's is "
-                                  f"{backbone.latent_dim}", "ccwnet")  # fmt: skip
-    return model, cfg
 
 
 def run_keys(runs: pd.DataFrame) -> list[RunKey]:
@@ -125,34 +103,6 @@ def closed_loop(
             if key != EXPERT_RUN and key.seed in explained:
                 kept[(key, seed)] = flight
     return pd.DataFrame(rows)[CLOSED_LOOP_SCHEMA.names], kept
-
-
-def flight_frame(flight: Flight, lead_rule: str) -> pd.DataFrame:
-    """A flown flight's steps with their geometric labels, and the observations x_* (which
-    flights.parquet leaves out) for the estimates."""
-    steps = episode_frame(flight)
-    labels = label(steps, lead_rule)
-    out = steps[["step", "t_s", *POSITION_COLUMNS, "range_ft", "aspect_deg", "in_cone",
-                 *(f"a_{n}" for n in ACTION_NAMES), *X_COLUMNS]].copy()  # fmt: skip
-    out.insert(0, "flight_seed", np.int64(flight.summary["seed"]))
-    for col in ("pursuit_angle_deg", "flight_path_deg", *TREATMENT_COLUMNS):
-        out[col] = labels[col].to_numpy()
-    return out
-
-
-def explanation_columns(explained: Explanation) -> dict[str, np.ndarray]:
-    """An Explanation's per-step columns of flights.parquet."""
-    ex = {k: v.numpy() for k, v in explained._asdict().items() if k != "diagnostics"}
-    cols = {f"score_{p}": ex["scores"][:, i] for i, p in enumerate(SPEC.pair_names)}
-    for j, n in enumerate(SPEC.names):
-        cols[f"len_{n}"] = ex["lengths"][:, j]
-        for k, a in enumerate(ACTION_NAMES):
-            cols[f"da_{n}_{a}"] = ex["effects"][:, j, k]
-            cols[f"ie_{n}_{a}"] = ex["ie"][:, j, k]
-    for j, n in enumerate(SPEC.names):
-        cols[f"cos_{n}"] = np.where(ex["active"][:, j], ex["cos"][:, j], np.nan)
-    cols["phi_mu"] = ex["phi_mu"]
-    return {k: np.asarray(v, np.float64) for k, v in cols.items()}
 
 
 def _evaluate_run(
@@ -201,6 +151,45 @@ def offline(
     return pd.DataFrame(rows)[METRICS_SCHEMA.names], flights[FLIGHTS_SCHEMA.names]
 
 
+_CASES_PER_JOB = 25
+
+
+def interventions(
+    profile: Profile, data: Path, runs: pd.DataFrame, kept: Kept, flights: pd.DataFrame,
+    seeds: list[int],
+) -> pd.DataFrame:
+    """H5's cases flown for every explained run, scored (INTERVENTIONS_SCHEMA rows)."""
+    cfg, env = profile.evaluate, profile.env
+    if cfg.interventions == 0 or not kept:
+        return INTERVENTIONS_SCHEMA.empty()
+    window = round(cfg.intervention_window_s * env.agent_hz)
+    cases = draw_cases(seeds, cfg.interventions, window, env.max_steps, env.agent_hz,
+                       cfg.intervention_seed)  # fmt: skip
+    jobs, parts = [], []
+    for key, path in zip(run_keys(runs), runs["path"], strict=True):
+        mine = {s: kept[(key, s)] for s in seeds if (key, s) in kept}
+        if not mine:
+            continue
+        # A case needs the factual flight to last through its window to compare against it.
+        usable = [c for c in cases if c.flight_seed in mine
+                  and mine[c.flight_seed].summary["steps"] > c.step + window]  # fmt: skip
+        explained = flights[(flights["head"] == key.head) & (flights["regime"] == key.regime)
+                            & (flights["seed"] == key.seed)]  # fmt: skip
+        targets = targets_of(usable, explained)
+        prefixes = {s: f.trace["flown"] for s, f in mine.items()}
+        for i in range(0, len(usable), _CASES_PER_JOB):
+            chunk = slice(i, i + _CASES_PER_JOB)
+            jobs.append(CaseJob(data / path / "model.pt", data / "expert" / "policy.zip",
+                                profile.expert, profile.labels.lead_rule, window, usable[chunk],
+                                targets[chunk], prefixes))  # fmt: skip
+            parts.append((key, usable[chunk], mine, explained))
+    flown = imap_jobs(fly_cases, jobs, cfg.workers, "evaluate: H5 interventions", "job",
+                      make_state=case_kit, args=(data, env))  # fmt: skip
+    frames = [score_cases(key, chunk, out, mine, explained, window)
+              for (key, chunk, mine, explained), out in zip(parts, flown, strict=True)]  # fmt: skip
+    return pd.concat(frames, ignore_index=True)[INTERVENTIONS_SCHEMA.names]
+
+
 def resolve(profile: Profile, data: Path) -> tuple[Profile, list[int]]:
     """The profile as the earlier stages ran it (their task, seeds and lead rule; this stage's
     own settings), and the held-out flight seeds the expert stage flew."""
@@ -219,14 +208,25 @@ def run(profile: Profile, data: Path) -> None:
     resolved, seeds = resolve(profile, data)
     loop, kept = closed_loop(resolved, data, runs, seeds)
     metrics, flights = offline(data, runs, kept, seeds, resolved)
+    cases = interventions(resolved, data, runs, kept, flights, seeds)
     with staged_folder(data / "eval") as out:
         write_table(loop, out / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
         write_table(flights, out / "flights.parquet", FLIGHTS_SCHEMA)
+        write_table(cases, out / "interventions.parquet", INTERVENTIONS_SCHEMA)
         write_table(metrics, out / "metrics.parquet", METRICS_SCHEMA)
         write_record(profile, resolved, data, "evaluate", staged=out)
     print(f"evaluate: {len(metrics)} runs, {len(loop)} flights, {len(flights)} explained steps "
           f"-> {data / 'eval'}")  # fmt: skip
     print(in_cone_table(loop))
+    print(h5_table(cases))
+
+
+def h5_table(cases: pd.DataFrame) -> str:
+    if cases.empty:
+        return "H5: no intervention cases flown"
+    table = cases.groupby(["head", "regime"])[["cos_da", "cos_ie", "outcome_agrees"]].mean()
+    return "H5, mean over cases (action: cos(dy, -Da), cos(dy, -IE); outcome agrees):\n" + \
+        table.round(3).to_string()
 
 
 def in_cone_table(loop: pd.DataFrame) -> str:
@@ -238,6 +238,7 @@ def show(profile: Profile, data: Path) -> None:
     """Print how the finished stage's outputs were made and their closed-loop figures."""
     print(status(profile, data, "evaluate"))
     print(in_cone_table(read_table(data / "eval" / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)))
+    print(h5_table(read_table(data / "eval" / "interventions.parquet", INTERVENTIONS_SCHEMA)))
 
 
 def main(argv: list[str] | None = None) -> None:

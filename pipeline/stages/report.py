@@ -23,6 +23,7 @@ from pipeline.artifacts import read_table, require, staged_folder, write_table
 from pipeline.cli import StageError, stage_main
 from pipeline.concepts import JOINT_LABELS, SPEC, joint_name
 from pipeline.config import Profile, ReportConfig, read_profile
+from pipeline.explained import track_flight
 from pipeline.flights import GENERATED
 from pipeline.provenance import STAGES, stamp, status, write_record
 from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
@@ -31,6 +32,7 @@ from pipeline.tables import (
     CLOSED_LOOP_SCHEMA,
     EVAL_SCHEMA,
     FLIGHTS_SCHEMA,
+    INTERVENTIONS_SCHEMA,
     METRICS_SCHEMA,
     RUNS_SCHEMA,
     SUMMARY_SCHEMA,
@@ -61,6 +63,8 @@ class Inputs(NamedTuple):
     timings: pd.DataFrame
     evaluated: Profile
     """The profile as the evaluate stage ran it (eval/config.json): the task the flights flew."""
+    cases: pd.DataFrame
+    """H5's intervention cases (eval/interventions.parquet)."""
 
 
 def load_inputs(data: Path) -> Inputs:
@@ -82,6 +86,7 @@ def load_inputs(data: Path) -> Inputs:
         read_table(data / "label_balance.parquet", BALANCE_SCHEMA),
         pd.concat(timings, ignore_index=True) if timings else TIMING_SCHEMA.empty(),
         read_profile(data / "eval" / "config.json", "evaluate"),
+        read_table(data / "eval" / "interventions.parquet", INTERVENTIONS_SCHEMA),
     )
 
 
@@ -156,6 +161,26 @@ def explained_table(flights: pd.DataFrame, alpha: float) -> pd.DataFrame:
                 )
             )
     return pd.DataFrame(rows)
+
+
+H5_METRICS = (("cos_da", "cos(dy, -Δâ)", 3), ("sign_da", "sign agreement, Δâ", 3),
+              ("cos_ie", "cos(dy, -IE)", 3), ("outcome_agrees", "outcome agrees", 3))  # fmt: skip
+"""H5's metrics (eval/interventions.parquet columns), their labels and digits."""
+
+
+def h5_table(cases: pd.DataFrame, alpha: float) -> pd.DataFrame:
+    """Per head: baseline and causal means over cases, and causal - baseline paired by case
+    (the same flight, t0 and pair for both regimes of a run seed)."""
+    rows = []
+    for head, g in cases.groupby("head", sort=False):
+        for metric, _, _ in H5_METRICS:
+            for regime, r in g.groupby("regime", sort=False):
+                rows.append(_row("h5", head, regime, metric, mean_ci(r[metric].dropna(), alpha)))
+            wide = g.pivot(index=["seed", "case"], columns="regime", values=metric).dropna()
+            if {"baseline", "causal"} <= set(wide.columns):
+                rows.append(_row("h5", head, "delta", metric,
+                                 paired(wide["causal"], wide["baseline"], alpha)))  # fmt: skip
+    return pd.DataFrame(rows, columns=SUMMARY_SCHEMA.names)
 
 
 # ---------------------------------------------------------------- verdicts
@@ -246,7 +271,29 @@ def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> li
         cells.append(f"{head} LL {d_ll.mean:+.3f} ({_p(d_ll)}), CD {d_cd.mean:+.3f} ({_p(d_cd)})")
     lines.append(f"**H4** concept accuracies drop by at most {cfg.accuracy_tolerance} against "
                  f"the baseline: **{_overall(ok)}**. {'; '.join(cells)}.")  # fmt: skip
-    return lines
+    h5 = h5_verdict(summary, cfg)
+    return lines + ([h5] if h5 else [])
+
+
+def h5_verdict(summary: pd.DataFrame, cfg: ReportConfig) -> str:
+    """H5 (beyond the paper): the causal regime's explanations predict in-flight interventions
+    better than the baseline's, at the action level (cos(dy, -Da), paired by case); the
+    outcome level is reported beside it."""
+    part = summary[(summary["table"] == "h5") & (summary["row"] == "delta")]
+    heads = list(dict.fromkeys(part["head"]))
+    if not heads:
+        return ""
+    ok, up, cells = [], [], []
+    for head in heads:
+        d = _get(summary, "h5", head, "delta", "cos_da")
+        o = _get(summary, "h5", head, "delta", "outcome_agrees")
+        up.append(d.mean > 0)
+        ok.append(d.mean > 0 and d.tested and d.p < cfg.alpha)
+        cells.append(f"{head} Δcos {d.mean:+.3f} ({_p(d)}), Δoutcome {o.mean:+.3f} ({_p(o)})")
+    return (f"**H5** (beyond the paper) the causal regime's explanations predict what an "
+            f"intervention on a concept does in flight better than the baseline's (action: "
+            f"cos(dy, -Δâ_j) at t0; outcome: the flown consequence has the concept's sign): "
+            f"**{_overall(ok)}** at the action level. {'; '.join(cells)}.")  # fmt: skip
 
 
 # ---------------------------------------------------------------- markdown
@@ -325,6 +372,45 @@ def _md_explained(summary: pd.DataFrame) -> str:
     return _table(["head", "regime", "steps", "Acc-LL", "Acc-CD", "alignment", "φ_μ"], rows)
 
 
+def _md_h5(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
+    cases = inputs.cases
+    if cases.empty:
+        return []
+    ev = inputs.evaluated.evaluate
+    rows = []
+    for head in dict.fromkeys(cases["head"]):
+        for row in ("baseline", "causal", "delta"):
+            cells = []
+            for metric, _, digits in H5_METRICS:
+                est = _get(summary, "h5", head, row, metric)
+                cells.append(_cell(est, digits, signed=row == "delta")
+                             + (f" ({_p(est)})" if row == "delta" else ""))  # fmt: skip
+            n = _get(summary, "h5", head, row, "cos_da").n
+            rows.append([head, "Δ" if row == "delta" else row, str(n), *cells])
+    table = _table(["head", "regime", "cases", *(label for _, label, _ in H5_METRICS)], rows)
+    ended = int(cases["outcome_agrees"].isna().sum())
+    return [
+        "## H5: explanations tested in flight (beyond the paper)",
+        "",
+        f"{ev.interventions} cases (held-out flight, t0, concept pair), the same for every "
+        f"explained run: the flight is replayed to t0, then flown for "
+        f"{ev.intervention_window_s:g} s with the pair's concept vectors swapped for matched "
+        f"donors' of its other concept (the swap behind IE_j). dy is the change of the action "
+        f"at t0. The explanation predicts -Δâ_j for leaving the active concept j, the data "
+        f"-IE_j. The outcome agrees when the flown consequence at the window's end has the "
+        f"concept's sign against the factual flight: to Lead closes range, to Lag opens it, to "
+        f"Climb ends higher, to Dive lower. Mean ± {1 - inputs.evaluated.report.alpha:.0%} "
+        f"interval over cases; Δ = causal - baseline paired by case. "
+        f"{ended} what-ifs ended before their window did (no outcome). cos(dy, -IE) is near 1 "
+        f"by construction: flying the swap is the estimator's own hybrid, with fresh donors.",
+        "",
+        table,
+        "",
+        "![h5](h5.png)",
+        "",
+    ]
+
+
 def _md_context(inputs: Inputs) -> str:
     lines = ["Planner, teacher and expert on the held-out flights (expert/eval.parquet): "
              "generated lead plans on the held-out seeds, and the hand-written plans "
@@ -379,21 +465,15 @@ _FIGURES = {
     "phi_mu.png": "Interaction share φ_μ per head and regime",
     "track.png": "3-D track of both aircraft, the chase coloured by its active concepts",
     "timeline.png": "The same flight over time: geometry and cone, concept scores, alignment",
+    "h5.png": "H5: explanations against interventions flown in closed loop, per head and regime",
 }
 
 
 def _track_flight(inputs: Inputs, cfg: ReportConfig) -> int:
-    causal = inputs.flights[inputs.flights["regime"] == "causal"]
-    if cfg.track_flight >= 0:
-        if cfg.track_flight not in set(causal["flight_seed"]):
-            raise StageError(f"track_flight {cfg.track_flight} was not explained by evaluate")
-        return cfg.track_flight
-    # A typical flight that has violations to show: the median one by steps outside the cone
-    # among the flights with any (the worst is usually lost by every policy, the expert too).
-    outside = (~causal["in_cone"]).groupby(causal["flight_seed"]).sum().sort_values(kind="stable")
-    some = outside[outside > 0]
-    pool = some if len(some) else outside
-    return int(pool.index[(len(pool) - 1) // 2])
+    try:
+        return track_flight(inputs.flights, cfg.track_flight)
+    except ValueError as err:
+        raise StageError(f"track_flight: {err}") from None
 
 
 def _warmup_epochs(histories: pd.DataFrame) -> int:
@@ -413,6 +493,8 @@ def draw(inputs: Inputs, summary: pd.DataFrame, cfg: ReportConfig, out: Path) ->
     fig = figures.training(inputs.histories, panels, _warmup_epochs(inputs.histories))
     figures.save(fig, out / "training.png")
     figures.save(figures.phi_mu(inputs.metrics, alpha), out / "phi_mu.png")
+    if not inputs.cases.empty:
+        figures.save(figures.h5(inputs.cases, alpha), out / "h5.png")
     seed = _track_flight(inputs, cfg)
     shown = inputs.flights[
         (inputs.flights["regime"] == "causal") & (inputs.flights["flight_seed"] == seed)
@@ -438,7 +520,8 @@ def build(profile: Profile, data: Path) -> Path:
     alpha = profile.report.alpha
     summary = pd.concat([table3(inputs.metrics, alpha), table4(inputs.metrics, alpha),
                          closed_loop_table(inputs.loop, alpha),
-                         explained_table(inputs.flights, alpha)], ignore_index=True)  # fmt: skip
+                         explained_table(inputs.flights, alpha),
+                         h5_table(inputs.cases, alpha)], ignore_index=True)  # fmt: skip
     with staged_folder(data / "report") as out:
         seed = draw(inputs, summary, profile.report, out)
         write_table(summary, out / "summary.parquet", SUMMARY_SCHEMA)
@@ -518,6 +601,7 @@ def render(
         "",
         "![training](training.png)",
         "",
+        *_md_h5(summary, inputs),
         "## Context",
         "",
         _md_context(inputs),

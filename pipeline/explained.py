@@ -1,0 +1,60 @@
+"""Explained flights: a flight's steps with their labels and explanations (eval/flights.parquet
+rows), and which flight a report or a debrief shows by default."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from aircraft.trail_env import ACTION_NAMES
+from ccwnet import Explanation
+from pipeline.concepts import SPEC, TREATMENT_COLUMNS, label
+from pipeline.flights import Flight
+from pipeline.splits import X_COLUMNS
+from pipeline.tables import POSITION_COLUMNS, episode_frame
+
+__all__ = ["explanation_columns", "flight_frame", "track_flight"]
+
+
+def flight_frame(flight: Flight, lead_rule: str) -> pd.DataFrame:
+    """A flown flight's steps with their geometric labels, and the observations x_* (which
+    flights.parquet leaves out) for the estimates."""
+    steps = episode_frame(flight)
+    labels = label(steps, lead_rule)
+    out = steps[["step", "t_s", *POSITION_COLUMNS, "range_ft", "aspect_deg", "in_cone",
+                 *(f"a_{n}" for n in ACTION_NAMES), *X_COLUMNS]].copy()  # fmt: skip
+    out.insert(0, "flight_seed", np.int64(flight.summary["seed"]))
+    for col in ("pursuit_angle_deg", "flight_path_deg", *TREATMENT_COLUMNS):
+        out[col] = labels[col].to_numpy()
+    return out
+
+
+def explanation_columns(explained: Explanation) -> dict[str, np.ndarray]:
+    """An Explanation's per-step columns of flights.parquet."""
+    ex = {k: v.numpy() for k, v in explained._asdict().items() if k != "diagnostics"}
+    cols = {f"score_{p}": ex["scores"][:, i] for i, p in enumerate(SPEC.pair_names)}
+    for j, n in enumerate(SPEC.names):
+        cols[f"len_{n}"] = ex["lengths"][:, j]
+        for k, a in enumerate(ACTION_NAMES):
+            cols[f"da_{n}_{a}"] = ex["effects"][:, j, k]
+            cols[f"ie_{n}_{a}"] = ex["ie"][:, j, k]
+    for j, n in enumerate(SPEC.names):
+        cols[f"cos_{n}"] = np.where(ex["active"][:, j], ex["cos"][:, j], np.nan)
+    cols["phi_mu"] = ex["phi_mu"]
+    return {k: np.asarray(v, np.float64) for k, v in cols.items()}
+
+
+def track_flight(flights: pd.DataFrame, requested: int = -1) -> int:
+    """The explained flight a report or debrief shows: `requested` if >= 0 (ValueError if it
+    was not explained), else a typical flight with violations: the median one, by the causal
+    wrappers' steps outside the cone, of the explained flights that have any (the worst is
+    usually lost by every policy, the expert too)."""
+    causal = flights[flights["regime"] == "causal"]
+    if requested >= 0:
+        if requested not in set(causal["flight_seed"]):
+            raise ValueError(f"flight {requested} was not explained by evaluate")
+        return requested
+    outside = (~causal["in_cone"]).groupby(causal["flight_seed"]).sum().sort_values(kind="stable")
+    some = outside[outside > 0]
+    pool = some if len(some) else outside
+    return int(pool.index[(len(pool) - 1) // 2])

@@ -1,0 +1,285 @@
+"""The debrief: Tacview replays read back by a parser written by others, what-if flights, the
+pilot's words, and H5's cases scored on hand-built flights with known answers."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import make
+from pyacmi import Acmi
+
+from aircraft.trail_env import STATE_NAMES
+from pipeline.acmi import Event, Recording, escape
+from pipeline.artifacts import read_table
+from pipeline.concepts import SPEC, joint_name
+from pipeline.flights import Flight
+from pipeline.interventions import Case, draw_cases, score_cases
+from pipeline.stages.debrief import moments, narrate, stick_words
+from pipeline.tables import FLIGHTS_SCHEMA, WHATIF_SCHEMA, RunKey
+from pipeline.whatif import WhatIf, parse_whatifs
+
+M_PER_DEG = 111_320.0  # metres per degree of latitude, near enough for a 1 m check at 37 N
+
+
+# ------------------------------------------------------------------ ACMI
+def _hand_recording() -> Recording:
+    rec = Recording("2026-01-01T12:00:00Z", -117.0, 37.0, "two, ships")
+    rec.add_object("101", Name="F-16C", Type="Air+FixedWing", CallSign="Lead")
+    rec.add_object("1a2", Name="F-16C", Type="Air+FixedWing", CallSign="Chase, 2")
+    for k in range(3):
+        t = 0.1 * k
+        rec.frame(t, {"101": np.array([-117.001 + 1e-5 * k, 37.002, 4500.0 + k, 10.0, 2.0, 90.0]),
+                      "1a2": np.array([-117.003, 37.001 - 1e-5 * k, 4400.0, -5.0, 1.0, 359.5])},
+                  {"1a2": {"Score_Lead_Lag": 0.25 * k, "InCone": k != 1, "Active": "Lead-Dive"}},
+                  [Event("Message", "Lead, then Lag", "1a2")] if k == 1 else [])  # fmt: skip
+    return rec
+
+
+def test_a_recording_reads_back_with_pyacmi(tmp_path):
+    path = _hand_recording().write(tmp_path / "hand.acmi")
+    acmi = Acmi()
+    acmi.load_acmi(str(path))
+    assert acmi.file_type == "text/acmi/tacview" and acmi.file_version == 2.2
+    assert set(acmi.objects) == {"101", "1a2"} and acmi.timeframes == [0.0, 0.1, 0.2]
+    lead, chase = acmi.objects["101"], acmi.objects["1a2"]
+    assert lead.name == "F-16C" and chase.call_sign() == "Chase\\, 2"  # pyacmi keeps the escape
+    # Longitude first, then latitude, both absolute once the reference is added; metres.
+    assert lead.longitude(0.2) == pytest.approx(-117.001 + 2e-5, abs=1e-9)
+    assert lead.latitude(0.2) == pytest.approx(37.002, abs=1e-9)
+    assert lead.altitude(0.2) == pytest.approx(4502.0)
+    assert (chase.roll(0.0), chase.pitch(0.0), chase.yaw(0.0)) == (-5.0, 1.0, 359.5)
+    assert chase.get_value("Score_Lead_Lag", 0.2) == "0.5"
+    assert chase.get_value("InCone", 0.1) == "0"
+
+
+def test_text_is_escaped_and_frames_must_move_forward(tmp_path):
+    assert escape("range 900 ft, aspect 40") == "range 900 ft\\, aspect 40"
+    assert escape("two\nlines") == "two\\\nlines"
+    assert Event("Bookmark", "out, again").line() == "0,Event=Bookmark|out\\, again"
+    assert Event("Message", "hi", "102").line() == "0,Event=Message|102|hi"
+    text = _hand_recording().text()
+    assert text.splitlines()[:3] == ["FileType=text/acmi/tacview", "FileVersion=2.2",
+                                     "0,ReferenceTime=2026-01-01T12:00:00Z"]  # fmt: skip
+    assert "0,Event=Message|1a2|Lead\\, then Lag" in text
+    rec = _hand_recording()
+    with pytest.raises(ValueError, match="must increase"):
+        rec.frame(0.2, {})
+    with pytest.raises(ValueError):
+        rec.add_object("xyz")  # ids are hexadecimal
+
+
+# ------------------------------------------------------------------ words
+def test_what_ifs_parse_and_refuse_bad_input():
+    w = WhatIf.parse("Lag@40:10")
+    assert (w.concept, w.start_s, w.duration_s, w.end_s) == ("Lag", 40.0, 10.0, 50.0)
+    assert (w.pair, w.first, w.label) == (0, False, "Lag@40:10")
+    assert (WhatIf.parse("Climb@1.5:2").pair, WhatIf.parse("Climb@1.5:2").first) == (1, True)
+    assert parse_whatifs("Lag@40:10, Dive@70:5") == (w, WhatIf("Dive", 70.0, 5.0))
+    assert parse_whatifs("") == parse_whatifs("none") == ()
+    with pytest.raises(ValueError, match="no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"):
+        WhatIf.parse("Loop@1:2")
+    for bad in ("Lag", "Lag@40", "Lag@x:1", "Lag@-1:2", "Lag@3:0"):
+        with pytest.raises(ValueError):
+            WhatIf.parse(bad)
+    assert WhatIf("Dive", 110, 20).clipped(120.0) == WhatIf("Dive", 110, 10)
+    assert w.clipped(120.0) is w
+    with pytest.raises(ValueError, match="starts after the flight's end"):
+        WhatIf("Dive", 130, 5).clipped(120.0)
+    assert w.seed(10000) == WhatIf.parse("Lag@40:10").seed(10000) != w.seed(10001)
+
+
+def test_stick_words_say_what_the_local_effect_asks():
+    assert stick_words(np.array([0.2, -0.01])) == "pull harder"
+    assert stick_words(np.array([-0.1, 0.3])) == "roll right, ease off the pull"
+    assert stick_words(np.array([0.0, -0.05])) == "roll left"
+    assert stick_words(np.array([1e-5, -1e-5])) == "hardly moves the stick"
+
+
+def _steps(lead, climb, cone) -> pd.DataFrame:
+    n = len(lead)
+    frame = {"t_s": np.arange(n) / 10, "range_ft": np.full(n, 1000.0), "aspect_deg": np.full(n, 38.0),
+             "concept_lead": np.array(lead, bool), "concept_climb": np.array(climb, bool),
+             "in_cone": np.array(cone, bool), "score_Lead_Lag": np.full(n, 2.0),
+             "score_Climb_Dive": np.full(n, -1.0)}  # fmt: skip
+    for name in SPEC.names:
+        frame[f"da_{name}_pitch"], frame[f"da_{name}_roll"] = np.full(n, 0.1), np.full(n, -0.2)
+        frame[f"cos_{name}"] = np.full(n, 0.9)
+    return pd.DataFrame(frame)
+
+
+def test_moments_are_the_label_changes_and_the_cone_exits_and_returns():
+    steps = _steps([1, 1, 0, 0, 0, 1], [0, 0, 0, 1, 1, 1], [1, 1, 1, 0, 0, 1])
+    said = moments(steps)
+    assert [i for i, _ in said] == [0, 2, 3, 3, 5, 5]
+    assert said[1][1] == f"{joint_name(True, False)} → {joint_name(False, False)}"
+    assert said[3][1] == "cone violation: leaves the cone" and said[5][1] == "back inside the cone"
+    text = "\n".join(narrate(steps))
+    assert "**t = 0.2 s**, Lead-Dive → Lag-Dive: range 1000 ft, aspect 38.0°" in text
+    assert "**Lag** (the wrapper reads Lead, score +2.0): pushes the stick to roll left, pull " \
+           "harder" in text
+    assert "agrees (cos +0.90)" in text
+
+
+# ------------------------------------------------------------------ H5
+def test_cases_are_drawn_reproducibly_where_the_window_fits():
+    a = draw_cases([1, 2, 3], 50, window_steps=30, max_steps=200, hz=10, seed=4)
+    assert a == draw_cases([1, 2, 3], 50, window_steps=30, max_steps=200, hz=10, seed=4)
+    assert {c.flight_seed for c in a} <= {1, 2, 3} and {c.pair for c in a} == {0, 1}
+    assert all(10 <= c.step and c.step + 30 < 200 for c in a) and [c.case for c in a] == list(range(50))
+    with pytest.raises(ValueError, match="leaves no room"):
+        draw_cases([1], 5, window_steps=195, max_steps=200, hz=10, seed=0)
+
+
+def _flight(range_ft, alt_ft, y) -> Flight:
+    n = len(range_ft)
+    chase = np.zeros((n, len(STATE_NAMES)))
+    chase[:, STATE_NAMES.index("alt_ft")] = alt_ft
+    return Flight({}, {"t_s": np.arange(n) / 10, "range_ft": np.asarray(range_ft, float),
+                       "chase": chase, "y": np.asarray(y, np.float32)})  # fmt: skip
+
+
+def test_a_case_is_scored_against_its_explanation_and_the_factual_outcome():
+    # The factual flight: range 1000 ft and 15,000 ft throughout, action (0.1, 0) at t0 = step 2.
+    factual = {7: _flight([1000.0] * 6, [15000.0] * 6, [[0.1, 0.0]] * 6)}
+    explained = pd.DataFrame({"flight_seed": 7, "step": np.arange(6), "concept_lead": True,
+                              "concept_climb": False,
+                              **{f"{k}_{n}_{a}": 0.0 for k in ("da", "ie") for n in SPEC.names
+                                 for a in ("pitch", "roll")}})  # fmt: skip
+    # At t0 the chase is Lead: leaving it, the explanation says, pulls less (-Da = (-0.2, 0)).
+    explained.loc[2, ["da_Lead_pitch", "ie_Lead_pitch", "ie_Lead_roll"]] = [0.2, 0.3, -0.1]
+    case = Case(0, 7, 2, 0)
+    flown = {"case": 0, "y0": np.array([0.0, 0.05]), "range_end": 1040.0, "alt_end": 14990.0,
+             "steps": 4, "swapped": 3, "already": 1}  # the window: 3 steps, read at step 5
+    row = score_cases(RunKey("cbm", "causal", 0), [case], [flown], factual, explained, 3).iloc[0]
+    assert (row["from_concept"], row["to_concept"], row["expected"]) == ("Lead", "Lag", "range opens")
+    np.testing.assert_allclose([row["dy_pitch"], row["dy_roll"]], [-0.1, 0.05], atol=1e-7)
+    assert row["cos_da"] == pytest.approx(0.1 / math.hypot(-0.1, 0.05), abs=1e-6)
+    cos_ie = (0.03 + 0.005) / (math.hypot(0.1, 0.05) * math.hypot(0.3, 0.1))  # -IE = (-0.3, 0.1)
+    assert row["cos_ie"] == pytest.approx(cos_ie, abs=1e-6)
+    assert row["sign_ie"] == 1.0 and row["sign_da"] == 0.5  # -Da's roll is 0: no sign to agree
+    assert row["d_range_ft"] == pytest.approx(40.0) and row["outcome_agrees"] == 1.0
+    # The same swap to Climb from Dive ends 10 ft lower: it disagrees; an early end has no outcome.
+    climb = score_cases(RunKey("cbm", "causal", 0), [Case(1, 7, 2, 1)], [flown], factual,
+                        explained, 3).iloc[0]  # fmt: skip
+    assert (climb["to_concept"], climb["d_alt_ft"], climb["outcome_agrees"]) == ("Climb", -10.0, 0.0)
+    ended = score_cases(RunKey("cbm", "causal", 0), [case], [{**flown, "steps": 2}], factual,
+                        explained, 3).iloc[0]  # fmt: skip
+    assert math.isnan(ended["outcome_agrees"]) and math.isnan(ended["d_range_ft"])
+
+
+# ------------------------------------------------------------------ the stage
+@pytest.fixture(scope="module")
+def debriefed(project, smoke):
+    done = make(project, "debrief", "WHATIF=Lag@5:3,Dive@12:20")
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    folders = sorted((smoke / "debrief").glob("*/*"))
+    assert len(folders) == 1
+    return folders[0], done.stdout
+
+
+@pytest.mark.slow
+def test_the_replay_is_jsbsims_flight(debriefed, smoke):
+    import torch  # noqa: F401 - the wrapped policy's own
+
+    from aircraft.trail_env import TrailEnv
+    from pipeline.backbone import Backbone
+    from pipeline.config import read_profile
+    from pipeline.wrapped import WrappedPolicy
+
+    folder, _ = debriefed
+    run, seed = folder.parent.name, int(folder.name)
+    acmi = Acmi()
+    acmi.load_acmi(str(folder / "flight.acmi"))
+    flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
+    key = RunKey(*run.split("-")[:2], int(run.split("-s")[-1]))
+    mine = flights[(flights["head"] == key.head) & (flights["regime"] == key.regime)
+                   & (flights["seed"] == key.seed) & (flights["flight_seed"] == seed)]  # fmt: skip
+    times = np.array(acmi.timeframes)
+    assert len(times) == len(mine) and (np.diff(times) > 0).all()
+    assert {"101", "102", "201", "202"} <= set(acmi.objects)
+    # Fly it again here and read JSBSim's own properties at a few steps.
+    profile = read_profile(smoke / "eval" / "config.json", "evaluate")
+    policy = WrappedPolicy.load(Backbone.load(smoke / "expert" / "policy.zip", profile.expert),
+                                smoke / "ccwnet" / run / "model.pt")  # fmt: skip
+    env = TrailEnv(profile.env)
+    obs, _ = env.reset(seed=seed)
+    check = {0, 7, len(mine) // 2, len(mine) - 1}
+    for k in range(len(mine)):
+        if k in check:
+            for obj, f16 in (("101", env.lead), ("102", env.chase)):
+                fdm, o, t = f16.fdm, acmi.objects[obj], times[k]
+                lat = fdm["position/lat-geod-deg"]
+                assert abs(o.latitude(t) - lat) * M_PER_DEG < 1.0
+                assert abs(o.longitude(t) - fdm["position/long-gc-deg"]) * M_PER_DEG * \
+                    math.cos(math.radians(lat)) < 1.0
+                assert abs(o.altitude(t) - fdm["position/h-sl-meters"]) < 1.0
+                assert o.roll(t) == pytest.approx(fdm["attitude/phi-deg"], abs=0.01)
+                assert o.pitch(t) == pytest.approx(fdm["attitude/theta-deg"], abs=0.01)
+                assert o.yaw(t) == pytest.approx(fdm["attitude/psi-deg"] % 360, abs=0.01)
+        obs, _, terminated, truncated, _ = env.step(policy.head(policy.latent(obs[None]))[0])
+        if terminated or truncated:
+            break
+
+
+@pytest.mark.slow
+def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed, smoke):
+    folder, _ = debriefed
+    run, seed = folder.parent.name, int(folder.name)
+    flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
+    mine = flights[(flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str)
+                    == run) & (flights["flight_seed"] == seed)].sort_values("step")  # fmt: skip
+    joint = (mine["concept_lead"].astype(str) + mine["concept_climb"].astype(str)).to_numpy()
+    changes = np.flatnonzero(joint[1:] != joint[:-1]) + 1
+    cone = mine["in_cone"].to_numpy()
+    exits = np.flatnonzero(~cone[1:] & cone[:-1]) + 1
+    t_s = mine["t_s"].to_numpy()
+    now, said, marked = 0.0, [], []
+    for line in (folder / "flight.acmi").read_text().splitlines():
+        if line.startswith("#"):
+            now = float(line[1:])
+        elif line.startswith("0,Event=Message|102|") and "→" in line:
+            said.append(now)
+        elif line.startswith("0,Event=Bookmark|"):
+            marked.append(now)
+    np.testing.assert_allclose(said, t_s[changes], atol=1e-9)
+    np.testing.assert_allclose(marked, t_s[exits], atol=1e-9)
+    text = (folder / "debrief.md").read_text()
+    assert text.count("→") == len(changes) and "![track](track.png)" in text
+    assert "## What if" in text and "Dive@12:20 (to Dive@12:8)" in text
+
+
+@pytest.mark.slow
+def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed, smoke):
+    folder, out = debriefed
+    run, seed = folder.parent.name, int(folder.name)
+    assert "clipped" in out
+    whatifs = read_table(folder / "whatif.parquet", WHATIF_SCHEMA)
+    assert list(dict.fromkeys(whatifs["whatif"])) == ["Lag@5:3", "Dive@12:8"]
+    flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
+    mine = flights[(flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str)
+                    == run) & (flights["flight_seed"] == seed)].set_index("step")  # fmt: skip
+    cols = ["chase_pos_n", "chase_pos_e", "chase_pos_d", "a_pitch", "a_roll"]
+    for label, g in whatifs.groupby("whatif"):
+        start = round(WhatIf.parse(label).start_s * 10)
+        g = g.set_index("step")
+        before = g.index[g.index <= start]  # the state at t0 is the factual one too
+        pd.testing.assert_frame_equal(g.loc[before, cols[:3]], mine.loc[before, cols[:3]])
+        pd.testing.assert_frame_equal(g.loc[before[:-1], cols[3:]], mine.loc[before[:-1], cols[3:]])
+    png = folder / "whatif.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("args", "expected"), [
+    (("RUN=cbm-causal-s9",), "no explained run 'cbm-causal-s9'; the explained runs are cbm-"),
+    (("FLIGHT=4",), "no explained flight 4; the flights are 10000"),
+    (("WHATIF=Loop@1:2",), "no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"),
+    (("WHATIF=Lag@50:2",), "starts after the flight's end (20 s)"),
+])  # fmt: skip
+def test_bad_debrief_requests_are_one_line_errors(project, smoke, args, expected):
+    done = make(project, "debrief", *args)
+    assert done.returncode != 0
+    lines = [x for x in done.stderr.splitlines() if x.startswith("debrief: error: ")]
+    assert len(lines) == 1 and expected in lines[0], done.stderr[-800:]
+    assert "Traceback" not in done.stderr
