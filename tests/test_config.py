@@ -42,16 +42,17 @@ def test_every_table_column_is_documented_in_data_readme():
         CLOSED_LOOP_SCHEMA,
         EVAL_SCHEMA,
         FLIGHTS_SCHEMA,
+        INTERVENTIONS_SCHEMA,
         LABEL_SCHEMA,
         METRICS_SCHEMA,
         RUNS_SCHEMA,
         SUMMARY_SCHEMA,
         TIMING_SCHEMA,
         TRAINING_SCHEMA,
+        WHATIF_SCHEMA,
         history_schema,
         rollout_schema,
     )
-    from pipeline.tables import INTERVENTIONS_SCHEMA, WHATIF_SCHEMA
 
     text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
     documented = set(re.findall(r"`([A-Za-z0-9_<>]+)`", text))

@@ -126,7 +126,7 @@ def test_cases_are_drawn_reproducibly_where_the_window_fits():
     a = draw_cases([1, 2, 3], 50, window_steps=30, max_steps=200, hz=10, seed=4)
     assert a == draw_cases([1, 2, 3], 50, window_steps=30, max_steps=200, hz=10, seed=4)
     assert {c.flight_seed for c in a} <= {1, 2, 3} and {c.pair for c in a} == {0, 1}
-    assert all(10 <= c.step and c.step + 30 < 200 for c in a) and [c.case for c in a] == list(range(50))
+    assert all(c.step >= 10 and c.step + 30 < 200 for c in a) and [c.case for c in a] == list(range(50))
     with pytest.raises(ValueError, match="leaves no room"):
         draw_cases([1], 5, window_steps=195, max_steps=200, hz=10, seed=0)
 
