@@ -73,7 +73,7 @@ all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels ->
 $(DATA)/provenance/%.json: | $(VENV)/.installed
 	$(PY) -m pipeline.provenance --profile $(PROFILE) --data $(DATA) --stage $*
 
-expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the teacher, then PPO
+expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the lookahead planner, then PPO-Lagrangian
 $(EXPERT): $(call STAMP,expert) | $(VENV)/.installed
 	$(call STAGE,expert)
 
@@ -89,11 +89,11 @@ ccwnet: $(CCWNET) ## Train CCW-Net: every head x regime (baseline, causal) x see
 $(CCWNET): $(ROLLOUTS) $(LABELS) $(call STAMP,ccwnet) | $(VENV)/.installed
 	$(call STAGE,ccwnet)
 
-evaluate: $(EVALUATE) ## Test metrics of every run; closed-loop flights against the expert, explained
+evaluate: $(EVALUATE) ## Test metrics of every run; closed-loop flights against the expert, explained; H5 interventions
 $(EVALUATE): $(CCWNET) $(EXPERT) $(LABELS) $(call STAMP,evaluate) | $(VENV)/.installed
 	$(call STAGE,evaluate)
 
-report: $(REPORT) ## REPORT.md and figures from the parquet files alone (tables 3-4, closed loop, H1-H4)
+report: $(REPORT) ## REPORT.md and figures from the parquet files alone (tables 3-4, closed loop, H1-H5)
 $(REPORT): $(EVALUATE) $(call STAMP,report) | $(VENV)/.installed
 	$(call STAGE,report)
 
