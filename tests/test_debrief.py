@@ -93,7 +93,7 @@ def test_stick_words_say_what_the_local_effect_asks():
     assert stick_words(np.array([0.2, -0.01])) == "pull harder"
     assert stick_words(np.array([-0.1, 0.3])) == "roll right, ease off the pull"
     assert stick_words(np.array([0.0, -0.05])) == "roll left"
-    assert stick_words(np.array([1e-5, -1e-5])) == "hardly moves the stick"
+    assert stick_words(np.array([1e-5, -1e-5])) == ""
 
 
 def _steps(lead, climb, cone) -> pd.DataFrame:

@@ -63,7 +63,7 @@ def stick_words(da: np.ndarray, floor: float = 1e-3) -> str:
             words.append("pull harder" if da[k] > 0 else "ease off the pull")
         else:
             words.append("roll right" if da[k] > 0 else "roll left")
-    return ", ".join(words) or "hardly moves the stick"
+    return ", ".join(words)
 
 
 def _agreement(cos: float) -> str:
@@ -84,9 +84,10 @@ def _concept_line(row: pd.Series, name: str) -> str:
     believes = pair.split("_")[0 if score > 0 else 1]
     da = np.array([row[f"da_{name}_{a}"] for a in ACTION_NAMES])
     held = "holds it too" if believes == name else f"reads {believes}"
-    return (f"**{name}** (the wrapper {held}, score {score:+.1f}): pushes the stick to "
-            f"{stick_words(da)} (Δâ pitch {da[0]:+.3f}, roll {da[1]:+.3f}); "
-            f"{_agreement(row[f'cos_{name}'])}")  # fmt: skip
+    words = stick_words(da)
+    does = f"pushes the stick to {words}" if words else "barely moves the stick"
+    return (f"**{name}** (the wrapper {held}, score {score:+.1f}): {does} (Δâ pitch "
+            f"{da[0]:+.3f}, roll {da[1]:+.3f}); {_agreement(row[f'cos_{name}'])}")  # fmt: skip
 
 
 def moments(steps: pd.DataFrame) -> list[tuple[int, str]]:
@@ -188,6 +189,8 @@ def _changes(factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapped: tu
                 f"{-(g['chase_pos_d'].iloc[k1] - g['chase_pos_d'].iloc[k0]):+.0f}"]  # fmt: skip
 
     note = f"{swapped[0]} steps swapped, {swapped[1]} of them already {whatif.concept}"
+    if swapped[1] == swapped[0]:
+        note += ": the flight flew it anyway, so the swap only redraws it"
     return [f"| {whatif.label} | as flown | " + " | ".join(cells(factual)) + " | |",
             f"| {whatif.label} | what-if | " + " | ".join(cells(f)) + f" | {note} |"]
 

@@ -401,8 +401,9 @@ def _md_h5(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
         f"concept's sign against the factual flight: to Lead closes range, to Lag opens it, to "
         f"Climb ends higher, to Dive lower. Mean ± {1 - inputs.evaluated.report.alpha:.0%} "
         f"interval over cases; Δ = causal - baseline paired by case. "
-        f"{ended} what-ifs ended before their window did (no outcome). cos(dy, -IE) is near 1 "
-        f"by construction: flying the swap is the estimator's own hybrid, with fresh donors.",
+        f"{ended} what-ifs ended before their window did (no outcome). cos(dy, -IE) compares two "
+        f"independent Monte Carlo draws of the same swap (the flown one and the explanation's, "
+        f"S donors each): it is the estimate's own noise, not a test of the explanation.",
         "",
         table,
         "",
