@@ -10,7 +10,7 @@ commas escaped (`\\,`) and line breaks continued with a trailing backslash, as t
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -79,7 +79,7 @@ class Recording:
         t_s: float,
         poses: Mapping[str, np.ndarray],
         properties: Mapping[str, Mapping[str, object]] | None = None,
-        events: list[Event] = (),
+        events: Sequence[Event] = (),
     ) -> None:
         """One instant: per object id its (lon, lat, alt_m, roll, pitch, yaw) and properties."""
         if not t_s > self._last_t:

@@ -2,6 +2,10 @@
 pilot's words, and H5's cases scored on hand-built flights with known answers."""
 
 import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -19,6 +23,7 @@ from pipeline.stages.debrief import moments, narrate, stick_words
 from pipeline.tables import FLIGHTS_SCHEMA, WHATIF_SCHEMA, RunKey
 from pipeline.whatif import WhatIf, parse_whatifs
 
+ROOT = Path(__file__).parents[1]
 M_PER_DEG = 111_320.0  # metres per degree of latitude, near enough for a 1 m check at 37 N
 
 
@@ -170,16 +175,30 @@ def test_a_case_is_scored_against_its_explanation_and_the_factual_outcome():
 
 # ------------------------------------------------------------------ the stage
 @pytest.fixture(scope="module")
-def debriefed(project, smoke):
-    done = make(project, "debrief", "WHATIF=Lag@5:3,Dive@12:20")
+def debriefed(smoke, tmp_path_factory):
+    """A debrief with two what-ifs, in a copy of the smoke data (the shared one stays as
+    `make all` left it)."""
+    data = tmp_path_factory.mktemp("debrief") / "smoke"
+    shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("debrief"))
+    cmd = [sys.executable, "-m", "pipeline.stages", "debrief", "--profile", "smoke", "--data",
+           str(data), "--whatif", "Lag@5:3,Dive@12:20"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    folders = sorted((smoke / "debrief").glob("*/*"))
+    folders = sorted((data / "debrief").glob("*/*"))
     assert len(folders) == 1
     return folders[0], done.stdout
 
 
 @pytest.mark.slow
-def test_the_replay_is_jsbsims_flight(debriefed, smoke):
+def test_make_debrief_runs_the_stage_with_the_asked_run_flight_and_what_ifs(project):
+    plan = make(project, "-n", "debrief", "RUN=cbm-causal-s0", "FLIGHT=10000",
+                "WHATIF=Lag@5:3,Dive@12:20").stdout  # fmt: skip
+    assert ("-m pipeline.stages debrief --profile smoke --data data/smoke --run 'cbm-causal-s0' "
+            "--flight '10000' --whatif 'Lag@5:3,Dive@12:20'") in plan
+
+
+@pytest.mark.slow
+def test_the_replay_is_jsbsims_flight(debriefed):
     import torch  # noqa: F401 - the wrapped policy's own
 
     from aircraft.trail_env import TrailEnv
@@ -188,6 +207,7 @@ def test_the_replay_is_jsbsims_flight(debriefed, smoke):
     from pipeline.wrapped import WrappedPolicy
 
     folder, _ = debriefed
+    smoke = folder.parents[2]
     run, seed = folder.parent.name, int(folder.name)
     acmi = Acmi()
     acmi.load_acmi(str(folder / "flight.acmi"))
@@ -223,8 +243,9 @@ def test_the_replay_is_jsbsims_flight(debriefed, smoke):
 
 
 @pytest.mark.slow
-def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed, smoke):
+def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed):
     folder, _ = debriefed
+    smoke = folder.parents[2]
     run, seed = folder.parent.name, int(folder.name)
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
     mine = flights[(flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str)
@@ -250,8 +271,9 @@ def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed, smok
 
 
 @pytest.mark.slow
-def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed, smoke):
+def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed):
     folder, out = debriefed
+    smoke = folder.parents[2]
     run, seed = folder.parent.name, int(folder.name)
     assert "clipped" in out
     whatifs = read_table(folder / "whatif.parquet", WHATIF_SCHEMA)

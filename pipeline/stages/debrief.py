@@ -216,7 +216,10 @@ def _resolve_flight(mine: pd.DataFrame, flights: pd.DataFrame, requested: int, r
     return seed
 
 
-def run(profile: Profile, data: Path, run_name: str, flight_seed: int, whatif_text) -> Path:
+def run(
+    profile: Profile, data: Path, run_name: str, flight_seed: int, whatif_text: str | tuple[str, ...]
+) -> Path:
+    """Debrief one explained flight of one run, with its what-ifs; returns its folder."""
     check_upstream(profile, data, "report")  # the debrief reads what the report reads
     runs = read_table(data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
     flights = read_table(data / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
