@@ -225,8 +225,12 @@ class CCWNetConfig:
     """lambda_align of the causal regime (the baseline has 0)."""
     workers: int = 2
     """Runs trained side by side (processes, one torch thread each)."""
-    train: TrainConfig = field(default_factory=TrainConfig)
-    """Settings shared by every run (its head, seed and lambda_align are set per run)."""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(samples=32))
+    """Settings shared by every run (its head, seed and lambda_align are set per run). S = 32
+    Monte Carlo draws per interventional estimate, not the paper's 8: measured on the default
+    profile, two independent estimates of the same IE agree to a cosine of 0.81-0.84 with 8
+    draws and 0.93-0.95 with 32, and test alignment rises by 0.04-0.08 per head (see
+    docs/definitions.md)."""
 
     @property
     def regimes(self) -> dict[str, float]:
@@ -344,7 +348,8 @@ _SMOKE = Profile(
     evaluate=EvaluateConfig(interventions=8, intervention_window_s=2.0),
     ccwnet=CCWNetConfig(
         seeds=(0,),
-        train=TrainConfig(concept_dim=4, hidden=(16,), epochs=3, warmup_epochs=1, batch_size=128),
+        train=TrainConfig(concept_dim=4, hidden=(16,), epochs=3, warmup_epochs=1, batch_size=128,
+                          samples=32),
     ),
 )
 _DEFAULT = Profile(name="default")
@@ -354,7 +359,8 @@ _PAPER = Profile(
     rollouts=RolloutConfig(samples=500_000),
     ccwnet=CCWNetConfig(
         seeds=(0, 1, 2, 3, 4),
-        train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4),
+        train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4,
+                          samples=32),
     ),
 )
 PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}
