@@ -5,15 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import torch
 
 from aircraft.trail_env import ACTION_NAMES
-from ccwnet import Explanation
+from ccwnet import CCWNet, Dataset, Explanation, References, TrainConfig, explain
 from pipeline.concepts import SPEC, TREATMENT_COLUMNS, label
 from pipeline.flights import Flight
 from pipeline.splits import X_COLUMNS
 from pipeline.tables import POSITION_COLUMNS, episode_frame
 
-__all__ = ["explanation_columns", "flight_frame", "track_flight"]
+__all__ = ["explain_frame", "explanation_columns", "flight_frame", "track_flight"]
 
 
 def flight_frame(flight: Flight, lead_rule: str) -> pd.DataFrame:
@@ -42,6 +43,18 @@ def explanation_columns(explained: Explanation) -> dict[str, np.ndarray]:
         cols[f"cos_{n}"] = np.where(ex["active"][:, j], ex["cos"][:, j], np.nan)
     cols["phi_mu"] = ex["phi_mu"]
     return {k: np.asarray(v, np.float64) for k, v in cols.items()}
+
+
+def explain_frame(
+    model: CCWNet, cfg: TrainConfig, frame: pd.DataFrame, z: np.ndarray, references: References
+) -> pd.DataFrame:
+    """`flight_frame` rows (with their latents z) and their explanation columns, IE matched
+    against references with draws seeded by the run's seed."""
+    steps = Dataset.from_numpy(z, frame[list(X_COLUMNS)].to_numpy(),
+                               frame[list(TREATMENT_COLUMNS)].to_numpy(),
+                               frame[[f"a_{n}" for n in ACTION_NAMES]].to_numpy())  # fmt: skip
+    explained = explain(model, steps, cfg, references, torch.Generator().manual_seed(cfg.seed))
+    return frame.assign(**explanation_columns(explained))
 
 
 def track_flight(flights: pd.DataFrame, requested: int = -1) -> int:

@@ -288,6 +288,10 @@ def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed):
         before = g.index[g.index <= start]  # the state at t0 is the factual one too
         pd.testing.assert_frame_equal(g.loc[before, cols[:3]], mine.loc[before, cols[:3]])
         pd.testing.assert_frame_equal(g.loc[before[:-1], cols[3:]], mine.loc[before[:-1], cols[3:]])
+        # Inside the window the swap flies other actions than the wrapper did (even where the
+        # concept was already active, the donors' concept vectors are not the chase's own).
+        window = g.index[(g.index >= start) & (g.index < start + 10) & g.index.isin(mine.index)]
+        assert not np.allclose(g.loc[window, cols[3:]], mine.loc[window, cols[3:]])
     png = folder / "whatif.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -305,3 +309,61 @@ def test_bad_debrief_requests_are_one_line_errors(project, smoke, args, expected
     lines = [x for x in done.stderr.splitlines() if x.startswith("debrief: error: ")]
     assert len(lines) == 1 and expected in lines[0], done.stderr[-800:]
     assert "Traceback" not in done.stderr
+
+
+@pytest.mark.slow
+def test_h5_cases_are_the_same_for_every_run_and_agree_with_the_explained_flights(smoke):
+    from aircraft.teacher import Teacher
+    from aircraft.trail_env import TrailEnv
+    from ccwnet import final_references
+    from pipeline.backbone import Backbone
+    from pipeline.config import read_profile
+    from pipeline.flights import Sortie, fly
+    from pipeline.splits import load_split
+    from pipeline.tables import INTERVENTIONS_SCHEMA
+    from pipeline.whatif import InterveningPilot
+    from pipeline.wrapped import WrappedPolicy
+
+    cases = read_table(smoke / "eval" / "interventions.parquet", INTERVENTIONS_SCHEMA)
+    flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
+    profile = read_profile(smoke / "eval" / "config.json", "evaluate")
+    runs = cases.groupby(["head", "regime", "seed"])
+    assert runs.ngroups == flights.groupby(["head", "regime", "seed"]).ngroups
+    ev, hz = profile.evaluate, profile.env.agent_hz
+    window = round(ev.intervention_window_s * hz)
+    drawn = draw_cases(sorted(flights["flight_seed"].unique()), ev.interventions, window,
+                       profile.env.max_steps, hz, ev.intervention_seed)  # fmt: skip
+    for (head, regime, seed), g in runs:
+        mine = flights[(flights["head"] == head) & (flights["regime"] == regime)
+                       & (flights["seed"] == seed)]  # fmt: skip
+        lasts = mine.groupby("flight_seed")["step"].max()
+        # Every drawn case whose factual flight lasts through its window, and no other.
+        expect = {(c.case, c.flight_seed, c.step, SPEC.pair_names[c.pair]) for c in drawn
+                  if lasts[c.flight_seed] >= c.step + window}  # fmt: skip
+        assert set(g[["case", "flight_seed", "step", "pair"]].itertuples(index=False, name=None)) == expect
+    at = flights.set_index(["head", "regime", "seed", "flight_seed", "step"])
+    for row in cases.itertuples():
+        step = at.loc[(row.head, row.regime, row.seed, row.flight_seed, row.step)]
+        pair = SPEC.pair_names.index(row.pair)
+        active = SPEC.names[2 * pair + (0 if step[("concept_lead", "concept_climb")[pair]] else 1)]
+        assert row.from_concept == active and row.to_concept != active
+        assert row.pred_da_pitch == -step[f"da_{active}_pitch"]
+        assert row.pred_ie_roll == -step[f"ie_{active}_roll"]
+    # One case flown again here, from reset rather than from the replayed prefix.
+    row = cases.iloc[0]
+    run = f"{row['head']}-{row['regime']}-s{row['seed']}"
+    policy = WrappedPolicy.load(Backbone.load(smoke / "expert" / "policy.zip", profile.expert),
+                                smoke / "ccwnet" / run / "model.pt")  # fmt: skip
+    references = final_references(policy.model, policy.config, load_split(smoke)["train"])
+    whatif = WhatIf(row["to_concept"], row["step"] / hz, profile.evaluate.intervention_window_s)
+    pilot = InterveningPilot(policy, references, whatif, profile.labels.lead_rule,
+                             policy.config.samples, whatif.seed(int(row["flight_seed"])))  # fmt: skip
+    env, coach = TrailEnv(profile.env), Teacher(profile.env)
+    cf = fly(env, coach, Sortie(seed=int(row["flight_seed"]), backbone=pilot))
+    factual = fly(env, coach, Sortie(seed=int(row["flight_seed"]), backbone=policy))
+    k = int(row["step"])
+    np.testing.assert_allclose(cf.trace["y"][k] - factual.trace["y"][k],
+                               [row["dy_pitch"], row["dy_roll"]], atol=1e-6)  # fmt: skip
+    end = k + round(profile.evaluate.intervention_window_s * hz)
+    assert cf.trace["range_ft"][end] - factual.trace["range_ft"][end] == \
+        pytest.approx(row["d_range_ft"], abs=1e-6)

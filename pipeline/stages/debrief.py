@@ -25,11 +25,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 
 from aircraft.teacher import Teacher
 from aircraft.trail_env import ACTION_NAMES, TrailEnv
-from ccwnet import Dataset, explain, final_references
+from ccwnet import final_references
 from pipeline import figures
 from pipeline.acmi import Event, Recording
 from pipeline.artifacts import read_table, staged_folder, write_table
@@ -37,10 +36,10 @@ from pipeline.backbone import Backbone
 from pipeline.cli import StageError, parse_stage_args, run_stage
 from pipeline.concepts import SPEC, TREATMENT_COLUMNS, joint_name
 from pipeline.config import Profile, read_profile
-from pipeline.explained import explanation_columns, flight_frame, track_flight
+from pipeline.explained import explain_frame, flight_frame, track_flight
 from pipeline.flights import Flight, Sortie, fly
 from pipeline.provenance import check_upstream
-from pipeline.splits import X_COLUMNS, load_split
+from pipeline.splits import load_split
 from pipeline.tables import FLIGHTS_SCHEMA, POSITION_COLUMNS, RUNS_SCHEMA, WHATIF_SCHEMA, RunKey
 from pipeline.whatif import InterveningPilot, WhatIf, parse_whatifs
 from pipeline.wrapped import WrappedPolicy, load_run
@@ -90,11 +89,16 @@ def _concept_line(row: pd.Series, name: str) -> str:
             f"{da[0]:+.3f}, roll {da[1]:+.3f}); {_agreement(row[f'cos_{name}'])}")  # fmt: skip
 
 
+def _joints(steps: pd.DataFrame) -> list[str]:
+    """Each step's joint concept label, e.g. Lag-Dive."""
+    return [joint_name(bool(a), bool(b)) for a, b in
+            zip(steps["concept_lead"], steps["concept_climb"], strict=True)]  # fmt: skip
+
+
 def moments(steps: pd.DataFrame) -> list[tuple[int, str]]:
     """(row index, what happened) at each change of the active concepts and each exit from or
     return to the cone, in time order; the first step opens the flight."""
-    joint = [joint_name(bool(a), bool(b)) for a, b in
-             zip(steps["concept_lead"], steps["concept_climb"], strict=True)]  # fmt: skip
+    joint = _joints(steps)
     cone = steps["in_cone"].to_numpy()
     out = [(0, f"Start: {joint[0]}, {'inside' if cone[0] else 'outside'} the cone")]
     for i in range(1, len(steps)):
@@ -112,12 +116,10 @@ def narrate(steps: pd.DataFrame) -> list[str]:
         row = steps.iloc[i]
         head = f"- **t = {row['t_s']:.1f} s**, {what}: range {row['range_ft']:.0f} ft, aspect " \
                f"{row['aspect_deg']:.1f}°"
-        if i == last:  # a second event at the same step: the concepts are already told
-            lines.append(head + ".")
-            continue
-        last = i
         lines.append(head + ".")
-        lines += [f"  - {_concept_line(row, n)}" for n in active_names(row)]
+        if i != last:  # a second moment at the same step: its concepts are already told
+            lines += [f"  - {_concept_line(row, n)}" for n in active_names(row)]
+        last = i
     return lines
 
 
@@ -139,8 +141,7 @@ def _recording(cfg_time: str, flight: Flight, steps: pd.DataFrame, run: str,
     said: dict[int, list[str]] = {}
     for i, what in moments(steps):
         said.setdefault(i, []).append(what)
-    joint = [joint_name(bool(a), bool(b)) for a, b in
-             zip(steps["concept_lead"], steps["concept_climb"], strict=True)]  # fmt: skip
+    joint = _joints(steps)
     for i in range(len(steps)):
         row = steps.iloc[i]
         props = {"InCone": bool(row["in_cone"]), "Active": joint[i],
@@ -167,15 +168,9 @@ def _recording(cfg_time: str, flight: Flight, steps: pd.DataFrame, run: str,
 # ------------------------------------------------------------------ what-ifs
 def _whatif_frame(flight: Flight, whatif: WhatIf, policy: WrappedPolicy, references, rule: str,
                   key: RunKey) -> pd.DataFrame:  # fmt: skip
-    frame = flight_frame(flight, rule)
-    steps = Dataset.from_numpy(flight.trace["z"], frame[list(X_COLUMNS)].to_numpy(),
-                               frame[list(TREATMENT_COLUMNS)].to_numpy(),
-                               frame[[f"a_{n}" for n in ACTION_NAMES]].to_numpy())  # fmt: skip
-    cfg = policy.config
-    explained = explain(policy.model, steps, cfg, references,
-                        torch.Generator().manual_seed(cfg.seed))  # fmt: skip
-    frame = frame.assign(**explanation_columns(explained), **key._asdict(), whatif=whatif.label)
-    return frame[WHATIF_SCHEMA.names]
+    frame = explain_frame(policy.model, policy.config, flight_frame(flight, rule),
+                          flight.trace["z"], references)  # fmt: skip
+    return frame.assign(**key._asdict(), whatif=whatif.label)[WHATIF_SCHEMA.names]
 
 
 def _changes(factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapped: tuple[int, int],

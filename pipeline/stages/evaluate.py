@@ -29,10 +29,8 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from aircraft.trail_env import ACTION_NAMES
 from ccwnet import (
     Dataset,
-    explain,
     final_references,
     held_out_metrics,
     load_model,
@@ -46,14 +44,13 @@ from pipeline.artifacts import (
 )
 from pipeline.backbone import Backbone
 from pipeline.cli import stage_main
-from pipeline.concepts import TREATMENT_COLUMNS
 from pipeline.config import Profile, read_profile
-from pipeline.explained import explanation_columns, flight_frame
+from pipeline.explained import explain_frame, flight_frame
 from pipeline.flights import GENERATED, Flight, FlightPool, Pilot, Sortie
 from pipeline.interventions import CaseJob, case_kit, draw_cases, fly_cases, score_cases, targets_of
 from pipeline.parallel import imap_jobs
 from pipeline.provenance import status, write_record
-from pipeline.splits import X_COLUMNS, load_split
+from pipeline.splits import load_split
 from pipeline.tables import (
     CLOSED_LOOP_SCHEMA,
     EVAL_SCHEMA,
@@ -119,11 +116,7 @@ def _evaluate_run(
     metrics = held_out_metrics(model, cfg, splits["train"], splits["test"], references)
     if frame is None:
         return metrics, None
-    steps = Dataset.from_numpy(z, frame[list(X_COLUMNS)].to_numpy(),
-                               frame[list(TREATMENT_COLUMNS)].to_numpy(),
-                               frame[[f"a_{n}" for n in ACTION_NAMES]].to_numpy())  # fmt: skip
-    explained = explain(model, steps, cfg, references, torch.Generator().manual_seed(cfg.seed))
-    return metrics, frame.assign(**explanation_columns(explained))
+    return metrics, explain_frame(model, cfg, frame, z, references)
 
 
 def offline(
