@@ -11,8 +11,9 @@ from aircraft.trail_env import ACTION_NAMES
 from ccwnet import CCWNet, Dataset, Explanation, References, TrainConfig, explain
 from pipeline.concepts import SPEC, TREATMENT_COLUMNS, label
 from pipeline.flights import Flight
+from pipeline.run_tables import POSITION_COLUMNS
 from pipeline.splits import X_COLUMNS
-from pipeline.tables import POSITION_COLUMNS, episode_frame
+from pipeline.tables import episode_frame
 
 __all__ = ["explain_frame", "explanation_columns", "flight_frame", "track_flight"]
 

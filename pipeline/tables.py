@@ -1,7 +1,10 @@
-"""Every table the stages hand to each other: its schema, its reader and its row builders.
+"""The tables of the expert, the rollouts and the labels, and what every table shares.
 
-In the order of data/README.md, which documents each column. Schemas know the Make target that
-writes their table, so that a bad or missing file names the command that remakes it.
+Schemas, readers and row builders in the order of data/README.md, which documents each column;
+the tables of CCW-Net's runs and what is made from them are in `pipeline.run_tables`, so that
+these stages do not depend on the wrapper's code. Schemas
+know the Make target that writes their table, so that a bad or missing file names the command
+that remakes it.
 """
 
 from __future__ import annotations
@@ -21,33 +24,21 @@ from aircraft.trail_env import (
     SAFETY_NAMES,
     STATE_NAMES,
 )
-from ccwnet import DIAGNOSTICS, HEADS
 from pipeline.artifacts import ArtifactError, Column, Schema, read_table, reading
-from pipeline.concepts import SPEC
-from pipeline.config import REGIMES
 from pipeline.flights import GENERATED, Flight
 from pipeline.provenance import STAGES
 
 __all__ = [
     "BALANCE_SCHEMA",
-    "CLOSED_LOOP_SCHEMA",
     "EVAL_SCHEMA",
     "EXPERT_RUN",
-    "FLIGHTS_SCHEMA",
     "FLIGHT_COLUMNS",
-    "INTERVENTIONS_SCHEMA",
     "LABEL_SCHEMA",
-    "METRICS_SCHEMA",
-    "POSITION_COLUMNS",
-    "RUNS_SCHEMA",
     "SPLITS",
-    "SUMMARY_SCHEMA",
     "TIMING_SCHEMA",
     "TRAINING_SCHEMA",
-    "WHATIF_SCHEMA",
     "RunKey",
     "episode_frame",
-    "history_schema",
     "latent_width",
     "read_rollouts",
     "rollout_schema",
@@ -265,198 +256,6 @@ BALANCE_SCHEMA = Schema(
         Column("share", "float64", "share of the split's rows"),
     ),
     target="labels",
-)
-
-# ------------------------------------------------------------------ ccwnet
-RUNS_SCHEMA = Schema(
-    "ccwnet/runs",
-    (
-        Column("head", "string", "cbm, capsule or attention", values=HEADS),
-        Column("regime", "string", "baseline or causal", values=REGIMES),
-        Column("seed", "int64", "run seed"),
-        Column("lambda_align", "float64", "alignment weight after warm-up"),
-        Column("path", "string", "run folder, relative to the data folder"),
-        Column("val_mse", "float64", "final validation MSE"),
-        Column("val_alignment", "float64", "final validation mean active alignment"),
-        Column("test_mse", "float64", "test imitation MSE"),
-        *(Column(f"test_acc_{p}", "float64", f"test accuracy of the {p} pair")
-          for p in SPEC.pair_names),
-        Column("test_alignment", "float64", "test mean active cos(Da_j, IE_j), training references"),
-        Column("test_phi_mu", "float64", "test mean interaction share"),
-        Column("seconds", "float64", "training wall-clock seconds"),
-    ),
-    target="ccwnet",
-    nonempty=True,
-)  # fmt: skip
-
-
-def history_schema() -> Schema:
-    """Columns of each run's history.parquet (alignment columns are NaN during warm-up)."""
-    f = lambda name, doc: Column(name, "float64", doc, nullable=True)  # noqa: E731
-    cols = [
-        Column("epoch", "int64", "epoch index"),
-        Column("aligning", "bool", "alignment phase (after warm-up)"),
-        Column("train_mse", "float64", "train imitation MSE"),
-        f("train_align_loss", "mean masked alignment loss (NaN when not in the loss)"),
-        Column("val_mse", "float64", "validation imitation MSE"),
-        *(Column(f"val_acc_{p}", "float64", f"validation accuracy of pair {p}")
-          for p in SPEC.pair_names),
-        f("val_alignment", "validation mean active cos(Da_j, IE_j)"),
-        *(f(f"val_cos_{n}", f"validation cos for concept {n} where active") for n in SPEC.names),
-        f("val_phi_mu", "validation mean interaction share"),
-        *(f(f"val_{d}", f"validation overlap diagnostic {d}") for d in DIAGNOSTICS),
-        *(f(f"overlap_{d}", f"training-target overlap diagnostic {d}") for d in DIAGNOSTICS),
-        f("train_phi_mu", "mean interaction share of the training targets"),
-        Column("seconds", "float64", "wall-clock seconds of the epoch"),
-    ]  # fmt: skip
-    return Schema("ccwnet/history", tuple(cols), target="ccwnet")
-
-
-# ---------------------------------------------------------------- evaluate
-_RUN_KEYS = (
-    Column(
-        "head",
-        "string",
-        "cbm, capsule or attention ('expert' for the frozen expert)",
-        values=(*HEADS, EXPERT_RUN.head),
-    ),
-    Column(
-        "regime",
-        "string",
-        "baseline or causal ('expert' for the frozen expert)",
-        values=(*REGIMES, EXPERT_RUN.regime),
-    ),
-    Column("seed", "int64", "run seed (-1 for the frozen expert)"),
-)
-METRICS_SCHEMA = Schema(
-    "eval/metrics",
-    (
-        *_RUN_KEYS,
-        Column("mse", "float64", "test imitation MSE"),
-        *(Column(f"acc_{a}_{b}", "float64", f"test accuracy, {a}/{b}") for a, b in SPEC.pairs),
-        Column("alignment", "float64", "test mean active cos(Da_j, IE_j)"),
-        *(
-            Column(f"cos_{n}", "float64", f"test cos for {n} where active", True)
-            for n in SPEC.names
-        ),
-        Column("phi_mu", "float64", "test mean interaction share"),
-        *(Column(d, "float64", f"overlap diagnostic {d}", True) for d in DIAGNOSTICS),
-    ),
-    target="evaluate",
-    nonempty=True,
-)
-CLOSED_LOOP_SCHEMA = Schema(
-    "eval/closed_loop",
-    (
-        *_RUN_KEYS,
-        Column("flight_seed", "int64", "held-out env seed"),
-        *FLIGHT_COLUMNS,
-    ),
-    target="evaluate",
-    nonempty=True,
-)
-POSITION_COLUMNS = tuple(f"{who}_pos_{a}" for who in ("lead", "chase") for a in "ned")
-FLIGHTS_SCHEMA = Schema(
-    "eval/flights",
-    (
-        *_RUN_KEYS,
-        Column("flight_seed", "int64", "held-out env seed"),
-        Column("step", "int64", "agent step within the flight, from 0"),
-        Column("t_s", "float64", "time since reset, s"),
-        *(Column(c, "float64", f"{c.split('_')[0]} position, NED ft") for c in POSITION_COLUMNS),
-        Column("range_ft", "float64", "range chase-lead, ft"),
-        Column("aspect_deg", "float64", "aspect off the lead's tail, deg"),
-        Column("in_cone", "bool", "inside the extended-trail cone (False = a cone violation)"),
-        *(Column(f"a_{n}", "float32", f"action flown by the wrapper, {n}") for n in ACTION_NAMES),
-        Column("pursuit_angle_deg", "float64", "pursuit angle (as in labels.parquet)"),
-        Column("flight_path_deg", "float64", "chase flight-path angle (as in labels.parquet)"),
-        Column("concept_lead", "bool", "geometric label: Lead (True) or Lag"),
-        Column("concept_climb", "bool", "geometric label: Climb (True) or Dive"),
-        *(Column(f"score_{p}", "float64", f"wrapper's score of {p}: > 0 = first")
-          for p in SPEC.pair_names),
-        *(Column(f"len_{n}", "float64", f"|c_{n}|, the concept vector's length") for n in SPEC.names),
-        *(Column(f"da_{n}_{a}", "float64", f"local effect Da_{n} on {a}")
-          for n in SPEC.names for a in ACTION_NAMES),
-        *(Column(f"ie_{n}_{a}", "float64", f"interventional IE_{n} on {a} (0 if {n} inactive)")
-          for n in SPEC.names for a in ACTION_NAMES),
-        *(Column(f"cos_{n}", "float64", f"cos(Da_{n}, IE_{n}); NaN where {n} is inactive", True)
-          for n in SPEC.names),
-        Column("phi_mu", "float64", "interaction share of the step"),
-    ),
-    target="evaluate",
-)  # fmt: skip
-
-INTERVENTIONS_SCHEMA = Schema(
-    "eval/interventions",
-    (
-        *_RUN_KEYS,
-        Column("case", "int64", "the case's index: the same case for every run"),
-        Column("flight_seed", "int64", "held-out env seed"),
-        Column("step", "int64", "t0 as an agent step"),
-        Column("t0_s", "float64", "t0, s since reset"),
-        Column("pair", "string", "the concept pair swapped", values=SPEC.pair_names),
-        Column("from_concept", "string", "the pair's concept at t0 in the factual flight",
-               values=SPEC.names),
-        Column("to_concept", "string", "the concept it is swapped to", values=SPEC.names),
-        *(Column(f"dy_{a}", "float64", f"what-if minus factual action at t0, {a}")
-          for a in ACTION_NAMES),
-        *(Column(f"pred_ie_{a}", "float64", f"-IE of from_concept at t0, {a}: the data's "
-                 f"prediction of dy") for a in ACTION_NAMES),
-        *(Column(f"pred_da_{a}", "float64", f"-Da of from_concept at t0, {a}: the wrapper's "
-                 f"explanation's prediction of dy") for a in ACTION_NAMES),
-        Column("cos_ie", "float64", "cos(dy, -IE)"),
-        Column("cos_da", "float64", "cos(dy, -Da): H5 at the action level"),
-        Column("sign_ie", "float64", "share of action channels where sign(dy) = sign(-IE)"),
-        Column("sign_da", "float64", "share of action channels where sign(dy) = sign(-Da)"),
-        Column("d_range_ft", "float64", "what-if minus factual range at the window's end, ft; "
-               "NaN if the what-if ended early", True),
-        Column("d_alt_ft", "float64", "what-if minus factual altitude at the window's end, ft; "
-               "NaN if the what-if ended early", True),
-        Column("expected", "string", "what to_concept should do: range closes (Lead), range "
-               "opens (Lag), ends higher (Climb), ends lower (Dive)"),
-        Column("outcome_agrees", "float64", "1 if the flown outcome has the expected sign, else "
-               "0; NaN if the what-if ended early: H5 at the outcome level", True),
-        Column("swapped_steps", "int64", "steps of the window flown under the swap"),
-        Column("already_steps", "int64", "of them, steps the geometry already labelled "
-               "to_concept"),
-    ),
-    target="evaluate",
-)  # fmt: skip
-
-# ------------------------------------------------------------------ debrief
-WHATIF_SCHEMA = Schema(
-    "debrief/<run>/<flight>/whatif",
-    (
-        Column("whatif", "string", "the what-if, Concept@start_s:duration_s"),
-        *FLIGHTS_SCHEMA.columns,
-    ),
-    target="debrief",
-    nonempty=True,
-)
-"""The what-if flights of a debrief: eval/flights.parquet's columns, per what-if."""
-
-# ------------------------------------------------------------------ report
-SUMMARY_SCHEMA = Schema(
-    "report/summary",
-    (
-        Column("table", "string", "table3, table4, closed_loop, explained or h5"),
-        Column(
-            "head", "string", "cbm, capsule, attention, or expert", values=(*HEADS, EXPERT_RUN.head)
-        ),
-        Column(
-            "row",
-            "string",
-            "baseline, causal, delta (causal - baseline), delta_expert "
-            "(wrapper - expert, paired by flight) or expert",
-        ),
-        Column("metric", "string", "the metrics column summarised"),
-        Column("mean", "float64", "mean over seeds (table3, table4) or flights (closed_loop)"),
-        Column("low", "float64", "lower bound of the t interval (NaN when n < 2)", True),
-        Column("high", "float64", "upper bound of the t interval (NaN when n < 2)", True),
-        Column("n", "int64", "seeds, pairs or flights behind the mean"),
-        Column("p", "float64", "two-sided paired t-test p (delta rows; NaN: no test run)", True),
-    ),
-    target="report",
 )
 
 # ----------------------------------------------------------------- timings

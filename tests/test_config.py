@@ -37,20 +37,22 @@ def test_every_table_column_is_documented_in_data_readme():
     import re
     from pathlib import Path
 
-    from pipeline.tables import (
-        BALANCE_SCHEMA,
+    from pipeline.run_tables import (
         CLOSED_LOOP_SCHEMA,
-        EVAL_SCHEMA,
         FLIGHTS_SCHEMA,
         INTERVENTIONS_SCHEMA,
-        LABEL_SCHEMA,
         METRICS_SCHEMA,
         RUNS_SCHEMA,
         SUMMARY_SCHEMA,
-        TIMING_SCHEMA,
-        TRAINING_SCHEMA,
         WHATIF_SCHEMA,
         history_schema,
+    )
+    from pipeline.tables import (
+        BALANCE_SCHEMA,
+        EVAL_SCHEMA,
+        LABEL_SCHEMA,
+        TIMING_SCHEMA,
+        TRAINING_SCHEMA,
         rollout_schema,
     )
 

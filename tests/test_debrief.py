@@ -19,8 +19,9 @@ from pipeline.artifacts import read_table
 from pipeline.concepts import SPEC, joint_name
 from pipeline.flights import Flight
 from pipeline.interventions import Case, draw_cases, score_cases
+from pipeline.run_tables import FLIGHTS_SCHEMA, WHATIF_SCHEMA
 from pipeline.stages.debrief import moments, narrate, stick_words
-from pipeline.tables import FLIGHTS_SCHEMA, WHATIF_SCHEMA, RunKey
+from pipeline.tables import RunKey
 from pipeline.whatif import WhatIf, parse_whatifs
 
 ROOT = Path(__file__).parents[1]
@@ -319,8 +320,8 @@ def test_h5_cases_are_the_same_for_every_run_and_agree_with_the_explained_flight
     from pipeline.backbone import Backbone
     from pipeline.config import read_profile
     from pipeline.flights import Sortie, fly
+    from pipeline.run_tables import INTERVENTIONS_SCHEMA
     from pipeline.splits import load_split
-    from pipeline.tables import INTERVENTIONS_SCHEMA
     from pipeline.whatif import InterveningPilot
     from pipeline.wrapped import WrappedPolicy
 

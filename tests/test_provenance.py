@@ -59,6 +59,20 @@ def test_code_hashes_follow_the_imports_and_ignore_docs(tmp_path, monkeypatch):
     provenance.code_hashes.cache_clear()
 
 
+def test_code_hashes_resolve_names_a_package_only_gathers():
+    """`from ccwnet import ConceptSpec` depends on ccwnet.concepts, not on all of ccwnet: editing
+    the wrapper's training or mediation must not rerun the expert, its rollouts or the labels."""
+    code = {s: set(provenance.code_hashes(f"pipeline.stages.{s}")) for s in STAGES}
+    assert not any(m.startswith("ccwnet") for m in code["expert"] | code["rollouts"])
+    assert "ccwnet.concepts" in code["labels"] and "ccwnet.mediation" not in code["labels"]
+    assert {"ccwnet.mediation", "ccwnet.model", "ccwnet.train"} <= code["ccwnet"]
+    assert "ccwnet" not in code["ccwnet"]  # its __init__ only gathers names
+    assert "aircraft" in code["expert"]  # an __init__ with code of its own (the registration)
+    assert provenance._defining("ccwnet", "TrainConfig") == "ccwnet.train"
+    assert provenance._defining("pipeline", "figures") == "pipeline.figures"
+    assert provenance._defining("aircraft", "Cone") == "aircraft"
+
+
 def test_refresh_writes_only_what_changed(tmp_path):
     assert refresh(SMOKE, tmp_path) == list(STAGES)
     times = {s: stamp_path(tmp_path, s).stat().st_mtime_ns for s in STAGES}

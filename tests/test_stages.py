@@ -223,7 +223,8 @@ def test_labels_key_every_rollout_row(smoke):
 
 
 def test_ccwnet_runs(smoke):
-    from pipeline.tables import RUNS_SCHEMA, RunKey, history_schema
+    from pipeline.run_tables import RUNS_SCHEMA, history_schema
+    from pipeline.tables import RunKey
 
     runs = read_table(smoke / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
     cfg = SMOKE.ccwnet
@@ -242,7 +243,7 @@ def test_ccwnet_runs(smoke):
 
 
 def test_evaluate_agrees_with_the_stages_before_it(smoke):
-    from pipeline.tables import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA, RUNS_SCHEMA
+    from pipeline.run_tables import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA, RUNS_SCHEMA
 
     metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
     runs = read_table(smoke / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
@@ -277,8 +278,8 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     from ccwnet import final_references
     from pipeline.concepts import SPEC, label
     from pipeline.flights import FlightPool, Sortie
+    from pipeline.run_tables import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA
     from pipeline.splits import load_split
-    from pipeline.tables import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA
     from pipeline.wrapped import WrappedPolicy
 
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
@@ -322,7 +323,7 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
 
 
 def test_report_numbers_equal_a_recomputation_from_metrics(smoke):
-    from pipeline.tables import METRICS_SCHEMA, SUMMARY_SCHEMA
+    from pipeline.run_tables import METRICS_SCHEMA, SUMMARY_SCHEMA
 
     metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
     summary = read_table(smoke / "report" / "summary.parquet", SUMMARY_SCHEMA)

@@ -27,8 +27,9 @@ from pipeline.concepts import SPEC
 from pipeline.config import Profile
 from pipeline.parallel import imap_jobs
 from pipeline.provenance import read_record, status, write_record
+from pipeline.run_tables import RUNS_SCHEMA, history_schema
 from pipeline.splits import load_split
-from pipeline.tables import RUNS_SCHEMA, RunKey, history_schema
+from pipeline.tables import RunKey
 
 __all__ = ["main"]
 

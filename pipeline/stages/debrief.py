@@ -39,8 +39,9 @@ from pipeline.config import Profile, read_profile
 from pipeline.explained import explain_frame, flight_frame, track_flight
 from pipeline.flights import Flight, Sortie, fly
 from pipeline.provenance import check_upstream
+from pipeline.run_tables import FLIGHTS_SCHEMA, POSITION_COLUMNS, RUNS_SCHEMA, WHATIF_SCHEMA
 from pipeline.splits import load_split
-from pipeline.tables import FLIGHTS_SCHEMA, POSITION_COLUMNS, RUNS_SCHEMA, WHATIF_SCHEMA, RunKey
+from pipeline.tables import RunKey
 from pipeline.whatif import InterveningPilot, WhatIf, parse_whatifs
 from pipeline.wrapped import WrappedPolicy, load_run
 

@@ -50,18 +50,15 @@ from pipeline.flights import GENERATED, Flight, FlightPool, Pilot, Sortie
 from pipeline.interventions import CaseJob, case_kit, draw_cases, fly_cases, score_cases, targets_of
 from pipeline.parallel import imap_jobs
 from pipeline.provenance import status, write_record
-from pipeline.splits import load_split
-from pipeline.tables import (
+from pipeline.run_tables import (
     CLOSED_LOOP_SCHEMA,
-    EVAL_SCHEMA,
-    EXPERT_RUN,
     FLIGHTS_SCHEMA,
     INTERVENTIONS_SCHEMA,
     METRICS_SCHEMA,
     RUNS_SCHEMA,
-    RunKey,
-    latent_width,
 )
+from pipeline.splits import load_split
+from pipeline.tables import EVAL_SCHEMA, EXPERT_RUN, RunKey, latent_width
 from pipeline.wrapped import WrappedPolicy, load_run
 
 __all__ = ["main"]

@@ -26,19 +26,17 @@ from pipeline.config import Profile, ReportConfig, read_profile
 from pipeline.explained import track_flight
 from pipeline.flights import GENERATED
 from pipeline.provenance import STAGES, stamp, status, write_record
-from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
-from pipeline.tables import (
-    BALANCE_SCHEMA,
+from pipeline.run_tables import (
     CLOSED_LOOP_SCHEMA,
-    EVAL_SCHEMA,
     FLIGHTS_SCHEMA,
     INTERVENTIONS_SCHEMA,
     METRICS_SCHEMA,
     RUNS_SCHEMA,
     SUMMARY_SCHEMA,
-    TIMING_SCHEMA,
     history_schema,
 )
+from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
+from pipeline.tables import BALANCE_SCHEMA, EVAL_SCHEMA, TIMING_SCHEMA
 
 __all__ = ["Inputs", "closed_loop_table", "load_inputs", "main", "table3", "verdicts"]
 
