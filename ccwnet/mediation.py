@@ -39,9 +39,11 @@ __all__ = [
 ]
 
 Decoder = Callable[[torch.Tensor], torch.Tensor]
-DIAGNOSTICS = ("coverage", "accepts_per_sample", "ess", "fallback_rate", "dist_min", "dist_median",
-               "dist_p90")  # fmt: skip
-"""The overlap diagnostics `summarize` reports (appendix D.3.3), in its order."""
+DIAGNOSTICS = ("coverage", "accepts_per_sample", "accepts_fraction", "ess", "fallback_rate",
+               "dist_min", "dist_median", "dist_p90")  # fmt: skip
+"""The overlap diagnostics `summarize` reports (appendix D.3.3), in its order: accepts_per_sample
+is the mean count of eligible donors per query, accepts_fraction that count over the target
+group's size (the paper's "accepts per sample", a fraction)."""
 _TINY = 1e-12
 
 
@@ -62,6 +64,8 @@ class Matches(NamedTuple):
     """(B, S) row indices into the reference set's rows."""
     accepts: torch.Tensor
     """(B,) eligible neighbours per query."""
+    group_size: int
+    """Rows of the target group the donors come from."""
     ess: torch.Tensor
     """(B,) 1 / sum w^2 of each query's weights."""
     distances: torch.Tensor
@@ -129,7 +133,7 @@ class ReferenceSet:
         ref = self.standardized[group]
         q_all = (covariates - self.mean[group]) / self.std[group]
         p = ref.shape[1]
-        out: dict[str, list[torch.Tensor]] = {k: [] for k in Matches._fields}
+        out: dict[str, list[torch.Tensor]] = {k: [] for k in ("donors", "accepts", "ess", "distances")}
         delta_sq, two_tau_sq = self.caliper**2, 2.0 * self.tau**2
         for start in range(0, len(q_all), chunk):
             q = q_all[start : start + chunk]
@@ -149,7 +153,8 @@ class ReferenceSet:
             # Distance quantiles from every 8th query: gathering all eligible pairs costs more
             # than the matching itself when most of the group is within the caliper.
             out["distances"].append(dist[::8][eligible[::8]])
-        return Matches(*(torch.cat(out[k]) for k in Matches._fields))
+        return Matches(*(torch.cat(out[k]) for k in ("donors", "accepts")), len(ref),
+                       *(torch.cat(out[k]) for k in ("ess", "distances")))  # fmt: skip
 
 
 class References(NamedTuple):
@@ -172,7 +177,7 @@ class Effects(NamedTuple):
     phi_mu: torch.Tensor
     """(B,) signed interaction share <IE_mu, TE> / |TE|^2."""
     diagnostics: dict[str, float]
-    """coverage, accepts_per_sample, ess, fallback_rate, dist_min, dist_median, dist_p90."""
+    """DIAGNOSTICS, by name."""
 
 
 def _draw_all(
@@ -225,6 +230,7 @@ def _hybrid_mean(
 def summarize(matches: list[Matches]) -> dict[str, float]:
     """Overlap diagnostics (appendix D.3.3) pooled over queries."""
     accepts = torch.cat([m.accepts for m in matches]).double()
+    fraction = torch.cat([m.accepts.double() / m.group_size for m in matches])
     ess = torch.cat([m.ess for m in matches]).double()
     dist = torch.cat([m.distances for m in matches]).double()
     covered = (accepts > 0).double().mean().item()
@@ -238,6 +244,7 @@ def summarize(matches: list[Matches]) -> dict[str, float]:
     return {
         "coverage": covered,
         "accepts_per_sample": accepts.mean().item(),
+        "accepts_fraction": fraction.mean().item(),
         "ess": ess.mean().item(),
         "fallback_rate": 1.0 - covered,
         "dist_min": dist.min().item() if len(dist) else float("nan"),

@@ -199,15 +199,29 @@ class CCWNet(nn.Module):
         strength = c.norm(dim=-1) if self.head_kind == "capsule" else s.mean(dim=-1)
         return strength[:, self.spec.first_blocks] - strength[:, self.spec.second_blocks]
 
-    def concept_loss(self, s: torch.Tensor, c: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
-        """Margin loss on capsule lengths, or cross-entropy per pair on block means of s."""
+    def concept_loss(
+        self,
+        s: torch.Tensor,
+        c: torch.Tensor,
+        treatment: torch.Tensor,
+        labelled: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Margin loss on capsule lengths, or cross-entropy per pair on block means of s;
+        labelled (B, P) leaves a row's unlabelled pairs out (None: all labelled)."""
         target = self.spec.active_mask(treatment).to(s.dtype)  # (B, J)
         if self.head_kind == "capsule":
             length = c.norm(dim=-1)
             present = target * F.relu(0.9 - length) ** 2
             absent = 0.5 * (1.0 - target) * F.relu(length - 0.1) ** 2
-            return (present + absent).sum(-1).mean()
+            per_concept = present + absent
+            if labelled is not None:
+                per_concept = per_concept * labelled[:, self.spec.block_pairs].to(s.dtype)
+            return per_concept.sum(-1).mean()
         means = s.mean(dim=-1)
         logits = torch.stack((means[:, self.spec.first_blocks], means[:, self.spec.second_blocks]), -1)
         labels = (~treatment.bool()).long()  # class 0 = the pair's first concept
-        return F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1))
+        if labelled is None:
+            return F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1))
+        ce = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1), reduction="none")
+        weight = labelled.reshape(-1).to(s.dtype)
+        return (ce * weight).sum() / weight.sum().clamp_min(1.0)

@@ -104,26 +104,46 @@ class TrainConfig:
 
 
 class Dataset(NamedTuple):
-    """Tensors of one split: latent z, covariates x, treatment (B, P) booleans, expert action y."""
+    """Tensors of one split: latent z, covariates x, treatment (B, P) booleans, expert action y,
+    and which pairs are labelled (B, P) booleans (None: every pair of every row).
+
+    A pair that is unlabelled on a row (say, Climb/Dive in level flight) gives that row no
+    concept loss for the pair; a row with any pair unlabelled is neither a donor nor scored for
+    alignment, since its treatment group is not defined. It still counts for imitation.
+    """
 
     z: torch.Tensor
     x: torch.Tensor
     treatment: torch.Tensor
     y: torch.Tensor
+    labelled: torch.Tensor | None = None
 
     @classmethod
-    def from_numpy(cls, z, x, treatment, y, device: str = "cpu") -> Dataset:
+    def from_numpy(cls, z, x, treatment, y, device: str = "cpu", labelled=None) -> Dataset:
         f = lambda a: torch.tensor(np.asarray(a, np.float32), device=device)  # noqa: E731
-        return cls(f(z), f(x), torch.tensor(np.asarray(treatment, bool), device=device), f(y))
+        b = lambda a: torch.tensor(np.asarray(a, bool), device=device)  # noqa: E731
+        return cls(f(z), f(x), b(treatment), f(y), None if labelled is None else b(labelled))
 
     def __len__(self) -> int:
         return len(self.z)
 
+    @property
+    def pair_labelled(self) -> torch.Tensor:
+        """(B, P) booleans: the pairs labelled on each row."""
+        if self.labelled is None:
+            return torch.ones_like(self.treatment, dtype=torch.bool)
+        return self.labelled.bool()
+
+    @property
+    def complete(self) -> torch.Tensor:
+        """(B,) booleans: rows with every pair labelled (a treatment group, a donor, a target)."""
+        return self.pair_labelled.all(dim=1)
+
     def take(self, idx: torch.Tensor) -> Dataset:
-        return Dataset(*(t[idx] for t in self))
+        return Dataset(*(None if t is None else t[idx] for t in self))
 
     def to(self, device: str | torch.device) -> Dataset:
-        return Dataset(*(t.to(device) for t in self))
+        return Dataset(*(None if t is None else t.to(device) for t in self))
 
 
 def cosine(u: torch.Tensor, v: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
@@ -200,8 +220,10 @@ class Trainer:
 
     # ------------------------------------------------------------ references
     def _build_folds(self) -> None:
-        cfg, n = self.cfg, len(self.train)
-        order = torch.randperm(n, generator=self.gen, device=cfg.device)
+        cfg = self.cfg
+        complete = torch.nonzero(self.train.complete).flatten()
+        n = len(complete)
+        order = complete[torch.randperm(n, generator=self.gen, device=cfg.device)]
         self.lagged = copy.deepcopy(self.model).eval().requires_grad_(False)
         med = _mediators(self.model, self.train.z)
         decoder = self.lagged.decode
@@ -293,13 +315,14 @@ class Trainer:
         use_align = aligning and cfg.lambda_align > 0.0
         for i in range(0, len(order), cfg.batch_size):
             idx = order[i : i + cfg.batch_size]
-            z, _, t, y = data.take(idx)
+            batch = data.take(idx)
+            z, t, y = batch.z, batch.treatment, batch.y
             out = model(z)
             imit = ((out.y - y) ** 2).mean()
-            loss = imit + cfg.lambda_cls * model.concept_loss(out.s, out.c, t)
+            loss = imit + cfg.lambda_cls * model.concept_loss(out.s, out.c, t, batch.labelled)
             if use_align:
                 assert self.targets is not None
-                align = self._align_loss(out.s, out.y, self.targets.ie[idx], t)
+                align = self._align_loss(out.s, out.y, self.targets.ie[idx], t, batch.complete)
                 loss = loss + cfg.lambda_align * align
                 align_sum += float(align.detach()) * len(idx)
             self.optimizer.zero_grad()
@@ -310,9 +333,10 @@ class Trainer:
         return mse_sum / n, (align_sum / n if use_align else float("nan"))
 
     def _align_loss(
-        self, s: torch.Tensor, y: torch.Tensor, ie: torch.Tensor, t: torch.Tensor
+        self, s: torch.Tensor, y: torch.Tensor, ie: torch.Tensor, t: torch.Tensor,
+        complete: torch.Tensor,
     ) -> torch.Tensor:
-        mask = self.spec.active_mask(t).to(s.dtype)
+        mask = (self.spec.active_mask(t) & complete[:, None]).to(s.dtype)
         return (mask * (1.0 - cosine(self.model.local_effects(s, y), ie))).sum(-1).mean()
 
     def _validate(self, aligning: bool) -> dict[str, Any]:
@@ -370,7 +394,7 @@ class Explanation(NamedTuple):
     cos: torch.Tensor
     """(N, J) cos(Da_j, IE_j)."""
     active: torch.Tensor
-    """(N, J) the concepts the treatment makes active."""
+    """(N, J) the concepts the treatment makes active (none on a row with an unlabelled pair)."""
     diagnostics: dict[str, float]
     """The overlap diagnostics of the matches."""
 
@@ -402,7 +426,8 @@ def explain(
     effects = torch.cat([model.local_effects(s[i : i + chunk]).detach()
                          for i in range(0, len(s), chunk)])  # fmt: skip
     return Explanation(y_hat, model.concept_scores(s, c), c.norm(dim=-1), effects, ie, phi,
-                       cosine(effects, ie), model.spec.active_mask(data.treatment),
+                       cosine(effects, ie),
+                       model.spec.active_mask(data.treatment) & data.complete[:, None],
                        pool.diagnostics)  # fmt: skip
 
 
@@ -436,17 +461,24 @@ def evaluate(
 
 
 def _fit_metrics(spec: ConceptSpec, data: Dataset, y_hat: torch.Tensor, scores: torch.Tensor):
+    """MSE; per pair, accuracy on the rows where the pair is labelled (acc_) and on all rows
+    against the treatment (acc_all_: the same unless some rows are unlabelled)."""
     out: dict[str, Any] = {"mse": float(((y_hat - data.y) ** 2).mean())}
     correct = (scores > 0) == data.treatment
+    labelled = data.pair_labelled
     for p, pair in enumerate(spec.pairs):
-        out[f"acc_{pair[0]}_{pair[1]}"] = float(correct[:, p].double().mean())
+        name = f"{pair[0]}_{pair[1]}"
+        mine = correct[labelled[:, p], p]
+        out[f"acc_{name}"] = float(mine.double().mean()) if len(mine) else float("nan")
+        out[f"acc_all_{name}"] = float(correct[:, p].double().mean())
     return out
 
 
 def final_references(model: CCWNet, cfg: TrainConfig, train: Dataset) -> References:
     """The references held-out rows are matched against after training: every training row
-    with the model's concept vectors, and a frozen copy of its decoder."""
+    with every pair labelled, with the model's concept vectors, and a frozen copy of its decoder."""
     train = train.to(_device(model))
+    train = train.take(torch.nonzero(train.complete).flatten())
     med = _mediators(model, train.z)
     ref = ReferenceSet.build(train.x, train.treatment, med, cfg.caliper, cfg.tau)
     return References(ref, _frozen_decoder(model))

@@ -7,7 +7,11 @@ Labels come from geometry alone (`aircraft.geometry`), per agent step:
   pointing at the lead's path ahead of the lead; Lag otherwise (behind the lead, at it, or
   diverging from its path). Rule `line_of_sight`: Lead iff pursuit angle > 0, under which a
   chase flying parallel inside the cone is always Lead.
-- **Climb / Dive** from the chase's flight-path angle: Climb iff it is > 0.
+- **Climb / Dive** from the chase's flight-path angle: Climb iff it is > 0. With a deadband
+  (`LabelConfig.climb_deadband_deg`) a step within that many degrees of level is unlabelled
+  for the pair: a pilot calls it level flight, neither climbing nor diving. `concept_climb`
+  keeps the sign there (the paper's rule, deadband 0) and `labelled_climb` says the pair is
+  unlabelled, so CCW-Net gives it no concept loss, no treatment group and no alignment score.
 """
 
 from __future__ import annotations
@@ -22,9 +26,11 @@ from ccwnet import ConceptSpec
 __all__ = [
     "GEOMETRY_COLUMNS",
     "JOINT_LABELS",
+    "LABELLED_COLUMNS",
     "LEAD_RULES",
     "SPEC",
     "TREATMENT_COLUMNS",
+    "climb_labelled",
     "joint_name",
     "label",
     "lead",
@@ -35,6 +41,8 @@ SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 """The trail concepts, pair by pair; the treatment is TREATMENT_COLUMNS, one per pair."""
 TREATMENT_COLUMNS = ("concept_lead", "concept_climb")
 """Per pair, the boolean column that is True when the pair's first concept is active."""
+LABELLED_COLUMNS = ("labelled_lead", "labelled_climb")
+"""Per pair, the boolean column that is False where the pair is unlabelled (the deadband)."""
 JOINT_LABELS = ((True, True), (True, False), (False, True), (False, False))
 """The four treatment groups as (Lead?, Climb?), in the order tables list them."""
 LEAD_RULES = ("track", "line_of_sight")
@@ -79,8 +87,13 @@ def _angles(
     return pursuit_angle_deg(lead_pos, lead_vel, chase_pos, nose), flight_path_deg(chase_vel)
 
 
-def label(steps: pd.DataFrame, lead_rule: str = "track") -> pd.DataFrame:
-    """The angles and boolean concepts of every step (rows with GEOMETRY_COLUMNS)."""
+def climb_labelled(gamma_deg: np.ndarray, deadband_deg: float = 0.0) -> np.ndarray:
+    """Whether Climb/Dive is labelled at each flight-path angle, deg: outside the deadband."""
+    return np.abs(gamma_deg) > deadband_deg if deadband_deg > 0.0 else np.ones(len(gamma_deg), bool)
+
+
+def label(steps: pd.DataFrame, lead_rule: str = "track", climb_deadband_deg: float = 0.0) -> pd.DataFrame:
+    """The angles, boolean concepts and labelled pairs of every step (rows with GEOMETRY_COLUMNS)."""
     euler = steps[[f"chase_{a}" for a in ("phi", "theta", "psi")]].to_numpy(np.float64)
     pursuit, gamma = _angles(_xyz(steps, "lead_pos"), _xyz(steps, "lead_vel"),
                              _xyz(steps, "chase_pos"), _xyz(steps, "chase_vel"), euler)  # fmt: skip
@@ -91,6 +104,8 @@ def label(steps: pd.DataFrame, lead_rule: str = "track") -> pd.DataFrame:
         "flight_path_deg": gamma,
         "concept_lead": lead(pursuit, steps["aspect_deg"].to_numpy(), lead_rule),
         "concept_climb": gamma > 0.0,
+        "labelled_lead": np.ones(len(steps), bool),
+        "labelled_climb": climb_labelled(gamma, climb_deadband_deg),
     })  # fmt: skip
 
 

@@ -202,8 +202,14 @@ class LabelConfig:
     and parallel to the lead (0 < pursuit angle < aspect); line_of_sight: Lead whenever the
     nose is ahead of the line of sight (pursuit angle > 0, under which a chase flying parallel
     in the cone is always Lead). See pipeline.concepts."""
+    climb_deadband_deg: float = 0.5
+    """Steps whose flight-path angle is within this many degrees of level are unlabelled for
+    Climb/Dive (about 250 ft/min at the chase's speed: what a pilot reads as level flight); 0 is
+    the paper's rule, Climb iff the angle is > 0 at every step."""
 
     def __post_init__(self) -> None:
+        if not self.climb_deadband_deg >= 0.0:
+            raise ValueError(f"climb_deadband_deg must be >= 0, got {self.climb_deadband_deg!r}")
         if self.lead_rule not in LEAD_RULES:
             raise ValueError(f"lead_rule must be one of {LEAD_RULES}, got {self.lead_rule!r}")
         if self.split_by not in ("episode", "sample"):
@@ -345,6 +351,9 @@ _SMOKE = Profile(
         ),
     ),
     rollouts=RolloutConfig(samples=1_000, episodes_per_batch=2),
+    # The smoke rollouts climb for a few dozen steps only: a narrow deadband keeps every
+    # treatment group in both folds while still leaving some steps unlabelled.
+    labels=LabelConfig(climb_deadband_deg=0.05),
     evaluate=EvaluateConfig(interventions=8, intervention_window_s=2.0),
     ccwnet=CCWNetConfig(
         seeds=(0,),

@@ -9,7 +9,8 @@ import torch
 
 from aircraft.trail_env import ACTION_NAMES
 from ccwnet import CCWNet, Dataset, Explanation, References, TrainConfig, explain
-from pipeline.concepts import SPEC, TREATMENT_COLUMNS, label
+from pipeline.concepts import LABELLED_COLUMNS, SPEC, TREATMENT_COLUMNS, label
+from pipeline.config import LabelConfig
 from pipeline.flights import Flight
 from pipeline.run_tables import POSITION_COLUMNS
 from pipeline.splits import X_COLUMNS
@@ -18,15 +19,15 @@ from pipeline.tables import episode_frame
 __all__ = ["explain_frame", "explanation_columns", "flight_frame", "track_flight"]
 
 
-def flight_frame(flight: Flight, lead_rule: str) -> pd.DataFrame:
-    """A flown flight's steps with their geometric labels, and the observations x_* (which
-    flights.parquet leaves out) for the estimates."""
+def flight_frame(flight: Flight, rules: LabelConfig) -> pd.DataFrame:
+    """A flown flight's steps with their geometric labels under the profile's label rules, and
+    the observations x_* (which flights.parquet leaves out) for the estimates."""
     steps = episode_frame(flight)
-    labels = label(steps, lead_rule)
+    labels = label(steps, rules.lead_rule, rules.climb_deadband_deg)
     out = steps[["step", "t_s", *POSITION_COLUMNS, "range_ft", "aspect_deg", "in_cone",
                  *(f"a_{n}" for n in ACTION_NAMES), *X_COLUMNS]].copy()  # fmt: skip
     out.insert(0, "flight_seed", np.int64(flight.summary["seed"]))
-    for col in ("pursuit_angle_deg", "flight_path_deg", *TREATMENT_COLUMNS):
+    for col in ("pursuit_angle_deg", "flight_path_deg", *TREATMENT_COLUMNS, *LABELLED_COLUMNS):
         out[col] = labels[col].to_numpy()
     return out
 
@@ -53,7 +54,8 @@ def explain_frame(
     against references with draws seeded by the run's seed."""
     steps = Dataset.from_numpy(z, frame[list(X_COLUMNS)].to_numpy(),
                                frame[list(TREATMENT_COLUMNS)].to_numpy(),
-                               frame[[f"a_{n}" for n in ACTION_NAMES]].to_numpy())  # fmt: skip
+                               frame[[f"a_{n}" for n in ACTION_NAMES]].to_numpy(),
+                               labelled=frame[list(LABELLED_COLUMNS)].to_numpy())  # fmt: skip
     explained = explain(model, steps, cfg, references, torch.Generator().manual_seed(cfg.seed))
     return frame.assign(**explanation_columns(explained))
 

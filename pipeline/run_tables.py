@@ -38,7 +38,9 @@ RUNS_SCHEMA = Schema(
         Column("val_mse", "float64", "final validation MSE"),
         Column("val_alignment", "float64", "final validation mean active alignment"),
         Column("test_mse", "float64", "test imitation MSE"),
-        *(Column(f"test_acc_{p}", "float64", f"test accuracy of the {p} pair")
+        *(Column(f"test_acc_{p}", "float64", f"test accuracy of the {p} pair, rows where it is labelled")
+          for p in SPEC.pair_names),
+        *(Column(f"test_acc_all_{p}", "float64", f"test accuracy of the {p} pair, all rows (sign rule)")
           for p in SPEC.pair_names),
         Column("test_alignment", "float64", "test mean active cos(Da_j, IE_j), training references"),
         Column("test_phi_mu", "float64", "test mean interaction share"),
@@ -58,7 +60,9 @@ def history_schema() -> Schema:
         Column("train_mse", "float64", "train imitation MSE"),
         f("train_align_loss", "mean masked alignment loss (NaN when not in the loss)"),
         Column("val_mse", "float64", "validation imitation MSE"),
-        *(Column(f"val_acc_{p}", "float64", f"validation accuracy of pair {p}")
+        *(Column(f"val_acc_{p}", "float64", f"validation accuracy of pair {p} (labelled rows)")
+          for p in SPEC.pair_names),
+        *(Column(f"val_acc_all_{p}", "float64", f"validation accuracy of pair {p}, all rows")
           for p in SPEC.pair_names),
         f("val_alignment", "validation mean active cos(Da_j, IE_j)"),
         *(f(f"val_cos_{n}", f"validation cos for concept {n} where active") for n in SPEC.names),
@@ -92,7 +96,10 @@ METRICS_SCHEMA = Schema(
     (
         *_RUN_KEYS,
         Column("mse", "float64", "test imitation MSE"),
-        *(Column(f"acc_{a}_{b}", "float64", f"test accuracy, {a}/{b}") for a, b in SPEC.pairs),
+        *(Column(f"acc_{a}_{b}", "float64", f"test accuracy, {a}/{b}, rows where it is labelled")
+          for a, b in SPEC.pairs),
+        *(Column(f"acc_all_{a}_{b}", "float64", f"test accuracy, {a}/{b}, all rows (sign rule)")
+          for a, b in SPEC.pairs),
         Column("alignment", "float64", "test mean active cos(Da_j, IE_j)"),
         *(
             Column(f"cos_{n}", "float64", f"test cos for {n} where active", True)
@@ -131,6 +138,8 @@ FLIGHTS_SCHEMA = Schema(
         Column("flight_path_deg", "float64", "chase flight-path angle (as in labels.parquet)"),
         Column("concept_lead", "bool", "geometric label: Lead (True) or Lag"),
         Column("concept_climb", "bool", "geometric label: Climb (True) or Dive"),
+        Column("labelled_lead", "bool", "the Lead/Lag pair is labelled at this step"),
+        Column("labelled_climb", "bool", "the Climb/Dive pair is labelled (outside the deadband)"),
         *(Column(f"score_{p}", "float64", f"wrapper's score of {p}: > 0 = first")
           for p in SPEC.pair_names),
         *(Column(f"len_{n}", "float64", f"|c_{n}|, the concept vector's length") for n in SPEC.names),

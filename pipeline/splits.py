@@ -7,7 +7,7 @@ from pathlib import Path
 from aircraft.trail_env import ACTION_NAMES, OBSERVATION_NAMES
 from ccwnet import Dataset
 from pipeline.artifacts import ArtifactError, read_table
-from pipeline.concepts import TREATMENT_COLUMNS
+from pipeline.concepts import LABELLED_COLUMNS, TREATMENT_COLUMNS
 from pipeline.tables import LABEL_SCHEMA, SPLITS, read_rollouts
 
 __all__ = ["X_COLUMNS", "Y_COLUMNS", "load_split"]
@@ -19,7 +19,7 @@ Y_COLUMNS = tuple(f"y_{n}" for n in ACTION_NAMES)
 
 
 def load_split(data: Path) -> dict[str, Dataset]:
-    """train / val / test Datasets (latent Z, covariates X, treatment, action Y)."""
+    """train / val / test Datasets (latent Z, covariates X, treatment, action Y, labelled pairs)."""
     rollouts = read_rollouts(data / "rollouts.parquet")
     z_cols = [c for c in rollouts.columns if c.startswith("z_")]
     labels = read_table(data / "labels.parquet", LABEL_SCHEMA)
@@ -34,5 +34,6 @@ def load_split(data: Path) -> dict[str, Dataset]:
             rollouts.loc[rows, list(X_COLUMNS)].to_numpy(),
             labels.loc[rows, list(TREATMENT_COLUMNS)].to_numpy(),
             rollouts.loc[rows, list(Y_COLUMNS)].to_numpy(),
+            labelled=labels.loc[rows, list(LABELLED_COLUMNS)].to_numpy(),
         )
     return out

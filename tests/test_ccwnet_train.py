@@ -116,3 +116,49 @@ def test_every_constructor_setting_round_trips_through_config_and_file(tmp_path)
     torch.save({"state_dict": {}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a CCW-Net model"):
         load_model(tmp_path / "other.pt")
+
+
+def _unlabelled(data: Dataset, every: int = 3) -> Dataset:
+    """data with the second pair unlabelled on every `every`-th row."""
+    labelled = torch.ones_like(data.treatment)
+    labelled[::every, 1] = False
+    return Dataset(data.z, data.x, data.treatment, data.y, labelled)
+
+
+def test_an_unlabelled_pair_gives_no_concept_loss():
+    data = _unlabelled(_data(60, 2))
+    for head in ("cbm", "capsule"):
+        cfg = TrainConfig(head=head, concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1)
+        model = Trainer(SPEC, cfg, _data(60, 0), _data(20, 1)).model
+        out = model(data.z)
+        flipped = data.treatment.clone()
+        flipped[::3, 1] = ~flipped[::3, 1]  # what an unlabelled pair says must not matter
+        loss = model.concept_loss(out.s, out.c, data.treatment, data.labelled)
+        assert loss.item() == pytest.approx(
+            model.concept_loss(out.s, out.c, flipped, data.labelled).item())
+        assert loss.item() != pytest.approx(model.concept_loss(out.s, out.c, flipped).item())
+        everyone = torch.ones_like(data.treatment)  # all labelled = the unmasked loss
+        assert model.concept_loss(out.s, out.c, data.treatment, everyone).item() == pytest.approx(
+            model.concept_loss(out.s, out.c, data.treatment).item())
+
+
+def test_rows_with_an_unlabelled_pair_are_no_donors_targets_or_scores():
+    from ccwnet import evaluate, explain, final_references
+
+    train, val = _unlabelled(_data(900, 0)), _unlabelled(_data(300, 1))
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=256)
+    trainer = Trainer(SPEC, cfg, train, val)
+    trainer.fit()
+    incomplete = set(range(0, 900, 3))
+    rows = torch.cat([f.rows for f in trainer.folds]).tolist()
+    assert sorted(rows) == [i for i in range(900) if i not in incomplete]  # donors and queries
+    assert trainer.targets.ie[::3].abs().sum() == 0  # no alignment target
+    refs = final_references(trainer.model, cfg, train)
+    assert len(refs.reference.covariates) == 600
+    ex = explain(trainer.model, val, cfg, refs, torch.Generator().manual_seed(0))
+    assert not ex.active[::3].any() and ex.active[1::3].sum(dim=1).eq(2).all()
+    metrics = evaluate(trainer.model, val, cfg)
+    correct = (ex.scores[:, 1] > 0) == val.treatment[:, 1]
+    assert metrics["acc_Climb_Dive"] == pytest.approx(correct[val.labelled[:, 1]].double().mean().item())
+    assert metrics["acc_all_Climb_Dive"] == pytest.approx(correct.double().mean().item())
+    assert metrics["acc_Lead_Lag"] == metrics["acc_all_Lead_Lag"]

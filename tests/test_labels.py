@@ -83,3 +83,18 @@ def test_sample_split_and_too_few_episodes():
 
     with pytest.raises(StageError, match="2 episodes cannot fill 3 splits"):
         split(labels, LabelConfig())
+
+
+def test_level_flight_is_unlabelled_for_climb_and_dive_inside_the_deadband():
+    # Flight-path angles of -2, -0.4, 0, +0.3, +0.6 and +5 deg at 600 ft/s.
+    gammas = np.array([-2.0, -0.4, 0.0, 0.3, 0.6, 5.0])
+    vel = [(600 * np.cos(np.radians(g)), 0.0, -600 * np.sin(np.radians(g))) for g in gammas]
+    rows = _rows(vel, [(0, 0, 0)] * len(gammas))
+    out = label(rows, climb_deadband_deg=0.5)
+    np.testing.assert_allclose(out["flight_path_deg"], gammas, atol=1e-9)
+    assert out["labelled_climb"].tolist() == [True, False, False, False, True, True]
+    assert out["concept_climb"].tolist() == [False, False, False, True, True, True]  # the sign
+    assert out["labelled_lead"].all()
+    assert label(rows)["labelled_climb"].all()  # deadband 0: the paper's rule, all labelled
+    with pytest.raises(ValueError, match="climb_deadband_deg"):
+        LabelConfig(climb_deadband_deg=-1.0)

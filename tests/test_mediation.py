@@ -4,7 +4,13 @@ import pytest
 import torch
 
 from ccwnet import ConceptSpec
-from ccwnet.mediation import DIAGNOSTICS, ReferenceSet, interventional_effects, treatment_codes
+from ccwnet.mediation import (
+    DIAGNOSTICS,
+    ReferenceSet,
+    interventional_effects,
+    summarize,
+    treatment_codes,
+)
 
 SPEC = ConceptSpec(pairs=(("A", "a"), ("B", "b")))
 D = 2  # concept dimension
@@ -116,6 +122,10 @@ def test_diagnostics_match_hand_counts_and_fallback():
     # A query far from every row of group 1 falls back to its nearest row (index 4).
     far = ref.match(torch.tensor([[50.0]], dtype=torch.float64), 1, samples=3)
     assert far.accepts.item() == 0 and far.donors.tolist() == [[4, 4, 4]] and far.ess.item() == 1
+    # Accepts as the paper counts them: the eligible share of the target group (2 of 3 rows).
+    assert m.group_size == 3 and summarize([m])["accepts_fraction"] == pytest.approx(2 / 3)
+    assert summarize([m, far])["accepts_fraction"] == pytest.approx((2 / 3 + 0 / 2) / 2)
+    assert summarize([m, far])["accepts_per_sample"] == pytest.approx(1.0)
     one_pair = ConceptSpec(pairs=(("A", "a"),))
     eff = interventional_effects(one_pair, lambda x: x.sum(dim=(1, 2))[:, None], ref,
                                  torch.tensor([[50.0]], dtype=torch.float64),

@@ -34,6 +34,7 @@ def _metrics(seeds=(0, 1, 2), align_gain=(0.5, 0.3, -0.2), mse_gain=0.001):
         for seed in seeds:
             noise = 0.01 * (seed - 1)
             base = {"mse": 0.010 + 0.001 * seed, "acc_Lead_Lag": 0.90, "acc_Climb_Dive": 0.85,
+                    "acc_all_Climb_Dive": 0.80,
                     "alignment": 0.1 + noise, "phi_mu": 0.0}  # fmt: skip
             rows.append({"head": head, "regime": "baseline", "seed": seed, **base})
             causal = dict(base, mse=base["mse"] + mse_gain + 0.0001 * seed,

@@ -33,7 +33,8 @@ from pipeline.tables import RunKey
 
 __all__ = ["main"]
 
-_TEST_METRICS = ("mse", *(f"acc_{p}" for p in SPEC.pair_names), "alignment", "phi_mu")
+_TEST_METRICS = ("mse", *(f"acc_{p}" for p in SPEC.pair_names),
+                 *(f"acc_all_{p}" for p in SPEC.pair_names), "alignment", "phi_mu")  # fmt: skip
 
 
 def _train_one(

@@ -35,7 +35,7 @@ from pipeline.artifacts import read_table, staged_folder, write_table
 from pipeline.backbone import Backbone
 from pipeline.cli import StageError, parse_stage_args, run_stage
 from pipeline.concepts import SPEC, TREATMENT_COLUMNS, joint_name
-from pipeline.config import Profile, read_profile
+from pipeline.config import LabelConfig, Profile, read_profile
 from pipeline.explained import explain_frame, flight_frame, track_flight
 from pipeline.flights import Flight, Sortie, fly
 from pipeline.provenance import check_upstream
@@ -167,9 +167,9 @@ def _recording(cfg_time: str, flight: Flight, steps: pd.DataFrame, run: str,
 
 
 # ------------------------------------------------------------------ what-ifs
-def _whatif_frame(flight: Flight, whatif: WhatIf, policy: WrappedPolicy, references, rule: str,
-                  key: RunKey) -> pd.DataFrame:  # fmt: skip
-    frame = explain_frame(policy.model, policy.config, flight_frame(flight, rule),
+def _whatif_frame(flight: Flight, whatif: WhatIf, policy: WrappedPolicy, references,
+                  rules: LabelConfig, key: RunKey) -> pd.DataFrame:  # fmt: skip
+    frame = explain_frame(policy.model, policy.config, flight_frame(flight, rules),
                           flight.trace["z"], references)  # fmt: skip
     return frame.assign(**key._asdict(), whatif=whatif.label)[WHATIF_SCHEMA.names]
 
@@ -236,7 +236,7 @@ def run(
     policy = WrappedPolicy(backbone, *load_run(data, key, path, backbone))
     env, coach = TrailEnv(flown.env), Teacher(flown.env)
     flight = fly(env, coach, Sortie(seed=seed, backbone=policy))
-    again = flight_frame(flight, flown.labels.lead_rule)
+    again = flight_frame(flight, flown.labels)
     if len(again) != len(steps) or not np.allclose(again[list(POSITION_COLUMNS)],
                                                     steps[list(POSITION_COLUMNS)], rtol=0,
                                                     atol=_POSITION_TOLERANCE_FT):  # fmt: skip
@@ -252,7 +252,7 @@ def run(
                                      policy.config.samples, w.seed(seed))  # fmt: skip
             cf = fly(env, coach, Sortie(seed=seed, backbone=pilot))
             flown_whatifs.append((w, cf))
-            frames[w.label] = _whatif_frame(cf, w, policy, references, flown.labels.lead_rule, key)
+            frames[w.label] = _whatif_frame(cf, w, policy, references, flown.labels, key)
             table += _changes(steps, w, frames[w.label], (pilot.swapped, pilot.already),
                               flown.env.agent_hz)  # fmt: skip
 

@@ -127,7 +127,7 @@ def offline(
         if not flights:
             jobs.append((model, None, None))
             continue
-        frame = pd.concat([flight_frame(f, profile.labels.lead_rule) for f in flights],
+        frame = pd.concat([flight_frame(f, profile.labels) for f in flights],
                           ignore_index=True)  # fmt: skip
         jobs.append((model, frame, np.concatenate([f.trace["z"] for f in flights])))
     rows, explained = [], []

@@ -79,7 +79,7 @@ def balance(labels: pd.DataFrame) -> pd.DataFrame:
 
 def run(profile: Profile, data: Path) -> None:
     rollouts = read_rollouts(data / "rollouts.parquet", columns=list(GEOMETRY_COLUMNS))
-    labels = label(rollouts, profile.labels.lead_rule)
+    labels = label(rollouts, profile.labels.lead_rule, profile.labels.climb_deadband_deg)
     labels["split"] = split(labels, profile.labels)
     table = balance(labels)
     write_table(table, data / "label_balance.parquet", BALANCE_SCHEMA)
@@ -87,6 +87,9 @@ def run(profile: Profile, data: Path) -> None:
     write_table(labels, data / "labels.parquet", LABEL_SCHEMA, before_replace=lambda tmp:
                 write_record(profile, profile, data, "labels", pending={"labels.parquet": tmp}))  # fmt: skip
     print(f"labels: {len(labels)} rows ({profile.labels.split_by} split) -> {data / 'labels.parquet'}")
+    level = 1.0 - labels["labelled_climb"].mean()
+    print(f"  Climb/Dive unlabelled (within {profile.labels.climb_deadband_deg:g} deg of level): "
+          f"{level:.1%} of the rows")  # fmt: skip
     for name in SPLITS:
         part = table[table["split"] == name]
         shares = ", ".join(

@@ -41,10 +41,15 @@ from pipeline.tables import BALANCE_SCHEMA, EVAL_SCHEMA, TIMING_SCHEMA
 __all__ = ["Inputs", "closed_loop_table", "load_inputs", "main", "table3", "verdicts"]
 
 TABLE3 = (("mse", "test MSE", 4), ("acc_Lead_Lag", "Acc-LL", 3), ("acc_Climb_Dive", "Acc-CD", 3),
-          ("alignment", "alignment", 3))  # fmt: skip
-"""(metrics column, label, decimals) of Table 3's columns."""
-TABLE4 = (("coverage", 3), ("accepts_per_sample", 1), ("ess", 1), ("fallback_rate", 4),
-          ("dist_min", 4), ("dist_median", 3), ("dist_p90", 3))  # fmt: skip
+          ("acc_all_Climb_Dive", "Acc-CD all rows", 3), ("alignment", "alignment", 3))  # fmt: skip
+"""(metrics column, label, decimals) of Table 3's columns: Acc-CD on the rows where Climb/Dive is
+labelled (outside the level-flight deadband), and on all rows against the sign of the angle."""
+TABLE4 = (("coverage", 3), ("accepts_per_sample", 1), ("accepts_fraction", 3), ("ess", 1),
+          ("fallback_rate", 4), ("dist_min", 4), ("dist_median", 3), ("dist_p90", 3))  # fmt: skip
+"""(metrics column, decimals) of Table 4: accepts as a count and as a fraction of the target
+group (the paper's), the fallback rate shown in percent as the paper does."""
+TABLE4_HEADERS = {"accepts_per_sample": "accepts (count)", "accepts_fraction": "accepts (fraction)",
+                  "fallback_rate": "fallback %"}  # fmt: skip
 HEADLINE = ("<!-- headline -->", "<!-- /headline -->")
 
 
@@ -144,7 +149,8 @@ def explained_table(flights: pd.DataFrame, alpha: float) -> pd.DataFrame:
     rows = []
     for (head, regime), g in flights.groupby(["head", "regime"], sort=False):
         acc_ll = ((g["score_Lead_Lag"] > 0) == g["concept_lead"]).mean()
-        acc_cd = ((g["score_Climb_Dive"] > 0) == g["concept_climb"]).mean()
+        labelled = g["labelled_climb"].to_numpy()
+        acc_cd = ((g["score_Climb_Dive"] > 0) == g["concept_climb"])[labelled].mean()
         cos = g[[f"cos_{n}" for n in SPEC.names]].to_numpy()
         values = {"acc_Lead_Lag": acc_ll, "acc_Climb_Dive": acc_cd,
                   "alignment": np.nanmean(cos), "phi_mu": g["phi_mu"].mean()}  # fmt: skip
@@ -325,9 +331,15 @@ def _md_table4(summary: pd.DataFrame) -> str:
     part = summary[summary["table"] == "table4"]
     rows = []
     for (head, regime), _ in part.groupby(["head", "row"], sort=False):
-        rows.append([head, regime, *(f"{_get(summary, 'table4', head, regime, m).mean:.{d}f}"
+        rows.append([head, regime, *(_table4_cell(_get(summary, "table4", head, regime, m).mean, m, d)
                                      for m, d in TABLE4)])  # fmt: skip
-    return _table(["head", "regime", *(m for m, _ in TABLE4)], rows)
+    return _table(["head", "regime", *(TABLE4_HEADERS.get(m, m) for m, _ in TABLE4)], rows)
+
+
+def _table4_cell(value: float, metric: str, digits: int) -> str:
+    if metric == "fallback_rate":
+        return f"{100.0 * value:.{max(digits - 2, 0)}f}"
+    return f"{value:.{digits}f}"
 
 
 def _same_matches(metrics: pd.DataFrame) -> str:
@@ -573,7 +585,9 @@ def render(
         "## Table 4: overlap diagnostics of the test estimates",
         "",
         "Means over seeds; matches of the test rows against every training row "
-        "(coverage = share of queries with a donor inside the caliper). "
+        "(coverage = share of queries with a donor inside the caliper; accepts = eligible "
+        "donors per query, as a count and as a fraction of the target group, the paper's "
+        "measure; fallback = share of queries matched to their nearest neighbour, in percent). "
         + _same_matches(inputs.metrics),
         "",
         _md_table4(summary),
