@@ -8,7 +8,8 @@ from aircraft.trail_env import ACTION_NAMES, OBSERVATION_NAMES
 from ccwnet import Dataset
 from pipeline.artifacts import ArtifactError, read_table
 from pipeline.concepts import LABELLED_COLUMNS, TREATMENT_COLUMNS
-from pipeline.tables import LABEL_SCHEMA, SPLITS, read_rollouts
+from pipeline.label_tables import LABEL_SCHEMA
+from pipeline.tables import SPLITS, read_rollouts
 
 __all__ = ["X_COLUMNS", "Y_COLUMNS", "load_split"]
 

@@ -1,8 +1,9 @@
-"""The tables of the expert, the rollouts and the labels, and what every table shares.
+"""The tables of the expert and the rollouts, and what every table shares.
 
-Schemas, readers and row builders in the order of data/README.md, which documents each column;
-the tables of CCW-Net's runs and what is made from them are in `pipeline.run_tables`, so that
-these stages do not depend on the wrapper's code. Schemas
+Schemas, readers and row builders in the order of data/README.md, which documents each column.
+The labels' tables are in `pipeline.label_tables` and those of CCW-Net's runs and what is made
+from them in `pipeline.run_tables`: a stage's code hashes cover only the tables it imports, so
+that a new label column does not rerun the expert, nor a new diagnostic the labels. Schemas
 know the Make target that writes their table, so that a bad or missing file names the command
 that remakes it.
 """
@@ -29,11 +30,9 @@ from pipeline.flights import GENERATED, Flight
 from pipeline.provenance import STAGES
 
 __all__ = [
-    "BALANCE_SCHEMA",
     "EVAL_SCHEMA",
     "EXPERT_RUN",
     "FLIGHT_COLUMNS",
-    "LABEL_SCHEMA",
     "SPLITS",
     "TIMING_SCHEMA",
     "TRAINING_SCHEMA",
@@ -230,35 +229,6 @@ def read_rollouts(path: Path | str, columns: list[str] | None = None) -> pd.Data
     """rollouts.parquet, checked against its schema (the latent width read from the file)."""
     return read_table(path, rollout_schema(latent_width(path)), columns)
 
-
-# ------------------------------------------------------------------ labels
-LABEL_SCHEMA = Schema(
-    "labels",
-    (
-        Column("episode", "int64", "episode index (as in rollouts.parquet)"),
-        Column("step", "int64", "agent step within the episode"),
-        Column("pursuit_angle_deg", "float64", "signed pursuit angle off the line of sight, deg"),
-        Column("flight_path_deg", "float64", "chase flight-path angle: > 0 Climb, else Dive"),
-        Column("concept_lead", "bool", "True = Lead pursuit, False = Lag (see lead_rule)"),
-        Column("concept_climb", "bool", "True = Climb, False = Dive (the sign of flight_path_deg)"),
-        Column("labelled_lead", "bool", "the Lead/Lag pair is labelled (always, today)"),
-        Column("labelled_climb", "bool", "the Climb/Dive pair is labelled: |flight_path_deg| > deadband"),
-        Column("split", "string", "train, val or test", values=SPLITS),
-    ),
-    target="labels",
-    nonempty=True,
-)
-BALANCE_SCHEMA = Schema(
-    "label_balance",
-    (
-        Column("split", "string", "train, val or test", values=SPLITS),
-        Column("concept_lead", "bool", "Lead (True) or Lag"),
-        Column("concept_climb", "bool", "Climb (True) or Dive"),
-        Column("rows", "int64", "rows of this joint label in the split"),
-        Column("share", "float64", "share of the split's rows"),
-    ),
-    target="labels",
-)
 
 # ----------------------------------------------------------------- timings
 TIMING_SCHEMA = Schema(

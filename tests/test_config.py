@@ -37,6 +37,7 @@ def test_every_table_column_is_documented_in_data_readme():
     import re
     from pathlib import Path
 
+    from pipeline.label_tables import BALANCE_SCHEMA, LABEL_SCHEMA
     from pipeline.run_tables import (
         CLOSED_LOOP_SCHEMA,
         FLIGHTS_SCHEMA,
@@ -47,14 +48,7 @@ def test_every_table_column_is_documented_in_data_readme():
         WHATIF_SCHEMA,
         history_schema,
     )
-    from pipeline.tables import (
-        BALANCE_SCHEMA,
-        EVAL_SCHEMA,
-        LABEL_SCHEMA,
-        TIMING_SCHEMA,
-        TRAINING_SCHEMA,
-        rollout_schema,
-    )
+    from pipeline.tables import EVAL_SCHEMA, TIMING_SCHEMA, TRAINING_SCHEMA, rollout_schema
 
     text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
     documented = set(re.findall(r"`([A-Za-z0-9_<>]+)`", text))

@@ -212,7 +212,7 @@ def test_missing_expert_names_its_target(tmp_path):
 
 
 def test_labels_key_every_rollout_row(smoke):
-    from pipeline.tables import BALANCE_SCHEMA, LABEL_SCHEMA
+    from pipeline.label_tables import BALANCE_SCHEMA, LABEL_SCHEMA
 
     labels = read_table(smoke / "labels.parquet", LABEL_SCHEMA)
     rows = read_rollouts(smoke / "rollouts.parquet", columns=["episode", "step"])

@@ -21,8 +21,9 @@ from pipeline.artifacts import read_table, write_table
 from pipeline.cli import StageError, stage_main
 from pipeline.concepts import GEOMETRY_COLUMNS, JOINT_LABELS, joint_name, label
 from pipeline.config import LabelConfig, Profile
+from pipeline.label_tables import BALANCE_SCHEMA, LABEL_SCHEMA
 from pipeline.provenance import status, write_record
-from pipeline.tables import BALANCE_SCHEMA, LABEL_SCHEMA, SPLITS, read_rollouts
+from pipeline.tables import SPLITS, read_rollouts
 
 __all__ = ["balance", "main", "split"]
 

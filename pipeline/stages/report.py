@@ -25,6 +25,7 @@ from pipeline.concepts import JOINT_LABELS, SPEC, joint_name
 from pipeline.config import Profile, ReportConfig, read_profile
 from pipeline.explained import track_flight
 from pipeline.flights import GENERATED
+from pipeline.label_tables import BALANCE_SCHEMA
 from pipeline.provenance import STAGES, stamp, status, write_record
 from pipeline.run_tables import (
     CLOSED_LOOP_SCHEMA,
@@ -36,7 +37,7 @@ from pipeline.run_tables import (
     history_schema,
 )
 from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
-from pipeline.tables import BALANCE_SCHEMA, EVAL_SCHEMA, TIMING_SCHEMA
+from pipeline.tables import EVAL_SCHEMA, TIMING_SCHEMA
 
 __all__ = ["Inputs", "closed_loop_table", "load_inputs", "main", "table3", "verdicts"]
 
