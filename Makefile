@@ -9,12 +9,15 @@ MAKEFLAGS += --warn-undefined-variables --no-builtin-rules
 PYTHON_BOOT ?= $(shell command -v python3.11 2>/dev/null || echo python3)
 ## Variables: PROFILE (smoke|default|paper), TORCH_SPEC (the CPU torch wheel installed first)
 ## make debrief: RUN=<head>-<regime>-s<seed>, FLIGHT=<held-out seed>, WHATIF="Lag@40:10,Dive@70:5"
+## PARALLEL=local|ray: where ccwnet's and evaluate's runs go (ray: the cluster RAY_ADDRESS names, else a local Ray)
 PROFILES := smoke default paper
 PROFILE ?= default
 TORCH_SPEC ?= torch==2.13.0
 RUN ?=
 FLIGHT ?=
 WHATIF ?=
+PARALLEL ?= local
+export PARALLEL
 VENV := .venv
 PY := $(VENV)/bin/python
 

@@ -23,9 +23,9 @@ import pandas as pd
 from ccwnet import Dataset, NoOverlapError, TrainConfig, Trainer, held_out_metrics
 from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
 from pipeline.cli import StageError, stage_main
+from pipeline.cluster import connect, fan_out
 from pipeline.concepts import SPEC
 from pipeline.config import Profile
-from pipeline.parallel import imap_jobs
 from pipeline.provenance import read_record, status, write_record
 from pipeline.run_tables import RUNS_SCHEMA, history_schema
 from pipeline.splits import load_split
@@ -76,6 +76,7 @@ def trained_on(data: Path) -> dict[str, str]:
 def run(profile: Profile, data: Path) -> None:
     cfg = profile.ccwnet
     load_split(data)  # fail early, with a clear error, before any worker starts
+    connect(cfg.workers)  # and before any training when Ray is asked for and cannot start
     identity = trained_on(data)
     with staged_folder(data / "ccwnet") as staged:
         jobs = []
@@ -85,7 +86,7 @@ def run(profile: Profile, data: Path) -> None:
                     train_cfg = replace(cfg.train, head=head, seed=seed, lambda_align=lam)
                     jobs.append((staged, RunKey(head, regime, seed), train_cfg, identity))
         try:
-            rows = list(imap_jobs(_train_one, jobs, cfg.workers, desc="ccwnet", unit="run",
+            rows = list(fan_out(_train_one, jobs, cfg.workers, desc="ccwnet", unit="run",
                                   make_state=load_split, args=(data,)))  # fmt: skip
         except NoOverlapError as err:
             raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None

@@ -44,11 +44,11 @@ from pipeline.artifacts import (
 )
 from pipeline.backbone import Backbone
 from pipeline.cli import stage_main
+from pipeline.cluster import connect, fan_out
 from pipeline.config import Profile, read_profile
 from pipeline.explained import explain_frame, flight_frame
 from pipeline.flights import GENERATED, Flight, FlightPool, Pilot, Sortie
 from pipeline.interventions import CaseJob, case_kit, draw_cases, fly_cases, score_cases, targets_of
-from pipeline.parallel import imap_jobs
 from pipeline.provenance import status, write_record
 from pipeline.run_tables import (
     CLOSED_LOOP_SCHEMA,
@@ -131,7 +131,7 @@ def offline(
                           ignore_index=True)  # fmt: skip
         jobs.append((model, frame, np.concatenate([f.trace["z"] for f in flights])))
     rows, explained = [], []
-    results = imap_jobs(_evaluate_run, jobs, profile.evaluate.workers, "evaluate: runs", "run",
+    results = fan_out(_evaluate_run, jobs, profile.evaluate.workers, "evaluate: runs", "run",
                         make_state=load_split, args=(data,))  # fmt: skip
     for key, (metrics, frame) in zip(keys, results, strict=True):
         rows.append({**key._asdict(), **metrics})
@@ -173,7 +173,7 @@ def interventions(
                                 profile.expert, profile.labels.lead_rule, window, usable[chunk],
                                 targets[chunk], prefixes))  # fmt: skip
             parts.append((key, usable[chunk], mine, explained))
-    flown = imap_jobs(fly_cases, jobs, cfg.workers, "evaluate: H5 interventions", "job",
+    flown = fan_out(fly_cases, jobs, cfg.workers, "evaluate: H5 interventions", "job",
                       make_state=case_kit, args=(data, env))  # fmt: skip
     frames = [score_cases(key, chunk, out, mine, explained, window)
               for (key, chunk, mine, explained), out in zip(parts, flown, strict=True)]  # fmt: skip
@@ -195,6 +195,7 @@ def resolve(profile: Profile, data: Path) -> tuple[Profile, list[int]]:
 def run(profile: Profile, data: Path) -> None:
     runs = read_table(data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
     load_split(data)  # fail early, with a clear error, before any flight
+    connect(profile.evaluate.workers)
     resolved, seeds = resolve(profile, data)
     loop, kept = closed_loop(resolved, data, runs, seeds)
     metrics, flights = offline(data, runs, kept, seeds, resolved)
