@@ -2,8 +2,10 @@
 (plus the local effects and the masked-cosine alignment loss), measured in one process.
 
 The ratio causal/plain (time per step) is the cost of alignment in the loop; the target is at
-most 4 for every head. Targets are fixed random vectors: their estimation runs once per epoch,
-outside the step, and is reported apart (samples/s of the pooled estimator).
+most 4 for every head. Then the warm-up step of 10 members of one head (seeds and regimes) as
+one batched model (`ccwnet.batched.Members`) against the same 10 steps run one model at a time.
+Targets are fixed random vectors: their estimation runs once per epoch, outside the step, and
+is reported apart (samples/s of the pooled estimator).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import time
 import torch
 
 from ccwnet import HEADS, CCWNet, ConceptSpec
+from ccwnet.batched import Members
 from ccwnet.mediation import ReferenceSet, draw_pool, effects_from_pool
 from ccwnet.train import cosine
 
@@ -40,6 +43,36 @@ def _step_seconds(net: CCWNet, batch, causal: bool, steps: int) -> float:
     for _ in range(steps):
         step()
     return (time.perf_counter() - start) / steps
+
+
+def _timed(step, steps: int) -> float:
+    for _ in range(3):
+        step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return (time.perf_counter() - start) / steps
+
+
+def _members_ratio(head: str, members: int, b: int, latent: int, steps: int, g) -> tuple[float, float]:
+    """Seconds per warm-up step of `members` models, one at a time and batched."""
+    models = [CCWNet(latent, SPEC, head, generator=torch.Generator().manual_seed(s))
+              for s in range(members)]  # fmt: skip
+    z = torch.randn(members, b, latent, generator=g)
+    t = torch.rand(members, b, 2, generator=g) < 0.5
+    y = torch.rand(members, b, 2, generator=g) * 2 - 1
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-4) for m in models]
+
+    def one_at_a_time() -> None:
+        for i, (net, opt) in enumerate(zip(models, opts, strict=True)):
+            out = net(z[i])
+            loss = ((out.y - y[i]) ** 2).mean() + net.concept_loss(out.s, out.c, t[i])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+    batched = Members(models, learning_rate=1e-4)
+    return _timed(one_at_a_time, steps), _timed(lambda: batched.step(z, t, y), steps)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -78,6 +111,12 @@ def main(argv: list[str] | None = None) -> None:
         used = time.perf_counter() - start
         print(f"  {head:9s}: targets {4096 / used:8.0f} samples/s from the pool "
               f"(pool built once at {4096 / built:.0f} samples/s, 20k references)")  # fmt: skip
+    members = 10
+    for head in HEADS:
+        alone, together = _members_ratio(head, members, b, latent, max(10, args.steps // 3), g)
+        print(f"  {head:9s}: {members} members' warm-up step, one at a time {members * b / alone:8.0f} "
+              f"samples/s, batched {members * b / together:8.0f} samples/s, "
+              f"speed-up {alone / together:.2f}x")  # fmt: skip
 
 
 if __name__ == "__main__":

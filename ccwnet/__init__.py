@@ -7,6 +7,7 @@ does to the action (Da_j) and what the data say it does (IE_j, matched against
 `final_references`), and `evaluate` / `held_out_metrics` summarise that as alignment.
 """
 
+from ccwnet.batched import Members
 from ccwnet.concepts import ConceptSpec
 from ccwnet.mediation import (
     DIAGNOSTICS,
@@ -41,6 +42,7 @@ __all__ = [
     "Effects",
     "Explanation",
     "Forward",
+    "Members",
     "NoOverlapError",
     "ReferenceSet",
     "References",

@@ -101,3 +101,44 @@ def test_local_effects_reuse_the_forward_pass(head):
     z = torch.randn(4, 6, dtype=torch.float64)
     out = net(z)
     torch.testing.assert_close(net.local_effects(out.s, out.y), net.local_effects(out.s))
+
+
+def _members_batch(n, b=64, latent=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    z = torch.randn(n, b, latent, generator=g)
+    t = torch.rand(n, b, 2, generator=g) < 0.5
+    labelled = torch.rand(n, b, 2, generator=g) < 0.8
+    return z, t, torch.rand(n, b, 2, generator=g) * 2 - 1, labelled
+
+
+@pytest.mark.parametrize("head", ["cbm", "capsule", "attention"])
+def test_batched_members_train_as_each_would_alone(head):
+    from ccwnet.batched import Members
+
+    spec = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
+    make = lambda s: CCWNet(6, spec, head, concept_dim=4, hidden=(8,),  # noqa: E731
+                            generator=torch.Generator().manual_seed(s))
+    z, t, y, labelled = _members_batch(3)
+    alone = [make(s) for s in range(3)]
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-2) for m in alone]
+    together = Members([make(s) for s in range(3)], learning_rate=1e-2)
+    partners = Members([make(0), make(7)], learning_rate=1e-2)  # member 0 with another partner
+    other = _members_batch(2, seed=5)
+    for _ in range(4):
+        together.step(z, t, y, labelled)
+        partners.step(torch.stack([z[0], other[0][1]]), torch.stack([t[0], other[1][1]]),
+                      torch.stack([y[0], other[2][1]]), torch.stack([labelled[0], other[3][1]]))
+        for i, (net, opt) in enumerate(zip(alone, opts, strict=True)):
+            out = net(z[i])
+            loss = ((out.y - y[i]) ** 2).mean() + net.concept_loss(out.s, out.c, t[i], labelled[i])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    for i, net in enumerate(alone):
+        got = together.member(i).state_dict()
+        assert all(torch.allclose(got[k], v, atol=1e-6) for k, v in net.state_dict().items())
+        assert not torch.equal(got["concepts.0.weight"], make(i).state_dict()["concepts.0.weight"])
+    mine, again = together.member(0).state_dict(), partners.member(0).state_dict()
+    assert all(torch.equal(mine[k], again[k]) for k in mine)  # whoever shares the batch
+    with pytest.raises(ValueError, match="one architecture"):
+        Members([make(0), CCWNet(6, spec, head, concept_dim=2, hidden=(8,))], learning_rate=1e-2)
