@@ -84,6 +84,8 @@ class TrainConfig:
     """polyak: targets come from one lagged copy of the model (its concept vectors for every
     reference and query row, and its decoder), so that they stay consistent and move slowly;
     rows: the current model's decoder over reference rows re-read 10% at a time."""
+    grad_clip: float = 0.0
+    """Largest global gradient norm of a step (clipped above it); 0 = no clipping."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many epochs (and at the end)."""
     seed: int = 0
@@ -99,6 +101,8 @@ class TrainConfig:
             raise ValueError("pool_size must be at least samples")
         if self.reference_model not in ("polyak", "rows"):
             raise ValueError(f"reference_model must be polyak or rows, got {self.reference_model!r}")
+        if not self.grad_clip >= 0.0:
+            raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip!r}")
         if not 0.0 < self.refresh_fraction <= 1.0:
             raise ValueError("refresh_fraction must be in (0, 1]")
 
@@ -327,6 +331,8 @@ class Trainer:
                 align_sum += float(align.detach()) * len(idx)
             self.optimizer.zero_grad()
             loss.backward()
+            if cfg.grad_clip > 0.0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             self.optimizer.step()
             mse_sum += float(imit.detach()) * len(idx)
         n = len(order)

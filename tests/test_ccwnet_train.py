@@ -1,6 +1,7 @@
 """The CCW-Net trainer on a small synthetic task: it learns, aligns and checkpoints."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -162,3 +163,20 @@ def test_rows_with_an_unlabelled_pair_are_no_donors_targets_or_scores():
     assert metrics["acc_Climb_Dive"] == pytest.approx(correct[val.labelled[:, 1]].double().mean().item())
     assert metrics["acc_all_Climb_Dive"] == pytest.approx(correct.double().mean().item())
     assert metrics["acc_Lead_Lag"] == metrics["acc_all_Lead_Lag"]
+
+
+def test_gradient_clipping_bounds_each_step():
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1, batch_size=600,
+                      learning_rate=0.1)  # fmt: skip
+    moved = {}
+    for clip in (0.0, 1e-9):
+        trainer = Trainer(SPEC, replace(cfg, grad_clip=clip), _data(600, 0), _data(200, 1))
+        start = [p.detach().clone() for p in trainer.model.parameters()]
+        trainer._epoch(aligning=False)  # one step: the whole split is one batch
+        moved[clip] = max((p - q).abs().max().item() for p, q in zip(trainer.model.parameters(), start,
+                                                                    strict=True))  # fmt: skip
+    # Adam's first step moves every weight by ~lr whatever the gradient's size, unless the
+    # clipped gradient is so small that eps dominates it.
+    assert moved[0.0] == pytest.approx(0.1, rel=1e-3) and moved[1e-9] < 0.01
+    with pytest.raises(ValueError, match="grad_clip"):
+        TrainConfig(grad_clip=-1.0)
