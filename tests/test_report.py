@@ -7,7 +7,14 @@ import pandas as pd
 import pytest
 
 from pipeline.config import ReportConfig
-from pipeline.stages.report import _md_table3, closed_loop_table, table3, verdicts
+from pipeline.stages.report import (
+    _md_table3,
+    _md_table4,
+    closed_loop_table,
+    table3,
+    table4,
+    verdicts,
+)
 from pipeline.stats import mean_ci, paired, stars
 
 
@@ -113,3 +120,13 @@ def test_h2_weighs_safety_ends_not_lost_leads():
         loop = _loop(wrapper_end=end)
         summary = pd.concat([table3(metrics, 0.05), closed_loop_table(loop, 0.05)], ignore_index=True)
         assert verdict in verdicts(summary, loop, cfg)[1], end
+
+
+def test_table4_gives_accepts_as_count_and_fraction_and_fallback_in_percent():
+    diag = {"coverage": 0.9865, "accepts_per_sample": 9937.9, "accepts_fraction": 0.6375, "ess": 561.0,
+            "fallback_rate": 0.0135, "dist_min": 0.03, "dist_median": 1.42, "dist_p90": 2.06}  # fmt: skip
+    metrics = _metrics().assign(**diag)
+    text = _md_table4(table4(metrics, 0.05))
+    header = text.splitlines()[0]
+    assert "accepts (count)" in header and "accepts (fraction)" in header and "fallback %" in header
+    assert "| cbm | causal | 0.987 | 9937.9 | 0.637 | 561.0 | 1.35 |" in text
