@@ -37,16 +37,12 @@ def _step_seconds(net: CCWNet, batch, causal: bool, steps: int) -> float:
         loss.backward()
         opt.step()
 
-    for _ in range(5):
-        step()
-    start = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return (time.perf_counter() - start) / steps
+    return _timed(step, steps)
 
 
-def _timed(step, steps: int) -> float:
-    for _ in range(3):
+def _timed(step, steps: int, warmup: int = 5) -> float:
+    """Seconds per call of step(), after `warmup` untimed calls."""
+    for _ in range(warmup):
         step()
     start = time.perf_counter()
     for _ in range(steps):

@@ -90,7 +90,16 @@ class _Worker:
         return fn(self.state, job)
 
 
-def _ray_jobs(fn, jobs, workers, desc, unit, make_state, args) -> Iterator[Any]:
+def _ray_jobs(
+    fn: Callable[[Any, Any], Any],
+    jobs: Sequence[Any],
+    workers: int,
+    desc: str,
+    unit: str,
+    make_state: Callable[..., Any] | None,
+    args: tuple,
+) -> Iterator[Any]:
+    """fan_out's Ray path: one actor per worker, jobs handed out in order, results in order."""
     import ray
     from ray.util import ActorPool
 
