@@ -90,16 +90,8 @@ class _Worker:
         return fn(self.state, job)
 
 
-def _ray_jobs(
-    fn: Callable[[Any, Any], Any],
-    jobs: Sequence[Any],
-    workers: int,
-    desc: str,
-    unit: str,
-    make_state: Callable[..., Any] | None,
-    args: tuple,
-) -> Iterator[Any]:
-    """fan_out's Ray path: one actor per worker, jobs handed out in order, results in order."""
+def _ray_jobs(fn, jobs, workers, desc, unit, make_state, args) -> Iterator[Any]:
+    """fan_out's Ray path (fan_out's arguments): one actor per worker, results in job order."""
     import ray
     from ray.util import ActorPool
 
