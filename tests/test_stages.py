@@ -287,7 +287,11 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     keys = ["head", "regime", "seed", "flight_seed"]
     steps = flights.groupby(keys).size().rename("n").reset_index().merge(loop, on=keys)
     assert len(steps) == 6 * SMOKE.expert.eval_episodes and (steps["n"] == steps["steps"]).all()
-    # IE only where the geometric label makes a concept active; cos NaN elsewhere.
+    # IE only where the geometric label makes a concept active; cos NaN elsewhere, and on the
+    # steps where a pair is unlabelled (level flight: no alignment score).
+    complete = flights["labelled_lead"] & flights["labelled_climb"]
+    assert complete.any() and (flights["labelled_climb"] == (flights["flight_path_deg"].abs()
+                                                            > SMOKE.labels.climb_deadband_deg)).all()
     for name, first, col in (
         ("Lead", True, "concept_lead"),
         ("Lag", False, "concept_lead"),
@@ -296,8 +300,8 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     ):
         inactive = flights[col] != first
         assert (flights.loc[inactive, [f"ie_{name}_pitch", f"ie_{name}_roll"]] == 0).all().all()
-        assert flights.loc[inactive, f"cos_{name}"].isna().all()
-        assert flights.loc[~inactive, f"cos_{name}"].notna().all()
+        assert flights.loc[inactive | ~complete, f"cos_{name}"].isna().all()
+        assert flights.loc[~inactive & complete, f"cos_{name}"].notna().all()
 
     # The capsule causal run's flights, flown again, labelled again, explained again together
     # (as the stage does: the Monte Carlo draws depend on the whole batch).
@@ -329,13 +333,14 @@ def test_report_numbers_equal_a_recomputation_from_metrics(smoke):
     summary = read_table(smoke / "report" / "summary.parquet", SUMMARY_SCHEMA)
     text = (smoke / "report" / "REPORT.md").read_text()
     for (head, regime), g in metrics.groupby(["head", "regime"]):
-        means = g[["mse", "acc_Lead_Lag", "acc_Climb_Dive", "alignment"]].mean()
+        means = g[["mse", "acc_Lead_Lag", "acc_Climb_Dive", "acc_all_Climb_Dive", "alignment"]].mean()
         mine = summary[(summary["table"] == "table3") & (summary["head"] == head)
                        & (summary["row"] == regime)].set_index("metric")["mean"]  # fmt: skip
         np.testing.assert_allclose(mine[means.index], means.to_numpy(), rtol=1e-12)
         # One seed: the cells are the plain means.
         row = (f"| {head} | {regime} | {means['mse']:.4f} | {means['acc_Lead_Lag']:.3f} | "
-               f"{means['acc_Climb_Dive']:.3f} | {means['alignment']:.3f} |")  # fmt: skip
+               f"{means['acc_Climb_Dive']:.3f} | {means['acc_all_Climb_Dive']:.3f} | "
+               f"{means['alignment']:.3f} |")  # fmt: skip
         assert row in text
     for _, g in metrics.groupby("head"):
         b, c = (g[g["regime"] == r].set_index("seed")["alignment"] for r in ("baseline", "causal"))
