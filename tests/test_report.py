@@ -11,6 +11,7 @@ from pipeline.stages.report import (
     _md_table3,
     _md_table4,
     closed_loop_table,
+    explained_table,
     table3,
     table4,
     verdicts,
@@ -130,3 +131,21 @@ def test_table4_gives_accepts_as_count_and_fraction_and_fallback_in_percent():
     header = text.splitlines()[0]
     assert "accepts (count)" in header and "accepts (fraction)" in header and "fallback %" in header
     assert "| cbm | causal | 0.987 | 9937.9 | 0.637 | 561.0 | 1.35 |" in text
+
+
+def test_explained_accuracy_skips_the_level_steps_and_alignment_their_nan_cos():
+    # Four flown steps: the wrapper gets Climb/Dive right on the two labelled ones and wrong on
+    # the two level ones (unlabelled, cos NaN there); Lead/Lag right on three of four.
+    steps = pd.DataFrame({
+        "head": "cbm", "regime": "causal",
+        "score_Lead_Lag": [1.0, 1.0, -1.0, 1.0], "concept_lead": [True, True, False, False],
+        "score_Climb_Dive": [1.0, -1.0, 1.0, 1.0], "concept_climb": [True, False, False, False],
+        "labelled_climb": [True, True, False, False],
+        "cos_Lead": [0.5, 0.7, np.nan, np.nan], "cos_Lag": np.nan,
+        "cos_Climb": [0.9, np.nan, np.nan, np.nan], "cos_Dive": [np.nan, 0.3, np.nan, np.nan],
+        "phi_mu": 0.1,
+    })  # fmt: skip
+    table = explained_table(steps, 0.05).set_index("metric")["mean"]
+    assert table["acc_Climb_Dive"] == 1.0  # not 0.5: the level steps are not scored
+    assert table["acc_Lead_Lag"] == 0.75
+    assert table["alignment"] == pytest.approx((0.5 + 0.7 + 0.9 + 0.3) / 4)
