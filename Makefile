@@ -34,7 +34,7 @@ DATA := data/$(PROFILE)
 # They are refreshed (rewritten only when their content changes) before Make plans, so that a
 # stage whose settings or code changed is out of date; `make -n` plans with them too.
 STAMP = $(DATA)/provenance/$(1).json
-PIPELINE_GOALS := all expert rollouts labels ccwnet evaluate report debrief data/%
+PIPELINE_GOALS := all expert rollouts labels donors ccwnet evaluate report debrief data/%
 ifneq ($(filter $(PIPELINE_GOALS),$(MAKECMDGOALS)),)
 ifneq ($(wildcard $(PY)),)
 STAMPED := $(shell $(PY) -m pipeline.provenance --profile $(PROFILE) --data $(DATA) 2>&1 || echo FAILED)
@@ -47,12 +47,13 @@ endif
 EXPERT := $(DATA)/expert/policy.zip
 ROLLOUTS := $(DATA)/rollouts.parquet
 LABELS := $(DATA)/labels.parquet
+DONORS := $(DATA)/donors/donors.parquet
 CCWNET := $(DATA)/ccwnet/runs.parquet
 EVALUATE := $(DATA)/eval/metrics.parquet
 REPORT := $(DATA)/report/REPORT.md
 STAGE = $(PY) -m pipeline.stages $(1) --profile $(PROFILE) --data $(DATA)
 
-.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels ccwnet evaluate report debrief
+.PHONY: help all test test-unit lint bench teacher-eval clean venv expert rollouts labels donors ccwnet evaluate report debrief
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -69,7 +70,7 @@ $(VENV)/.installed: pyproject.toml
 	$(VENV)/bin/pip install --quiet -e ".[dev]"
 	touch $@
 
-all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels -> ccwnet -> evaluate -> report
+all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels -> donors -> ccwnet -> evaluate -> report
 	@$(call STAGE,report) --show
 
 # A stamp the refresh above could not write yet (no venv when Make started).
@@ -88,12 +89,16 @@ labels: $(LABELS) ## Label Lead/Lag and Climb/Dive from geometry; split by episo
 $(LABELS): $(ROLLOUTS) $(call STAMP,labels) | $(VENV)/.installed
 	$(call STAGE,labels)
 
+donors: $(DONORS) ## Match once per dataset: the cross-fitting folds and donor pools every CCW-Net run shares
+$(DONORS): $(ROLLOUTS) $(LABELS) $(call STAMP,donors) | $(VENV)/.installed
+	$(call STAGE,donors)
+
 ccwnet: $(CCWNET) ## Train CCW-Net: every head x regime (baseline, causal) x seed
-$(CCWNET): $(ROLLOUTS) $(LABELS) $(call STAMP,ccwnet) | $(VENV)/.installed
+$(CCWNET): $(ROLLOUTS) $(LABELS) $(DONORS) $(call STAMP,ccwnet) | $(VENV)/.installed
 	$(call STAGE,ccwnet)
 
 evaluate: $(EVALUATE) ## Test metrics of every run; closed-loop flights against the expert, explained; H5 interventions
-$(EVALUATE): $(CCWNET) $(EXPERT) $(LABELS) $(call STAMP,evaluate) | $(VENV)/.installed
+$(EVALUATE): $(CCWNET) $(EXPERT) $(LABELS) $(DONORS) $(call STAMP,evaluate) | $(VENV)/.installed
 	$(call STAGE,evaluate)
 
 report: $(REPORT) ## REPORT.md and figures from the parquet files alone (tables 3-4, closed loop, H1-H5)

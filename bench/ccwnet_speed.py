@@ -5,7 +5,10 @@ The ratio causal/plain (time per step) is the cost of alignment in the loop; the
 most 4 for every head. Then the warm-up step of 10 members of one head (seeds and regimes) as
 one batched model (`ccwnet.batched.Members`) against the same 10 steps run one model at a time.
 Targets are fixed random vectors: their estimation runs once per epoch, outside the step, and
-is reported apart (samples/s of the pooled estimator).
+is reported apart: samples/s of the alignment targets as the trainer estimates them now (IE_j
+alone) against the full estimate it used to make every epoch (IE_j and the joint swap behind TE,
+which only phi_mu needs), with S = 32 draws as in the profiles. Last, the matching of one
+dataset, which every run used to redo and the `donors` stage now does once.
 """
 
 from __future__ import annotations
@@ -17,8 +20,9 @@ import torch
 
 from ccwnet import HEADS, CCWNet, ConceptSpec
 from ccwnet.batched import Members
-from ccwnet.mediation import ReferenceSet, draw_pool, effects_from_pool
-from ccwnet.train import cosine
+from ccwnet.donors import build_donors
+from ccwnet.mediation import ReferenceSet, draw_pool, effects_from_pool, indirect_from_pool
+from ccwnet.train import Dataset, cosine
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -102,11 +106,19 @@ def main(argv: list[str] | None = None) -> None:
         start = time.perf_counter()
         pool = draw_pool(ref, x[:4096], treat[:4096], 32, g)
         built = time.perf_counter() - start
-        start = time.perf_counter()
-        effects_from_pool(net.spec, net.decode, med, treat[:4096], med[:4096], pool, 8, g)
-        used = time.perf_counter() - start
-        print(f"  {head:9s}: targets {4096 / used:8.0f} samples/s from the pool "
-              f"(pool built once at {4096 / built:.0f} samples/s, 20k references)")  # fmt: skip
+        args_ = (net.spec, net.decode, med, treat[:4096], med[:4096], pool, 32, g)
+        full = _timed(lambda: effects_from_pool(*args_), 3, warmup=1)  # noqa: B023
+        alone = _timed(lambda: indirect_from_pool(*args_), 3, warmup=1)  # noqa: B023
+        print(f"  {head:9s}: targets (S = 32) {4096 / alone:8.0f} samples/s as IE alone, "
+              f"{4096 / full:8.0f} as the full estimate: speed-up {full / alone:.2f}x "
+              f"(pool built at {4096 / built:.0f} samples/s, 20k references)")  # fmt: skip
+    data = Dataset(torch.zeros(n, 1), x, treat, torch.zeros(n, 2))
+    start = time.perf_counter()
+    build_donors(data, data.take(torch.arange(4096)), data.take(torch.arange(4096)), 1.5, 0.25, 32, 0)
+    once = time.perf_counter() - start
+    runs = len(HEADS) * 2 * 3
+    print(f"  matching a 20k-row dataset (folds, validation and test pools): {once:.1f} s, once for "
+          f"the {runs} runs of the default profile instead of once per run: speed-up {runs}x")  # fmt: skip
     members = 10
     for head in HEADS:
         alone, together = _members_ratio(head, members, b, latent, max(10, args.steps // 3), g)

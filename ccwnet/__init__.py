@@ -9,6 +9,7 @@ does to the action (Da_j) and what the data say it does (IE_j, matched against
 
 from ccwnet.batched import Members
 from ccwnet.concepts import ConceptSpec
+from ccwnet.donors import Donors, build_donors
 from ccwnet.mediation import (
     DIAGNOSTICS,
     Effects,
@@ -39,6 +40,7 @@ __all__ = [
     "CCWNet",
     "ConceptSpec",
     "Dataset",
+    "Donors",
     "Effects",
     "Explanation",
     "Forward",
@@ -48,6 +50,7 @@ __all__ = [
     "References",
     "TrainConfig",
     "Trainer",
+    "build_donors",
     "cosine",
     "evaluate",
     "explain",

@@ -33,6 +33,7 @@ __all__ = [
     "References",
     "draw_pool",
     "effects_from_pool",
+    "indirect_from_pool",
     "intervene",
     "interventional_effects",
     "treatment_codes",
@@ -297,6 +298,31 @@ def _pick(donors: torch.Tensor, samples: int, generator: torch.Generator | None)
     return donors.gather(1, noise.argsort(dim=1)[:, :samples])
 
 
+def _swap_deltas(spec, decoder, donor_mediators, mediators, y_obs, pool, samples, generator):
+    """(B, P, A) per pair, Y_obs - Y_{p<-p'}: pair p's blocks from `samples` pool donors."""
+    single = [_pick(d, samples, generator) for d in pool.single]
+    return torch.stack([y_obs - _hybrid_mean(spec, decoder, mediators, donor_mediators, {p: d})
+                        for p, d in enumerate(single)], dim=1)  # fmt: skip
+
+
+@torch.no_grad()
+def indirect_from_pool(
+    spec: ConceptSpec,
+    decoder: Decoder,
+    donor_mediators: torch.Tensor,
+    treatment: torch.Tensor,
+    mediators: torch.Tensor,
+    pool: DonorPool,
+    samples: int = 8,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """IE_j alone, (B, J, A), as in effects_from_pool but without the joint swap behind TE:
+    all that alignment targets need, at two thirds of the decoder calls with two pairs."""
+    deltas = _swap_deltas(spec, decoder, donor_mediators, mediators, decoder(mediators), pool,
+                          samples, generator)  # fmt: skip
+    return spec.to_active(deltas, treatment)
+
+
 @torch.no_grad()
 def effects_from_pool(
     spec: ConceptSpec,
@@ -310,14 +336,10 @@ def effects_from_pool(
 ) -> Effects:
     """Effects with donors taken from a pool; donor_mediators are the reference rows' current
     concept vectors (indexed as the pool's donors)."""
-    n_pairs = treatment.shape[1]
     y_obs = decoder(mediators)
-    single = {p: _pick(pool.single[p], samples, generator) for p in range(n_pairs)}
-    both = {p: _pick(pool.both[p], samples, generator) for p in range(n_pairs)}
-    deltas = torch.stack([
-        y_obs - _hybrid_mean(spec, decoder, mediators, donor_mediators, {p: single[p]})
-        for p in range(n_pairs)
-    ], dim=1)  # fmt: skip
+    deltas = _swap_deltas(spec, decoder, donor_mediators, mediators, y_obs, pool, samples,
+                          generator)  # fmt: skip
+    both = {p: _pick(d, samples, generator) for p, d in enumerate(pool.both)}
     te = y_obs - _hybrid_mean(spec, decoder, mediators, donor_mediators, both)
     ie = spec.to_active(deltas, treatment)  # a pair's swap effect belongs to its active concept
     ie_mu = te - ie.sum(dim=1)

@@ -75,14 +75,20 @@ class CCWNet(nn.Module):
         capsules: int = 2,
         routing_iters: int = 3,
         generator: torch.Generator | None = None,
+        logit_scale: float = 1.0,
     ) -> None:
-        """generator: where the initial weights come from (None: torch's global generator)."""
+        """generator: where the initial weights come from (None: torch's global generator);
+        logit_scale: the factor from a pair's block means of s to its two logits (cbm and
+        attention heads; see concept_loss)."""
         super().__init__()
         if head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {head!r}")
         self.spec, self.head_kind = spec, head
         self.latent_dim, self.concept_dim, self.action_dim = latent_dim, concept_dim, action_dim
         self.hidden, self.capsules, self.routing_iters = tuple(hidden), capsules, routing_iters
+        if not logit_scale > 0.0:
+            raise ValueError(f"logit_scale must be > 0, got {logit_scale!r}")
+        self.logit_scale = float(logit_scale)
         J, d, A = spec.num_concepts, concept_dim, action_dim
         layers: list[nn.Module] = []
         width = latent_dim
@@ -107,7 +113,7 @@ class CCWNet(nn.Module):
         return {"latent_dim": self.latent_dim, "head": self.head_kind,
                 "concept_dim": self.concept_dim, "action_dim": self.action_dim,
                 "hidden": self.hidden, "capsules": self.capsules,
-                "routing_iters": self.routing_iters}  # fmt: skip
+                "routing_iters": self.routing_iters, "logit_scale": self.logit_scale}  # fmt: skip
 
     @torch.no_grad()
     def reset_parameters(self, generator: torch.Generator | None = None) -> None:
@@ -206,8 +212,13 @@ class CCWNet(nn.Module):
         treatment: torch.Tensor,
         labelled: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Margin loss on capsule lengths, or cross-entropy per pair on block means of s;
-        labelled (B, P) leaves a row's unlabelled pairs out (None: all labelled)."""
+        """Margin loss on capsule lengths, or cross-entropy per pair on block means of s (times
+        logit_scale); labelled (B, P) leaves a row's unlabelled pairs out (None: all labelled).
+
+        The scale matters for the attention head only: its psi = tanh saturates where block
+        means grow, and cross-entropy on unscaled means grows them until half the concept
+        entries sit above 0.99 (measured), flattening the head and its local effects. A larger
+        scale reaches the same confidence at smaller means. CBM's softmax ignores the means."""
         target = self.spec.active_mask(treatment).to(s.dtype)  # (B, J)
         if self.head_kind == "capsule":
             length = c.norm(dim=-1)
@@ -217,7 +228,7 @@ class CCWNet(nn.Module):
             if labelled is not None:
                 per_concept = per_concept * labelled[:, self.spec.block_pairs].to(s.dtype)
             return per_concept.sum(-1).mean()
-        means = s.mean(dim=-1)
+        means = s.mean(dim=-1) * self.logit_scale
         logits = torch.stack((means[:, self.spec.first_blocks], means[:, self.spec.second_blocks]), -1)
         labels = (~treatment.bool()).long()  # class 0 = the pair's first concept
         if labelled is None:

@@ -25,7 +25,15 @@ import numpy as np
 import torch
 
 from ccwnet.concepts import ConceptSpec
-from ccwnet.mediation import DonorPool, References, ReferenceSet, draw_pool, effects_from_pool
+from ccwnet.donors import Donors, build_donors
+from ccwnet.mediation import (
+    DonorPool,
+    References,
+    ReferenceSet,
+    draw_pool,
+    effects_from_pool,
+    indirect_from_pool,
+)
 from ccwnet.model import CCWNet
 
 __all__ = [
@@ -56,6 +64,9 @@ class TrainConfig:
     """Action capsules K of the capsule head."""
     routing_iters: int = 3
     """Dynamic-routing iterations of the capsule head."""
+    logit_scale: float = 1.0
+    """Factor from a pair's block means of s to its concept logits (cbm and attention heads):
+    see CCWNet.concept_loss."""
     epochs: int = 20
     """Training epochs."""
     warmup_epochs: int = 10
@@ -86,6 +97,12 @@ class TrainConfig:
     rows: the current model's decoder over reference rows re-read 10% at a time."""
     grad_clip: float = 0.0
     """Largest global gradient norm of a step (clipped above it); 0 = no clipping."""
+    target_refresh: float = 1.0
+    """Share of the training rows whose alignment targets are estimated anew at each aligning
+    epoch after the first (the others keep theirs); every row at the first. 1 = all, always."""
+    val_rows: int = 0
+    """Validation rows the per-epoch alignment is estimated on: a random subset drawn once when
+    alignment starts (MSE and accuracy always use every row); 0 = all."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many epochs (and at the end)."""
     seed: int = 0
@@ -105,6 +122,10 @@ class TrainConfig:
             raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip!r}")
         if not 0.0 < self.refresh_fraction <= 1.0:
             raise ValueError("refresh_fraction must be in (0, 1]")
+        if not 0.0 < self.target_refresh <= 1.0:
+            raise ValueError(f"target_refresh must be in (0, 1], got {self.target_refresh!r}")
+        if self.val_rows < 0:
+            raise ValueError(f"val_rows must be >= 0, got {self.val_rows!r}")
 
 
 class Dataset(NamedTuple):
@@ -174,14 +195,6 @@ class _Fold(NamedTuple):
     pool: DonorPool | None  # this fold's rows as queries, matched against the other fold
 
 
-class Targets(NamedTuple):
-    """Per training row: IE (N, J, A), phi_mu (N,), and the pooled overlap diagnostics."""
-
-    ie: torch.Tensor
-    phi_mu: torch.Tensor
-    diagnostics: dict[str, float]
-
-
 def _effects_in_chunks(spec: ConceptSpec, decoder, donor_mediators, data: Dataset, mediators,
                        pool: DonorPool, cfg: TrainConfig, gen, chunk: int = 4096):  # fmt: skip
     """IE (N, J, A) and phi_mu (N,) of every row, chunk by chunk, donors from the pool."""
@@ -195,6 +208,26 @@ def _effects_in_chunks(spec: ConceptSpec, decoder, donor_mediators, data: Datase
     return torch.cat(ies), torch.cat(phis)
 
 
+def _indirect_in_chunks(spec: ConceptSpec, decoder, donor_mediators, treatment: torch.Tensor,
+                        mediators, pool: DonorPool, cfg: TrainConfig, gen,
+                        chunk: int = 4096) -> torch.Tensor:  # fmt: skip
+    """IE (N, J, A) alone of every row, chunk by chunk, donors from the pool."""
+    return torch.cat([
+        indirect_from_pool(spec, decoder, donor_mediators, treatment[i : i + chunk],
+                           mediators[i : i + chunk], pool.take(slice(i, i + chunk)), cfg.samples,
+                           gen)
+        for i in range(0, len(treatment), chunk)
+    ])  # fmt: skip
+
+
+def _pooled(diagnostics: list[tuple[int, dict[str, float]]]) -> dict[str, float]:
+    """Overlap diagnostics of several query sets (their sizes, theirs) as one set's."""
+    total = sum(m for m, _ in diagnostics)
+    pooled = {key: sum(m * d[key] for m, d in diagnostics) / total for key in diagnostics[0][1]}
+    pooled["dist_min"] = min(d["dist_min"] for _, d in diagnostics)
+    return pooled
+
+
 class Trainer:
     """Trains one CCWNet on a training split, logging per-epoch metrics on a validation split."""
 
@@ -206,40 +239,54 @@ class Trainer:
         val: Dataset,
         checkpoint_dir: Path | None = None,
         progress: Callable[[dict[str, Any]], None] | None = None,
+        donors: Donors | None = None,
     ) -> None:
+        """donors: the folds and donor pools to align with, shared by the runs on one dataset
+        (see ccwnet.donors); None: matched by this trainer, seeded by config.seed, when
+        alignment starts."""
         self.spec, self.cfg = spec, config
         self.train, self.val = train.to(config.device), val.to(config.device)
         self.checkpoint_dir, self.progress = checkpoint_dir, progress
         self.model = CCWNet(
             train.z.shape[1], spec, config.head, config.concept_dim, train.y.shape[1],
             config.hidden, config.capsules, config.routing_iters,
-            generator=torch.Generator().manual_seed(config.seed),
+            generator=torch.Generator().manual_seed(config.seed), logit_scale=config.logit_scale,
         ).to(config.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.learning_rate)
         self.gen = torch.Generator(device=config.device).manual_seed(config.seed)
+        self.donors = donors
         self.folds: list[_Fold] = []
-        self.targets: Targets | None = None
+        self.targets: torch.Tensor | None = None
+        """(N, J, A) IE_j of every training row (causal runs only: a baseline has no use for it)."""
+        self.overlap: dict[str, float] = {}
         self.val_pool: DonorPool | None = None
+        self.val_subset: torch.Tensor | None = None
         self.history: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------ references
     def _build_folds(self) -> None:
-        cfg = self.cfg
-        complete = torch.nonzero(self.train.complete).flatten()
-        n = len(complete)
-        order = complete[torch.randperm(n, generator=self.gen, device=cfg.device)]
+        cfg, train = self.cfg, self.train
+        if self.donors is None:
+            self.donors = build_donors(train, self.val, None, cfg.caliper, cfg.tau, cfg.pool_size,
+                                       cfg.seed)  # fmt: skip
+        donors = self.donors
+        if len(donors.val.single[0]) != len(self.val):
+            raise ValueError(f"donors were matched for {len(donors.val.single[0])} validation "
+                             f"rows, not {len(self.val)}")  # fmt: skip
         self.lagged = copy.deepcopy(self.model).eval().requires_grad_(False)
-        med = _mediators(self.model, self.train.z)
-        decoder = self.lagged.decode
-        halves = (order[: n // 2], order[n // 2 :])
-        refs = [ReferenceSet.build(self.train.x[r], self.train.treatment[r], med[r],
-                                   cfg.caliper, cfg.tau) for r in halves]  # fmt: skip
-        self.folds = []
-        for k, rows in enumerate(halves):
-            pool = draw_pool(refs[1 - k], self.train.x[rows], self.train.treatment[rows],
-                             cfg.pool_size, self.gen)  # fmt: skip
-            self.folds.append(_Fold(rows, refs[k], decoder, pool))
-        self.val_pool = draw_pool(refs[0], self.val.x, self.val.treatment, cfg.pool_size, self.gen)
+        med = _mediators(self.model, train.z)
+        refs = [ReferenceSet.build(train.x[r], train.treatment[r], med[r], cfg.caliper, cfg.tau)
+                for r in donors.folds]  # fmt: skip
+        self.folds = [_Fold(rows, refs[k], self.lagged.decode, donors.train[k])
+                      for k, rows in enumerate(donors.folds)]  # fmt: skip
+        self.overlap = _pooled([(len(f.rows), f.pool.diagnostics) for f in self.folds])
+        n_val = len(self.val)
+        if 0 < cfg.val_rows < n_val:
+            pick = torch.randperm(n_val, generator=self.gen, device=cfg.device)[: cfg.val_rows]
+            self.val_subset = pick.sort().values
+        else:
+            self.val_subset = torch.arange(n_val, device=cfg.device)
+        self.val_pool = donors.val.take(self.val_subset)
 
     def _refresh_folds(self) -> None:
         """Partial replacement: see TrainConfig.refresh_fraction and reference_model."""
@@ -264,32 +311,33 @@ class Trainer:
             self.folds[k] = fold._replace(reference=fold.reference.with_mediators(med),
                                           decoder=decoder)  # fmt: skip
 
-    def _compute_targets(self) -> Targets:
+    def _compute_targets(self) -> torch.Tensor:
         """IE of every training row, each fold's rows matched against the other fold."""
-        n = len(self.train)
         source = self.lagged if self.cfg.reference_model == "polyak" else self.model
         med = _mediators(source, self.train.z)
         J, A = self.spec.num_concepts, self.train.y.shape[1]
-        ie = torch.zeros(n, J, A, device=self.cfg.device)
-        phi = torch.zeros(n, device=self.cfg.device)
-        diags = []
+        q = self.cfg.target_refresh
+        if self.targets is None:
+            ie = torch.zeros(len(self.train), J, A, device=self.cfg.device)
+        else:
+            ie = self.targets.clone()
         for k, fold in enumerate(self.folds):
-            other, rows = self.folds[1 - k], fold.rows
-            assert fold.pool is not None
-            ie[rows], phi[rows] = _effects_in_chunks(
-                self.spec, other.decoder, other.reference.mediators, self.train.take(rows), med[rows],
-                fold.pool, self.cfg, self.gen,
-            )  # fmt: skip
-            diags.append((len(rows), fold.pool.diagnostics))
-        total = sum(m for m, _ in diags)
-        pooled = {key: sum(m * d[key] for m, d in diags) / total for key in diags[0][1]}
-        pooled["dist_min"] = min(d["dist_min"] for _, d in diags)
-        return Targets(ie, phi, pooled)
+            other, rows, pool = self.folds[1 - k], fold.rows, fold.pool
+            assert pool is not None
+            if self.targets is not None and q < 1.0:
+                pick = torch.randperm(len(rows), generator=self.gen, device=self.cfg.device)
+                pick = pick[: max(1, round(q * len(rows)))]
+                rows, pool = rows[pick], pool.take(pick)
+            ie[rows] = _indirect_in_chunks(self.spec, other.decoder, other.reference.mediators,
+                                           self.train.treatment[rows], med[rows], pool,
+                                           self.cfg, self.gen)  # fmt: skip
+        return ie
 
     # --------------------------------------------------------------- epochs
-    def fit(self) -> list[dict[str, Any]]:
-        """Train for cfg.epochs; returns the history (one dict per epoch)."""
-        for epoch in range(self.cfg.epochs):
+    def fit(self, until: int | None = None) -> list[dict[str, Any]]:
+        """Train on from the epochs done so far to epoch `until` (default cfg.epochs); returns
+        the history (one dict per epoch)."""
+        for epoch in range(len(self.history), self.cfg.epochs if until is None else until):
             start = time.perf_counter()
             aligning = epoch >= self.cfg.warmup_epochs
             if aligning:
@@ -297,7 +345,8 @@ class Trainer:
                     self._build_folds()
                 else:
                     self._refresh_folds()
-                self.targets = self._compute_targets()
+                if self.cfg.lambda_align > 0.0:
+                    self.targets = self._compute_targets()
             train_mse, train_align = self._epoch(aligning)
             row = {"epoch": epoch, "aligning": aligning, "train_mse": train_mse,
                    "train_align_loss": train_align}  # fmt: skip
@@ -310,6 +359,26 @@ class Trainer:
             if self.checkpoint_dir is not None and ((epoch + 1) % self.cfg.checkpoint_every == 0 or last):
                 self.save(self.checkpoint_dir / f"epoch{epoch + 1:03d}.pt")
         return self.history
+
+    def warm_state(self) -> dict[str, Any]:
+        """Everything the next epoch depends on, before alignment starts: weights, optimizer
+        moments, the generator and the history. Warm-up ignores lambda_align, so one warm-up
+        serves both regimes: `restore` it into a trainer of either."""
+        if self.folds:
+            raise ValueError("alignment has started: the state is no longer a warm-up's")
+        return {"model": copy.deepcopy(self.model.state_dict()),
+                "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+                "generator": self.gen.get_state(), "history": copy.deepcopy(self.history)}  # fmt: skip
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Continue from a `warm_state` (of a trainer on the same data and settings but
+        lambda_align): training on gives what this trainer would have given from scratch."""
+        self.model.load_state_dict(state["model"])
+        # Adam keeps the loaded moment tensors themselves and updates them in place: copy them,
+        # or the warm state would move with the first run restored from it.
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+        self.gen.set_state(state["generator"])
+        self.history = copy.deepcopy(state["history"])
 
     def _epoch(self, aligning: bool) -> tuple[float, float]:
         cfg, model, data = self.cfg, self.model, self.train
@@ -326,7 +395,7 @@ class Trainer:
             loss = imit + cfg.lambda_cls * model.concept_loss(out.s, out.c, t, batch.labelled)
             if use_align:
                 assert self.targets is not None
-                align = self._align_loss(out.s, out.y, self.targets.ie[idx], t, batch.complete)
+                align = self._align_loss(out.s, out.y, self.targets[idx], t, batch.complete)
                 loss = loss + cfg.lambda_align * align
                 align_sum += float(align.detach()) * len(idx)
             self.optimizer.zero_grad()
@@ -351,12 +420,14 @@ class Trainer:
             fold = self.folds[0]
             ref = References(fold.reference, fold.decoder)
         lagged = self.lagged if aligning and self.cfg.reference_model == "polyak" else None
-        out = evaluate(self.model, self.val, self.cfg, references=ref, generator=self.gen,
-                       pool=self.val_pool if aligning else None, reference_model=lagged)  # fmt: skip
+        out = evaluate(self.model, self.val, self.cfg)
+        if aligning:
+            assert self.val_subset is not None
+            some = evaluate(self.model, self.val.take(self.val_subset), self.cfg, references=ref,
+                            generator=self.gen, pool=self.val_pool, reference_model=lagged)  # fmt: skip
+            out.update({k: v for k, v in some.items() if k not in out})
         out = {f"val_{k}": v for k, v in out.items()}
-        if self.targets is not None:
-            out.update({f"overlap_{k}": v for k, v in self.targets.diagnostics.items()})
-            out["train_phi_mu"] = float(self.targets.phi_mu.mean())
+        out.update({f"overlap_{k}": v for k, v in self.overlap.items()})
         return out
 
     def save(self, path: Path, identity: dict[str, Any] | None = None) -> None:
@@ -500,13 +571,15 @@ def held_out_metrics(
     train: Dataset,
     test: Dataset,
     references: References | None = None,
+    pool: DonorPool | None = None,
 ) -> dict:
     """`evaluate` on held-out rows against final_references (built from train unless given),
-    with the run's seed."""
+    with the run's seed; pool: the test rows' donors (e.g. `Donors.test`), else drawn now."""
     references = references or final_references(model, cfg, train)
     device = _device(model)
     return evaluate(model, test.to(device), cfg, references=references,
-                    generator=torch.Generator(device=device).manual_seed(cfg.seed))  # fmt: skip
+                    generator=torch.Generator(device=device).manual_seed(cfg.seed),
+                    pool=pool)  # fmt: skip
 
 
 def _load(path: Path | str, device: str = "cpu") -> dict[str, Any]:

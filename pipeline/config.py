@@ -30,6 +30,7 @@ __all__ = [
     "EvaluateConfig",
     "ExpertConfig",
     "LabelConfig",
+    "MatchingConfig",
     "PPOConfig",
     "Profile",
     "ReportConfig",
@@ -231,6 +232,14 @@ class CCWNetConfig:
     """lambda_align of the causal regime (the baseline has 0)."""
     workers: int = 2
     """Runs trained side by side (processes, one torch thread each)."""
+    head_logit_scales: tuple[tuple[str, float], ...] = (("attention", 10.0),)
+    """(head, logit_scale) for the heads whose runs take another concept logit scale than
+    `train`'s (see ccwnet.TrainConfig.logit_scale). The attention head's tanh saturates under
+    unscaled logits: on the default profile, half its concept entries sat above 0.99 and its
+    causal alignment was 0.39 (test MSE 0.010); at 10, 0.2% and 0.83 (MSE 0.0011)."""
+    donor_seed: int = 0
+    """Seed of the cross-fitting folds and the donor draws that every run shares (stage
+    `donors`); a run's own seed sets its initialisation, shuffling and draws from the pool."""
     train: TrainConfig = field(default_factory=lambda: TrainConfig(samples=32, grad_clip=5.0))
     """Settings shared by every run (its head, seed and lambda_align are set per run). S = 32
     Monte Carlo draws per interventional estimate, not the paper's 8: measured on the default
@@ -240,10 +249,39 @@ class CCWNetConfig:
     0.058, alignment 0.558; clipped: 0.0017 and 0.812), and CBM is unchanged (see
     docs/definitions.md)."""
 
+    def __post_init__(self) -> None:
+        for head, scale in self.head_logit_scales:
+            if head not in self.heads:
+                raise ValueError(f"head_logit_scales names {head!r}, not one of the heads {self.heads}")
+            if not scale > 0.0:
+                raise ValueError(f"head_logit_scales: the scale of {head} must be > 0, got {scale!r}")
+
     @property
     def regimes(self) -> dict[str, float]:
         """Regime name -> lambda_align."""
         return dict(zip(REGIMES, (0.0, self.lambda_align), strict=True))
+
+    def run_config(self, head: str, seed: int, lambda_align: float) -> TrainConfig:
+        """The TrainConfig of one run: `train` with the run's head, seed, weight and scale."""
+        scale = dict(self.head_logit_scales).get(head, self.train.logit_scale)
+        return dataclasses.replace(self.train, head=head, seed=seed, lambda_align=lambda_align,
+                                   logit_scale=scale)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Stage `donors`: the matching every CCW-Net run on one dataset shares. Not set on its own:
+    `Profile.donors` reads it off the ccwnet settings, so that the runs and their donors can
+    never disagree, and only these fields (not epochs or seeds) remake the donors."""
+
+    caliper: float
+    """Caliper delta on the standardised distance."""
+    tau: float
+    """Kernel bandwidth."""
+    pool_size: int
+    """Donors drawn per query, pair and swap (single, joint)."""
+    seed: int
+    """Seed of the folds and the draws."""
 
 
 @dataclass(frozen=True)
@@ -331,6 +369,12 @@ class Profile:
     """Stage `report`."""
     debrief: DebriefConfig = field(default_factory=DebriefConfig)
     """`make debrief`."""
+
+    @property
+    def donors(self) -> MatchingConfig:
+        """Stage `donors`: the matching settings of the ccwnet runs."""
+        train = self.ccwnet.train
+        return MatchingConfig(train.caliper, train.tau, train.pool_size, self.ccwnet.donor_seed)
 
 
 _SMOKE = Profile(

@@ -69,7 +69,6 @@ def history_schema() -> Schema:
         f("val_phi_mu", "validation mean interaction share"),
         *(f(f"val_{d}", f"validation overlap diagnostic {d}") for d in DIAGNOSTICS),
         *(f(f"overlap_{d}", f"training-target overlap diagnostic {d}") for d in DIAGNOSTICS),
-        f("train_phi_mu", "mean interaction share of the training targets"),
         Column("seconds", "float64", "wall-clock seconds of the epoch"),
     ]  # fmt: skip
     return Schema("ccwnet/history", tuple(cols), target="ccwnet")

@@ -142,3 +142,19 @@ def test_batched_members_train_as_each_would_alone(head):
     assert all(torch.equal(mine[k], again[k]) for k in mine)  # whoever shares the batch
     with pytest.raises(ValueError, match="one architecture"):
         Members([make(0), CCWNet(6, spec, head, concept_dim=2, hidden=(8,))], learning_rate=1e-2)
+
+
+@pytest.mark.parametrize("head", ["cbm", "attention"])
+def test_the_logit_scale_multiplies_the_block_means_of_the_concept_logits(head):
+    g = torch.Generator().manual_seed(0)
+    model = CCWNet(6, SPEC, head, concept_dim=4, hidden=(8,), logit_scale=7.0).double()
+    out = model(torch.randn(32, 6, generator=g, dtype=torch.float64))
+    t = torch.rand(32, 2, generator=g) > 0.5
+    means = out.s.mean(dim=-1) * 7.0
+    logits = torch.stack((means[:, SPEC.first_blocks], means[:, SPEC.second_blocks]), -1)
+    expected = torch.nn.functional.cross_entropy(logits.reshape(-1, 2), (~t).long().reshape(-1))
+    assert model.concept_loss(out.s, out.c, t).item() == pytest.approx(expected.item(), rel=1e-12)
+    assert torch.equal(model.concept_scores(out.s, out.c) > 0, (logits[..., 0] > logits[..., 1]))
+    assert model.settings["logit_scale"] == 7.0
+    with pytest.raises(ValueError, match="logit_scale"):
+        CCWNet(6, SPEC, head, logit_scale=0.0)

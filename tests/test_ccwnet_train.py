@@ -3,6 +3,7 @@
 import math
 from dataclasses import replace
 
+import pandas as pd
 import pytest
 import torch
 
@@ -153,7 +154,7 @@ def test_rows_with_an_unlabelled_pair_are_no_donors_targets_or_scores():
     incomplete = set(range(0, 900, 3))
     rows = torch.cat([f.rows for f in trainer.folds]).tolist()
     assert sorted(rows) == [i for i in range(900) if i not in incomplete]  # donors and queries
-    assert trainer.targets.ie[::3].abs().sum() == 0  # no alignment target
+    assert trainer.targets[::3].abs().sum() == 0  # no alignment target
     refs = final_references(trainer.model, cfg, train)
     assert len(refs.reference.covariates) == 600
     ex = explain(trainer.model, val, cfg, refs, torch.Generator().manual_seed(0))
@@ -180,3 +181,51 @@ def test_gradient_clipping_bounds_each_step():
     assert moved[0.0] == pytest.approx(0.1, rel=1e-3) and moved[1e-9] < 0.01
     with pytest.raises(ValueError, match="grad_clip"):
         TrainConfig(grad_clip=-1.0)
+
+
+def test_one_warm_up_forked_into_both_regimes_equals_two_runs_from_scratch():
+    train, val = _data(600, 0), _data(200, 1)
+    base = TrainConfig(concept_dim=4, hidden=(8,), epochs=4, warmup_epochs=2, batch_size=128)
+    warm = Trainer(SPEC, replace(base, lambda_align=0.0), train, val)
+    warm.fit(until=base.warmup_epochs)
+    state = warm.warm_state()
+    for lam in (0.0, 0.05):
+        cfg = replace(base, lambda_align=lam)
+        scratch, forked = Trainer(SPEC, cfg, train, val), Trainer(SPEC, cfg, train, val)
+        scratch.fit()
+        forked.restore(state)
+        forked.fit()
+        for a, b in zip(scratch.model.parameters(), forked.model.parameters(), strict=True):
+            assert torch.equal(a, b)
+        drop = lambda h: pd.DataFrame(h).drop(columns="seconds")  # noqa: E731
+        pd.testing.assert_frame_equal(drop(scratch.history), drop(forked.history), check_exact=True)
+    with pytest.raises(ValueError, match="alignment has started"):
+        forked.warm_state()
+
+
+def test_a_partial_target_refresh_keeps_the_other_rows_targets():
+    train, val = _data(600, 0), _data(200, 1)
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128,
+                      target_refresh=0.25)  # fmt: skip
+    trainer = Trainer(SPEC, cfg, train, val)
+    trainer.fit(until=2)
+    first = trainer.targets.clone()
+    trainer.fit()
+    changed = (trainer.targets != first).flatten(1).any(dim=1)
+    assert changed.sum().item() == 2 * round(0.25 * 300)  # a quarter of each fold's rows
+    with pytest.raises(ValueError, match="target_refresh"):
+        TrainConfig(target_refresh=0.0)
+    with pytest.raises(ValueError, match="val_rows"):
+        TrainConfig(val_rows=-1)
+
+
+def test_validation_alignment_on_a_subset_and_fit_metrics_on_every_row():
+    from ccwnet import evaluate
+
+    train, val = _data(600, 0), _data(200, 1)
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1, batch_size=128)
+    whole, some = Trainer(SPEC, cfg, train, val), Trainer(SPEC, replace(cfg, val_rows=50), train, val)
+    whole.fit(), some.fit()
+    assert len(some.val_subset) == 50 and len(whole.val_subset) == 200
+    assert some.history[-1]["val_mse"] == evaluate(some.model, val, cfg)["mse"]
+    assert some.history[-1]["val_alignment"] != whole.history[-1]["val_alignment"]

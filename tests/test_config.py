@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from pipeline.config import PROFILES, get_profile, to_json
+from pipeline.config import PROFILES, CCWNetConfig, get_profile, to_json
 
 
 def test_profiles_are_named_frozen_and_json():
@@ -62,3 +62,14 @@ def test_every_table_column_is_documented_in_data_readme():
             assert name in documented or any(p.fullmatch(name) for p in patterns), (
                 f"{schema.name}: column {name} not documented in data/README.md"
             )
+
+
+def test_a_run_takes_its_heads_logit_scale_and_a_bad_scale_is_refused():
+    cfg = CCWNetConfig(head_logit_scales=(("attention", 10.0),))
+    assert cfg.run_config("attention", 2, 0.05).logit_scale == 10.0
+    run = cfg.run_config("cbm", 2, 0.05)
+    assert (run.logit_scale, run.head, run.seed, run.lambda_align) == (1.0, "cbm", 2, 0.05)
+    with pytest.raises(ValueError, match="names 'transformer'"):
+        CCWNetConfig(head_logit_scales=(("transformer", 2.0),))
+    with pytest.raises(ValueError, match="attention must be > 0"):
+        CCWNetConfig(head_logit_scales=(("attention", -1.0),))

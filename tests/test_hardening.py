@@ -103,7 +103,8 @@ def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path
 @pytest.mark.parametrize(
     ("file", "reader", "maker"),
     [
-        ("labels.parquet", "ccwnet", "labels"),
+        ("labels.parquet", "donors", "labels"),
+        ("donors/donors.parquet", "ccwnet", "donors"),
         ("rollouts.parquet", "labels", "rollouts"),
         ("ccwnet/runs.parquet", "evaluate", "ccwnet"),
         ("eval/metrics.parquet", "report", "evaluate"),
@@ -393,3 +394,30 @@ def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
         f"evaluate: error: data/smoke/rollouts.parquet: holds latents of width "
         f"{SMOKE.expert.latent_dim - 1}, the expert's are {SMOKE.expert.latent_dim} "
         f"(remake it: make rollouts PROFILE=smoke)")
+
+
+def test_donors_matched_on_other_labels_or_rows_are_refused(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    inputs = data / "donors" / "inputs.json"
+    content = json.loads(inputs.read_text())
+    content["labels"] = "0" * 64  # matched on labels other than today's
+    inputs.write_text(json.dumps(content))
+    rerecord(data, inputs)
+    for stage in ("ccwnet", "evaluate"):
+        done = _stage(copy, stage)
+        assert done.returncode == 1
+        assert _error_line(done) == (
+            f"{stage}: error: data/smoke/donors/donors.parquet: was matched on other labels than "
+            f"data/smoke/labels.parquet (their SHA-256 differs) (remake it: make donors PROFILE=smoke)")
+    shutil.copy(project / "data" / "smoke" / "donors" / "inputs.json", inputs)
+    rerecord(data, inputs)
+    last_val = lambda df: df.drop(index=df.index[df["split"] == "val"][-1:])  # noqa: E731
+    _frame_edit(data / "donors" / "donors.parquet", last_val)
+    rerecord(data, data / "donors" / "donors.parquet")
+    n_val = int((pd.read_parquet(project / "data" / "smoke" / "labels.parquet")["split"] == "val").sum())
+    done = _stage(copy, "ccwnet")
+    assert done.returncode == 1
+    assert _error_line(done) == (
+        f"ccwnet: error: data/smoke/donors/donors.parquet: has {n_val - 1} val queries, the val "
+        f"split {n_val} rows (remake it: make donors PROFILE=smoke)")

@@ -22,7 +22,11 @@ def _changed(edited) -> list[str]:
 
 def test_a_setting_changes_the_stamps_of_its_stage_and_those_after_it():
     rollouts = replace(SMOKE, rollouts=replace(SMOKE.rollouts, samples=1_100))
-    assert _changed(rollouts) == ["rollouts", "labels", "ccwnet", "evaluate", "report"]
+    assert _changed(rollouts) == ["rollouts", "labels", "donors", "ccwnet", "evaluate", "report"]
+    longer = replace(SMOKE, ccwnet=replace(SMOKE.ccwnet, train=replace(SMOKE.ccwnet.train, epochs=4)))
+    assert _changed(longer) == ["ccwnet", "evaluate", "report"]  # the donors stay
+    wider = replace(SMOKE, ccwnet=replace(SMOKE.ccwnet, train=replace(SMOKE.ccwnet.train, caliper=2.0)))
+    assert _changed(wider) == ["donors", "ccwnet", "evaluate", "report"]
     report = replace(SMOKE, report=replace(SMOKE.report, alpha=0.1))
     assert _changed(report) == ["report"]
     evaluate = replace(SMOKE, evaluate=replace(SMOKE.evaluate, explain_seeds=(1,)))
@@ -79,7 +83,7 @@ def test_refresh_writes_only_what_changed(tmp_path):
     assert refresh(SMOKE, tmp_path) == []
     assert {s: stamp_path(tmp_path, s).stat().st_mtime_ns for s in STAGES} == times
     edited = replace(SMOKE, labels=replace(SMOKE.labels, seed=5))
-    assert refresh(edited, tmp_path) == ["labels", "ccwnet", "evaluate", "report"]
+    assert refresh(edited, tmp_path) == ["labels", "donors", "ccwnet", "evaluate", "report"]
 
 
 def test_records_refuse_another_profiles_inputs_and_changed_files(smoke, tmp_path):
@@ -106,7 +110,7 @@ def test_every_record_holds_its_stamp_profile_and_hashes(smoke):
         for rel, sha in record["outputs"].items():
             assert provenance.digest(smoke / rel) == sha
     assert set(json.loads((smoke / "ccwnet" / "config.json").read_text())["inputs"]) == {
-        "rollouts", "labels"}
+        "rollouts", "labels", "donors"}
 
 
 def test_show_and_the_report_print_the_stamps(project, smoke):

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).parents[1]
-STAGES = ("expert", "rollouts", "labels", "ccwnet", "evaluate", "report", "debrief")
+STAGES = ("expert", "rollouts", "labels", "donors", "ccwnet", "evaluate", "report", "debrief")
 
 
 def _imports(path: Path) -> set[str]:

@@ -1,7 +1,8 @@
 """Stage `ccwnet`: train CCW-Net for every head x regime x seed (`make ccwnet`).
 
 Inputs: rollouts.parquet (the frozen latent Z, the observations X as covariates, the expert's
-action Y) and labels.parquet (the treatment: Lead?, Climb?; the split). Each run trains on the
+action Y), labels.parquet (the treatment: Lead?, Climb?; the split) and donors/ (the folds and
+donor pools every run shares, from stage `donors`). Each run trains on the
 train split and logs per-epoch metrics on the validation split, into
 <data>/ccwnet/<head>-<regime>-s<seed>/: model.pt (weights with config, spec and identity: the
 run and the SHA-256 of the rollouts and labels it learnt), checkpoints, history.parquet and
@@ -13,22 +14,22 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from ccwnet import Dataset, NoOverlapError, TrainConfig, Trainer, held_out_metrics
+from ccwnet import Dataset, Donors, NoOverlapError, TrainConfig, Trainer, held_out_metrics
 from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
 from pipeline.cli import StageError, stage_main
 from pipeline.cluster import connect, fan_out
 from pipeline.concepts import SPEC
 from pipeline.config import Profile
+from pipeline.donor_tables import splits_and_donors
 from pipeline.provenance import read_record, status, write_record
 from pipeline.run_tables import RUNS_SCHEMA, history_schema
-from pipeline.splits import load_split
 from pipeline.tables import RunKey
 
 __all__ = ["main"]
@@ -37,18 +38,44 @@ _TEST_METRICS = ("mse", *(f"acc_{p}" for p in SPEC.pair_names),
                  *(f"acc_all_{p}" for p in SPEC.pair_names), "alignment", "phi_mu")  # fmt: skip
 
 
-def _train_one(
-    splits: dict[str, Dataset], job: tuple[Path, RunKey, TrainConfig, dict[str, Any]]
-) -> dict[str, Any]:
-    """One run into its folder under the stage's staging folder; returns its row of
-    runs.parquet. identity: what the model file says it is (its run, the data it learnt)."""
+Inputs = tuple[dict[str, Dataset], Donors]
+"""What a worker holds: the splits and the donors every run shares."""
+
+
+def _warm_up(inputs: Inputs, job: tuple[Path, str, TrainConfig]) -> dict[str, Any]:
+    """The warm-up of one head and seed, shared by both regimes (it never reads lambda_align):
+    its checkpoints under warmup/<head>-s<seed>/, its state returned for the runs to go on from."""
     import torch
 
     torch.set_num_threads(1)
-    staged, key, cfg, identity = job
+    splits, donors = inputs
+    staged, name, cfg = job
+    trainer = Trainer(SPEC, cfg, splits["train"], splits["val"],
+                      checkpoint_dir=staged / "warmup" / name / "checkpoints", donors=donors)  # fmt: skip
+    trainer.fit(until=cfg.warmup_epochs)
+    return trainer.warm_state()
+
+
+def _warm_name(cfg: TrainConfig) -> str:
+    return f"{cfg.head}-s{cfg.seed}"
+
+
+def _train_one(
+    inputs: Inputs, job: tuple[Path, RunKey, TrainConfig, dict[str, Any], dict[str, Any]]
+) -> dict[str, Any]:
+    """One run, on from its warm-up, into its folder under the stage's staging folder; returns
+    its row of runs.parquet. identity: what the model file says it is (its run, the data it
+    learnt)."""
+    import torch
+
+    torch.set_num_threads(1)
+    splits, donors = inputs
+    staged, key, cfg, identity, warm = job
     folder = staged / key.name
     start = time.perf_counter()
-    trainer = Trainer(SPEC, cfg, splits["train"], splits["val"], checkpoint_dir=folder / "checkpoints")
+    trainer = Trainer(SPEC, cfg, splits["train"], splits["val"], checkpoint_dir=folder / "checkpoints",
+                      donors=donors)  # fmt: skip
+    trainer.restore(warm)
     history = pd.DataFrame(trainer.fit())
     schema = history_schema()
     for col in schema.columns:
@@ -59,7 +86,7 @@ def _train_one(
         tmp.write_text(json.dumps({"run": key.name, "train": asdict(cfg)}, indent=2) + "\n")
     trainer.save(folder / "model.pt", {**identity, **key._asdict(), "run": key.name})
     seconds = time.perf_counter() - start
-    test = held_out_metrics(trainer.model, cfg, splits["train"], splits["test"])
+    test = held_out_metrics(trainer.model, cfg, splits["train"], splits["test"], pool=donors.test)
     last = history.iloc[-1]
     return {**key._asdict(), "lambda_align": cfg.lambda_align,
             "path": str(Path("ccwnet") / key.name), "val_mse": float(last["val_mse"]),
@@ -75,19 +102,26 @@ def trained_on(data: Path) -> dict[str, str]:
 
 def run(profile: Profile, data: Path) -> None:
     cfg = profile.ccwnet
-    load_split(data)  # fail early, with a clear error, before any worker starts
+    splits_and_donors(data, cfg.train.pool_size)  # fail early, with a clear error, before any worker starts
     connect(cfg.workers)  # and before any training when Ray is asked for and cannot start
     identity = trained_on(data)
     with staged_folder(data / "ccwnet") as staged:
+        state = {"make_state": splits_and_donors, "args": (data, cfg.train.pool_size)}
+        warm_cfgs = [cfg.run_config(head, seed, 0.0) for head in cfg.heads for seed in cfg.seeds]
         jobs = []
-        for head in cfg.heads:
-            for regime, lam in cfg.regimes.items():
-                for seed in cfg.seeds:
-                    train_cfg = replace(cfg.train, head=head, seed=seed, lambda_align=lam)
-                    jobs.append((staged, RunKey(head, regime, seed), train_cfg, identity))
         try:
-            rows = list(fan_out(_train_one, jobs, cfg.workers, desc="ccwnet", unit="run",
-                                  make_state=load_split, args=(data,)))  # fmt: skip
+            warm_jobs = [(staged, _warm_name(c), c) for c in warm_cfgs]
+            warm = dict(zip((_warm_name(c) for c in warm_cfgs),
+                            fan_out(_warm_up, warm_jobs, cfg.workers, desc="ccwnet: warm-ups",
+                                    unit="warm-up", **state), strict=True))  # fmt: skip
+            for head in cfg.heads:
+                for regime, lam in cfg.regimes.items():
+                    for seed in cfg.seeds:
+                        train_cfg = cfg.run_config(head, seed, lam)
+                        jobs.append((staged, RunKey(head, regime, seed), train_cfg, identity,
+                                     warm[_warm_name(train_cfg)]))  # fmt: skip
+            rows = list(fan_out(_train_one, jobs, cfg.workers, desc="ccwnet: runs", unit="run",
+                                **state))  # fmt: skip
         except NoOverlapError as err:
             raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
         table = pd.DataFrame(rows)[RUNS_SCHEMA.names]

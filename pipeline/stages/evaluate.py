@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from ccwnet import (
     Dataset,
+    Donors,
     final_references,
     held_out_metrics,
     load_model,
@@ -46,6 +47,7 @@ from pipeline.backbone import Backbone
 from pipeline.cli import stage_main
 from pipeline.cluster import connect, fan_out
 from pipeline.config import Profile, read_profile
+from pipeline.donor_tables import splits_and_donors
 from pipeline.explained import explain_frame, flight_frame
 from pipeline.flights import GENERATED, Flight, FlightPool, Pilot, Sortie
 from pipeline.interventions import CaseJob, case_kit, draw_cases, fly_cases, score_cases, targets_of
@@ -57,7 +59,6 @@ from pipeline.run_tables import (
     METRICS_SCHEMA,
     RUNS_SCHEMA,
 )
-from pipeline.splits import load_split
 from pipeline.tables import EVAL_SCHEMA, EXPERT_RUN, RunKey, latent_width
 from pipeline.wrapped import WrappedPolicy, load_run
 
@@ -100,17 +101,20 @@ def closed_loop(
 
 
 def _evaluate_run(
-    splits: dict[str, Dataset], job: tuple[Path, pd.DataFrame | None, np.ndarray | None]
+    inputs: tuple[dict[str, Dataset], Donors],
+    job: tuple[Path, pd.DataFrame | None, np.ndarray | None],
 ) -> tuple[dict, pd.DataFrame | None]:
     """One run's test metrics, and the explanations of its kept flights (None if none).
 
     job: the run's model file, the kept flights' steps (flight_frame) and their latents.
     """
     torch.set_num_threads(1)
+    splits, donors = inputs
     path, frame, z = job
     model, cfg = load_model(path)
     references = final_references(model, cfg, splits["train"])  # for the test rows and flights
-    metrics = held_out_metrics(model, cfg, splits["train"], splits["test"], references)
+    metrics = held_out_metrics(model, cfg, splits["train"], splits["test"], references,
+                               donors.test)  # fmt: skip
     if frame is None:
         return metrics, None
     return metrics, explain_frame(model, cfg, frame, z, references)
@@ -132,7 +136,7 @@ def offline(
         jobs.append((model, frame, np.concatenate([f.trace["z"] for f in flights])))
     rows, explained = [], []
     results = fan_out(_evaluate_run, jobs, profile.evaluate.workers, "evaluate: runs", "run",
-                        make_state=load_split, args=(data,))  # fmt: skip
+                        make_state=splits_and_donors, args=(data, profile.ccwnet.train.pool_size))  # fmt: skip
     for key, (metrics, frame) in zip(keys, results, strict=True):
         rows.append({**key._asdict(), **metrics})
         if frame is not None:
@@ -194,7 +198,7 @@ def resolve(profile: Profile, data: Path) -> tuple[Profile, list[int]]:
 
 def run(profile: Profile, data: Path) -> None:
     runs = read_table(data / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
-    load_split(data)  # fail early, with a clear error, before any flight
+    splits_and_donors(data, profile.ccwnet.train.pool_size)  # fail early, before any flight
     connect(profile.evaluate.workers)
     resolved, seeds = resolve(profile, data)
     loop, kept = closed_loop(resolved, data, runs, seeds)
