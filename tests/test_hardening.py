@@ -18,7 +18,7 @@ from conftest import VENV, copy_project, make, rerecord
 
 from pipeline.backbone import Backbone
 from pipeline.config import get_profile
-from pipeline.provenance import check_upstream
+from pipeline.provenance import check_upstream, digest
 
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")
@@ -84,7 +84,7 @@ def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path
 
     assert planned() == []
     config.write_text(original.replace("samples=1_000", "samples=1_100", 1))
-    assert planned() == ["rollouts", "labels", "ccwnet", "evaluate", "report"]
+    assert planned() == ["rollouts", "labels", "donors", "ccwnet", "evaluate", "report"]
     config.write_text(original)  # undone: nothing to redo
     assert planned() == []
     smoke = 'Profile(\n    name="smoke",'
@@ -388,6 +388,10 @@ def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
     last = f"z_{SMOKE.expert.latent_dim - 1}"
     _frame_edit(data / "rollouts.parquet", lambda df: df.drop(columns=last))
     rerecord(data, data / "rollouts.parquet")
+    inputs = data / "donors" / "inputs.json"  # donors matched on these rollouts' rows
+    inputs.write_text(json.dumps({**json.loads(inputs.read_text()),
+                                  "rollouts": digest(data / "rollouts.parquet")}))  # fmt: skip
+    rerecord(data, inputs)
     done = _stage(copy, "evaluate")
     assert done.returncode == 1
     assert _error_line(done) == (

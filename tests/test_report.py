@@ -10,6 +10,7 @@ from pipeline.config import ReportConfig
 from pipeline.stages.report import (
     _md_table3,
     _md_table4,
+    _md_timings,
     closed_loop_table,
     explained_table,
     table3,
@@ -149,3 +150,12 @@ def test_explained_accuracy_skips_the_level_steps_and_alignment_their_nan_cos():
     assert table["acc_Climb_Dive"] == 1.0  # not 0.5: the level steps are not scored
     assert table["acc_Lead_Lag"] == 0.75
     assert table["alignment"] == pytest.approx((0.5 + 0.7 + 0.9 + 0.3) / 4)
+
+
+def test_the_stage_times_list_every_stage_but_the_report_and_add_up():
+    stages = ["expert", "rollouts", "labels", "donors", "ccwnet", "evaluate", "report"]
+    timings = pd.DataFrame({"stage": stages, "seconds": [60.0 * (i + 1) for i in range(7)],
+                            "finished_utc": ["t"] * 7})  # fmt: skip
+    lines = _md_timings(timings).splitlines()
+    assert [line.split(" | ")[0].lstrip("| ") for line in lines[2:]] == [*stages[:-1], "total"]
+    assert lines[-1].startswith("| total | 21.0 |")  # 1 + 2 + ... + 6 minutes

@@ -57,7 +57,7 @@ def test_make_all_ends_with_the_report_path_and_headline(project, smoke):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
         assert f"({name}.png)" in text
     timings = sorted(p.stem for p in (smoke / "timings").glob("*.parquet"))
-    assert timings == ["ccwnet", "evaluate", "expert", "labels", "report", "rollouts"]
+    assert timings == ["ccwnet", "donors", "evaluate", "expert", "labels", "report", "rollouts"]
 
 
 def _touch(data: Path, *groups) -> None:
@@ -74,15 +74,15 @@ def test_stages_are_file_targets(project, smoke):
     assert make(project, "-q", report).returncode == 0  # everything is up to date
     _touch(smoke, [smoke / "labels.parquet"])  # touching the labels...
     plan = make(project, "-n", "all").stdout
-    for later in ("stages ccwnet ", "stages evaluate ", "stages report "):
+    for later in ("stages donors ", "stages ccwnet ", "stages evaluate ", "stages report "):
         assert later in plan  # ... reruns everything after them
     for earlier in ("stages expert ", "stages rollouts ", "stages labels "):
         assert earlier not in plan  # ... and nothing before
     _touch(smoke, [smoke / "rollouts.parquet"])
     assert "stages labels " in make(project, "-n", "all").stdout
     # Put the chain back in order for the other tests.
-    _touch(smoke, [smoke / "labels.parquet"], smoke.glob("ccwnet/**/*"), smoke.glob("eval/*"),
-           smoke.glob("report/*"))  # fmt: skip
+    _touch(smoke, [smoke / "labels.parquet"], smoke.glob("donors/*"), smoke.glob("ccwnet/**/*"),
+           smoke.glob("eval/*"), smoke.glob("report/*"))  # fmt: skip
     assert make(project, "-q", report).returncode == 0
 
 
@@ -240,6 +240,51 @@ def test_ccwnet_runs(smoke):
         ]
         assert history["val_alignment"].iloc[-1] == pytest.approx(row.val_alignment)
         assert (folder / "model.pt").is_file() and (folder / "config.json").is_file()
+
+
+def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_path):
+    """donors.parquet against labels.parquet by hand, and the stage rerun on the same inputs."""
+    from pipeline.concepts import TREATMENT_COLUMNS
+    from pipeline.donor_tables import donor_columns, donors_schema, read_donors
+    from pipeline.splits import load_split
+
+    pool = SMOKE.ccwnet.train.pool_size
+    table = read_table(smoke / "donors" / "donors.parquet", donors_schema(pool))
+    labels = pd.read_parquet(smoke / "labels.parquet")
+    codes = {split: (labels.loc[labels["split"] == split, list(TREATMENT_COLUMNS)].to_numpy(int)
+                     * [1, 2]).sum(axis=1) for split in ("train", "val", "test")}  # fmt: skip
+    folds = table[table["split"] == "train"].set_index("row")["fold"]
+    for p, pair in enumerate(("Lead_Lag", "Climb_Dive")):
+        for swap in ("single", "both"):
+            donors = table[donor_columns(pair, swap, pool)].to_numpy()
+            query = np.array([codes[s][r] for s, r in zip(table["split"], table["row"], strict=True)])
+            assert (codes["train"][donors] == (query ^ (1 << p))[:, None]).all()
+            train = (table["split"] == "train").to_numpy()
+            other = folds.reindex(donors[train].ravel()).to_numpy().reshape(donors[train].shape)
+            assert (other == 1 - table.loc[train, "fold"].to_numpy()[:, None]).all()  # cross-fitted
+    splits = load_split(smoke)
+    donors = read_donors(smoke, splits, pool)
+    assert len(donors.val.single[0]) == len(splits["val"]) == (table["split"] == "val").sum()
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("donors", "ccwnet", "eval", "report"))
+    assert _stage("donors", data).returncode == 0
+    for name in ("donors", "overlap"):
+        pd.testing.assert_frame_equal(pd.read_parquet(smoke / "donors" / f"{name}.parquet"),
+                                      pd.read_parquet(data / "donors" / f"{name}.parquet"),
+                                      check_exact=True)  # fmt: skip
+
+
+def test_both_regimes_go_on_from_one_warm_up(smoke):
+    from pipeline.run_tables import history_schema
+
+    cfg = SMOKE.ccwnet
+    for head in cfg.heads:
+        for seed in cfg.seeds:
+            first = [read_table(smoke / "ccwnet" / f"{head}-{regime}-s{seed}" / "history.parquet",
+                                history_schema()).iloc[: cfg.train.warmup_epochs]
+                     for regime in ("baseline", "causal")]  # fmt: skip
+            pd.testing.assert_frame_equal(*first, check_exact=True)
+            assert (smoke / "ccwnet" / "warmup" / f"{head}-s{seed}").is_dir()
 
 
 def test_evaluate_agrees_with_the_stages_before_it(smoke):

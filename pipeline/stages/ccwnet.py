@@ -2,12 +2,15 @@
 
 Inputs: rollouts.parquet (the frozen latent Z, the observations X as covariates, the expert's
 action Y), labels.parquet (the treatment: Lead?, Climb?; the split) and donors/ (the folds and
-donor pools every run shares, from stage `donors`). Each run trains on the
-train split and logs per-epoch metrics on the validation split, into
-<data>/ccwnet/<head>-<regime>-s<seed>/: model.pt (weights with config, spec and identity: the
-run and the SHA-256 of the rollouts and labels it learnt), checkpoints, history.parquet and
-config.json. runs.parquet lists the runs; config.json is the stage's provenance record. The
-folder is built beside data/ccwnet and replaces it whole when every run is done.
+donor pools every run shares, from stage `donors`). Each head and seed warms up once
+(imitation and concept losses, which never read lambda_align) into
+<data>/ccwnet/warmup/<head>-s<seed>/checkpoints/, and both regimes go on from that state: what
+two runs from scratch would give, at half the warm-up time. Each run trains on the train split
+and logs per-epoch metrics on the validation split, into <data>/ccwnet/<head>-<regime>-s<seed>/:
+model.pt (weights with config, spec and identity: the run and the SHA-256 of the rollouts and
+labels it learnt), checkpoints, history.parquet (the warm-up's epochs first) and config.json.
+runs.parquet lists the runs; config.json is the stage's provenance record. The folder is built
+beside data/ccwnet and replaces it whole when every run is done.
 """
 
 from __future__ import annotations
@@ -50,9 +53,10 @@ def _warm_up(inputs: Inputs, job: tuple[Path, str, TrainConfig]) -> dict[str, An
     torch.set_num_threads(1)
     splits, donors = inputs
     staged, name, cfg = job
-    trainer = Trainer(SPEC, cfg, splits["train"], splits["val"],
-                      checkpoint_dir=staged / "warmup" / name / "checkpoints", donors=donors)  # fmt: skip
+    folder = staged / "warmup" / name / "checkpoints"
+    trainer = Trainer(SPEC, cfg, splits["train"], splits["val"], checkpoint_dir=folder, donors=donors)
     trainer.fit(until=cfg.warmup_epochs)
+    trainer.save(folder / f"epoch{cfg.warmup_epochs:03d}.pt")  # where both regimes go on from
     return trainer.warm_state()
 
 

@@ -462,7 +462,7 @@ def _md_expert_eval(ev: pd.DataFrame) -> str:
 def _md_timings(timings: pd.DataFrame) -> str:
     if timings.empty:
         return "No stage timings recorded (timings/*.parquet are written by each stage's run)."
-    order = ["expert", "rollouts", "labels", "ccwnet", "evaluate"]  # the report times itself
+    order = [s for s in STAGES if s != "report"]  # the report times itself
     t = timings.set_index("stage").reindex([s for s in order if s in set(timings["stage"])])
     rows = [[s, f"{r['seconds'] / 60:.1f}", r["finished_utc"]] for s, r in t.iterrows()]
     rows.append(["total", f"{t['seconds'].sum() / 60:.1f}", ""])
