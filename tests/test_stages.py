@@ -283,8 +283,10 @@ def test_both_regimes_go_on_from_one_warm_up(smoke):
             first = [read_table(smoke / "ccwnet" / f"{head}-{regime}-s{seed}" / "history.parquet",
                                 history_schema()).iloc[: cfg.train.warmup_epochs]
                      for regime in ("baseline", "causal")]  # fmt: skip
+            # The wall-clock seconds too: the very same epochs, not two runs of them.
             pd.testing.assert_frame_equal(*first, check_exact=True)
-            assert (smoke / "ccwnet" / "warmup" / f"{head}-s{seed}").is_dir()
+            warm = smoke / "ccwnet" / "warmup" / f"{head}-s{seed}" / "checkpoints"
+            assert (warm / f"epoch{cfg.train.warmup_epochs:03d}.pt").is_file()
 
 
 def test_evaluate_agrees_with_the_stages_before_it(smoke):
