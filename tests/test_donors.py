@@ -62,6 +62,14 @@ def test_a_run_given_shared_donors_equals_the_run_that_matched_them_itself():
     for a, b in zip(own.model.parameters(), shared.model.parameters(), strict=True):
         assert torch.equal(a, b)
     assert own.history[-1]["val_alignment"] == shared.history[-1]["val_alignment"]
+    # The equality above would hold if the trainer ignored `donors` and matched its own with the
+    # same seed: donors from another seed must be the ones it aligns with.
+    other = build_donors(train, val, None, cfg.caliper, cfg.tau, cfg.pool_size, cfg.seed + 1)
+    moved = Trainer(SPEC, cfg, train, val, donors=other)
+    moved.fit()
+    assert all(torch.equal(f.rows, rows) for f, rows in zip(moved.folds, other.folds, strict=True))
+    assert moved.val_pool.single[0].equal(other.val.single[0])
+    assert moved.history[-1]["val_alignment"] != own.history[-1]["val_alignment"]
 
 
 def test_donors_for_other_validation_rows_are_refused():
