@@ -51,9 +51,11 @@ class Teacher:
     """Flies towards the cone's centre point on the chase's side of the tail.
 
     Velocity-level guidance: the desired velocity is the lead's plus a correction towards the
-    point. With the throttle fixed the chase cannot change speed at will, so the along-track
-    part is met by trading height: speed it does not need goes into climbing (which drops it
-    back and slows it), and speed it lacks is gained by descending. The lead's
+    point. With the chase autothrottle (TrailConfig.chase_autothrottle) the throttle keeps the
+    range, so the teacher steers across the track only. With the throttle fixed (the paper's
+    setup) the chase cannot change speed at will, so the along-track part is met by trading
+    height: speed it does not need goes into climbing (which drops it back and slows it), and
+    speed it lacks is gained by descending. The lead's
     acceleration is fed forward. `act(info)` maps the env's `info` to an action, so that the
     teacher can label any visited state (behaviour cloning, DAgger).
     """
@@ -115,8 +117,10 @@ class Teacher:
         want = v_l + correction
         along = float(want @ vhat_l)
         across = want - along * vhat_l
-        up = _unit(vhat_l[2] * vhat_l - _DOWN, np.array((0.0, 0.0, -1.0)))  # up, across v_l
         speed = float(np.linalg.norm(v_c))
+        if self.config.chase_autothrottle:  # speed is the throttle's: steer across the track
+            return speed * _unit(min(along, speed) * vhat_l + across, vhat_l)
+        up = _unit(vhat_l[2] * vhat_l - _DOWN, np.array((0.0, 0.0, -1.0)))  # up, across v_l
         if along > speed:  # cannot go that fast along the track: dive for speed
             across = across - min(k.k_dive * (along - speed), k.max_dive_fps) * up
             along = speed

@@ -141,11 +141,13 @@ class TrailConfig:
     lead_throttle_margin: float = 0.03
     """Lead throttle above its trim value, when it has no autothrottle. Equal margins give both
     aircraft the same excess power, so neither out-runs the other by energy alone."""
-    chase_autothrottle: bool = False
-    """Beyond the paper, whose chase flies a fixed throttle: an energy autothrottle on the chase
-    that holds the speed matching the lead's specific energy at the chase's height, plus
-    autothrottle_k_range per ft of range past the cone's centre. The actions are unchanged."""
-    autothrottle_k_range: float = 0.05
+    chase_autothrottle: bool = True
+    """Beyond the paper, whose chase flies a fixed throttle (False): an energy autothrottle on
+    the chase that holds the speed matching the lead's specific energy at the chase's height,
+    plus autothrottle_k_range per ft of range past the cone's centre. The actions are unchanged.
+    On by default: with a fixed throttle not even the lookahead planner holds the cone on every
+    flight (docs/results.md, the expert's ceiling)."""
+    autothrottle_k_range: float = 0.5
     """Chase autothrottle: speed-target increase per ft of range past the cone's centre, 1/s."""
     autothrottle_max_offset_fps: float = 100.0
     """Chase autothrottle: largest speed-target difference to the lead's airspeed, ft/s."""
@@ -228,7 +230,11 @@ class TrailEnv(gym.Env):
     | 0 | pitch | load-factor target += action * max_delta_nz (0.4 g), kept in nz_cmd_range (-1..7 g) |
     | 1 | roll | roll-rate target += action * max_delta_p_rps (0.25 rad/s), kept within +-1.5 rad/s |
 
-    JSBSim-native control loops track both targets every frame; the throttle is fixed.
+    JSBSim-native control loops track both targets every frame. The throttle is no action: by
+    default the chase autothrottle (TrailConfig.chase_autothrottle) sets it every step, holding
+    the speed that matches the lead's specific energy at the chase's height plus
+    autothrottle_k_range (0.5 ft/s per ft) of range past the cone's centre, within 100 ft/s of
+    the lead's airspeed; with chase_autothrottle=False it is fixed, as in the paper.
 
     ## Observation space
 

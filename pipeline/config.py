@@ -49,7 +49,7 @@ REGIMES = ("baseline", "causal")
 class PPOConfig:
     """PPO fine-tuning of the warm-started expert (stable-baselines3 names)."""
 
-    timesteps: int = 200_000
+    timesteps: int = 100_000
     """Environment steps of PPO, all processes together."""
     n_steps: int = 256
     """Steps per process between updates."""
@@ -57,8 +57,9 @@ class PPOConfig:
     """Minibatch size."""
     n_epochs: int = 10
     """Passes over each rollout buffer."""
-    learning_rate: float = 3e-4
-    """Adam step size, constant."""
+    learning_rate: float = 5e-5
+    """Adam step size, constant (3e-4 lowered the warm start's validation score from the first
+    check on)."""
     gamma: float = 0.99
     """Discount per agent step (0.1 s): a horizon of ~10 s."""
     gae_lambda: float = 0.95
@@ -100,6 +101,12 @@ class PPOConfig:
             raise ValueError("PPOConfig.multiplier_lr and multiplier_init must be >= 0")
 
 
+WIDE_TRAINING_PLANS = PlanConfig(segment_s=(8.0, 60.0), bank_deg=(20.0, 75.0), gamma_deg=(3.0, 15.0))
+"""The expert's warm-start plans: the task generator's kinds with banks to 75 deg, maneuvers
+to 60 s and climbs to 15 deg, so that the student has seen the states of harder maneuvers
+than the task draws (the hand-written plans' exact sequences are never trained on)."""
+
+
 @dataclass(frozen=True)
 class ExpertConfig:
     """The expert: network shape, the teacher warm start (BC + DAgger) and PPO fine-tuning."""
@@ -111,7 +118,7 @@ class ExpertConfig:
     `planner` (the lookahead planner, aircraft.planner) or `teacher` (the reactive law)."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """The lookahead planner (the coach, and the ceiling shown beside the expert)."""
-    train_plan: PlanConfig | None = None
+    train_plan: PlanConfig | None = field(default_factory=lambda: WIDE_TRAINING_PLANS)
     """Random lead plans of the warm start's episodes (BC and DAgger); None: the task's own
     (env.plan). Wider ranges teach the student maneuvers past the task's generator; PPO,
     validation and the held-out flights always fly the task's."""
@@ -129,12 +136,17 @@ class ExpertConfig:
     """Widths of the value network's hidden layers (separate from the policy)."""
     bc_episodes: int = 24
     """Coach-flown episodes that seed the imitation dataset."""
-    dagger_rounds: int = 5
+    dagger_rounds: int = 8
     """DAgger rounds: fly the current policy, label its states with the coach, refit."""
     dagger_episodes: int = 16
     """Episodes flown per DAgger round."""
     dagger_beta: float = 0.3
-    """Probability per step that the coach, not the policy, flies during DAgger rounds."""
+    """Probability per step that the coach, not the policy, flies during the first DAgger
+    round."""
+    dagger_beta_decay: float = 0.5
+    """Factor on that probability from one round to the next (DAgger's beta_i = beta p^i), so
+    that the late rounds visit, and label, the states the student reaches on its own,
+    its failures included."""
     bc_epochs: int = 20
     """Supervised epochs over the aggregated dataset after each round."""
     bc_batch_size: int = 512
@@ -156,6 +168,10 @@ class ExpertConfig:
             raise ValueError("n_envs, latent_dim and eval_episodes must be positive")
         if not 0.0 <= self.dagger_beta <= 1.0:
             raise ValueError(f"dagger_beta must be in [0, 1], got {self.dagger_beta}")
+        if not 0.0 <= self.dagger_beta_decay <= 1.0:
+            raise ValueError(
+                f"ExpertConfig.dagger_beta_decay must be in [0, 1], got {self.dagger_beta_decay}"
+            )
         if self.coach not in COACHES:
             raise ValueError(f"ExpertConfig.coach must be one of {COACHES}, got {self.coach!r}")
         if self.hand_plan_seeds < 0:

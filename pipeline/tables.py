@@ -31,6 +31,7 @@ from pipeline.provenance import STAGES
 
 __all__ = [
     "EVAL_SCHEMA",
+    "EXPERT_BASELINES",
     "EXPERT_RUN",
     "FLIGHT_COLUMNS",
     "SPLITS",
@@ -126,14 +127,18 @@ TRAINING_SCHEMA = Schema(
     ),
     target="expert",
 )
+EXPERT_BASELINES = ("teacher", "paper_teacher")
+"""The policies of expert/eval.parquet the expert is compared with, flight by flight (paired)."""
 EVAL_SCHEMA = Schema(
     "expert/eval",
     (
         Column(
             "policy",
             "string",
-            "who flew: the planner, the reactive teacher or the expert",
-            values=("planner", "teacher", "expert"),
+            "who flew: the planner, the reactive teacher, the reactive teacher on the "
+            "paper's fixed throttle (paper_teacher, when the task has the chase autothrottle) "
+            "or the expert",
+            values=("planner", "teacher", "paper_teacher", "expert"),
         ),
         Column(
             "plan",

@@ -35,6 +35,7 @@ def test_fixed_penalties_when_not_lagrangian():
         (lambda: PPOConfig(multiplier_lr=-1.0), "multiplier_lr"),
         (lambda: ExpertConfig(coach="oracle"), "coach"),
         (lambda: ExpertConfig(hand_plan_seeds=-1), "hand_plan_seeds"),
+        (lambda: ExpertConfig(dagger_beta_decay=1.5), "dagger_beta_decay"),
     ],
 )
 def test_bad_expert_settings_name_their_field(make, match):
@@ -50,7 +51,8 @@ def test_the_warm_start_flies_the_training_plans_and_nothing_else_changes():
     from pipeline.stages.expert import training_task
 
     profile = get_profile("smoke")
-    assert training_task(profile) == profile.env
+    own = replace(profile, expert=replace(profile.expert, train_plan=None))
+    assert training_task(own) == profile.env
     wide = PlanConfig(bank_deg=(20.0, 75.0))
     task = training_task(replace(profile, expert=replace(profile.expert, train_plan=wide)))
     assert task.plan == wide and replace(task, plan=profile.env.plan) == profile.env

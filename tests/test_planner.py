@@ -8,7 +8,7 @@ import pytest
 from aircraft.geometry import Cone
 from aircraft.planner import ChaseModel, LeadForecast, Planner, PlannerConfig
 from aircraft.teacher import Teacher
-from aircraft.trail_env import TrailConfig, TrailEnv
+from aircraft.trail_env import G_FPS2, TrailConfig, TrailEnv, state_index
 
 SHORT = TrailConfig(episode_s=3.0)
 FAST = PlannerConfig(horizon_s=2.0, knot_s=1.0, samples=16)
@@ -102,12 +102,14 @@ def test_the_planner_beats_the_teacher_on_a_few_seeds():
     assert np.mean(scores["planner"]) > np.mean(scores["teacher"]) + 0.1, scores
 
 
-def test_the_chase_model_follows_jsbsim_for_a_few_seconds():
-    """Replayed commands on the point mass stay close to the F-16's own track (the fit)."""
+@pytest.mark.parametrize("autothrottle", [True, False])
+def test_the_chase_model_follows_jsbsim_for_a_few_seconds(autothrottle):
+    """Replayed commands on the point mass stay close to the F-16's own track (the fit), with
+    the chase autothrottle and with the paper's fixed throttle."""
     from aircraft import point_mass
     from aircraft.planner import _dynamics, _model_state
 
-    config = TrailConfig(episode_s=40.0)
+    config = TrailConfig(episode_s=40.0, chase_autothrottle=autothrottle)
     env, teacher = TrailEnv(config), Teacher(config)
     rng = np.random.default_rng(0)
     _, info = env.reset(seed=7)
@@ -122,9 +124,15 @@ def test_the_chase_model_follows_jsbsim_for_a_few_seconds():
     errors = []
     dynamics = _dynamics(config, PlannerConfig(model=ChaseModel()))
     for start in range(20, len(actions) - 30, 25):
-        state, _ = _model_state(infos[start]["chase"], *infos[start]["cmd"])
+        state, alt_ref = _model_state(infos[start]["chase"], *infos[start]["cmd"])
         for k in range(30):  # 3 s
-            point_mass.step(state, *map(float, actions[start + k]), dynamics, 0.0)
+            lead = infos[start + k]["lead"]
+            alt, speed = (float(v) for v in lead[state_index("alt_ft", "vt_fps")])
+            v_t = point_mass.speed_target(
+                state, speed, alt + speed**2 / (2 * G_FPS2),
+                float(np.linalg.norm(state[:3] - lead[:3])), alt_ref - state[2], dynamics,
+            )  # fmt: skip
+            point_mass.step(state, *map(float, actions[start + k]), dynamics, v_t)
         errors.append(float(np.linalg.norm(state[:3] - infos[start + 30]["chase"][:3])))
     assert np.median(errors) < 20.0 and max(errors) < 60.0, errors  # measured: 12 ft, 35 ft
 
@@ -176,7 +184,8 @@ def test_the_compiled_cost_is_the_cone_geometry_of_the_stepped_state(offset):
     from aircraft.geometry import aspect_deg, band_excursion, range_ft
     from aircraft.planner import _dynamics, _shrunk, _weights
 
-    env_cfg, pc = TrailConfig(), PlannerConfig()
+    # The fixed throttle: the step's speed law is not what this checks.
+    env_cfg, pc = TrailConfig(chase_autothrottle=False), PlannerConfig()
     dyn, w = _dynamics(env_cfg, pc), _weights(env_cfg, pc)
     w[point_mass.COST.index("alt_ref")] = 15_000.0
     state = _held_state(offset)
@@ -210,3 +219,25 @@ def test_the_teachers_plan_is_flown_once_per_refresh():
     for k in range(10):
         planner.act({**info, "t_s": info["t_s"] + k / SHORT.agent_hz})
     assert len(calls) == 1
+
+
+def _steady_trail(config: TrailConfig, slower_fps: float) -> dict:
+    """info of a level chase at the teacher's cone point behind a level lead flying north,
+    slower_fps slower than the lead, on the lead's heading with the commands at 1 g."""
+    cone, speed = config.cone, 600.0
+    asp = np.radians(cone.center_aspect_deg)
+    lead = np.zeros(12)
+    lead[state_index("vel_n", "alt_ft", "vt_fps", "nz")] = (speed, 15_000.0, speed, 1.0)
+    chase = lead.copy()
+    chase[state_index("pos_n", "pos_e")] = cone.center_range_ft * np.array((-np.cos(asp), np.sin(asp)))
+    chase[state_index("vel_n", "vt_fps")] = speed - slower_fps
+    return {"lead": lead, "chase": chase, "cmd": (1.0, 0.0)}
+
+
+def test_with_the_autothrottle_the_teacher_leaves_speed_to_the_throttle():
+    """At the cone point but slow, the fixed-throttle teacher dives for speed (unloads); with
+    the autothrottle it holds 1 g and wings level, since the throttle keeps the range."""
+    fixed = Teacher(TrailConfig(chase_autothrottle=False)).act(_steady_trail(TrailConfig(), 40.0))
+    auto = Teacher(TrailConfig(chase_autothrottle=True)).act(_steady_trail(TrailConfig(), 40.0))
+    assert fixed[0] < -0.1  # nz below 1 g: a push to descend
+    np.testing.assert_allclose(auto, 0.0, atol=1e-3)

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +15,10 @@ import pandas as pd
 import pytest
 from conftest import make, rerecord
 
+from aircraft import teacher_eval
 from aircraft.hand_plans import HAND_PLANS
-from aircraft.trail_env import OBSERVATION_NAMES, SAFETY_NAMES
+from aircraft.teacher import Teacher
+from aircraft.trail_env import OBSERVATION_NAMES, SAFETY_NAMES, TrailEnv
 from pipeline.artifacts import read_table
 from pipeline.backbone import Backbone
 from pipeline.config import get_profile, to_json
@@ -119,7 +122,7 @@ def test_expert_outputs(smoke):
     cfg = SMOKE.expert
     per_policy = cfg.eval_episodes + len(HAND_PLANS) * cfg.hand_plan_seeds
     assert evaluation["policy"].value_counts().to_dict() == dict.fromkeys(
-        ("planner", "teacher", "expert"), per_policy
+        ("planner", "teacher", "paper_teacher", "expert"), per_policy
     )
     hand = evaluation[evaluation["plan"] != "generated"]
     assert set(hand["plan"]) == set(HAND_PLANS)
@@ -127,7 +130,13 @@ def test_expert_outputs(smoke):
     keys = {
         p: sorted(zip(g["plan"], g["seed"], strict=True)) for p, g in evaluation.groupby("policy")
     }
-    assert keys["planner"] == keys["teacher"] == keys["expert"]
+    assert keys["planner"] == keys["teacher"] == keys["paper_teacher"] == keys["expert"]
+    # paper_teacher is the reactive teacher flown with the paper's fixed throttle.
+    assert SMOKE.env.chase_autothrottle
+    fixed = replace(SMOKE.env, chase_autothrottle=False)
+    first = evaluation[(evaluation["policy"] == "paper_teacher") & (evaluation["plan"] == "generated")].iloc[0]
+    alone = teacher_eval.fly(TrailEnv(fixed), Teacher(fixed), int(first["seed"]))
+    assert alone["in_cone"] == first["in_cone"] and alone["steps"] == first["steps"]
     # The smoke expert need not fly well: only that it flies and is measured.
     assert evaluation["in_cone"].between(0.0, 1.0).all()
 

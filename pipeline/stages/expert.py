@@ -44,7 +44,7 @@ from pipeline.flights import GENERATED, Flight, FlightPool, Sortie, summary_fram
 from pipeline.parallel import ignoring_sigint
 from pipeline.provenance import status, write_record
 from pipeline.stats import mean_ci, paired
-from pipeline.tables import EVAL_SCHEMA, TRAINING_SCHEMA
+from pipeline.tables import EVAL_SCHEMA, EXPERT_BASELINES, TRAINING_SCHEMA
 
 __all__ = ["main", "train_expert"]
 
@@ -166,7 +166,7 @@ def warm_start(model, pool: FlightPool, profile: Profile, log: _Log) -> None:
             Sortie(
                 seed=next_seed + i,
                 backbone=backbone,
-                beta=cfg.dagger_beta,
+                beta=cfg.dagger_beta * cfg.dagger_beta_decay ** max(k - 1, 0),
                 label=True,
                 coach=cfg.coach,
             )
@@ -313,30 +313,48 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: _Log) -> dict[str,
 
 
 # ------------------------------------------------------------- evaluation
-POLICIES = ("planner", "teacher", "expert")
-"""Who flies the held-out evaluation, in the order the tables list them."""
+POLICIES = ("planner", "teacher", "paper_teacher", "expert")
+"""Who flies the held-out evaluation, in the order the tables list them. `paper_teacher` is
+the reactive teacher on the paper's fixed throttle (flown only when the task has the chase
+autothrottle): the old baseline, on the same seeds and plans."""
 
 
-def held_out_sorties(cfg: ExpertConfig) -> list[tuple[str, Sortie]]:
+def paper_task(config: TrailConfig) -> TrailConfig:
+    """The task with the paper's fixed chase throttle."""
+    return replace(config, chase_autothrottle=False)
+
+
+def held_out_sorties(cfg: ExpertConfig, paper_teacher: bool = False) -> list[tuple[str, Sortie]]:
     """Every held-out flight as (policy, sortie): generated plans on the held-out seeds, then
-    each hand-written plan from hand_plan_seeds initial conditions, for every policy."""
+    each hand-written plan from hand_plan_seeds initial conditions, for every policy
+    (`paper_teacher` only when asked: when the task's throttle is not the paper's)."""
     plans = [(GENERATED, cfg.held_out_seed + i) for i in range(cfg.eval_episodes)]
     plans += [(p, cfg.held_out_seed + i) for p in HAND_PLANS for i in range(cfg.hand_plan_seeds)]
+    names = [n for n in POLICIES if paper_teacher or n != "paper_teacher"]
     return [(name, Sortie(seed=seed, plan=plan, coach="planner" if name == "planner" else "teacher"))
-            for name in POLICIES for plan, seed in plans]  # fmt: skip
+            for name in names for plan, seed in plans]  # fmt: skip
 
 
-def held_out_flights(pool: FlightPool, backbone: Backbone, cfg: ExpertConfig) -> pd.DataFrame:
-    """Planner, teacher and expert on the same held-out flights: one row per policy and flight."""
-    jobs = held_out_sorties(cfg)
+def held_out_flights(
+    pool: FlightPool, backbone: Backbone, cfg: ExpertConfig, paper_pool: FlightPool | None = None
+) -> pd.DataFrame:
+    """Planner, teacher and expert on the same held-out flights: one row per policy and flight;
+    with `paper_pool` (a pool on paper_task) the paper's teacher too."""
+    jobs = held_out_sorties(cfg, paper_teacher=paper_pool is not None)
     sorties = [s if name != "expert" else replace(s, backbone=backbone) for name, s in jobs]
+    ours = [s for (name, _), s in zip(jobs, sorties, strict=True) if name != "paper_teacher"]
+    theirs = [s for (name, _), s in zip(jobs, sorties, strict=True) if name == "paper_teacher"]
     bar = tqdm(total=len(sorties), desc="expert: held-out flights", unit="flight")
-    flights = []
-    for flight in pool.map(sorties):
-        flights.append(flight)
-        bar.update()
+    flights: dict[str, list[Flight]] = {"ours": [], "theirs": []}
+    for key, flown in (("ours", pool.map(ours)),
+                       ("theirs", paper_pool.map(theirs) if theirs else iter(()))):  # fmt: skip
+        for flight in flown:
+            flights[key].append(flight)
+            bar.update()
     bar.close()
-    df = summary_frame(flights).drop(columns="episode")
+    it = {key: iter(f) for key, f in flights.items()}
+    ordered = [next(it["theirs" if name == "paper_teacher" else "ours"]) for name, _ in jobs]
+    df = summary_frame(ordered).drop(columns="episode")
     return df.assign(policy=[name for name, _ in jobs])[EVAL_SCHEMA.names]
 
 
@@ -371,7 +389,12 @@ def _train(profile: Profile, out: Path) -> tuple[pd.DataFrame, dict[str, Any], _
         with FlightPool(profile.env, cfg.n_envs, cfg.planner) as pool:
             best = fine_tune(model, pool, profile, log)
             model.policy.load_state_dict(best["state"])
-            evaluation = held_out_flights(pool, Backbone.from_policy(model.policy), cfg)
+            backbone = Backbone.from_policy(model.policy)
+            if profile.env.chase_autothrottle:
+                with FlightPool(paper_task(profile.env), cfg.n_envs) as paper_pool:
+                    evaluation = held_out_flights(pool, backbone, cfg, paper_pool)
+            else:
+                evaluation = held_out_flights(pool, backbone, cfg)
     finally:
         with contextlib.suppress(BrokenPipeError, EOFError):  # env processes killed already
             vec_env.close()
@@ -387,8 +410,8 @@ def _print_summary(evaluation: pd.DataFrame, best: dict[str, Any], log: _Log) ->
 
 
 def side_by_side(evaluation: pd.DataFrame) -> str:
-    """Planner, teacher and expert per held-out flight, their means with 95% intervals, and
-    the expert's paired difference to the teacher, as text."""
+    """Planner, teachers and expert per held-out flight, their means with 95% intervals, and
+    the expert's paired difference to each teacher, as text."""
     present = [p for p in POLICIES if p in set(evaluation["policy"])]
     table = evaluation.pivot(index=["plan", "seed"], columns="policy", values="in_cone")[present]
     order = {plan: i for i, plan in enumerate((GENERATED, *HAND_PLANS))}
@@ -412,10 +435,10 @@ def side_by_side(evaluation: pd.DataFrame) -> str:
             est, early = mean_ci(part[name]), int((ends[keep][name] != TIME_LIMIT).sum())
             lines.append(f"  {name:>7}: mean {est.mean:.3f} [95% CI {est.low:.3f}, {est.high:.3f}], "
                          f"min {part[name].min():.3f}, early ends {early}")  # fmt: skip
-        if {"expert", "teacher"} <= set(present):
-            d = paired(part["expert"], part["teacher"])
+        for base in (b for b in EXPERT_BASELINES if {"expert", b} <= set(present)):
+            d = paired(part["expert"], part[base])
             test = f"paired t-test p = {d.p:.2g}" if d.tested else "too few pairs for a test"
-            lines.append(f"  expert - teacher: {d.mean:+.3f} [95% CI {d.low:+.3f}, {d.high:+.3f}], "
+            lines.append(f"  expert - {base}: {d.mean:+.3f} [95% CI {d.low:+.3f}, {d.high:+.3f}], "
                          f"{test}")  # fmt: skip
     planner = evaluation[evaluation["policy"] == "planner"]
     if len(planner):

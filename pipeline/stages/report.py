@@ -37,7 +37,7 @@ from pipeline.run_tables import (
     history_schema,
 )
 from pipeline.stats import MIN_TEST_N, Estimate, mean_ci, paired, stars
-from pipeline.tables import EVAL_SCHEMA, TIMING_SCHEMA
+from pipeline.tables import EVAL_SCHEMA, EXPERT_BASELINES, TIMING_SCHEMA
 
 __all__ = ["Inputs", "closed_loop_table", "load_inputs", "main", "table3", "verdicts"]
 
@@ -450,11 +450,11 @@ def _md_expert_eval(ev: pd.DataFrame) -> str:
             rows.append([kind, policy, str(len(g)), _cell(est, 3), f"{g['in_cone'].min():.3f}",
                          str(early)])  # fmt: skip
         part = ev[kinds == kind].pivot(index=["plan", "seed"], columns="policy", values="in_cone")
-        if {"expert", "teacher"} <= set(part.columns):
-            d = paired(part["expert"], part["teacher"])
+        for base in (b for b in EXPERT_BASELINES if {"expert", b} <= set(part.columns)):
+            d = paired(part["expert"], part[base])
             test = f" (paired p = {d.p:.2g})" if d.tested else ""
             rows.append(
-                [kind, "expert - teacher", str(d.n), _cell(d, 3, signed=True) + test, "", ""]
+                [kind, f"expert - {base}", str(d.n), _cell(d, 3, signed=True) + test, "", ""]
             )
     return _table(["flights", "policy", "n", "in-cone mean ± 95% CI", "min", "early ends"], rows)
 
