@@ -123,9 +123,9 @@ bench: $(VENV)/.installed ## Env vs bare JSBSim; rollout samples/s, parallel eff
 	$(PY) -m bench.ccwnet_speed
 	$(PY) -m bench.planner_speed
 
-teacher-eval: $(VENV)/.installed ## Teacher and planner over 20 held-out flights and the hand-written plans, fixed throttle and autothrottle
+teacher-eval: $(VENV)/.installed ## Teacher and planner over 20 held-out flights and the hand-written plans: the task (chase autothrottle), then the paper's fixed throttle
 	$(PY) -m aircraft.teacher_eval --episodes 20
-	$(PY) -m aircraft.teacher_eval --episodes 20 --env-set chase_autothrottle=true
+	$(PY) -m aircraft.teacher_eval --episodes 20 --env-set chase_autothrottle=false
 
 clean: ## Remove the artifacts of PROFILE (data/<PROFILE>/ only)
 	rm -rf -- data/$(filter $(PROFILES),$(PROFILE))/

@@ -136,7 +136,7 @@ class ExpertConfig:
     """Widths of the value network's hidden layers (separate from the policy)."""
     bc_episodes: int = 24
     """Coach-flown episodes that seed the imitation dataset."""
-    dagger_rounds: int = 8
+    dagger_rounds: int = 10
     """DAgger rounds: fly the current policy, label its states with the coach, refit."""
     dagger_episodes: int = 16
     """Episodes flown per DAgger round."""
@@ -426,7 +426,7 @@ _SMOKE = Profile(
 _DEFAULT = Profile(name="default")
 _PAPER = Profile(
     name="paper",
-    expert=ExpertConfig(dagger_rounds=8, ppo=PPOConfig(timesteps=1_000_000)),
+    expert=ExpertConfig(dagger_rounds=12, ppo=PPOConfig(timesteps=1_000_000)),
     rollouts=RolloutConfig(samples=500_000),
     ccwnet=CCWNetConfig(
         seeds=(0, 1, 2, 3, 4),

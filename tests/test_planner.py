@@ -69,6 +69,7 @@ def test_no_feasible_candidate_falls_back_to_the_teacher(monkeypatch):
         (lambda: PlannerConfig(knot_s=20.0), "knot_s"),
         (lambda: PlannerConfig(samples=0), "samples"),
         (lambda: PlannerConfig(teacher_share=1.5), "teacher_share"),
+        (lambda: PlannerConfig(guide="oracle"), "guide"),
         (lambda: PlannerConfig(temperature=0.0), "temperature"),
         (lambda: PlannerConfig(teacher_refresh_s=0.0), "teacher_refresh_s"),
         (lambda: PlannerConfig(nz_range=(3.0, 1.0)), "nz_range"),
