@@ -70,3 +70,45 @@ def test_the_multipliers_reach_the_env_processes_reward():
         np.testing.assert_array_equal(weights, [0.5, 2.0, 0.0, 3.0])
     finally:
         vec_env.close()
+
+
+class _RecordingPool:
+    """A FlightPool stand-in that records the sorties and returns tiny labelled flights."""
+
+    def __init__(self, obs_dim: int) -> None:
+        self.sorties, self.obs_dim = [], obs_dim
+
+    def map(self, sorties):
+        from pipeline.flights import Flight
+
+        for s in sorties:
+            self.sorties.append(s)
+            trace = {"obs": np.zeros((4, self.obs_dim), np.float32),
+                     "teacher": np.zeros((4, 2), np.float32), "in_cone": np.ones(4, bool)}  # fmt: skip
+            summary = {"steps": 4, "return": 0.0, "termination": "time_limit",
+                       "safety_violations": 0}  # fmt: skip
+            yield Flight(summary, trace)
+
+
+def test_dagger_rounds_hand_over_to_the_student_by_beta_decay():
+    """Round i of DAgger lets the coach fly with probability dagger_beta * decay^(i-1)."""
+    import time
+    from dataclasses import replace
+
+    from pipeline.config import get_profile
+    from pipeline.stages.expert import _Log, build_model, make_vec_env, warm_start
+
+    smoke = get_profile("smoke")
+    cfg = replace(smoke.expert, bc_episodes=1, dagger_rounds=3, dagger_episodes=2,
+                  dagger_beta=0.4, dagger_beta_decay=0.5, bc_epochs=1)  # fmt: skip
+    profile = replace(smoke, expert=cfg)
+    vec_env = make_vec_env(profile, 1, seed=0)
+    try:
+        model = build_model(profile, vec_env)
+        pool = _RecordingPool(vec_env.observation_space.shape[0])
+        warm_start(model, pool, profile, _Log(start=time.perf_counter(), rows=[]))
+    finally:
+        vec_env.close()
+    betas = [s.beta for s in pool.sorties]
+    assert betas == pytest.approx([0.4, 0.4, 0.4, 0.2, 0.2, 0.1, 0.1])
+    assert pool.sorties[0].backbone is None and all(s.backbone for s in pool.sorties[1:])

@@ -242,3 +242,19 @@ def test_with_the_autothrottle_the_teacher_leaves_speed_to_the_throttle():
     auto = Teacher(TrailConfig(chase_autothrottle=True)).act(_steady_trail(TrailConfig(), 40.0))
     assert fixed[0] < -0.1  # nz below 1 g: a push to descend
     np.testing.assert_allclose(auto, 0.0, atol=1e-3)
+
+
+def test_the_guide_flies_the_law_it_names():
+    """With the autothrottle, guide=fixed_throttle centres the samples on the fixed-throttle
+    teacher's plan and guide=task on the task's own teacher's: the two plans differ for a chase
+    that is slow at the cone point, where the two laws do."""
+    task = replace(SHORT, chase_autothrottle=True)
+    plans = {}
+    for guide in ("fixed_throttle", "task"):
+        planner = Planner(task, replace(FAST, guide=guide))
+        assert planner.guide.config.chase_autothrottle is (guide == "task")
+        env = TrailEnv(task)
+        _, info = env.reset(seed=3)
+        planner.reset(env.plan, env.lead_ic, 3)
+        plans[guide] = planner._fly_teacher({**info, **_steady_trail(task, 40.0)}, 0)
+    assert not np.allclose(plans["fixed_throttle"], plans["task"])
