@@ -50,6 +50,10 @@ __all__ = [
 ]
 
 
+KEEP = ("last", "best")
+"""The values of TrainConfig.keep."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One CCW-Net run."""
@@ -103,6 +107,11 @@ class TrainConfig:
     val_rows: int = 0
     """Validation rows the per-epoch alignment is estimated on: a random subset drawn once when
     alignment starts (MSE and accuracy always use every row); 0 = all."""
+    keep: str = "last"
+    """Which epoch's weights the run ends with: `last`, the final epoch's, or `best`, those of
+    the aligning epoch with the lowest validation objective (the loss this run trains on:
+    imitation MSE + lambda_cls concept loss + lambda_align alignment loss, on the validation
+    split; for a baseline run, lambda_align = 0, so alignment never picks its epoch)."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many epochs (and at the end)."""
     seed: int = 0
@@ -126,6 +135,8 @@ class TrainConfig:
             raise ValueError(f"target_refresh must be in (0, 1], got {self.target_refresh!r}")
         if self.val_rows < 0:
             raise ValueError(f"val_rows must be >= 0, got {self.val_rows!r}")
+        if self.keep not in KEEP:
+            raise ValueError(f"TrainConfig.keep must be one of {KEEP}, got {self.keep!r}")
 
 
 class Dataset(NamedTuple):
@@ -262,6 +273,10 @@ class Trainer:
         self.val_pool: DonorPool | None = None
         self.val_subset: torch.Tensor | None = None
         self.history: list[dict[str, Any]] = []
+        self.best: tuple[float, int, dict[str, torch.Tensor]] | None = None
+        """(validation objective, epoch, weights) of the best aligning epoch so far."""
+        self.selected_epoch: int | None = None
+        """The epoch whose weights the model holds once training is done."""
 
     # ------------------------------------------------------------ references
     def _build_folds(self) -> None:
@@ -353,12 +368,30 @@ class Trainer:
             row.update(self._validate(aligning))
             row["seconds"] = time.perf_counter() - start
             self.history.append(row)
+            if aligning:
+                self._track_best(row)
             if self.progress is not None:
                 self.progress(row)
             last = epoch + 1 == self.cfg.epochs
             if self.checkpoint_dir is not None and ((epoch + 1) % self.cfg.checkpoint_every == 0 or last):
                 self.save(self.checkpoint_dir / f"epoch{epoch + 1:03d}.pt")
+            if last:
+                self._select()
         return self.history
+
+    def _track_best(self, row: dict[str, Any]) -> None:
+        objective = row["val_objective"]
+        if self.best is None or objective < self.best[0]:
+            weights = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+            self.best = (objective, row["epoch"], weights)
+
+    def _select(self) -> None:
+        """End on the epoch cfg.keep names (the final checkpoint keeps the last epoch's)."""
+        if self.cfg.keep == "best" and self.best is not None:
+            self.model.load_state_dict(self.best[2])
+            self.selected_epoch = self.best[1]
+        else:
+            self.selected_epoch = len(self.history) - 1
 
     def warm_state(self) -> dict[str, Any]:
         """Everything the next epoch depends on, before alignment starts: weights, optimizer
@@ -426,12 +459,17 @@ class Trainer:
             some = evaluate(self.model, self.val.take(self.val_subset), self.cfg, references=ref,
                             generator=self.gen, pool=self.val_pool, reference_model=lagged)  # fmt: skip
             out.update({k: v for k, v in some.items() if k not in out})
+        out["concept_loss"] = _concept_loss(self.model, self.val)
+        out["objective"] = out["mse"] + self.cfg.lambda_cls * out["concept_loss"]
+        if aligning:
+            out["objective"] += self.cfg.lambda_align * out["align_loss"]
         out = {f"val_{k}": v for k, v in out.items()}
         out.update({f"overlap_{k}": v for k, v in self.overlap.items()})
         return out
 
     def save(self, path: Path, identity: dict[str, Any] | None = None) -> None:
-        """Weights with their config, spec and history, and `identity` (plain data saying what
+        """Weights with their config, spec, history and selected epoch (None while training),
+        and `identity` (plain data saying what
         the model is, e.g. its run and the data it was trained on), written atomically.
 
         Everything but the tensors is plain data, so that `load_model` reads it with
@@ -441,6 +479,7 @@ class Trainer:
         tmp = path.with_suffix(".tmp")
         plain = json.loads(json.dumps({"config": asdict(self.cfg), "spec": self.spec.pairs,
                                        "model": self.model.settings, "history": self.history,
+                                       "selected_epoch": self.selected_epoch,
                                        "identity": identity or {}}, default=float))  # fmt: skip
         torch.save({**plain, "state_dict": self.model.state_dict()}, tmp)
         tmp.replace(path)
@@ -520,7 +559,8 @@ def evaluate(
     """MSE, per-pair accuracy and, given (reference, frozen decoder), causal alignment of data.
 
     Alignment: mean over rows and active concepts of cos(Da_j, IE_j) (see `explain`); also per
-    concept, phi_mu and the overlap diagnostics.
+    concept, the alignment loss (per row, the sum over active concepts of 1 - cos, averaged),
+    phi_mu and the overlap diagnostics.
     """
     model.eval()
     if references is None:
@@ -529,12 +569,20 @@ def evaluate(
     ex = explain(model, data, cfg, references, generator, pool, reference_model)
     out = _fit_metrics(model.spec, data, ex.y_hat, ex.scores)
     out["alignment"] = float(ex.cos[ex.active].mean())
+    out["align_loss"] = float(torch.where(ex.active, 1.0 - ex.cos, 0.0).sum(-1).mean())
     for j, name in enumerate(model.spec.names):
         active = ex.active[:, j]
         out[f"cos_{name}"] = float(ex.cos[active, j].mean()) if active.any() else float("nan")
     out["phi_mu"] = float(ex.phi_mu.mean())
     out.update(ex.diagnostics)
     return out
+
+
+@torch.no_grad()
+def _concept_loss(model: CCWNet, data: Dataset) -> float:
+    model.eval()
+    s, c, _ = _predict(model, data.z)
+    return float(model.concept_loss(s, c, data.treatment, data.labelled))
 
 
 def _fit_metrics(spec: ConceptSpec, data: Dataset, y_hat: torch.Tensor, scores: torch.Tensor):

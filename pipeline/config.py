@@ -256,14 +256,18 @@ class CCWNetConfig:
     donor_seed: int = 0
     """Seed of the cross-fitting folds and the donor draws that every run shares (stage
     `donors`); a run's own seed sets its initialisation, shuffling and draws from the pool."""
-    train: TrainConfig = field(default_factory=lambda: TrainConfig(samples=32, grad_clip=5.0))
+    train: TrainConfig = field(
+        default_factory=lambda: TrainConfig(samples=32, grad_clip=5.0, keep="best")
+    )
     """Settings shared by every run (its head, seed and lambda_align are set per run). S = 32
     Monte Carlo draws per interventional estimate, not the paper's 8: measured on the default
     profile, two independent estimates of the same IE agree to a cosine of 0.81-0.84 with 8
     draws and 0.93-0.95 with 32, and test alignment rises by 0.04-0.08 per head. Gradients
     clipped at norm 5: without it a capsule causal run blew up in its last epoch (test MSE
     0.058, alignment 0.558; clipped: 0.0017 and 0.812), and CBM is unchanged (see
-    docs/definitions.md)."""
+    docs/definitions.md). Each run keeps its best validated aligning epoch: with the last,
+    one capsule seed's last epoch jumped from validation MSE 0.0026 and alignment 0.837 to
+    0.0073 and 0.571, taking the head's test alignment to 0.756."""
 
     def __post_init__(self) -> None:
         for head, scale in self.head_logit_scales:
@@ -420,7 +424,7 @@ _SMOKE = Profile(
     ccwnet=CCWNetConfig(
         seeds=(0,),
         train=TrainConfig(concept_dim=4, hidden=(16,), epochs=3, warmup_epochs=1, batch_size=128,
-                          samples=32, grad_clip=5.0),
+                          samples=32, grad_clip=5.0, keep="best"),
     ),
 )
 _DEFAULT = Profile(name="default")
@@ -431,7 +435,7 @@ _PAPER = Profile(
     ccwnet=CCWNetConfig(
         seeds=(0, 1, 2, 3, 4),
         train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4,
-                          samples=32, grad_clip=5.0),
+                          samples=32, grad_clip=5.0, keep="best"),
     ),
 )
 PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}

@@ -35,8 +35,9 @@ RUNS_SCHEMA = Schema(
         Column("seed", "int64", "run seed"),
         Column("lambda_align", "float64", "alignment weight after warm-up"),
         Column("path", "string", "run folder, relative to the data folder"),
-        Column("val_mse", "float64", "final validation MSE"),
-        Column("val_alignment", "float64", "final validation mean active alignment"),
+        Column("epoch", "int64", "the epoch whose weights model.pt holds (TrainConfig.keep)"),
+        Column("val_mse", "float64", "validation MSE at that epoch"),
+        Column("val_alignment", "float64", "validation mean active alignment at that epoch"),
         Column("test_mse", "float64", "test imitation MSE"),
         *(Column(f"test_acc_{p}", "float64", f"test accuracy of the {p} pair, rows where it is labelled")
           for p in SPEC.pair_names),
@@ -64,6 +65,10 @@ def history_schema() -> Schema:
           for p in SPEC.pair_names),
         *(Column(f"val_acc_all_{p}", "float64", f"validation accuracy of pair {p}, all rows")
           for p in SPEC.pair_names),
+        Column("val_concept_loss", "float64", "validation concept loss"),
+        f("val_align_loss", "validation alignment loss: per row, the sum of 1 - cos over active concepts"),
+        Column("val_objective", "float64",
+               "validation MSE + lambda_cls concept loss (+ lambda_align alignment loss when aligning)"),
         f("val_alignment", "validation mean active cos(Da_j, IE_j)"),
         *(f(f"val_cos_{n}", f"validation cos for concept {n} where active") for n in SPEC.names),
         f("val_phi_mu", "validation mean interaction share"),

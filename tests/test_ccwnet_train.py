@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from ccwnet import ConceptSpec
-from ccwnet.train import Dataset, TrainConfig, Trainer
+from ccwnet.train import Dataset, TrainConfig, Trainer, evaluate
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -229,3 +229,40 @@ def test_validation_alignment_on_a_subset_and_fit_metrics_on_every_row():
     assert len(some.val_subset) == 50 and len(whole.val_subset) == 200
     assert some.history[-1]["val_mse"] == evaluate(some.model, val, cfg)["mse"]
     assert some.history[-1]["val_alignment"] != whole.history[-1]["val_alignment"]
+
+
+def _weights_equal(model, state) -> bool:
+    return all(torch.equal(v, state[k]) for k, v in model.state_dict().items())
+
+
+def test_keep_best_ends_on_the_aligning_epoch_of_lowest_validation_objective(tmp_path):
+    cfg = TrainConfig(concept_dim=4, hidden=(16,), epochs=6, warmup_epochs=1, batch_size=64,
+                      learning_rate=0.1, checkpoint_every=1, keep="best", seed=1)  # fmt: skip
+    val = _data(300, 1)
+    trainer = Trainer(SPEC, cfg, _data(900, 0), val, checkpoint_dir=tmp_path)
+    history = trainer.fit()
+    objective = [r["val_objective"] if r["aligning"] else math.inf for r in history]
+    best = min(range(len(history)), key=objective.__getitem__)
+    assert best != len(history) - 1  # this seed and step size: the last epoch is not the best
+    assert trainer.selected_epoch == best
+    kept = torch.load(tmp_path / f"epoch{best + 1:03d}.pt", weights_only=True)["state_dict"]
+    assert _weights_equal(trainer.model, kept)
+    last = torch.load(tmp_path / f"epoch{cfg.epochs:03d}.pt", weights_only=True)["state_dict"]
+    assert not _weights_equal(trainer.model, last)
+    assert evaluate(trainer.model, val, cfg)["mse"] == pytest.approx(history[best]["val_mse"])
+
+
+def test_keep_last_and_the_objective_of_each_regime():
+    base = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128)
+    runs = {lam: Trainer(SPEC, replace(base, lambda_align=lam), _data(600, 0), _data(200, 1))
+            for lam in (0.0, 0.5)}  # fmt: skip
+    for lam, trainer in runs.items():
+        history = trainer.fit()
+        assert trainer.selected_epoch == 2
+        for row in history:
+            fit = row["val_mse"] + base.lambda_cls * row["val_concept_loss"]
+            align = lam * row["val_align_loss"] if row["aligning"] else 0.0
+            assert row["val_objective"] == pytest.approx(fit + align)
+        assert history[-1]["val_align_loss"] > 0  # measured for the baseline too, never weighed
+    with pytest.raises(ValueError, match=r"TrainConfig\.keep"):
+        TrainConfig(keep="first")

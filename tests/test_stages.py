@@ -247,7 +247,10 @@ def test_ccwnet_runs(smoke):
         assert history["aligning"].tolist() == [
             e >= cfg.train.warmup_epochs for e in range(cfg.train.epochs)
         ]
-        assert history["val_alignment"].iloc[-1] == pytest.approx(row.val_alignment)
+        aligning = history[history["aligning"]]
+        kept = aligning.loc[aligning["val_objective"].idxmin()]  # the profile keeps the best
+        assert row.epoch == kept["epoch"]
+        assert kept["val_alignment"] == pytest.approx(row.val_alignment)
         assert (folder / "model.pt").is_file() and (folder / "config.json").is_file()
 
 

@@ -7,8 +7,9 @@ donor pools every run shares, from stage `donors`). Each head and seed warms up 
 <data>/ccwnet/warmup/<head>-s<seed>/checkpoints/, and both regimes go on from that state: what
 two runs from scratch would give, at half the warm-up time. Each run trains on the train split
 and logs per-epoch metrics on the validation split, into <data>/ccwnet/<head>-<regime>-s<seed>/:
-model.pt (weights with config, spec and identity: the run and the SHA-256 of the rollouts and
-labels it learnt), checkpoints, history.parquet (the warm-up's epochs first) and config.json.
+model.pt (the weights of the epoch TrainConfig.keep selects, with config, spec and identity: the
+run and the SHA-256 of the rollouts and labels it learnt), checkpoints, history.parquet (the
+warm-up's epochs first) and config.json.
 runs.parquet lists the runs; config.json is the stage's provenance record. The folder is built
 beside data/ccwnet and replaces it whole when every run is done.
 """
@@ -91,10 +92,10 @@ def _train_one(
     trainer.save(folder / "model.pt", {**identity, **key._asdict(), "run": key.name})
     seconds = time.perf_counter() - start
     test = held_out_metrics(trainer.model, cfg, splits["train"], splits["test"], pool=donors.test)
-    last = history.iloc[-1]
+    kept = history.iloc[trainer.selected_epoch]
     return {**key._asdict(), "lambda_align": cfg.lambda_align,
-            "path": str(Path("ccwnet") / key.name), "val_mse": float(last["val_mse"]),
-            "val_alignment": float(last["val_alignment"]),
+            "path": str(Path("ccwnet") / key.name), "epoch": int(kept["epoch"]),
+            "val_mse": float(kept["val_mse"]), "val_alignment": float(kept["val_alignment"]),
             **{f"test_{k}": float(test[k]) for k in _TEST_METRICS}, "seconds": seconds}  # fmt: skip
 
 
