@@ -88,7 +88,7 @@ class ReferenceSet:
     rows: dict[int, torch.Tensor]
     """Group code -> row indices of that group."""
     standardized: dict[int, torch.Tensor]
-    """Group code -> (N_g, p) covariates standardised within the group."""
+    """Group code -> (N_g, p) covariates standardised within the group, in float64."""
     mean: dict[int, torch.Tensor]
     std: dict[int, torch.Tensor]
 
@@ -113,7 +113,7 @@ class ReferenceSet:
             mu = x.mean(0)
             sigma = x.std(0, unbiased=False).clamp_min(1e-6)
             rows[g], mean[g], std[g] = idx, mu, sigma
-            standardized[g] = (x - mu) / sigma
+            standardized[g] = ((x - mu) / sigma).double()
         return cls(covariates, treatment.bool(), mediators, caliper, tau, rows, standardized,
                    mean, std)  # fmt: skip
 
@@ -130,9 +130,15 @@ class ReferenceSet:
         generator: torch.Generator | None = None,
         chunk: int = 256,
     ) -> Matches:
-        """Draw `samples` donors from `group` for each query row of covariates."""
+        """Draw `samples` donors from `group` for each query row of covariates.
+
+        Distances and weights are float64. Two float32 builds of the default profile's donors
+        from the same inputs, in different processes, differed in 314 of their 11.4 M draws
+        (all in fold 0's first pair), and a draw that lands on another donor changes every
+        causal run trained on it. Rounding in the distances is the one input to the draws that
+        can vary; in float64 it sits some 1e-16 of a weight, far below where a draw turns."""
         ref = self.standardized[group]
-        q_all = (covariates - self.mean[group]) / self.std[group]
+        q_all = ((covariates - self.mean[group]) / self.std[group]).double()
         p = ref.shape[1]
         out: dict[str, list[torch.Tensor]] = {k: [] for k in ("donors", "accepts", "ess", "distances")}
         delta_sq, two_tau_sq = self.caliper**2, 2.0 * self.tau**2
@@ -150,10 +156,10 @@ class ReferenceSet:
             draws = torch.multinomial(w, samples, replacement=True, generator=generator)
             out["donors"].append(self.rows[group][draws])
             out["accepts"].append(eligible.sum(dim=1))
-            out["ess"].append(1.0 / (w * w).sum(dim=1))
+            out["ess"].append((1.0 / (w * w).sum(dim=1)).to(covariates.dtype))
             # Distance quantiles from every 8th query: gathering all eligible pairs costs more
             # than the matching itself when most of the group is within the caliper.
-            out["distances"].append(dist[::8][eligible[::8]])
+            out["distances"].append(dist[::8][eligible[::8]].to(covariates.dtype))
         return Matches(*(torch.cat(out[k]) for k in ("donors", "accepts")), len(ref),
                        *(torch.cat(out[k]) for k in ("ess", "distances")))  # fmt: skip
 

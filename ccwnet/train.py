@@ -109,9 +109,12 @@ class TrainConfig:
     alignment starts (MSE and accuracy always use every row); 0 = all."""
     keep: str = "last"
     """Which epoch's weights the run ends with: `last`, the final epoch's, or `best`, those of
-    the aligning epoch with the lowest validation objective (the loss this run trains on:
-    imitation MSE + lambda_cls concept loss + lambda_align alignment loss, on the validation
-    split; for a baseline run, lambda_align = 0, so alignment never picks its epoch)."""
+    the aligning epoch with the lowest validation objective: imitation MSE + lambda_align x
+    alignment loss, the two things a wrapper must do (for a baseline, lambda_align = 0: its
+    MSE alone). The concept loss is left out: its validation value drifts up from the first
+    aligning epoch in every run while accuracy stays flat (overconfidence on rows the latent
+    cannot separate), and selecting by it picked epochs 10-12 of 20 and cost attention 0.06
+    of test alignment (default profile)."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many epochs (and at the end)."""
     seed: int = 0
@@ -460,7 +463,7 @@ class Trainer:
                             generator=self.gen, pool=self.val_pool, reference_model=lagged)  # fmt: skip
             out.update({k: v for k, v in some.items() if k not in out})
         out["concept_loss"] = _concept_loss(self.model, self.val)
-        out["objective"] = out["mse"] + self.cfg.lambda_cls * out["concept_loss"]
+        out["objective"] = out["mse"]
         if aligning:
             out["objective"] += self.cfg.lambda_align * out["align_loss"]
         out = {f"val_{k}": v for k, v in out.items()}

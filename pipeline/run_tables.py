@@ -68,7 +68,7 @@ def history_schema() -> Schema:
         Column("val_concept_loss", "float64", "validation concept loss"),
         f("val_align_loss", "validation alignment loss: per row, the sum of 1 - cos over active concepts"),
         Column("val_objective", "float64",
-               "validation MSE + lambda_cls concept loss (+ lambda_align alignment loss when aligning)"),
+               "validation MSE (+ lambda_align alignment loss when aligning): what keep='best' selects by"),
         f("val_alignment", "validation mean active cos(Da_j, IE_j)"),
         *(f(f"val_cos_{n}", f"validation cos for concept {n} where active") for n in SPEC.names),
         f("val_phi_mu", "validation mean interaction share"),

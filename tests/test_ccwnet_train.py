@@ -260,9 +260,9 @@ def test_keep_last_and_the_objective_of_each_regime():
         history = trainer.fit()
         assert trainer.selected_epoch == 2
         for row in history:
-            fit = row["val_mse"] + base.lambda_cls * row["val_concept_loss"]
             align = lam * row["val_align_loss"] if row["aligning"] else 0.0
-            assert row["val_objective"] == pytest.approx(fit + align)
+            assert row["val_objective"] == pytest.approx(row["val_mse"] + align)
+            assert row["val_concept_loss"] > 0
         assert history[-1]["val_align_loss"] > 0  # measured for the baseline too, never weighed
     with pytest.raises(ValueError, match=r"TrainConfig\.keep"):
         TrainConfig(keep="first")
