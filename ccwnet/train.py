@@ -113,8 +113,8 @@ class TrainConfig:
     alignment loss, the two things a wrapper must do (for a baseline, lambda_align = 0: its
     MSE alone). The concept loss is left out: its validation value drifts up from the first
     aligning epoch in every run while accuracy stays flat (overconfidence on rows the latent
-    cannot separate), and selecting by it picked epochs 10-12 of 20 and cost attention 0.06
-    of test alignment (default profile)."""
+    cannot separate), and selecting by it picked the 11th to 17th of 20 epochs and cost
+    attention 0.08 of test alignment (default profile)."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many epochs (and at the end)."""
     seed: int = 0
