@@ -493,7 +493,7 @@ def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
         seen += chunk
     os.kill(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1
+    assert proc.returncode == 1, err.decode()[-3000:]
     assert "evaluate: interrupted" in err.decode() and "Traceback" not in err.decode()
     left = list((data / "eval").rglob("*")) if (data / "eval").exists() else []
     assert not [p for p in left if p.suffix in (".parquet", ".tmp")], left
