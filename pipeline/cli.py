@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import errno
+import os
 import shutil
 import signal
 import sys
@@ -118,7 +120,23 @@ def run_stage(
     except OSError as err:
         sys.exit(f"{name}: error: {_disk_problem(err)}; earlier outputs are untouched")
     except KeyboardInterrupt:
-        sys.exit(_interrupted(name, since))
+        _leave_interrupted(_interrupted(name, since))
+
+
+def _leave_interrupted(message: str) -> None:
+    """Print the interrupt's one line and exit 1 without the interpreter's teardown.
+
+    After a Ctrl-C that lands as a stage starts its work, the teardown of the native libraries'
+    threads can abort the process ("terminate called without an active exception", exit -6:
+    measured once in 18 interrupts of `evaluate` at its first flight). Every output is already
+    as it should be by then, so the Python exit handlers run (pools, Ray, progress bars) and
+    the process ends without the rest.
+    """
+    print(message, file=sys.stderr)
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(1)
 
 
 
