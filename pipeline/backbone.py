@@ -1,9 +1,13 @@
 """The frozen expert as plain numpy: `latent(x) -> z`, `head(z) -> y`, `act(x) = head(latent(x))`.
 
 The expert is a stable-baselines3 PPO MlpPolicy whose policy branch is a stack of Linear + tanh
-layers ending in the latent Z (the paper's frozen latent), followed by one linear layer to the
-action mean. SB3 clips the Gaussian's mean to the action bounds when acting deterministically;
-`head` does the same, so `act` is exactly the deterministic action the env receives.
+layers, the last of which feeds one linear layer to the action mean. SB3 clips the Gaussian's
+mean to the action bounds when acting deterministically; `head` does the same, so `act` is
+exactly the deterministic action the env receives.
+
+The latent Z that CCW-Net reads is the outputs of the hidden layers named by `latent_layers`,
+side by side in layer order. The last hidden layer (the input of the action layer, the paper's
+frozen latent) is always among them and always the last block, so that `head` reads it off Z.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import torch
 
 from aircraft.trail_env import ACTION_BOUNDS, ACTION_NAMES
 from pipeline.artifacts import ArtifactError, reading
-from pipeline.config import ExpertConfig
+from pipeline.config import ExpertConfig, latent_layer_indices
 
 __all__ = ["Backbone"]
 
@@ -39,11 +43,15 @@ class Backbone:
         head: tuple[np.ndarray, np.ndarray],
         low: np.ndarray,
         high: np.ndarray,
+        latent_layers: tuple[int, ...] = (-1,),
     ) -> None:
+        """latent_layers: the hidden layers whose outputs form Z (0 = the first, -1 = the last,
+        which must be among them); ValueError otherwise."""
         self.layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
         self.head_weight = np.asarray(head[0], np.float32)
         self.head_bias = np.asarray(head[1], np.float32)
         self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        self.latent_layers = latent_layer_indices(latent_layers, len(self.layers))
 
     @property
     def obs_dim(self) -> int:
@@ -51,22 +59,26 @@ class Backbone:
 
     @property
     def latent_dim(self) -> int:
-        return self.head_weight.shape[1]
+        """Width of Z: the widths of the latent layers together."""
+        return sum(self.layers[i][0].shape[0] for i in self.latent_layers)
 
     @property
     def action_dim(self) -> int:
         return self.head_weight.shape[0]
 
     def latent(self, x: np.ndarray) -> np.ndarray:
-        """Z: the input of the policy's last layer, (B, latent_dim) for x of shape (B, obs_dim)."""
-        h = np.asarray(x, np.float32)
-        for w, b in self.layers:
+        """Z: the latent layers' outputs side by side, (B, latent_dim) for x of shape (B, obs_dim)."""
+        h, blocks = np.asarray(x, np.float32), []
+        for i, (w, b) in enumerate(self.layers):
             h = np.tanh(_matvec(h, w) + b)
-        return h
+            if i in self.latent_layers:
+                blocks.append(h)
+        return blocks[0] if len(blocks) == 1 else np.concatenate(blocks, axis=1)
 
     def head(self, z: np.ndarray) -> np.ndarray:
-        """The last layer and SB3's deterministic clipping: Z -> action Y."""
-        mean = _matvec(np.asarray(z, np.float32), self.head_weight) + self.head_bias
+        """The last layer and SB3's deterministic clipping: Z (its last block) -> action Y."""
+        last = np.asarray(z, np.float32)[:, -self.head_weight.shape[1] :]
+        mean = _matvec(last, self.head_weight) + self.head_bias
         return np.clip(mean, self.low, self.high)
 
     def act(self, x: np.ndarray) -> np.ndarray:
@@ -74,7 +86,7 @@ class Backbone:
         return self.head(self.latent(x))
 
     @classmethod
-    def from_policy(cls, policy: Any) -> Backbone:
+    def from_policy(cls, policy: Any, latent_layers: tuple[int, ...] = (-1,)) -> Backbone:
         """Copy the weights out of an SB3 ActorCriticPolicy (tanh MLP, separate value branch)."""
         import torch.nn as nn
 
@@ -89,10 +101,12 @@ class Backbone:
         layers = [(as_np(m.weight), as_np(m.bias)) for m in linears]
         head = (as_np(policy.action_net.weight), as_np(policy.action_net.bias))
         space = policy.action_space
-        return cls(layers, head, space.low, space.high)
+        return cls(layers, head, space.low, space.high, latent_layers)
 
     @classmethod
-    def load(cls, path: Path | str, expert: ExpertConfig) -> Backbone:
+    def load(
+        cls, path: Path | str, expert: ExpertConfig, latent_layers: tuple[int, ...] = (-1,)
+    ) -> Backbone:
         """The backbone of the expert saved at path (an SB3 PPO .zip) with the architecture
         of `expert` (the expert stage's recorded settings); ArtifactError if it does not fit.
 
@@ -120,4 +134,6 @@ class Backbone:
             raise ArtifactError(path, f"has layers {shapes}, but the expert stage recorded "
                                       f"{widths}", "expert")  # fmt: skip
         low, high = ACTION_BOUNDS
-        return cls(layers, head, np.full(len(ACTION_NAMES), low), np.full(len(ACTION_NAMES), high))
+        return cls(layers, head, np.full(len(ACTION_NAMES), low), np.full(len(ACTION_NAMES), high),
+                   latent_layers)  # fmt: skip
+

@@ -37,6 +37,7 @@ __all__ = [
     "RolloutConfig",
     "from_dict",
     "get_profile",
+    "latent_layer_indices",
     "read_profile",
     "to_json",
 ]
@@ -180,6 +181,19 @@ class ExpertConfig:
             )
 
 
+def latent_layer_indices(latent_layers: tuple[int, ...], depth: int) -> tuple[int, ...]:
+    """RolloutConfig.latent_layers as ascending indices from 0 for a policy of `depth` hidden
+    layers; ValueError unless they are distinct layers of it and include its last."""
+    if not latent_layers or any(not -depth <= i < depth for i in latent_layers):
+        raise ValueError(f"latent_layers must name hidden layers of the expert's policy (0 to "
+                         f"{depth - 1}, or -1 for the last), got {tuple(latent_layers)!r}")  # fmt: skip
+    resolved = tuple(sorted(i % depth for i in latent_layers))
+    if len(set(resolved)) != len(resolved) or resolved[-1] != depth - 1:
+        raise ValueError(f"latent_layers must name distinct layers, the last (-1) among them, "
+                         f"got {tuple(latent_layers)!r}")  # fmt: skip
+    return resolved
+
+
 @dataclass(frozen=True)
 class RolloutConfig:
     """Logging the frozen expert's flights."""
@@ -195,6 +209,13 @@ class RolloutConfig:
     own (noise-free) action."""
     episodes_per_batch: int = 8
     """Episodes handed to the workers at a time (the order of rows never depends on it)."""
+    latent_layers: tuple[int, ...] = (0, -1)
+    """The expert's hidden layers whose outputs, side by side, are logged as the latent Z that
+    CCW-Net reads (0 = the first, -1 = the last, which must be among them). (-1,) is the
+    paper's cut, the input of the action layer alone; it keeps only what the action needs, and
+    a free classifier on it reads Climb/Dive at 0.76-0.79 on the default profile. The first
+    layer carries the labels (1.000 from it), and the last keeps the wrapper's fidelity
+    (see docs/definitions.md)."""
 
     def __post_init__(self) -> None:
         if self.samples < 1 or self.n_workers < 1 or self.action_noise < 0.0:
@@ -389,6 +410,18 @@ class Profile:
     """Stage `report`."""
     debrief: DebriefConfig = field(default_factory=DebriefConfig)
     """`make debrief`."""
+
+    def __post_init__(self) -> None:
+        try:
+            latent_layer_indices(self.rollouts.latent_layers, len(self.expert.hidden) + 1)
+        except ValueError as err:
+            raise ValueError(f"RolloutConfig.{err}") from None
+
+    @property
+    def latent_width(self) -> int:
+        """Width of the latent Z the rollouts log: the widths of RolloutConfig.latent_layers."""
+        widths = (*self.expert.hidden, self.expert.latent_dim)
+        return sum(widths[i] for i in latent_layer_indices(self.rollouts.latent_layers, len(widths)))
 
     @property
     def donors(self) -> MatchingConfig:

@@ -74,6 +74,8 @@ class CaseJob(NamedTuple):
     model: Path
     backbone: Path
     expert: ExpertConfig
+    latent_layers: tuple[int, ...]
+    """The expert's hidden layers the wrapper reads (RolloutConfig.latent_layers)."""
     lead_rule: str
     window_steps: int
     cases: list[Case]
@@ -96,7 +98,7 @@ def fly_cases(kit: tuple[Dataset, TrailEnv, Teacher], job: CaseJob) -> list[dict
     torch.set_num_threads(1)
     train, env, coach = kit
     model, cfg = load_model(job.model)
-    policy = WrappedPolicy(Backbone.load(job.backbone, job.expert), model, cfg)
+    policy = WrappedPolicy(Backbone.load(job.backbone, job.expert, job.latent_layers), model, cfg)
     references = final_references(model, cfg, train)
     hz, out = env.config.agent_hz, []
     for case, first in zip(job.cases, job.targets, strict=True):

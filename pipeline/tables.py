@@ -168,7 +168,7 @@ def rollout_schema(latent_dim: int) -> Schema:
         Column("step", "int64", "agent step within the episode, from 0"),
         f64("t_s", "time since reset, s"),
         *(f32(f"x_{n}", f"observation {n} (see aircraft.trail_env)") for n in OBSERVATION_NAMES),
-        *(f32(f"z_{i}", f"expert latent unit {i}") for i in range(latent_dim)),
+        *(f32(f"z_{i}", f"latent Z unit {i} (rollouts.latent_layers)") for i in range(latent_dim)),
         *(f32(f"y_{n}", f"expert action, {n} channel, [-1, 1]") for n in ACTION_NAMES),
         *(
             f32(f"a_{n}", f"flown action, {n} channel (y plus noise, clipped)")

@@ -151,7 +151,7 @@ def test_the_student_sees_only_observations(smoke):
 
 def test_rollouts_schema_and_consistency(smoke):
     df = read_rollouts(smoke / "rollouts.parquet")
-    schema = rollout_schema(SMOKE.expert.latent_dim)
+    schema = rollout_schema(SMOKE.latent_width)
     assert list(df.columns) == schema.names
     assert df[[c for c in df.columns if c != "termination"]].notna().all().all()
     assert df["x_range"].dtype == np.float32 and df["episode"].dtype == np.int64

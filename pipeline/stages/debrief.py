@@ -232,7 +232,8 @@ def run(
     except ValueError as err:
         raise StageError(str(err)) from None
 
-    backbone = Backbone.load(data / "expert" / "policy.zip", flown.expert)
+    backbone = Backbone.load(data / "expert" / "policy.zip", flown.expert,
+                             flown.rollouts.latent_layers)
     policy = WrappedPolicy(backbone, *load_run(data, key, path, backbone))
     env, coach = TrailEnv(flown.env), Teacher(flown.env)
     flight = fly(env, coach, Sortie(seed=seed, backbone=policy))

@@ -78,7 +78,8 @@ def closed_loop(
 ) -> tuple[pd.DataFrame, Kept]:
     """Every wrapped policy and the expert on the same held-out flights, in profile.env; also
     the flights of the runs to explain (seeds in profile.evaluate.explain_seeds)."""
-    backbone = Backbone.load(data / "expert" / "policy.zip", profile.expert)
+    backbone = Backbone.load(data / "expert" / "policy.zip", profile.expert,
+                             profile.rollouts.latent_layers)
     width = latent_width(data / "rollouts.parquet")
     if width != backbone.latent_dim:
         raise ArtifactError(data / "rollouts.parquet", f"holds latents of width {width}, the "
@@ -174,7 +175,8 @@ def interventions(
         for i in range(0, len(usable), _CASES_PER_JOB):
             chunk = slice(i, i + _CASES_PER_JOB)
             jobs.append(CaseJob(data / path / "model.pt", data / "expert" / "policy.zip",
-                                profile.expert, profile.labels.lead_rule, window, usable[chunk],
+                                profile.expert, profile.rollouts.latent_layers,
+                                profile.labels.lead_rule, window, usable[chunk],
                                 targets[chunk], prefixes))  # fmt: skip
             parts.append((key, usable[chunk], mine, explained))
     flown = fan_out(fly_cases, jobs, cfg.workers, "evaluate: H5 interventions", "job",

@@ -77,7 +77,8 @@ def run(profile: Profile, data: Path) -> None:
     # The task, the seeds and the network the expert stage used, as it recorded them.
     trained = read_profile(data / "expert" / "config.json", "expert")
     resolved = replace(profile, env=trained.env, expert=trained.expert)
-    backbone = Backbone.load(data / "expert" / "policy.zip", trained.expert)
+    backbone = Backbone.load(data / "expert" / "policy.zip", trained.expert,
+                             profile.rollouts.latent_layers)
     start = time.perf_counter()
     # The record first, the Make target last: a stage killed in between is rerun by Make.
     record = partial(write_record, profile, resolved, data, "rollouts")
