@@ -132,7 +132,8 @@ class ExpertConfig:
     hidden: tuple[int, ...] = (256, 256)
     """Widths of the policy's hidden layers before the latent."""
     latent_dim: int = 64
-    """Width of the latent Z, the input of the policy's last (linear) layer."""
+    """Width of the policy's last hidden layer, the input of its linear action layer (the
+    paper's latent Z; CCW-Net reads the layers in RolloutConfig.latent_layers)."""
     value_hidden: tuple[int, ...] = (128, 128)
     """Widths of the value network's hidden layers (separate from the policy)."""
     bc_episodes: int = 24

@@ -113,3 +113,28 @@ def test_load_of_a_truncated_zip_is_one_line(saved):
 def test_rejects_a_policy_branch_that_is_not_tanh():
     with pytest.raises(ValueError, match="Linear \\+ Tanh"):
         Backbone.from_policy(_model(activation=nn.ReLU).policy)
+
+
+def test_latent_layers_lay_hidden_layers_side_by_side_and_the_head_reads_the_last():
+    model = _model()
+    model.policy.action_net.weight.data.normal_(0.0, 3.0)
+    x = np.random.default_rng(2).normal(0.0, 3.0, (64, 3)).astype(np.float32)
+    expected, _ = model.predict(x, deterministic=True)
+    net = model.policy.mlp_extractor.policy_net
+    with torch.no_grad():
+        first = net[1](net[0](torch.as_tensor(x))).numpy()  # the first hidden layer, by hand
+        last = net(torch.as_tensor(x)).numpy()
+    bb = Backbone.from_policy(model.policy, latent_layers=(0, -1))
+    assert bb.latent_dim == 16 + 8 and bb.latent_layers == (0, 1)
+    z = bb.latent(x)
+    np.testing.assert_allclose(z[:, :16], first, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(z[:, 16:], last, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(bb.head(z), expected, rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(bb.act(x), Backbone.from_policy(model.policy).act(x))
+
+
+@pytest.mark.parametrize("layers", [(0,), (), (2,), (-3, -1), (1, -1)])
+def test_latent_layers_without_the_last_or_out_of_range_are_refused(saved, layers):
+    _, path = saved
+    with pytest.raises(ValueError, match="latent_layers must name"):
+        Backbone.load(path, EXPERT, latent_layers=layers)

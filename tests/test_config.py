@@ -73,3 +73,15 @@ def test_a_run_takes_its_heads_logit_scale_and_a_bad_scale_is_refused():
         CCWNetConfig(head_logit_scales=(("transformer", 2.0),))
     with pytest.raises(ValueError, match="attention must be > 0"):
         CCWNetConfig(head_logit_scales=(("attention", -1.0),))
+
+
+def test_latent_layers_are_checked_against_the_experts_depth_and_give_the_latent_width():
+    default, smoke = get_profile("default"), get_profile("smoke")
+    assert default.latent_width == default.expert.hidden[0] + default.expert.latent_dim
+    assert smoke.latent_width == smoke.expert.hidden[0] + smoke.expert.latent_dim
+    paper_cut = dataclasses.replace(default.rollouts, latent_layers=(-1,))
+    assert dataclasses.replace(default, rollouts=paper_cut).latent_width == default.expert.latent_dim
+    for layers in [(0,), (3, -1), (0, 0, -1)]:
+        bad = dataclasses.replace(default.rollouts, latent_layers=layers)
+        with pytest.raises(ValueError, match=r"RolloutConfig\.latent_layers must name"):
+            dataclasses.replace(default, rollouts=bad)

@@ -385,7 +385,7 @@ def test_inputs_made_from_other_upstream_outputs_are_refused(project, tmp_path):
 def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
-    last = f"z_{SMOKE.expert.latent_dim - 1}"
+    last = f"z_{SMOKE.latent_width - 1}"
     _frame_edit(data / "rollouts.parquet", lambda df: df.drop(columns=last))
     rerecord(data, data / "rollouts.parquet")
     inputs = data / "donors" / "inputs.json"  # donors matched on these rollouts' rows
@@ -396,7 +396,7 @@ def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
     assert done.returncode == 1
     assert _error_line(done) == (
         f"evaluate: error: data/smoke/rollouts.parquet: holds latents of width "
-        f"{SMOKE.expert.latent_dim - 1}, the expert's are {SMOKE.expert.latent_dim} "
+        f"{SMOKE.latent_width - 1}, the expert's are {SMOKE.latent_width} "
         f"(remake it: make rollouts PROFILE=smoke)")
 
 

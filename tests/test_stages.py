@@ -160,7 +160,8 @@ def test_rollouts_schema_and_consistency(smoke):
         assert ep["step"].tolist() == list(range(len(ep)))
         assert (ep["termination"].iloc[:-1] == "").all() and ep["termination"].iloc[-1] != ""
         assert ep["terminated"].iloc[-1] or ep["truncated"].iloc[-1]
-    bb = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert)
+    bb = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert, SMOKE.rollouts.latent_layers)
+    assert bb.latent_dim == SMOKE.latent_width
     x = df[[f"x_{n}" for n in OBSERVATION_NAMES]].to_numpy()
     z = df[[f"z_{i}" for i in range(bb.latent_dim)]].to_numpy()
     y = df[["y_pitch", "y_roll"]].to_numpy()
