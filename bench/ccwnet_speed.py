@@ -23,6 +23,7 @@ from ccwnet.batched import Members
 from ccwnet.donors import build_donors
 from ccwnet.mediation import ReferenceSet, draw_pool, effects_from_pool, indirect_from_pool
 from ccwnet.train import Dataset, cosine
+from pipeline.config import get_profile
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -79,10 +80,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--latent", type=int, default=get_profile("default").latent_width,
+                        help="latent width (default: the default profile's Z)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(0)
-    b, latent = args.batch, 64
+    b, latent = args.batch, args.latent
     batch = (torch.randn(b, latent, generator=g), torch.rand(b, 2, generator=g) < 0.5,
              torch.rand(b, 2, generator=g) * 2 - 1, torch.randn(b, 4, 2, generator=g))  # fmt: skip
     print(f"ccwnet bench: batch {b}, latent {latent}, d 8, one thread")
