@@ -35,6 +35,12 @@ class WrappedPolicy:
     """A CCW-Net head on the frozen backbone; numpy in and out, deterministic."""
 
     def __init__(self, backbone: Backbone, model: CCWNet, config: TrainConfig | None = None) -> None:
+        """ValueError if the model reads a latent of another width than the backbone gives."""
+        if model.latent_dim != backbone.latent_dim:
+            raise ValueError(f"the model reads a latent of width {model.latent_dim}, but the "
+                             f"backbone gives {backbone.latent_dim} (hidden layers "
+                             f"{backbone.latent_layers}): load the backbone with the "
+                             f"latent_layers its rollouts were logged with")  # fmt: skip
         self.backbone, self.model = backbone, model.eval()
         self.config = config or TrainConfig(head=model.head_kind)
 

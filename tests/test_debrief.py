@@ -221,8 +221,9 @@ def test_the_replay_is_jsbsims_flight(debriefed):
     assert {"101", "102", "201", "202"} <= set(acmi.objects)
     # Fly it again here and read JSBSim's own properties at a few steps.
     profile = read_profile(smoke / "eval" / "config.json", "evaluate")
-    policy = WrappedPolicy.load(Backbone.load(smoke / "expert" / "policy.zip", profile.expert),
-                                smoke / "ccwnet" / run / "model.pt")  # fmt: skip
+    backbone = Backbone.load(smoke / "expert" / "policy.zip", profile.expert,
+                             profile.rollouts.latent_layers)
+    policy = WrappedPolicy.load(backbone, smoke / "ccwnet" / run / "model.pt")
     env = TrailEnv(profile.env)
     obs, _ = env.reset(seed=seed)
     check = {0, 7, len(mine) // 2, len(mine) - 1}
@@ -353,8 +354,9 @@ def test_h5_cases_are_the_same_for_every_run_and_agree_with_the_explained_flight
     # One case flown again here, from reset rather than from the replayed prefix.
     row = cases.iloc[0]
     run = f"{row['head']}-{row['regime']}-s{row['seed']}"
-    policy = WrappedPolicy.load(Backbone.load(smoke / "expert" / "policy.zip", profile.expert),
-                                smoke / "ccwnet" / run / "model.pt")  # fmt: skip
+    backbone = Backbone.load(smoke / "expert" / "policy.zip", profile.expert,
+                             profile.rollouts.latent_layers)
+    policy = WrappedPolicy.load(backbone, smoke / "ccwnet" / run / "model.pt")
     references = final_references(policy.model, policy.config, load_split(smoke)["train"])
     whatif = WhatIf(row["to_concept"], row["step"] / hz, profile.evaluate.intervention_window_s)
     pilot = InterveningPilot(policy, references, whatif, profile.labels.lead_rule,

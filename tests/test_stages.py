@@ -366,7 +366,7 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     # The capsule causal run's flights, flown again, labelled again, explained again together
     # (as the stage does: the Monte Carlo draws depend on the whole batch).
     one = flights[(flights["head"] == "capsule") & (flights["regime"] == "causal")]
-    bb = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert)
+    bb = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert, SMOKE.rollouts.latent_layers)
     policy = WrappedPolicy.load(bb, smoke / "ccwnet" / "capsule-causal-s0" / "model.pt")
     seeds = sorted(one["flight_seed"].unique())
     with FlightPool(SMOKE.env, 1) as pool:

@@ -1,6 +1,7 @@
 """A CCW-Net on the frozen backbone flies with the backbone's interface and explains its steps."""
 
 import numpy as np
+import pytest
 import torch
 
 from ccwnet import CCWNet, ConceptSpec, Dataset, final_references
@@ -25,6 +26,13 @@ def test_wrapped_policy_is_backbone_latent_then_ccwnet():
     with torch.no_grad():
         expected = policy.model(torch.as_tensor(policy.backbone.latent(x))).y.numpy()
     np.testing.assert_array_equal(policy.act(x), expected)
+
+
+def test_a_model_of_another_latent_width_than_the_backbone_is_refused():
+    policy, _ = _policy()
+    model = CCWNet(9, SPEC, "cbm", 4, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match=r"reads a latent of width 9, but the backbone gives 8"):
+        WrappedPolicy(policy.backbone, model)
 
 
 def test_explain_against_finite_differences_and_hand_made_interventions():
