@@ -136,4 +136,3 @@ class Backbone:
         low, high = ACTION_BOUNDS
         return cls(layers, head, np.full(len(ACTION_NAMES), low), np.full(len(ACTION_NAMES), high),
                    latent_layers)  # fmt: skip
-
