@@ -502,17 +502,21 @@ def test_ctrl_c_in_evaluate_leaves_no_partial_output(smoke, tmp_path):
 
 
 def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke, tmp_path):
-    """evaluate and report read the task, the held-out seeds and the lead rule from what the
-    expert and labels stages recorded, not from the profile they are run with now."""
+    """evaluate and report read the task, the held-out seeds, the latent layers and the lead
+    rule from what the expert, rollouts and labels stages recorded, not from the profile they
+    are run with now."""
     from dataclasses import replace
 
     from pipeline.stages import evaluate, report
 
     other = replace(SMOKE, env=replace(SMOKE.env, episode_s=99.0),
                     expert=replace(SMOKE.expert, eval_episodes=7, held_out_seed=20_000),
+                    rollouts=replace(SMOKE.rollouts, latent_layers=(-1,)),
                     labels=replace(SMOKE.labels, lead_rule="line_of_sight"))  # fmt: skip
+    assert SMOKE.rollouts.latent_layers != (-1,)  # else the check below proves nothing
     resolved, seeds = evaluate.resolve(other, smoke)
     assert resolved.env == SMOKE.env and resolved.labels.lead_rule == SMOKE.labels.lead_rule
+    assert resolved.rollouts.latent_layers == SMOKE.rollouts.latent_layers
     assert seeds == [SMOKE.expert.held_out_seed + i for i in range(SMOKE.expert.eval_episodes)]
     assert resolved.evaluate == other.evaluate  # its own settings are today's
     inputs = report.load_inputs(smoke)
