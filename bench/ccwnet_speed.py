@@ -1,133 +1,172 @@
-"""CCW-Net training-step throughput per head: plain (imitation + concept loss) vs causal
-(plus the local effects and the masked-cosine alignment loss), measured in one process.
+"""CCW-Net training cost per member-step against the machine's own arithmetic floor, per head.
 
-The ratio causal/plain (time per step) is the cost of alignment in the loop; the target is at
-most 4 for every head. Then the warm-up step of 10 members of one head (seeds and regimes) as
-one batched model (`ccwnet.batched.Members`) against the same 10 steps run one model at a time.
-Targets are fixed random vectors: their estimation runs once per epoch, outside the step, and
-is reported apart: samples/s of the alignment targets as the trainer estimates them now (IE_j
-alone) against the full estimate it used to make every epoch (IE_j and the joint swap behind TE,
-which only phi_mu needs), with S = 32 draws as in the profiles. Last, the matching of one
-dataset, which every run used to redo and the `donors` stage now does once.
+The floor: a dense GEMM at the shape of a cohort's first layer (members x batch rows x latent ->
+hidden), timed in this process; its rate turns a member-step's FLOPs (trunk forward, its weight
+gradients and the hidden layer's input gradient: ~24 MFLOP at batch 256, latent 320) into the
+least time the step could take. Each head's cohort step (`ccwnet.Cohort`, 10 members) is timed
+plain (imitation + concept loss, the warm-up's and a baseline's step) and causal (every member
+with the local effects and the alignment loss), and reported as a multiple of that floor. Then
+the same step split into its parts (forward, local effects, backward, optimizer, minibatch
+gather), and the per-epoch estimates per 1,000 training rows: the alignment targets (IE_j through
+each causal member's reference model, S = 32) and the validation estimate. One thread throughout.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import torch
 
-from ccwnet import HEADS, CCWNet, ConceptSpec
-from ccwnet.batched import Members
-from ccwnet.donors import build_donors
-from ccwnet.mediation import ReferenceSet, draw_pool, effects_from_pool, indirect_from_pool
-from ccwnet.train import Dataset, cosine
+from ccwnet import HEADS, Cohort, ConceptSpec, Dataset, TrainConfig
+from ccwnet.donors import Donors
+from ccwnet.mediation import DonorPool
 from pipeline.config import get_profile
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
 
-def _step_seconds(net: CCWNet, batch, causal: bool, steps: int) -> float:
-    z, t, y, ie = batch
-    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
-
-    def step() -> None:
-        out = net(z)
-        loss = ((out.y - y) ** 2).mean() + net.concept_loss(out.s, out.c, t)
-        if causal:
-            mask = SPEC.active_mask(t).float()
-            loss = loss + 0.05 * (mask * (1 - cosine(net.local_effects(out.s, out.y), ie))).sum(-1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
-    return _timed(step, steps)
-
-
-def _timed(step, steps: int, warmup: int = 5) -> float:
+def _timed(step, repeats: int, warmup: int = 3) -> float:
     """Seconds per call of step(), after `warmup` untimed calls."""
     for _ in range(warmup):
         step()
     start = time.perf_counter()
-    for _ in range(steps):
+    for _ in range(repeats):
         step()
-    return (time.perf_counter() - start) / steps
+    return (time.perf_counter() - start) / repeats
 
 
-def _members_ratio(head: str, members: int, b: int, latent: int, steps: int, g) -> tuple[float, float]:
-    """Seconds per warm-up step of `members` models, one at a time and batched."""
-    models = [CCWNet(latent, SPEC, head, generator=torch.Generator().manual_seed(s))
-              for s in range(members)]  # fmt: skip
-    z = torch.randn(members, b, latent, generator=g)
-    t = torch.rand(members, b, 2, generator=g) < 0.5
-    y = torch.rand(members, b, 2, generator=g) * 2 - 1
-    opts = [torch.optim.Adam(m.parameters(), lr=1e-4) for m in models]
+def member_step_flops(batch: int, latent: int, hidden: int, out: int) -> float:
+    """FLOPs of one member-step's trunk: forward, weight gradients and the hidden layer's input
+    gradient (the frozen latent needs none)."""
+    forward = 2 * batch * (latent * hidden + hidden * out)
+    return 2 * forward + 2 * batch * hidden * out
 
-    def one_at_a_time() -> None:
-        for i, (net, opt) in enumerate(zip(models, opts, strict=True)):
-            out = net(z[i])
-            loss = ((out.y - y[i]) ** 2).mean() + net.concept_loss(out.s, out.c, t[i])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
 
-    batched = Members(models, learning_rate=1e-4)
-    return _timed(one_at_a_time, steps), _timed(lambda: batched.step(z, t, y), steps)
+def gemm_rate(members: int, batch: int, latent: int, hidden: int) -> float:
+    """FLOP/s of a dense GEMM at the shape of a cohort's first layer, in this process."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(members * batch, latent, generator=g)
+    w = torch.randn(latent, hidden, generator=g)
+    out = torch.empty(members * batch, hidden)
+    seconds = _timed(lambda: torch.mm(a, w, out=out), 200, warmup=20)
+    return 2 * members * batch * latent * hidden / seconds
+
+
+def _synthetic(n: int, latent: int, seed: int) -> Dataset:
+    g = torch.Generator().manual_seed(seed)
+    z = torch.tanh(torch.randn(n, latent, generator=g))
+    x = torch.randn(n, 8, generator=g)
+    t = torch.rand(n, 2, generator=g) < 0.5
+    return Dataset(z, x, t, torch.tanh(torch.randn(n, 2, generator=g)))
+
+
+def _random_donors(train: Dataset, val: Dataset, pool: int) -> Donors:
+    """Donors drawn at random (matching costs nothing here: only the estimates are timed)."""
+    g = torch.Generator().manual_seed(1)
+    order = torch.randperm(len(train), generator=g)
+    folds = (order[: len(order) // 2], order[len(order) // 2 :])
+
+    def draws(queries: int, refs: int) -> DonorPool:
+        d = lambda: torch.randint(refs, (queries, pool), generator=g)  # noqa: E731
+        return DonorPool((d(), d()), (d(), d()), {"dist_min": 0.0})
+
+    return Donors(folds, (draws(len(folds[0]), len(folds[1])), draws(len(folds[1]), len(folds[0]))),
+                  draws(len(val), len(folds[0])), None)  # fmt: skip
+
+
+def cohort_for(head: str, members: int, causal: bool, rows: int, cfg: TrainConfig, latent: int):
+    """A cohort of `members` on synthetic rows, past its warm-up, targets random."""
+    train, val = _synthetic(rows, latent, 0), _synthetic(max(256, rows // 4), latent, 1)
+    scale = dict(get_profile("default").ccwnet.head_logit_scales).get(head, 1.0)
+    base = replace(cfg, head=head, logit_scale=scale)
+    configs = [replace(base, seed=s, lambda_align=0.05 if causal else 0.0) for s in range(members)]
+    cohort = Cohort(SPEC, configs, train, val, donors=_random_donors(train, val, cfg.pool_size))
+    cohort._start_alignment()
+    if causal:
+        g = torch.Generator().manual_seed(2)
+        cohort.targets = torch.randn(members, rows, SPEC.num_concepts, 2, generator=g)
+    return cohort
+
+
+def step_seconds(cohort: Cohort, aligning: bool, repeats: int) -> float:
+    """Seconds per cohort step, from whole epochs over the cohort's rows (one batch each step)."""
+    steps = -(-len(cohort.train) // cohort.cfg.batch_size)
+    return _timed(lambda: cohort._epoch(aligning), repeats, warmup=1) / steps
+
+
+def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
+    """Seconds per cohort step of each part of a causal step, timed apart."""
+    cfg, data, M = cohort.cfg, cohort.train, len(cohort)
+    idx = torch.stack([torch.randperm(len(data))[: cfg.batch_size] for _ in range(M)])
+    rows = {"gather": lambda: (data.z[idx], data.treatment[idx], data.y[idx])}
+    stack = cohort.stack
+    z, t, y = rows["gather"]()
+    members = torch.arange(M)
+
+    def forward():
+        s = stack.preactivations(z)
+        c = stack.normalize(s)
+        y_hat = stack.decode(c)
+        return s, c, y_hat, (y_hat - y).square().mean((1, 2)) + stack.concept_loss(s, c, t)
+
+    def with_effects():
+        s, _, y_hat, loss = forward()
+        return loss + cohort._align_loss(stack, s, y_hat, idx, t, members)
+
+    def backward():
+        cohort.optimizer.zero_grad()
+        with_effects().sum().backward()
+
+    out = {name: _timed(fn, repeats) for name, fn in rows.items()}
+    out["forward"] = _timed(forward, repeats)
+    out["local effects + alignment loss"] = _timed(with_effects, repeats) - out["forward"]
+    out["backward"] = _timed(backward, repeats) - out["forward"] - out["local effects + alignment loss"]
+    out["optimizer"] = _timed(cohort.optimizer.step, repeats)
+    return out
+
+
+def estimate_seconds(cohort: Cohort) -> tuple[float, float]:
+    """Seconds per 1,000 training rows of the targets, and per 1,000 validation rows of the
+    validation estimate (its fit metrics included)."""
+    feats = [cohort._features(cohort.lagged, cohort.train.z, r) for r in cohort.donors.folds]
+    targets = _timed(lambda: cohort._compute_targets(feats), 1, warmup=1)
+    validation = _timed(lambda: cohort._validate(feats), 1, warmup=1)
+    return 1000 * targets / len(cohort.train), 1000 * validation / len(cohort.val)
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--latent", type=int, default=get_profile("default").latent_width,
-                        help="latent width (default: the default profile's Z)")
+    parser.add_argument("--members", type=int, default=10)
+    parser.add_argument("--rows", type=int, default=8192, help="training rows per timed epoch")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--profile", default="paper", help="whose ccwnet settings and latent width")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    g = torch.Generator().manual_seed(0)
-    b, latent = args.batch, args.latent
-    batch = (torch.randn(b, latent, generator=g), torch.rand(b, 2, generator=g) < 0.5,
-             torch.rand(b, 2, generator=g) * 2 - 1, torch.randn(b, 4, 2, generator=g))  # fmt: skip
-    print(f"ccwnet bench: batch {b}, latent {latent}, d 8, one thread")
+    profile = get_profile(args.profile)
+    cfg, latent, M = profile.ccwnet.train, profile.latent_width, args.members
+    hidden, out = cfg.hidden[0], SPEC.num_concepts * cfg.concept_dim
+    flops = member_step_flops(cfg.batch_size, latent, hidden, out)
+    rate = gemm_rate(M, cfg.batch_size, latent, hidden)
+    floor = flops / rate
+    print(f"ccwnet bench ({args.profile} settings): batch {cfg.batch_size}, latent {latent}, "
+          f"{M} members, one thread")  # fmt: skip
+    print(f"  floor: GEMM {rate / 1e9:.1f} GFLOP/s at ({M * cfg.batch_size} x {latent}) @ "
+          f"({latent} x {hidden}); {flops / 1e6:.1f} MFLOP per member-step -> {floor * 1e3:.3f} ms")  # fmt: skip
+    print(f"  {'head':9s} {'plain ms':>9s} {'x floor':>8s} {'causal ms':>10s} {'x floor':>8s}   "
+          f"targets s/1k rows  validation s/1k rows")  # fmt: skip
     for head in HEADS:
-        torch.manual_seed(0)
-        net = CCWNet(latent, SPEC, head)
-        plain = _step_seconds(net, batch, False, args.steps)
-        causal = _step_seconds(net, batch, True, args.steps)
-        print(f"  {head:9s}: plain {b / plain:8.0f} samples/s, causal {b / causal:8.0f} samples/s, "
-              f"ratio {causal / plain:.2f} (target <= 4)")  # fmt: skip
-    # The per-epoch estimator: pooled donors re-read through the frozen decoder.
-    n, p = 20_000, 24
-    x = torch.randn(n, p, generator=g)
-    treat = torch.rand(n, 2, generator=g) < 0.5
+        plain = step_seconds(cohort_for(head, M, False, args.rows, cfg, latent), False, args.repeats) / M
+        causal_cohort = cohort_for(head, M, True, args.rows, cfg, latent)
+        causal = step_seconds(causal_cohort, True, args.repeats) / M
+        targets, validation = estimate_seconds(causal_cohort)
+        print(f"  {head:9s} {plain * 1e3:9.3f} {plain / floor:8.1f} {causal * 1e3:10.3f} "
+              f"{causal / floor:8.1f}   {targets:17.3f}  {validation:20.3f}")  # fmt: skip
+    print("  causal step by part, ms per member-step:")
     for head in HEADS:
-        torch.manual_seed(0)
-        net = CCWNet(latent, SPEC, head)
-        with torch.no_grad():
-            med = net(torch.randn(n, latent, generator=g)).c
-        ref = ReferenceSet.build(x, treat, med)
-        start = time.perf_counter()
-        pool = draw_pool(ref, x[:4096], treat[:4096], 32, g)
-        built = time.perf_counter() - start
-        args_ = (net.spec, net.decode, med, treat[:4096], med[:4096], pool, 32, g)
-        full = _timed(lambda: effects_from_pool(*args_), 3, warmup=1)  # noqa: B023
-        alone = _timed(lambda: indirect_from_pool(*args_), 3, warmup=1)  # noqa: B023
-        print(f"  {head:9s}: targets (S = 32) {4096 / alone:8.0f} samples/s as IE alone, "
-              f"{4096 / full:8.0f} as the full estimate: speed-up {full / alone:.2f}x "
-              f"(pool built at {4096 / built:.0f} samples/s, 20k references)")  # fmt: skip
-    data = Dataset(torch.zeros(n, 1), x, treat, torch.zeros(n, 2))
-    start = time.perf_counter()
-    build_donors(data, data.take(torch.arange(4096)), data.take(torch.arange(4096)), 1.5, 0.25, 32, 0)
-    once = time.perf_counter() - start
-    runs = len(HEADS) * 2 * 3
-    print(f"  matching a 20k-row dataset (folds, validation and test pools): {once:.1f} s, once for "
-          f"the {runs} runs of the default profile instead of once per run: speed-up {runs}x")  # fmt: skip
-    members = 10
-    for head in HEADS:
-        alone, together = _members_ratio(head, members, b, latent, max(10, args.steps // 3), g)
-        print(f"  {head:9s}: {members} members' warm-up step, one at a time {members * b / alone:8.0f} "
-              f"samples/s, batched {members * b / together:8.0f} samples/s, "
-              f"speed-up {alone / together:.2f}x")  # fmt: skip
+        parts = step_parts(cohort_for(head, M, True, args.rows, cfg, latent), 20)
+        print(f"  {head:9s} " + ", ".join(f"{k} {v / M * 1e3:.3f}" for k, v in parts.items()))
 
 
 if __name__ == "__main__":

@@ -2,21 +2,19 @@
 
 Matching reads only covariates and treatments, never a model: every head, regime and seed
 trained on one dataset can share the same cross-fitting folds and the same donors, and the
-held-out estimates can too. `build_donors` makes them once; `Trainer(..., donors=...)` and
+held-out estimates can too. `build_donors` makes them once; `Cohort(..., donors=...)` and
 `held_out_metrics(..., pool=donors.test)` read them instead of matching again. Donor indices
 are positions in the reference set they were matched against (see `Donors`).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import torch
 
+from ccwnet.dataset import Dataset
 from ccwnet.mediation import DonorPool, ReferenceSet, draw_pool
-
-if TYPE_CHECKING:
-    from ccwnet.train import Dataset
 
 __all__ = ["Donors", "build_donors", "matching_set"]
 

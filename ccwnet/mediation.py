@@ -32,14 +32,19 @@ __all__ = [
     "ReferenceSet",
     "References",
     "draw_pool",
+    "effects_from_features",
     "effects_from_pool",
+    "indirect_from_features",
     "indirect_from_pool",
     "intervene",
     "interventional_effects",
+    "split_decoder",
     "treatment_codes",
 ]
 
 Decoder = Callable[[torch.Tensor], torch.Tensor]
+"""Concept vectors (n, J, d) -> actions (n, A); a `ccwnet.Stack` is one too, whose block
+features let a hybrid swap features instead of running the whole head (see split_decoder)."""
 DIAGNOSTICS = ("coverage", "accepts_per_sample", "accepts_fraction", "ess", "fallback_rate",
                "dist_min", "dist_median", "dist_p90")  # fmt: skip
 """The overlap diagnostics `summarize` reports (appendix D.3.3), in its order: accepts_per_sample
@@ -217,21 +222,53 @@ def _draw_from(
     return donors, matches
 
 
+def split_decoder(decoder: Decoder, mediators: torch.Tensor) -> tuple[Callable, Callable]:
+    """(features, combine) of a decoder, for mediators of mediators' shape: a `ccwnet.Stack`'s
+    own (block features; a single row set (B, J, d) given to a stack of one gets the member
+    axis added and dropped), or identity and the callable itself for any other decoder."""
+    if not hasattr(decoder, "features"):
+        return (lambda c: c), decoder
+    if mediators.dim() == 3:
+        return (lambda c: decoder.features(c.unsqueeze(0))[0],
+                lambda f: decoder.combine(f.unsqueeze(0))[0])  # fmt: skip
+    return decoder.features, decoder.combine
+
+
+def _rows(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """features (.., N, J, F) at rows idx ((B, S), or (.., B, S) per member), as (.., B S, J F):
+    one gather of whole rows from a flat table (~3x faster than indexing the row axis of a
+    stacked tensor, measured)."""
+    *lead, N, J, F = features.shape
+    table = features.reshape(-1, J * F)
+    members = 1
+    for n in lead:
+        members *= n
+    offsets = torch.arange(members, device=idx.device).view(*lead, 1) * N
+    rows = offsets + idx.expand(*lead, *idx.shape[-2:]).reshape(*lead, -1)
+    return torch.nn.functional.embedding(rows.reshape(-1), table).view(*lead, -1, J * F)
+
+
 def _hybrid_mean(
     spec: ConceptSpec,
-    decoder: Decoder,
-    mediators: torch.Tensor,
-    donor_mediators: torch.Tensor,
+    combine: Callable[[torch.Tensor], torch.Tensor],
+    features: torch.Tensor,
+    donor_features: torch.Tensor,
     donors: dict[int, torch.Tensor],
 ) -> torch.Tensor:
-    """Mean over draws of decoder(mediators with pair p's blocks from donors[p], for each p)."""
-    B, J, d = mediators.shape
-    S = next(iter(donors.values())).shape[1]
-    hybrid = mediators.unsqueeze(1).expand(B, S, J, d).clone()
+    """Mean over draws of combine(features with pair p's blocks from donors[p], for each p).
+
+    features (.., B, J, F) of the queries, donor_features (.., N, J, F) of the reference rows
+    (the leading axes: none, or the members of a stack); donors[p] (B, S) positions among
+    the N rows, or (.., B, S) per member."""
+    *lead, B, J, F = features.shape
+    S = next(iter(donors.values())).shape[-1]
+    hybrid = features.new_empty(*lead, B, S, J, F)
+    hybrid.copy_(features.unsqueeze(-3))
     for p, idx in donors.items():
         blocks = spec.blocks(p)
-        hybrid[:, :, blocks] = donor_mediators[idx][:, :, blocks]
-    return decoder(hybrid.reshape(B * S, J, d)).reshape(B, S, -1).mean(dim=1)
+        hybrid[..., blocks, :] = _rows(donor_features, idx).view(*lead, B, S, J, F)[..., blocks, :]
+    y = combine(hybrid.view(*lead, B * S, J, F))
+    return y.view(*lead, B, S, -1).mean(dim=-2)
 
 
 def summarize(matches: list[Matches]) -> dict[str, float]:
@@ -294,21 +331,77 @@ def draw_pool(
     return DonorPool(tuple(single), tuple(both), summarize(matches))
 
 
-def _pick(donors: torch.Tensor, samples: int, generator: torch.Generator | None) -> torch.Tensor:
-    """`samples` distinct pool entries per query (i.i.d. draws stay i.i.d. draws)."""
+Generators = torch.Generator | None | list[torch.Generator]
+"""One generator, or one per member of a stack (draws that never depend on the other members)."""
+
+
+def _pick(donors: torch.Tensor, samples: int, generator: Generators, members: int = 0) -> torch.Tensor:
+    """`samples` distinct pool entries per query (i.i.d. draws stay i.i.d. draws), (B, S); with
+    a generator per member, each member's own, (M, B, S)."""
     if samples == donors.shape[1]:
         return donors
     if samples > donors.shape[1]:
         raise ValueError(f"a pool of {donors.shape[1]} cannot give {samples} draws")
+    if isinstance(generator, list):
+        return torch.stack([_pick(donors, samples, g) for g in generator])
     noise = torch.rand(donors.shape, generator=generator, device=donors.device)
     return donors.gather(1, noise.argsort(dim=1)[:, :samples])
 
 
-def _swap_deltas(spec, decoder, donor_mediators, mediators, y_obs, pool, samples, generator):
-    """(B, P, A) per pair, Y_obs - Y_{p<-p'}: pair p's blocks from `samples` pool donors."""
+def _swap_deltas(spec, combine, donor_features, features, y_obs, pool, samples, generator):
+    """(.., B, P, A) per pair, Y_obs - Y_{p<-p'}: pair p's blocks from `samples` pool donors."""
     single = [_pick(d, samples, generator) for d in pool.single]
-    return torch.stack([y_obs - _hybrid_mean(spec, decoder, mediators, donor_mediators, {p: d})
-                        for p, d in enumerate(single)], dim=1)  # fmt: skip
+    return torch.stack([y_obs - _hybrid_mean(spec, combine, features, donor_features, {p: d})
+                        for p, d in enumerate(single)], dim=-2)  # fmt: skip
+
+
+def _to_active(spec: ConceptSpec, deltas: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
+    """spec.to_active over (.., B, P, A) deltas, the leading axes kept."""
+    lead = deltas.shape[:-3]
+    flat = deltas.reshape(-1, *deltas.shape[-2:])
+    t = treatment.expand(*lead, *treatment.shape[-2:]).reshape(-1, treatment.shape[-1])
+    return spec.to_active(flat, t).view(*lead, deltas.shape[-3], spec.num_concepts, -1)
+
+
+@torch.no_grad()
+def indirect_from_features(
+    spec: ConceptSpec,
+    combine: Callable[[torch.Tensor], torch.Tensor],
+    donor_features: torch.Tensor,
+    treatment: torch.Tensor,
+    features: torch.Tensor,
+    pool: DonorPool,
+    samples: int = 8,
+    generator: Generators = None,
+) -> torch.Tensor:
+    """IE_j alone, (.., B, J, A), from the decoder's block features (see split_decoder) of the
+    queries and of the reference rows: all that alignment targets need."""
+    deltas = _swap_deltas(spec, combine, donor_features, features, combine(features), pool,
+                          samples, generator)  # fmt: skip
+    return _to_active(spec, deltas, treatment)
+
+
+@torch.no_grad()
+def effects_from_features(
+    spec: ConceptSpec,
+    combine: Callable[[torch.Tensor], torch.Tensor],
+    donor_features: torch.Tensor,
+    treatment: torch.Tensor,
+    features: torch.Tensor,
+    pool: DonorPool,
+    samples: int = 8,
+    generator: Generators = None,
+) -> Effects:
+    """TE, IE_j, IE_mu and phi_mu, (.., B, ...), from block features, donors from a pool."""
+    y_obs = combine(features)
+    deltas = _swap_deltas(spec, combine, donor_features, features, y_obs, pool, samples,
+                          generator)  # fmt: skip
+    both = {p: _pick(d, samples, generator) for p, d in enumerate(pool.both)}
+    te = y_obs - _hybrid_mean(spec, combine, features, donor_features, both)
+    ie = _to_active(spec, deltas, treatment)  # a pair's swap effect belongs to its active concept
+    ie_mu = te - ie.sum(dim=-2)
+    phi_mu = (ie_mu * te).sum(-1) / ((te * te).sum(-1) + _TINY)
+    return Effects(te, ie, ie_mu, phi_mu, pool.diagnostics)
 
 
 @torch.no_grad()
@@ -320,13 +413,13 @@ def indirect_from_pool(
     mediators: torch.Tensor,
     pool: DonorPool,
     samples: int = 8,
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
 ) -> torch.Tensor:
     """IE_j alone, (B, J, A), as in effects_from_pool but without the joint swap behind TE:
     all that alignment targets need, at two thirds of the decoder calls with two pairs."""
-    deltas = _swap_deltas(spec, decoder, donor_mediators, mediators, decoder(mediators), pool,
-                          samples, generator)  # fmt: skip
-    return spec.to_active(deltas, treatment)
+    features, combine = split_decoder(decoder, mediators)
+    return indirect_from_features(spec, combine, features(donor_mediators), treatment,
+                                  features(mediators), pool, samples, generator)  # fmt: skip
 
 
 @torch.no_grad()
@@ -338,19 +431,13 @@ def effects_from_pool(
     mediators: torch.Tensor,
     pool: DonorPool,
     samples: int = 8,
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
 ) -> Effects:
     """Effects with donors taken from a pool; donor_mediators are the reference rows' current
     concept vectors (indexed as the pool's donors)."""
-    y_obs = decoder(mediators)
-    deltas = _swap_deltas(spec, decoder, donor_mediators, mediators, y_obs, pool, samples,
-                          generator)  # fmt: skip
-    both = {p: _pick(d, samples, generator) for p, d in enumerate(pool.both)}
-    te = y_obs - _hybrid_mean(spec, decoder, mediators, donor_mediators, both)
-    ie = spec.to_active(deltas, treatment)  # a pair's swap effect belongs to its active concept
-    ie_mu = te - ie.sum(dim=1)
-    phi_mu = (ie_mu * te).sum(-1) / ((te * te).sum(-1) + _TINY)
-    return Effects(te, ie, ie_mu, phi_mu, pool.diagnostics)
+    features, combine = split_decoder(decoder, mediators)
+    return effects_from_features(spec, combine, features(donor_mediators), treatment,
+                                 features(mediators), pool, samples, generator)  # fmt: skip
 
 
 @torch.no_grad()
@@ -374,7 +461,9 @@ def intervene(
     """
     reference, decoder = references
     donors, _ = _draw_from(reference, covariates, treatment_codes(target), samples, generator)
-    return _hybrid_mean(spec, decoder, mediators, reference.mediators, {pair: donors})
+    features, combine = split_decoder(decoder, mediators)
+    return _hybrid_mean(spec, combine, features(mediators), features(reference.mediators),
+                        {pair: donors})  # fmt: skip
 
 
 @torch.no_grad()

@@ -9,9 +9,17 @@ vectors c = psi(s) and an action y = g(c) (with a final tanh). Three heads, as i
 - "attention": c_j = tanh(s_j), one learned query per action dimension attending over concept
   keys and values (softmax written out: no fused kernel), y_a = tanh(w_a . ctx_a + b_a).
 
-`local_effects(s)` is the directional derivative of g o psi along u_j = s_j / (|s_j| + eps) per
-concept block, (B, J, A), computed as A vector-Jacobian products with create_graph (A = 2 < J),
-so that it trains through. Nothing couples samples in a batch, which that formulation needs.
+Every head is g = combine(features(c)): `features` works on each concept block alone (the CBM's
+P_j c_j, the capsule votes W_jk c_j, the attention score q_a . K c_j and value w_a . V c_j), and
+`combine` mixes the blocks. An interventional hybrid swaps blocks, so it can swap their
+features, computed once per row, instead of running the whole head again (ccwnet.mediation).
+
+The arithmetic lives in `Stack`: M members of one architecture, every weight with a leading
+member axis, run as batched matrix products. A `CCWNet` is a stack of one; `ccwnet.Cohort`
+trains a stack of many. `local_effects(s)` is the directional derivative of g o psi along
+u_j = s_j / (|s_j| + eps) per concept block, (.., B, J, A), computed as A vector-Jacobian
+products with create_graph (A = 2 < J), so that it trains through. Nothing couples samples in a
+batch or members in a stack, which that formulation needs.
 """
 
 from __future__ import annotations
@@ -25,21 +33,24 @@ import torch.nn.functional as F
 
 from ccwnet.concepts import ConceptSpec
 
-__all__ = ["HEADS", "CCWNet", "Forward", "squash"]
+__all__ = ["HEADS", "CCWNet", "Forward", "Stack", "squash"]
 
 HEADS = ("cbm", "capsule", "attention")
 EPS = 1e-8
+
+Weights = dict[str, torch.Tensor]
+"""Parameter name (a CCWNet's state-dict key) -> the members' values, stacked on axis 0."""
 
 
 class Forward(NamedTuple):
     """What one forward pass gives."""
 
     s: torch.Tensor
-    """Pre-activations, (B, J, d)."""
+    """Pre-activations, (.., B, J, d)."""
     c: torch.Tensor
-    """Concept vectors psi(s), (B, J, d)."""
+    """Concept vectors psi(s), (.., B, J, d)."""
     y: torch.Tensor
-    """Action g(c), (B, A)."""
+    """Action g(c), (.., B, A)."""
 
 
 def _linear(width_in: int, width_out: int, bias: bool = True) -> nn.Linear:
@@ -61,8 +72,181 @@ def squash(s: torch.Tensor, dim: int = -1) -> torch.Tensor:
     return s * (sq / (1.0 + sq)) / torch.sqrt(sq + EPS)
 
 
+class Stack:
+    """M members of one CCW-Net architecture: weights (M, ...) and the passes over them.
+
+    Inputs carry the member axis first: z (M, B, latent), or (B, latent) for rows every member
+    reads; every output is (M, B, ...). Members never mix: member m's outputs are those of a
+    CCWNet holding its weights.
+    """
+
+    def __init__(self, spec: ConceptSpec, settings: dict, weights: Weights) -> None:
+        self.spec, self.settings, self.w = spec, settings, weights
+        self.head_kind = settings["head"]
+        self.concept_dim, self.action_dim = settings["concept_dim"], settings["action_dim"]
+        self.depth = len(settings["hidden"])
+        self.logit_scale = float(settings["logit_scale"])
+
+    def __len__(self) -> int:
+        return len(self.w["concepts.0.weight"])
+
+    def detached(self) -> Stack:
+        """A frozen copy: the same passes over cloned weights that take no gradient."""
+        return Stack(self.spec, self.settings, {k: v.detach().clone() for k, v in self.w.items()})
+
+    def select(self, members: torch.Tensor | slice) -> Stack:
+        """The stack of some members (indexing the weights: views for a slice)."""
+        return Stack(self.spec, self.settings, {k: v[members] for k, v in self.w.items()})
+
+    # ---------------------------------------------------------------- passes
+    def preactivations(self, z: torch.Tensor) -> torch.Tensor:
+        """h(z): (M, B, J, d)."""
+        x = z
+        for i in range(self.depth + 1):
+            weight, bias = self.w[f"concepts.{2 * i}.weight"], self.w[f"concepts.{2 * i}.bias"]
+            if x.dim() == 2:  # rows shared by every member: one matrix product for all
+                M, out = weight.shape[:2]
+                x = (x @ weight.reshape(M * out, -1).T).view(len(x), M, out).transpose(0, 1)
+                x = x + bias.unsqueeze(1)
+            else:
+                x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+            if i < self.depth:
+                x = torch.tanh(x)
+        return x.reshape(*x.shape[:2], self.spec.num_concepts, self.concept_dim)
+
+    def normalize(self, s: torch.Tensor) -> torch.Tensor:
+        """psi applied block by block."""
+        if self.head_kind == "cbm":
+            return torch.softmax(s, dim=-1)
+        if self.head_kind == "capsule":
+            return squash(s)
+        return torch.tanh(s)
+
+    def features(self, c: torch.Tensor) -> torch.Tensor:
+        """What the head reads of each concept block alone: (M, B, J, d) -> (M, B, J, F)."""
+        w = self.w
+        if self.head_kind == "cbm":  # P_j^T c_j
+            return torch.einsum("mbjd,mjda->mbja", c, w["P"])
+        if self.head_kind == "capsule":  # votes u_jk = W_jk c_j
+            votes = torch.einsum("mjkod,mbjd->mbjko", w["W"], c)
+            return votes.flatten(-2)
+        # q_a . K c_j / sqrt(d) and w_a . V c_j, as c_j against (K^T q_a) and (V^T w_a)
+        scored = torch.cat((w["q"] @ w["K.weight"] / self.concept_dim**0.5, w["w_out"] @ w["V.weight"]),
+                           dim=1)  # fmt: skip
+        return torch.einsum("mbjd,mfd->mbjf", c, scored)
+
+    def combine(self, f: torch.Tensor) -> torch.Tensor:
+        """The head's mixing of the blocks' features: (M, B, J, F) -> the action (M, B, A).
+
+        The features are laid out rows-last, (J, F, M, B), for the mixing: every reduction
+        then runs over an outer axis, vectorised along the rows, where over the tiny inner
+        axes (J = 4, K = 2, A = 2) torch's kernels ran ~10x slower (measured)."""
+        w, A = self.w, self.action_dim
+        x = f.permute(2, 3, 0, 1).contiguous()
+        if self.head_kind == "cbm":
+            y = torch.tanh(x.sum(dim=0) + w["b"].T.unsqueeze(-1))
+        elif self.head_kind == "capsule":
+            J, _, M, B = x.shape
+            y = torch.tanh(self._route(x.view(J, -1, self.concept_dim, M, B)))
+        else:
+            scores, values = x[:, :A], x[:, A:]
+            scores = scores - scores.max(dim=0, keepdim=True).values.detach()
+            weights = scores.exp()
+            alpha = weights / weights.sum(dim=0, keepdim=True)  # softmax over concepts j
+            y = torch.tanh((alpha * values).sum(dim=0) + w["b"].T.unsqueeze(-1))
+        return y.permute(1, 2, 0)
+
+    def _route(self, votes: torch.Tensor) -> torch.Tensor:
+        """Dynamic routing of votes (J, K, d, M, B) to K action capsules, read out (A, M, B)."""
+        iters = self.settings["routing_iters"]
+        K = votes.shape[1]
+        logits = None  # (J, K, M, B); zero at first: every coupling 1/K
+        for i in range(iters):
+            if logits is None:
+                s = votes.sum(dim=0) / K
+            else:  # each concept splits its vote over the capsules k: a softmax over axis 1
+                e = (logits - logits.max(dim=1, keepdim=True).values).exp()
+                coupling = e / e.sum(dim=1, keepdim=True)
+                s = (coupling.unsqueeze(2) * votes).sum(dim=0)
+            v = squash(s, dim=1)  # (K, d, M, B)
+            if i + 1 < iters:
+                agreement = (votes * v.unsqueeze(0)).sum(dim=2)
+                logits = agreement if logits is None else logits + agreement
+        M, B = v.shape[2:]
+        flat = v.permute(2, 3, 0, 1).reshape(M, B, -1)  # (M, B, K d)
+        y = torch.bmm(flat, self.w["P"].reshape(M, -1, self.action_dim)) / K
+        return y.permute(2, 0, 1)
+
+    def decode(self, c: torch.Tensor) -> torch.Tensor:
+        """The head g alone: concept vectors (M, B, J, d) -> action (M, B, A)."""
+        return self.combine(self.features(c))
+
+    def forward(self, z: torch.Tensor) -> Forward:
+        s = self.preactivations(z)
+        c = self.normalize(s)
+        return Forward(s, c, self.decode(c))
+
+    __call__ = forward
+
+    # ----------------------------------------------------------- attribution
+    def local_effects(self, s: torch.Tensor, y: torch.Tensor | None = None,
+                      create_graph: bool = True) -> torch.Tensor:  # fmt: skip
+        """Delta a_j = J_{s_j}(g o psi)(s) u_j, (M, B, J, A); differentiable in the weights
+        (create_graph). Pass the y = decode(normalize(s)) of a forward pass (with its graph) to
+        reuse it rather than run the head again."""
+        with torch.enable_grad():
+            if y is None or not s.requires_grad:
+                if not s.requires_grad:
+                    s = s.detach().requires_grad_(True)
+                y = self.decode(self.normalize(s))
+            u = s / (s.norm(dim=-1, keepdim=True) + EPS)
+            effects = []
+            for a in range(self.action_dim):
+                (grad,) = torch.autograd.grad(y[..., a].sum(), s, create_graph=create_graph,
+                                              retain_graph=True)  # fmt: skip
+                effects.append((grad * u).sum(-1))
+        return torch.stack(effects, dim=-1)
+
+    # ------------------------------------------------------------- concepts
+    def concept_scores(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """Per pair, the score of its first concept minus its second's, (M, B, P): > 0 = first."""
+        # Capsule lengths, or the block means of s that serve as each pair's two logits.
+        strength = c.norm(dim=-1) if self.head_kind == "capsule" else s.mean(dim=-1)
+        return strength[..., self.spec.first_blocks] - strength[..., self.spec.second_blocks]
+
+    def concept_loss(
+        self,
+        s: torch.Tensor,
+        c: torch.Tensor,
+        treatment: torch.Tensor,
+        labelled: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Per member (M,): margin loss on capsule lengths, or cross-entropy per pair on block
+        means of s (times logit_scale); treatment and labelled (M, B, P); labelled leaves a
+        row's unlabelled pairs out (None: all labelled). See CCWNet.concept_loss."""
+        M, B = s.shape[:2]
+        target = self.spec.active_mask(treatment.reshape(M * B, -1)).view(M, B, -1).to(s.dtype)
+        if self.head_kind == "capsule":
+            length = c.norm(dim=-1)
+            present = target * F.relu(0.9 - length) ** 2
+            absent = 0.5 * (1.0 - target) * F.relu(length - 0.1) ** 2
+            per_concept = present + absent
+            if labelled is not None:
+                per_concept = per_concept * labelled[..., self.spec.block_pairs].to(s.dtype)
+            return per_concept.sum(-1).mean(-1)
+        means = s.mean(dim=-1) * self.logit_scale
+        logits = torch.stack((means[..., self.spec.first_blocks], means[..., self.spec.second_blocks]), -1)
+        labels = (~treatment.bool()).long()  # class 0 = the pair's first concept
+        ce = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1), reduction="none").view(M, -1)
+        if labelled is None:
+            return ce.mean(-1)
+        weight = labelled.reshape(M, -1).to(s.dtype)
+        return (ce * weight).sum(-1) / weight.sum(-1).clamp_min(1.0)
+
+
 class CCWNet(nn.Module):
-    """Concept module, normalisation and head over a frozen latent (see the module docstring)."""
+    """Concept module, normalisation and head over a frozen latent (see the module docstring):
+    one member, whose passes are a `Stack` of one over its parameters."""
 
     def __init__(
         self,
@@ -137,47 +321,31 @@ class CCWNet(nn.Module):
             randn(self.w_out).div_(scale)
             self.b.zero_()
 
+    def stack(self) -> Stack:
+        """This model as a stack of one (its parameters themselves, with a member axis)."""
+        return Stack(self.spec, self.settings, {k: v.unsqueeze(0) for k, v in self.named_parameters()})
+
+    def frozen_decoder(self) -> Stack:
+        """A frozen copy of the head, for references: what later training cannot move."""
+        return self.stack().detached()
+
     # ---------------------------------------------------------------- passes
     def preactivations(self, z: torch.Tensor) -> torch.Tensor:
         """h(z): (B, J, d)."""
-        return self.concepts(z).view(len(z), self.spec.num_concepts, self.concept_dim)
+        return self.stack().preactivations(z.unsqueeze(0))[0]
 
     def normalize(self, s: torch.Tensor) -> torch.Tensor:
         """psi applied block by block."""
-        if self.head_kind == "cbm":
-            return torch.softmax(s, dim=-1)
-        if self.head_kind == "capsule":
-            return squash(s)
-        return torch.tanh(s)
+        return self.stack().normalize(s)
 
     def decode(self, c: torch.Tensor) -> torch.Tensor:
         """The head g alone: concept vectors (B, J, d) -> action (B, A)."""
-        if self.head_kind == "cbm":
-            return torch.tanh(torch.einsum("bjd,jda->ba", c, self.P) + self.b)
-        if self.head_kind == "capsule":
-            return torch.tanh(self._route(c))
-        keys, values = self.K(c), self.V(c)  # (B, J, d)
-        scores = torch.einsum("ad,bjd->baj", self.q, keys) / self.concept_dim**0.5
-        scores = scores - scores.max(dim=-1, keepdim=True).values.detach()
-        weights = scores.exp()
-        alpha = weights / weights.sum(dim=-1, keepdim=True)  # softmax over concepts j
-        ctx = torch.einsum("baj,bjd->bad", alpha, values)
-        return torch.tanh((ctx * self.w_out).sum(-1) + self.b)
-
-    def _route(self, c: torch.Tensor) -> torch.Tensor:
-        votes = torch.einsum("jkod,bjd->bjko", self.W, c)  # u_jk = W_jk c_j
-        logits = torch.zeros(votes.shape[:3], dtype=c.dtype, device=c.device)  # (B, J, K)
-        for i in range(self.routing_iters):
-            coupling = torch.softmax(logits, dim=2)  # each concept splits its vote over k
-            v = squash((coupling.unsqueeze(-1) * votes).sum(dim=1))  # (B, K, d)
-            if i + 1 < self.routing_iters:
-                logits = logits + (votes * v.unsqueeze(1)).sum(-1)
-        return torch.einsum("bko,koa->ba", v, self.P) / v.shape[1]
+        return self.stack().decode(c.unsqueeze(0))[0]
 
     def forward(self, z: torch.Tensor) -> Forward:
         s = self.preactivations(z)
         c = self.normalize(s)
-        return Forward(s, c, self.decode(c))
+        return Forward(s, c, self.decode(c))  # y's graph starts at s: local_effects(s, y) can reuse it
 
     # ----------------------------------------------------------- attribution
     def local_effects(self, s: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
@@ -191,19 +359,12 @@ class CCWNet(nn.Module):
                 if not s.requires_grad:
                     s = s.detach().requires_grad_(True)
                 y = self.decode(self.normalize(s))
-            u = s / (s.norm(dim=-1, keepdim=True) + EPS)
-            effects = []
-            for a in range(self.action_dim):
-                (grad,) = torch.autograd.grad(y[:, a].sum(), s, create_graph=True)
-                effects.append((grad * u).sum(-1))
-        return torch.stack(effects, dim=-1)
+            return self.stack().local_effects(s, y)
 
     # ------------------------------------------------------------- concepts
     def concept_scores(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """Per pair, the score of its first concept minus its second's, (B, P): > 0 = first."""
-        # Capsule lengths, or the block means of s that serve as each pair's two logits.
-        strength = c.norm(dim=-1) if self.head_kind == "capsule" else s.mean(dim=-1)
-        return strength[:, self.spec.first_blocks] - strength[:, self.spec.second_blocks]
+        return self.stack().concept_scores(s, c)
 
     def concept_loss(
         self,
@@ -219,20 +380,5 @@ class CCWNet(nn.Module):
         means grow, and cross-entropy on unscaled means grows them until half the concept
         entries sit above 0.99 (measured), flattening the head and its local effects. A larger
         scale reaches the same confidence at smaller means. CBM's softmax ignores the means."""
-        target = self.spec.active_mask(treatment).to(s.dtype)  # (B, J)
-        if self.head_kind == "capsule":
-            length = c.norm(dim=-1)
-            present = target * F.relu(0.9 - length) ** 2
-            absent = 0.5 * (1.0 - target) * F.relu(length - 0.1) ** 2
-            per_concept = present + absent
-            if labelled is not None:
-                per_concept = per_concept * labelled[:, self.spec.block_pairs].to(s.dtype)
-            return per_concept.sum(-1).mean()
-        means = s.mean(dim=-1) * self.logit_scale
-        logits = torch.stack((means[:, self.spec.first_blocks], means[:, self.spec.second_blocks]), -1)
-        labels = (~treatment.bool()).long()  # class 0 = the pair's first concept
-        if labelled is None:
-            return F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1))
-        ce = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1), reduction="none")
-        weight = labelled.reshape(-1).to(s.dtype)
-        return (ce * weight).sum() / weight.sum().clamp_min(1.0)
+        lab = None if labelled is None else labelled.unsqueeze(0)
+        return self.stack().concept_loss(s.unsqueeze(0), c.unsqueeze(0), treatment.unsqueeze(0), lab)[0]

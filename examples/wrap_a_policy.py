@@ -19,7 +19,7 @@ from dataclasses import replace
 
 import torch
 
-from ccwnet import ConceptSpec, Dataset, TrainConfig, Trainer, held_out_metrics
+from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig, held_out_metrics
 
 SPEC = ConceptSpec(pairs=(("Ahead", "Behind"), ("Left", "Right")))
 
@@ -58,11 +58,11 @@ def main(argv: list[str] | None = None) -> None:
     base = TrainConfig(head="cbm", concept_dim=4, hidden=(32,), epochs=args.epochs,
                        warmup_epochs=args.epochs // 2, learning_rate=3e-3)  # fmt: skip
     print(f"{'regime':9s} {'test MSE':>9s} {'Acc-AB':>7s} {'Acc-LR':>7s} {'alignment':>9s}")
-    for regime, lam in (("baseline", 0.0), ("causal", 0.2)):
-        cfg = replace(base, lambda_align=lam)
-        trainer = Trainer(SPEC, cfg, train, val)
-        trainer.fit()
-        m = held_out_metrics(trainer.model, cfg, train, test)
+    regimes = {"baseline": replace(base, lambda_align=0.0), "causal": replace(base, lambda_align=0.2)}
+    cohort = Cohort(SPEC, list(regimes.values()), train, val)  # both runs as one stacked model
+    cohort.fit()
+    for m_idx, (regime, cfg) in enumerate(regimes.items()):
+        m = held_out_metrics(cohort.model(m_idx), cfg, train, test)
         print(f"{regime:9s} {m['mse']:9.4f} {m['acc_Ahead_Behind']:7.3f} {m['acc_Left_Right']:7.3f} "
               f"{m['alignment']:9.3f}")  # fmt: skip
 

@@ -9,6 +9,7 @@ import os
 import shutil
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -133,6 +134,10 @@ def _leave_interrupted(message: str) -> None:
     the process ends without the rest.
     """
     print(message, file=sys.stderr)
+    # An exit handler can fail on a pipe a killed worker held (ConnectionResetError, seen once
+    # when Ctrl-C landed as the workers started): the interrupt's line stays the only one.
+    sys.unraisablehook = lambda unraisable: None
+    threading.excepthook = lambda args: None  # and so can a pool's result-handler thread
     atexit._run_exitfuncs()
     sys.stdout.flush()
     sys.stderr.flush()

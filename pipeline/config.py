@@ -462,9 +462,11 @@ _SMOKE = Profile(
     ),
 )
 _DEFAULT = Profile(name="default")
+# The paper profile flies the default expert: appendix D's 1M PPO steps after 12 DAgger rounds
+# add ~25 minutes and nothing measurable (PPO's validation score peaks by step 65,536 and only
+# holds or falls after it; see docs/results.md, "The expert").
 _PAPER = Profile(
     name="paper",
-    expert=ExpertConfig(dagger_rounds=12, ppo=PPOConfig(timesteps=1_000_000)),
     rollouts=RolloutConfig(samples=500_000),
     ccwnet=CCWNetConfig(
         seeds=(0, 1, 2, 3, 4),
@@ -516,11 +518,20 @@ def _typed(tp: Any, value: Any) -> Any:
     return value
 
 
-def read_profile(path: Path, target: str) -> Profile:
+def read_profile(path: Path, target: str, base: Profile | None = None,
+                 sections: tuple[str, ...] = ()) -> Profile:  # fmt: skip
     """The resolved profile an earlier stage recorded in `path` (its provenance record, under
-    "profile"); ArtifactError naming `target` if it is missing or unreadable."""
+    "profile"); ArtifactError naming `target` if it is missing or unreadable. With `sections`,
+    only those (e.g. env, expert) are read from the record, into `base`: a stage reads of an
+    upstream record just what it uses, so that a settings class the record's stage never ran
+    (a later stage's) may change without making the record unreadable."""
     require(path, target)
     try:
-        return from_dict(Profile, json.loads(path.read_text())["profile"])
+        recorded = json.loads(path.read_text())["profile"]
+        if not sections:
+            return from_dict(Profile, recorded)
+        assert base is not None, "read_profile: sections need a base profile"
+        hints = typing.get_type_hints(Profile)
+        return dataclasses.replace(base, **{s: from_dict(hints[s], recorded[s]) for s in sections})
     except (ValueError, TypeError, KeyError, AttributeError) as err:
         raise ArtifactError(path, f"not a readable profile ({err})", target) from None

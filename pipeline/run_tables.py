@@ -45,7 +45,7 @@ RUNS_SCHEMA = Schema(
           for p in SPEC.pair_names),
         Column("test_alignment", "float64", "test mean active cos(Da_j, IE_j), training references"),
         Column("test_phi_mu", "float64", "test mean interaction share"),
-        Column("seconds", "float64", "training wall-clock seconds"),
+        Column("seconds", "float64", "wall-clock seconds of the head's cohort (all its runs together)"),
     ),
     target="ccwnet",
     nonempty=True,
@@ -74,7 +74,11 @@ def history_schema() -> Schema:
         f("val_phi_mu", "validation mean interaction share"),
         *(f(f"val_{d}", f"validation overlap diagnostic {d}") for d in DIAGNOSTICS),
         *(f(f"overlap_{d}", f"training-target overlap diagnostic {d}") for d in DIAGNOSTICS),
-        Column("seconds", "float64", "wall-clock seconds of the epoch"),
+        Column("seconds", "float64", "wall-clock seconds of the epoch (the cohort's: every run of the head together)"),
+        f("seconds_references", "of which: Polyak refresh and the reference models' features (aligning epochs)"),
+        f("seconds_targets", "of which: the causal runs' alignment targets (aligning epochs)"),
+        Column("seconds_steps", "float64", "of which: the training steps"),
+        Column("seconds_validation", "float64", "of which: the validation"),
     ]  # fmt: skip
     return Schema("ccwnet/history", tuple(cols), target="ccwnet")
 

@@ -6,6 +6,11 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+# One thread: the suite's models are tiny, and on a machine busy with other work (CI may run
+# the suite beside it) torch's worker threads spin against it, ~7x slower (measured).
+torch.set_num_threads(1)
 
 ROOT = Path(__file__).parents[1]
 VENV = Path(sys.prefix)

@@ -103,45 +103,51 @@ def test_local_effects_reuse_the_forward_pass(head):
     torch.testing.assert_close(net.local_effects(out.s, out.y), net.local_effects(out.s))
 
 
-def _members_batch(n, b=64, latent=6, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    z = torch.randn(n, b, latent, generator=g)
-    t = torch.rand(n, b, 2, generator=g) < 0.5
-    labelled = torch.rand(n, b, 2, generator=g) < 0.8
-    return z, t, torch.rand(n, b, 2, generator=g) * 2 - 1, labelled
+@pytest.mark.parametrize("head", HEADS)
+def test_a_stack_of_members_computes_what_each_member_computes_alone(head):
+    from ccwnet import Stack
+
+    nets = [CCWNet(6, SPEC, head, concept_dim=4, hidden=(8, 5),
+                   generator=torch.Generator().manual_seed(s)).double() for s in range(3)]  # fmt: skip
+    stack = Stack(SPEC, nets[0].settings,
+                  {k: torch.stack([dict(n.named_parameters())[k] for n in nets]) for k, _ in
+                   nets[0].named_parameters()})  # fmt: skip
+    g = torch.Generator().manual_seed(1)
+    own = torch.randn(3, 7, 6, generator=g, dtype=torch.float64)  # each member its own rows
+    shared = torch.randn(7, 6, generator=g, dtype=torch.float64)  # rows every member reads
+    t = torch.rand(3, 7, 2, generator=g) < 0.5
+    labelled = torch.rand(3, 7, 2, generator=g) < 0.7
+    for z in (own, shared):
+        out = stack(z)
+        effects = stack.local_effects(out.s, out.y)
+        loss = stack.concept_loss(out.s, out.c, t, labelled)
+        for m, net in enumerate(nets):
+            mine = net(z[m] if z.dim() == 3 else z)
+            for got, want in zip(out, mine, strict=True):
+                torch.testing.assert_close(got[m], want, rtol=1e-12, atol=1e-12)
+            torch.testing.assert_close(effects[m], net.local_effects(mine.s, mine.y))
+            torch.testing.assert_close(loss[m], net.concept_loss(mine.s, mine.c, t[m], labelled[m]))
 
 
-@pytest.mark.parametrize("head", ["cbm", "capsule", "attention"])
-def test_batched_members_train_as_each_would_alone(head):
-    from ccwnet.batched import Members
-
-    spec = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
-    make = lambda s: CCWNet(6, spec, head, concept_dim=4, hidden=(8,),  # noqa: E731
-                            generator=torch.Generator().manual_seed(s))
-    z, t, y, labelled = _members_batch(3)
-    alone = [make(s) for s in range(3)]
-    opts = [torch.optim.Adam(m.parameters(), lr=1e-2) for m in alone]
-    together = Members([make(s) for s in range(3)], learning_rate=1e-2)
-    partners = Members([make(0), make(7)], learning_rate=1e-2)  # member 0 with another partner
-    other = _members_batch(2, seed=5)
-    for _ in range(4):
-        together.step(z, t, y, labelled)
-        partners.step(torch.stack([z[0], other[0][1]]), torch.stack([t[0], other[1][1]]),
-                      torch.stack([y[0], other[2][1]]), torch.stack([labelled[0], other[3][1]]))
-        for i, (net, opt) in enumerate(zip(alone, opts, strict=True)):
-            out = net(z[i])
-            loss = ((out.y - y[i]) ** 2).mean() + net.concept_loss(out.s, out.c, t[i], labelled[i])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    for i, net in enumerate(alone):
-        got = together.member(i).state_dict()
-        assert all(torch.allclose(got[k], v, atol=1e-6) for k, v in net.state_dict().items())
-        assert not torch.equal(got["concepts.0.weight"], make(i).state_dict()["concepts.0.weight"])
-    mine, again = together.member(0).state_dict(), partners.member(0).state_dict()
-    assert all(torch.equal(mine[k], again[k]) for k in mine)  # whoever shares the batch
-    with pytest.raises(ValueError, match="one architecture"):
-        Members([make(0), CCWNet(6, spec, head, concept_dim=2, hidden=(8,))], learning_rate=1e-2)
+@pytest.mark.parametrize("head", HEADS)
+def test_the_head_is_its_block_features_combined(head):
+    """Swapping a block's features is swapping the block: what the hybrids rely on."""
+    net = _net(head)
+    stack = net.stack()
+    c = net.normalize(torch.randn(1, 5, 4, 4, dtype=torch.float64))
+    f = stack.features(c)
+    torch.testing.assert_close(stack.combine(f), stack.decode(c), rtol=0, atol=0)
+    donor = net.normalize(torch.randn(1, 5, 4, 4, dtype=torch.float64))
+    swapped_c, swapped_f = c.clone(), f.clone()
+    swapped_c[:, :, 2:] = donor[:, :, 2:]
+    swapped_f[:, :, 2:] = stack.features(donor)[:, :, 2:]
+    torch.testing.assert_close(stack.combine(swapped_f), stack.decode(swapped_c))
+    # The attention head's features are exactly its written-out keys, values and query.
+    if head == "attention":
+        keys, values = net.K(c[0]), net.V(c[0])
+        scores = torch.einsum("ad,bjd->bja", net.q, keys) / 2.0
+        torch.testing.assert_close(f[0, ..., :2], scores)
+        torch.testing.assert_close(f[0, ..., 2:], torch.einsum("ad,bjd->bja", net.w_out, values))
 
 
 @pytest.mark.parametrize("head", ["cbm", "attention"])

@@ -3,9 +3,8 @@
 import pytest
 import torch
 
-from ccwnet import ConceptSpec, build_donors
+from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig, build_donors
 from ccwnet.mediation import draw_pool, effects_from_pool, indirect_from_pool, treatment_codes
-from ccwnet.train import Dataset, TrainConfig, Trainer
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -56,20 +55,19 @@ def test_same_seed_same_donors_other_seed_other_folds():
 def test_a_run_given_shared_donors_equals_the_run_that_matched_them_itself():
     train, val = _data(600, 0), _data(200, 1)
     cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=256)
-    donors = build_donors(train, val, None, cfg.caliper, cfg.tau, cfg.pool_size, cfg.seed)
-    own, shared = Trainer(SPEC, cfg, train, val), Trainer(SPEC, cfg, train, val, donors=donors)
+    donors = build_donors(train, val, None, cfg.caliper, cfg.tau, cfg.pool_size, 0)
+    own, shared = Cohort(SPEC, [cfg], train, val), Cohort(SPEC, [cfg], train, val, donors=donors)
     own.fit(), shared.fit()
-    for a, b in zip(own.model.parameters(), shared.model.parameters(), strict=True):
+    for a, b in zip(own.params.values(), shared.params.values(), strict=True):
         assert torch.equal(a, b)
-    assert own.history[-1]["val_alignment"] == shared.history[-1]["val_alignment"]
+    assert own.histories[0][-1]["val_alignment"] == shared.histories[0][-1]["val_alignment"]
     # The equality above would hold if the trainer ignored `donors` and matched its own with the
     # same seed: donors from another seed must be the ones it aligns with.
-    other = build_donors(train, val, None, cfg.caliper, cfg.tau, cfg.pool_size, cfg.seed + 1)
-    moved = Trainer(SPEC, cfg, train, val, donors=other)
+    other = build_donors(train, val, None, cfg.caliper, cfg.tau, cfg.pool_size, 1)
+    moved = Cohort(SPEC, [cfg], train, val, donors=other)
     moved.fit()
-    assert all(torch.equal(f.rows, rows) for f, rows in zip(moved.folds, other.folds, strict=True))
-    assert moved.val_pool.single[0].equal(other.val.single[0])
-    assert moved.history[-1]["val_alignment"] != own.history[-1]["val_alignment"]
+    assert moved.donors is other
+    assert moved.histories[0][-1]["val_alignment"] != own.histories[0][-1]["val_alignment"]
 
 
 def test_donors_for_other_validation_rows_are_refused():
@@ -77,18 +75,18 @@ def test_donors_for_other_validation_rows_are_refused():
     donors = build_donors(train, _data(90, 1), None, 1.5, 0.25, 4, 0)
     cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1)
     with pytest.raises(ValueError, match="90 validation rows, not 100"):
-        Trainer(SPEC, cfg, train, val, donors=donors).fit()
+        Cohort(SPEC, [cfg], train, val, donors=donors).fit()
 
 
 def test_a_baseline_computes_no_targets_and_a_causal_run_does():
     train, val = _data(400, 0), _data(100, 1)
     cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1, lambda_align=0.0)
-    baseline = Trainer(SPEC, cfg, train, val)
+    baseline = Cohort(SPEC, [cfg], train, val)
     baseline.fit()
-    assert baseline.targets is None and baseline.history[-1]["overlap_coverage"] > 0.5
-    causal = Trainer(SPEC, TrainConfig(**{**cfg.__dict__, "lambda_align": 0.05}), train, val)
+    assert baseline.targets is None and baseline.histories[0][-1]["overlap_coverage"] > 0.5
+    causal = Cohort(SPEC, [TrainConfig(**{**cfg.__dict__, "lambda_align": 0.05})], train, val)
     causal.fit()
-    assert causal.targets.shape == (400, 4, 2)
+    assert causal.targets.shape == (1, 400, 4, 2)
 
 
 def test_indirect_effects_alone_equal_those_of_the_full_estimate():

@@ -69,10 +69,10 @@ def test_code_hashes_resolve_names_a_package_only_gathers():
     code = {s: set(provenance.code_hashes(f"pipeline.stages.{s}")) for s in STAGES}
     assert not any(m.startswith("ccwnet") for m in code["expert"] | code["rollouts"])
     assert "ccwnet.concepts" in code["labels"] and "ccwnet.mediation" not in code["labels"]
-    assert {"ccwnet.mediation", "ccwnet.model", "ccwnet.train"} <= code["ccwnet"]
+    assert {"ccwnet.mediation", "ccwnet.model", "ccwnet.cohort"} <= code["ccwnet"]
     assert "ccwnet" not in code["ccwnet"]  # its __init__ only gathers names
     assert "aircraft" in code["expert"]  # an __init__ with code of its own (the registration)
-    assert provenance._defining("ccwnet", "TrainConfig") == "ccwnet.train"
+    assert provenance._defining("ccwnet", "TrainConfig") == "ccwnet.config"
     assert provenance._defining("pipeline", "figures") == "pipeline.figures"
     assert provenance._defining("aircraft", "Cone") == "aircraft"
 

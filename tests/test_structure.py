@@ -82,7 +82,7 @@ def test_ccwnet_public_surface():
     import ccwnet
 
     assert all(hasattr(ccwnet, name) for name in ccwnet.__all__)
-    for name in ("ConceptSpec", "CCWNet", "Trainer", "TrainConfig", "Dataset", "explain",
+    for name in ("ConceptSpec", "CCWNet", "Cohort", "TrainConfig", "Dataset", "explain",
                  "References", "ReferenceSet", "interventional_effects", "load_model"):  # fmt: skip
         assert name in ccwnet.__all__
 

@@ -2,10 +2,11 @@
 
 Inputs: rollouts.parquet (the frozen latent Z, the observations X as covariates, the expert's
 action Y), labels.parquet (the treatment: Lead?, Climb?; the split) and donors/ (the folds and
-donor pools every run shares, from stage `donors`). Each head and seed warms up once
-(imitation and concept losses, which never read lambda_align) into
-<data>/ccwnet/warmup/<head>-s<seed>/checkpoints/, and both regimes go on from that state: what
-two runs from scratch would give, at half the warm-up time. Each run trains on the train split
+donor pools every run shares, from stage `donors`). Every run of a head trains in one cohort
+(`ccwnet.Cohort`: one stacked model, each run with its own order, clipping, references and
+selection). Each head and seed warms up once (imitation and concept losses, which never read
+lambda_align) into <data>/ccwnet/warmup/<head>-s<seed>/checkpoints/, and both regimes go on from
+that state: what two runs from scratch would give, at half the warm-up time. Each run trains on the train split
 and logs per-epoch metrics on the validation split, into <data>/ccwnet/<head>-<regime>-s<seed>/:
 model.pt (the weights of the epoch TrainConfig.keep selects, with config, spec and identity: the
 run and the SHA-256 of the rollouts and labels it learnt), checkpoints, history.parquet (the
@@ -16,6 +17,7 @@ beside data/ccwnet and replaces it whole when every run is done.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import asdict
@@ -25,13 +27,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ccwnet import Dataset, Donors, NoOverlapError, TrainConfig, Trainer, held_out_metrics
+from ccwnet import Cohort, Dataset, Donors, NoOverlapError, TrainConfig, held_out_metrics
 from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
 from pipeline.cli import StageError, stage_main
 from pipeline.cluster import connect, fan_out
 from pipeline.concepts import SPEC
 from pipeline.config import Profile
 from pipeline.donor_tables import splits_and_donors
+from pipeline.progress import UnitBar, advance
 from pipeline.provenance import read_record, status, write_record
 from pipeline.run_tables import RUNS_SCHEMA, history_schema
 from pipeline.tables import RunKey
@@ -42,61 +45,63 @@ _TEST_METRICS = ("mse", *(f"acc_{p}" for p in SPEC.pair_names),
                  *(f"acc_all_{p}" for p in SPEC.pair_names), "alignment", "phi_mu")  # fmt: skip
 
 
-Inputs = tuple[dict[str, Dataset], Donors]
-"""What a worker holds: the splits and the donors every run shares."""
+Inputs = tuple[dict[str, Dataset], Donors, Any]
+"""What a worker holds: the splits and the donors every run shares, and the channel of the
+stage's epoch bar (pipeline.progress)."""
 
 
-def _warm_up(inputs: Inputs, job: tuple[Path, str, TrainConfig]) -> dict[str, Any]:
-    """The warm-up of one head and seed, shared by both regimes (it never reads lambda_align):
-    its checkpoints under warmup/<head>-s<seed>/, its state returned for the runs to go on from."""
+def _inputs(data: Path, pool_size: int, channel: Any) -> Inputs:
+    return (*splits_and_donors(data, pool_size), channel)
+
+Job = tuple[Path, str, list[tuple[RunKey, TrainConfig]], dict[str, Any]]
+"""One head's cohort: the staging folder, the head, its runs and what their model files say
+they learnt (identity)."""
+
+
+def _train_head(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
+    """Every run of one head as one cohort: each seed warms up once (imitation and concept
+    losses, which never read lambda_align) into warmup/<head>-s<seed>/, and both regimes go on
+    from that state; returns the runs' rows of runs.parquet."""
     import torch
 
     torch.set_num_threads(1)
-    splits, donors = inputs
-    staged, name, cfg = job
-    folder = staged / "warmup" / name / "checkpoints"
-    trainer = Trainer(SPEC, cfg, splits["train"], splits["val"], checkpoint_dir=folder, donors=donors)
-    trainer.fit(until=cfg.warmup_epochs)
-    trainer.save(folder / f"epoch{cfg.warmup_epochs:03d}.pt")  # where both regimes go on from
-    return trainer.warm_state()
-
-
-def _warm_name(cfg: TrainConfig) -> str:
-    return f"{cfg.head}-s{cfg.seed}"
-
-
-def _train_one(
-    inputs: Inputs, job: tuple[Path, RunKey, TrainConfig, dict[str, Any], dict[str, Any]]
-) -> dict[str, Any]:
-    """One run, on from its warm-up, into its folder under the stage's staging folder; returns
-    its row of runs.parquet. identity: what the model file says it is (its run, the data it
-    learnt)."""
-    import torch
-
-    torch.set_num_threads(1)
-    splits, donors = inputs
-    staged, key, cfg, identity, warm = job
-    folder = staged / key.name
+    splits, donors, channel = inputs
+    staged, head, runs, identity = job
+    seeds = sorted({cfg.seed for _, cfg in runs})
+    warm_cfgs = [dataclasses.replace(runs[0][1], seed=s, lambda_align=0.0) for s in seeds]
+    warm_dirs = [staged / "warmup" / f"{head}-s{s}" / "checkpoints" for s in seeds]
+    warm_epochs = warm_cfgs[0].warmup_epochs
     start = time.perf_counter()
-    trainer = Trainer(SPEC, cfg, splits["train"], splits["val"], checkpoint_dir=folder / "checkpoints",
-                      donors=donors)  # fmt: skip
-    trainer.restore(warm)
-    history = pd.DataFrame(trainer.fit())
-    schema = history_schema()
-    for col in schema.columns:
-        if col.name not in history:
-            history[col.name] = np.nan
-    write_table(history[schema.names], folder / "history.parquet", schema)
-    with atomic_path(folder / "config.json") as tmp:
-        tmp.write_text(json.dumps({"run": key.name, "train": asdict(cfg)}, indent=2) + "\n")
-    trainer.save(folder / "model.pt", {**identity, **key._asdict(), "run": key.name})
+    warm = Cohort(SPEC, warm_cfgs, splits["train"], splits["val"], donors, warm_dirs,
+                  progress=lambda epoch, rows: advance(channel, len(rows)))  # fmt: skip
+    warm.fit(until=warm_epochs)
+    for m, folder in enumerate(warm_dirs):  # where both regimes go on from
+        warm.save(m, folder / f"epoch{warm_epochs:03d}.pt")
+    cohort = warm.fork([cfg for _, cfg in runs], [seeds.index(cfg.seed) for _, cfg in runs],
+                       [staged / key.name / "checkpoints" for key, _ in runs])  # fmt: skip
+    cohort.progress = warm.progress
+    cohort.fit()
     seconds = time.perf_counter() - start
-    test = held_out_metrics(trainer.model, cfg, splits["train"], splits["test"], pool=donors.test)
-    kept = history.iloc[trainer.selected_epoch]
-    return {**key._asdict(), "lambda_align": cfg.lambda_align,
-            "path": str(Path("ccwnet") / key.name), "epoch": int(kept["epoch"]),
-            "val_mse": float(kept["val_mse"]), "val_alignment": float(kept["val_alignment"]),
-            **{f"test_{k}": float(test[k]) for k in _TEST_METRICS}, "seconds": seconds}  # fmt: skip
+    schema = history_schema()
+    rows = []
+    for m, (key, cfg) in enumerate(runs):
+        folder = staged / key.name
+        history = pd.DataFrame(cohort.histories[m])
+        for col in schema.columns:
+            if col.name not in history:
+                history[col.name] = np.nan
+        write_table(history[schema.names], folder / "history.parquet", schema)
+        with atomic_path(folder / "config.json") as tmp:
+            tmp.write_text(json.dumps({"run": key.name, "train": asdict(cfg)}, indent=2) + "\n")
+        cohort.save(m, folder / "model.pt", {**identity, **key._asdict(), "run": key.name})
+        test = held_out_metrics(cohort.model(m), cfg, splits["train"], splits["test"], pool=donors.test)
+        kept = history.iloc[cohort.selected_epochs[m]]
+        rows.append({**key._asdict(), "lambda_align": cfg.lambda_align,
+                     "path": str(Path("ccwnet") / key.name), "epoch": int(kept["epoch"]),
+                     "val_mse": float(kept["val_mse"]), "val_alignment": float(kept["val_alignment"]),
+                     **{f"test_{k}": float(test[k]) for k in _TEST_METRICS},
+                     "seconds": seconds})  # fmt: skip
+    return rows
 
 
 def trained_on(data: Path) -> dict[str, str]:
@@ -105,28 +110,31 @@ def trained_on(data: Path) -> dict[str, str]:
             "labels": read_record(data, "labels")["outputs"]["labels.parquet"]}  # fmt: skip
 
 
+def _jobs(profile: Profile, staged: Path, identity: dict[str, Any]) -> list[Job]:
+    """One cohort per head: its regimes x seeds, baselines first."""
+    cfg = profile.ccwnet
+    return [(staged, head, [(RunKey(head, regime, seed), cfg.run_config(head, seed, lam))
+                            for regime, lam in cfg.regimes.items() for seed in cfg.seeds],
+             identity) for head in cfg.heads]  # fmt: skip
+
+
 def run(profile: Profile, data: Path) -> None:
     cfg = profile.ccwnet
     splits_and_donors(data, cfg.train.pool_size)  # fail early, with a clear error, before any worker starts
     connect(cfg.workers)  # and before any training when Ray is asked for and cannot start
     identity = trained_on(data)
     with staged_folder(data / "ccwnet") as staged:
-        state = {"make_state": splits_and_donors, "args": (data, cfg.train.pool_size)}
-        warm_cfgs = [cfg.run_config(head, seed, 0.0) for head in cfg.heads for seed in cfg.seeds]
-        jobs = []
+        jobs = _jobs(profile, staged, identity)
+        # The bar counts member-epochs: each seed's warm-up once, then every run's aligning epochs.
+        train = cfg.train
+        aligning = train.epochs - train.warmup_epochs
+        total = len(cfg.heads) * len(cfg.seeds) * (train.warmup_epochs + len(cfg.regimes) * aligning)
         try:
-            warm_jobs = [(staged, _warm_name(c), c) for c in warm_cfgs]
-            warm = dict(zip((_warm_name(c) for c in warm_cfgs),
-                            fan_out(_warm_up, warm_jobs, cfg.workers, desc="ccwnet: warm-ups",
-                                    unit="warm-up", **state), strict=True))  # fmt: skip
-            for head in cfg.heads:
-                for regime, lam in cfg.regimes.items():
-                    for seed in cfg.seeds:
-                        train_cfg = cfg.run_config(head, seed, lam)
-                        jobs.append((staged, RunKey(head, regime, seed), train_cfg, identity,
-                                     warm[_warm_name(train_cfg)]))  # fmt: skip
-            rows = list(fan_out(_train_one, jobs, cfg.workers, desc="ccwnet: runs", unit="run",
-                                **state))  # fmt: skip
+            with UnitBar(total, "ccwnet: member-epochs", "epoch") as bar:
+                rows = [row for head_rows in fan_out(
+                    _train_head, jobs, cfg.workers, desc="ccwnet: heads", unit="head",
+                    make_state=_inputs, args=(data, cfg.train.pool_size, bar.channel))
+                    for row in head_rows]  # fmt: skip
         except NoOverlapError as err:
             raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
         table = pd.DataFrame(rows)[RUNS_SCHEMA.names]
@@ -150,7 +158,8 @@ def show(profile: Profile, data: Path) -> None:
         sd = std.loc[(head, regime)]
         cells = " ".join(f"{row[c]:10.4f} ({sd[c]:.4f})" for c in cols)
         print(f"  {head:9s} {regime:8s} {cells}")
-    print(f"  training: {table['seconds'].sum() / 60:.1f} min of run time over all runs")
+    per_head = table.groupby("head")["seconds"].first()
+    print(f"  training: {per_head.sum() / 60:.1f} min of cohort time over {len(per_head)} heads")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -189,9 +189,9 @@ def interventions(
 def resolve(profile: Profile, data: Path) -> tuple[Profile, list[int]]:
     """The profile as the earlier stages ran it (their task, seeds, latent layers and lead rule;
     this stage's own settings), and the held-out flight seeds the expert stage flew."""
-    trained = read_profile(data / "expert" / "config.json", "expert")
-    sampled = read_profile(data / "rollouts.json", "rollouts")
-    labelled = read_profile(data / "labels.json", "labels")
+    trained = read_profile(data / "expert" / "config.json", "expert", profile, ("env", "expert"))
+    sampled = read_profile(data / "rollouts.json", "rollouts", profile, ("rollouts",))
+    labelled = read_profile(data / "labels.json", "labels", profile, ("labels",))
     held_out = read_table(data / "expert" / "eval.parquet", EVAL_SCHEMA)
     mine = (held_out["policy"] == "expert") & (held_out["plan"] == GENERATED)
     seeds = sorted(int(s) for s in held_out.loc[mine, "seed"])

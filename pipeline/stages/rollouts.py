@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -75,9 +74,8 @@ def collect(
 
 def run(profile: Profile, data: Path) -> None:
     # The task, the seeds and the network the expert stage used, as it recorded them.
-    trained = read_profile(data / "expert" / "config.json", "expert")
-    resolved = replace(profile, env=trained.env, expert=trained.expert)
-    backbone = Backbone.load(data / "expert" / "policy.zip", trained.expert,
+    resolved = read_profile(data / "expert" / "config.json", "expert", profile, ("env", "expert"))
+    backbone = Backbone.load(data / "expert" / "policy.zip", resolved.expert,
                              profile.rollouts.latent_layers)
     start = time.perf_counter()
     # The record first, the Make target last: a stage killed in between is rerun by Make.

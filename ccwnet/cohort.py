@@ -1,0 +1,516 @@
+"""Training CCW-Net: imitation + concept supervision, then causal alignment (appendix D, E.6),
+for a cohort of members of one architecture at once.
+
+Loss = MSE(y_hat, y) + lambda_cls * L_cls + lambda_align * mean_b sum_j m_j (1 - cos(Da_j, IE_j)).
+Alignment is off for the warm-up epochs. When it starts, each member takes a lagged copy of
+itself (its reference model); the complete training rows are split into two folds (shared
+donors, see ccwnet.donors), and a fold's queries are matched only against the other fold
+(cross-fitting). Every aligning epoch moves each reference model a share of the way to its
+member (Polyak), re-reads the reference rows' and queries' concept vectors through it and
+re-estimates the targets IE of every training row through its decoder. Baseline members
+(lambda_align = 0) keep a reference model too, so that both regimes report alignment the same way.
+
+A cohort is one stacked model (`ccwnet.Stack`): every step is one batched pass and one Adam step
+for all members, while each member keeps its own minibatch order (shared by the members of one
+seed), gradient clipping by its own norm, reference model, targets, validation, best epoch,
+checkpoints and history. Members never mix, so a member's result does not depend on which
+others share its cohort (up to the rounding of batched matrix products): a single run is a
+cohort of one.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ccwnet.concepts import ConceptSpec
+from ccwnet.config import TrainConfig
+from ccwnet.dataset import Dataset
+from ccwnet.donors import Donors, build_donors
+from ccwnet.explain import cosine, fit_metrics
+from ccwnet.files import save_model
+from ccwnet.mediation import effects_from_features, indirect_from_features
+from ccwnet.model import CCWNet, Stack
+
+__all__ = ["Cohort", "clip_per_member"]
+
+_PER_MEMBER = ("seed", "lambda_align")
+"""The settings members of one cohort may differ in; every other one they share."""
+_DRAW_STREAM = 0x5EED
+"""Offset from a member's seed to that of its Monte Carlo draws (its shuffles use the seed)."""
+_VAL_SUBSET_SEED = 0
+_HYBRID_BYTES = 2 << 20
+"""Bytes of hybrid features per pass of the estimates (see Cohort._hybrid_chunk): ~L2-sized
+passes ran the capsule head's routing ~3x faster than 64 MB ones (measured)."""
+"""Seed of the validation subset (TrainConfig.val_rows), the same for every member."""
+
+
+def clip_per_member(grads: Sequence[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """Scale each member's gradients (axis 0 of every tensor) to norm <= max_norm, in place, as
+    torch.nn.utils.clip_grad_norm_ would for that member alone; returns the norms before, (M,)."""
+    norms = torch.stack([g.flatten(1).square().sum(1) for g in grads]).sum(0).sqrt()
+    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
+    return norms
+
+
+def _shared(configs: Sequence[TrainConfig]) -> TrainConfig:
+    """The settings every member shares; ValueError naming the first that differs."""
+    if not configs:
+        raise ValueError("a cohort needs at least one member")
+    base = replace(configs[0], seed=0, lambda_align=0.0)
+    for cfg in configs[1:]:
+        other = replace(cfg, seed=0, lambda_align=0.0)
+        if other != base:
+            field = next(k for k, v in asdict(base).items() if asdict(other)[k] != v)
+            raise ValueError(f"members of one cohort may differ only in {_PER_MEMBER}; "
+                             f"{field} differs ({asdict(base)[field]!r} vs {asdict(other)[field]!r})")  # fmt: skip
+    return configs[0]
+
+
+def _generator(device: str, seed: int) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(seed)
+
+
+def _copy_generator(gen: torch.Generator) -> torch.Generator:
+    new = torch.Generator(device=gen.device)
+    new.set_state(gen.get_state())
+    return new
+
+
+class Cohort:
+    """Members of one architecture (TrainConfigs differing only in seed and lambda_align),
+    trained on one training split as one stacked model, each validated on `val` every epoch.
+
+    donors: the folds and donor pools to align with, shared by the runs on one dataset (see
+    ccwnet.donors); None: matched here with seed 0 when alignment starts. checkpoint_dirs: per
+    member, where its checkpoints go (None: none). progress(epoch, rows): called after every
+    epoch with each member's row of history.
+    """
+
+    def __init__(
+        self,
+        spec: ConceptSpec,
+        configs: Sequence[TrainConfig],
+        train: Dataset,
+        val: Dataset,
+        donors: Donors | None = None,
+        checkpoint_dirs: Sequence[Path | None] | None = None,
+        progress: Callable[[int, list[dict[str, Any]]], None] | None = None,
+    ) -> None:
+        self.cfg = _shared(configs)
+        self.configs = list(configs)
+        cfg, device = self.cfg, self.cfg.device
+        self.spec = spec
+        self.train, self.val = train.to(device), val.to(device)
+        models = [CCWNet(train.z.shape[1], spec, cfg.head, cfg.concept_dim, train.y.shape[1],
+                         cfg.hidden, cfg.capsules, cfg.routing_iters,
+                         generator=torch.Generator().manual_seed(c.seed), logit_scale=cfg.logit_scale)
+                  for c in configs]  # fmt: skip
+        self.settings = models[0].settings
+        states = [m.state_dict() for m in models]
+        # The weights take the latent's dtype: float64 data train a float64 cohort.
+        params = {k: torch.stack([s[k] for s in states]).to(device, train.z.dtype) for k in states[0]}
+        self._set_params(params)
+        seeds = sorted({c.seed for c in configs})
+        self.streams = [_generator(device, s) for s in seeds]
+        """One minibatch-order generator per seed: a seed's members read the same order."""
+        self.stream_of = [seeds.index(c.seed) for c in configs]
+        self.draws = [_generator(device, c.seed + _DRAW_STREAM) for c in configs]
+        """Each member's Monte Carlo draws (donors picked from its pools)."""
+        self.donors = donors
+        self.checkpoint_dirs = list(checkpoint_dirs or [None] * len(configs))
+        if len(self.checkpoint_dirs) != len(configs):
+            raise ValueError("checkpoint_dirs must name one folder (or None) per member")
+        self.progress = progress
+        self.histories: list[list[dict[str, Any]]] = [[] for _ in configs]
+        self.best: list[tuple[float, int, dict[str, torch.Tensor]] | None] = [None] * len(configs)
+        """Per member, (validation objective, epoch, weights) of its best aligning epoch so far."""
+        self.selected_epochs: list[int | None] = [None] * len(configs)
+        """Per member, the epoch whose weights it holds once training is done."""
+        self.lagged: Stack | None = None
+        """The members' reference models, once alignment has started."""
+        self.targets: torch.Tensor | None = None
+        """(C, N, J, A) IE_j of every training row for the C causal members (in member order)."""
+        self.overlap: dict[str, float] = {}
+        self.val_subset: torch.Tensor | None = None
+
+    def _set_params(self, params: dict[str, torch.Tensor]) -> None:
+        self.params = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
+        self.optimizer = torch.optim.Adam(self.params.values(), lr=self.cfg.learning_rate)
+
+    def __len__(self) -> int:
+        return len(self.configs)
+
+    @property
+    def stack(self) -> Stack:
+        """The members' passes over their current (trainable) weights."""
+        return Stack(self.spec, self.settings, self.params)
+
+    @property
+    def epochs_done(self) -> int:
+        return len(self.histories[0])
+
+    @property
+    def causal(self) -> list[int]:
+        """The members that train with the alignment loss (lambda_align > 0)."""
+        return [m for m, c in enumerate(self.configs) if c.lambda_align > 0.0]
+
+    def model(self, m: int) -> CCWNet:
+        """Member m as a CCWNet holding a copy of its current weights."""
+        net = CCWNet(spec=self.spec, **self.settings).to(self.cfg.device, self.train.z.dtype)
+        with torch.no_grad():
+            net.load_state_dict({k: v[m].detach().clone() for k, v in self.params.items()})
+        return net.eval()
+
+    # -------------------------------------------------------------- forking
+    def fork(self, configs: Sequence[TrainConfig], sources: Sequence[int],
+             checkpoint_dirs: Sequence[Path | None] | None = None) -> Cohort:  # fmt: skip
+        """A cohort whose member i goes on from member sources[i] of this one (weights, Adam
+        moments, minibatch order, draws, history) with configs[i] (its lambda_align may
+        differ). Before alignment, training never reads lambda_align, so one warm-up serves
+        both regimes: what each member would have given from scratch, at its warm-up's cost."""
+        if self.lagged is not None:
+            raise ValueError("alignment has started: the state is no longer a warm-up's")
+        if len(configs) != len(sources):
+            raise ValueError("fork needs one source member per config")
+        for cfg, m in zip(configs, sources, strict=True):
+            if cfg.seed != self.configs[m].seed:
+                raise ValueError(f"member {m} has seed {self.configs[m].seed}, not {cfg.seed}")
+        new = copy.copy(self)
+        new.cfg, new.configs = _shared(configs), list(configs)
+        if replace(new.cfg, seed=0, lambda_align=0.0) != replace(self.cfg, seed=0, lambda_align=0.0):
+            raise ValueError("a fork changes only seed and lambda_align")
+        idx = torch.as_tensor(list(sources), device=self.cfg.device)
+        new._set_params({k: v[idx] for k, v in self.params.items()})
+        old_state = self.optimizer.state_dict()
+        if old_state["state"]:
+            state = {i: {k: (v[idx].clone() if k != "step" else v.clone()) for k, v in s.items()}
+                     for i, s in old_state["state"].items()}  # fmt: skip
+            new.optimizer.load_state_dict({"state": state, "param_groups": old_state["param_groups"]})
+        copies = {s: _copy_generator(self.streams[s]) for s in sorted({self.stream_of[m] for m in sources})}
+        order = sorted(copies)
+        new.streams = [copies[s] for s in order]
+        new.stream_of = [order.index(self.stream_of[m]) for m in sources]
+        new.draws = [_copy_generator(self.draws[m]) for m in sources]
+        new.histories = [copy.deepcopy(self.histories[m]) for m in sources]
+        new.best, new.selected_epochs = [None] * len(configs), [None] * len(configs)
+        new.checkpoint_dirs = list(checkpoint_dirs or [None] * len(configs))
+        return new
+
+    # ----------------------------------------------------------- references
+    def _start_alignment(self) -> None:
+        cfg = self.cfg
+        if self.donors is None:
+            self.donors = build_donors(self.train, self.val, None, cfg.caliper, cfg.tau,
+                                       cfg.pool_size, seed=0)  # fmt: skip
+        if len(self.donors.val.single[0]) != len(self.val):
+            raise ValueError(f"donors were matched for {len(self.donors.val.single[0])} "
+                             f"validation rows, not {len(self.val)}")  # fmt: skip
+        self.lagged = self.stack.detached()
+        folds = self.donors.folds
+        self.overlap = _pooled([(len(r), p.diagnostics) for r, p in zip(folds, self.donors.train,
+                                                                         strict=True)])  # fmt: skip
+        n_val = len(self.val)
+        if 0 < cfg.val_rows < n_val:
+            gen = _generator(cfg.device, _VAL_SUBSET_SEED)
+            self.val_subset = torch.randperm(n_val, generator=gen, device=cfg.device)[: cfg.val_rows].sort().values
+        else:
+            self.val_subset = torch.arange(n_val, device=cfg.device)
+
+    def _refresh(self) -> None:
+        """Polyak: each reference model moves refresh_fraction of the way to its member."""
+        assert self.lagged is not None
+        with torch.no_grad():
+            for k, lag in self.lagged.w.items():
+                lag.lerp_(self.params[k], self.cfg.refresh_fraction)
+
+    def _features(self, stack: Stack, z: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """The block features of rows z (N, latent), or of z[rows], through every member of
+        stack, (M, N, J, F); rows are gathered a chunk at a time (no copy of z)."""
+        step, n = self.cfg.chunk_rows, len(z) if rows is None else len(rows)
+        parts = []
+        with torch.no_grad():
+            for i in range(0, n, step):
+                chunk = z[i : i + step] if rows is None else z[rows[i : i + step]]
+                parts.append(stack.features(stack.normalize(stack.preactivations(chunk))))
+        return torch.cat(parts, dim=1)
+
+    def _fold_features(self) -> list[torch.Tensor]:
+        """The reference models' block features of each fold's rows: fold 0 (the validation
+        references) for every member, fold 1 for the causal members alone (zero rows for the
+        others), whose targets are its queries and fold 0's donors."""
+        assert self.lagged is not None and self.donors is not None
+        f0, f1 = self.donors.folds
+        causal = self.causal
+        first = self._features(self.lagged, self.train.z, f0)
+        if len(causal) == len(self):
+            return [first, self._features(self.lagged, self.train.z, f1)]
+        second = first.new_zeros(len(self), len(f1), *first.shape[2:])
+        if causal:
+            index = torch.as_tensor(causal, device=first.device)
+            second[index] = self._features(self.lagged.select(index), self.train.z, f1)
+        return [first, second]
+
+    def _compute_targets(self, fold_features: list[torch.Tensor]) -> torch.Tensor:
+        """IE of every training row for the causal members, each fold's rows matched against
+        the other fold, through each member's reference model."""
+        assert self.lagged is not None and self.donors is not None
+        causal = self.causal
+        lagged = self.lagged.select(torch.as_tensor(causal, device=self.cfg.device))
+        J, A = self.spec.num_concepts, self.train.y.shape[1]
+        ie = self.train.z.new_zeros(len(causal), len(self.train), J, A)
+        draws = [self.draws[m] for m in causal]
+        step = self._hybrid_chunk(len(causal), fold_features[0])
+        for k, rows in enumerate(self.donors.folds):
+            feats, other, pool = fold_features[k][causal], fold_features[1 - k][causal], self.donors.train[k]
+            for i in range(0, len(rows), step):
+                sl = slice(i, i + step)
+                ie[:, rows[sl]] = indirect_from_features(
+                    self.spec, lagged.combine, other, self.train.treatment[rows[sl]], feats[:, sl],
+                    pool.take(sl), self.cfg.samples, draws)  # fmt: skip
+        return ie
+
+    def _hybrid_chunk(self, members: int, features: torch.Tensor) -> int:
+        """Queries per pass of the estimates: their hybrids' features (members x queries x S
+        x J x F) near _HYBRID_BYTES, so that each pass over them stays in cache."""
+        per_query = members * self.cfg.samples * features[0, 0].numel() * features.element_size()
+        return max(1, _HYBRID_BYTES // per_query)
+
+    # --------------------------------------------------------------- epochs
+    def fit(self, until: int | None = None) -> list[list[dict[str, Any]]]:
+        """Train on from the epochs done so far to epoch `until` (default cfg.epochs); returns
+        every member's history (one dict per epoch)."""
+        cfg = self.cfg
+        for epoch in range(self.epochs_done, cfg.epochs if until is None else until):
+            clock = _Clock()
+            aligning = epoch >= cfg.warmup_epochs
+            fold_features = None
+            if aligning:
+                if self.lagged is None:
+                    self._start_alignment()
+                else:
+                    self._refresh()
+                fold_features = self._fold_features()
+                clock.lap("references")
+                if self.causal:
+                    self.targets = self._compute_targets(fold_features)
+                clock.lap("targets")
+            train_mse, train_align = self._epoch(aligning)
+            clock.lap("steps")
+            rows = self._validate(fold_features)
+            clock.lap("validation")
+            for m, row in enumerate(rows):
+                row = {"epoch": epoch, "aligning": aligning, "train_mse": float(train_mse[m]),
+                       "train_align_loss": float(train_align[m]), **row, **clock.seconds()}  # fmt: skip
+                self.histories[m].append(row)
+                if aligning:
+                    self._track_best(m, row)
+            if self.progress is not None:
+                self.progress(epoch, [h[-1] for h in self.histories])
+            last = epoch + 1 == cfg.epochs
+            if (epoch + 1) % cfg.checkpoint_every == 0 or last:
+                for m, folder in enumerate(self.checkpoint_dirs):
+                    if folder is not None:
+                        self.save(m, folder / f"epoch{epoch + 1:03d}.pt")
+            if last:
+                self._select()
+        return self.histories
+
+    def _track_best(self, m: int, row: dict[str, Any]) -> None:
+        best = self.best[m]
+        if best is None or row["val_objective"] < best[0]:
+            weights = {k: v[m].detach().clone() for k, v in self.params.items()}
+            self.best[m] = (row["val_objective"], row["epoch"], weights)
+
+    def _select(self) -> None:
+        """End each member on the epoch cfg.keep names (the final checkpoints keep the last)."""
+        for m in range(len(self)):
+            best = self.best[m]
+            if self.cfg.keep == "best" and best is not None:
+                with torch.no_grad():
+                    for k, v in self.params.items():
+                        v[m] = best[2][k]
+                self.selected_epochs[m] = best[1]
+            else:
+                self.selected_epochs[m] = self.epochs_done - 1
+
+    def _epoch(self, aligning: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """One pass over the training rows, every member on its own order; (M,) mean MSE and
+        alignment loss (NaN where not in the loss)."""
+        cfg, data, M = self.cfg, self.train, len(self)
+        n = len(data)
+        perms = [torch.randperm(n, generator=g, device=cfg.device) for g in self.streams]
+        order = torch.stack([perms[s] for s in self.stream_of])  # (M, N)
+        causal = self.causal if aligning else []
+        groups = _groups(M, causal, cfg.device)
+        lam = data.z.new_tensor([c.lambda_align for c in self.configs])
+        mse_sum, align_sum = data.z.new_zeros(M), data.z.new_zeros(M)
+        params = list(self.params.values())
+        for i in range(0, n, cfg.batch_size):
+            idx = order[:, i : i + cfg.batch_size]
+            s_all = self.stack.preactivations(data.z[idx])
+            loss = s_all.new_zeros(M)
+            imitation = s_all.new_zeros(M)
+            for members, is_causal in groups:
+                stack = self.stack if members is None else self.stack.select(members)
+                s = s_all if members is None else s_all[members]
+                rows = idx if members is None else idx[members]
+                t, y = data.treatment[rows], data.y[rows]
+                labelled = None if data.labelled is None else data.labelled[rows]
+                c = stack.normalize(s)
+                y_hat = stack.decode(c)
+                imit = (y_hat - y).square().mean(dim=(1, 2))
+                part = imit + cfg.lambda_cls * stack.concept_loss(s, c, t, labelled)
+                where = torch.arange(M, device=cfg.device) if members is None else members
+                if is_causal:
+                    align = self._align_loss(stack, s, y_hat, rows, t, where)
+                    part = part + lam[where] * align
+                    align_sum.index_add_(0, where, align.detach() * rows.shape[1])
+                loss = loss.index_add(0, where, part)
+                imitation = imitation.index_add(0, where, imit.detach())
+            self.optimizer.zero_grad()
+            loss.sum().backward()
+            if cfg.grad_clip > 0.0:
+                clip_per_member([p.grad for p in params], cfg.grad_clip)
+            self.optimizer.step()
+            mse_sum += imitation * idx.shape[1]
+        align = torch.full_like(mse_sum, float("nan"))
+        if causal:
+            align[causal] = align_sum[causal] / n
+        return mse_sum / n, align
+
+    def _align_loss(self, stack: Stack, s: torch.Tensor, y: torch.Tensor, rows: torch.Tensor,
+                    t: torch.Tensor, members: torch.Tensor) -> torch.Tensor:  # fmt: skip
+        """(C,) per causal member: mean over its batch of sum_j m_j (1 - cos(Da_j, IE_j))."""
+        assert self.targets is not None
+        target_row = torch.as_tensor([self.causal.index(int(m)) for m in members], device=s.device)
+        ie = self.targets[target_row[:, None], rows]  # (C, B, J, A)
+        complete = self.train.complete[rows]
+        C, B = rows.shape
+        mask = self.spec.active_mask(t.reshape(C * B, -1)).view(C, B, -1) & complete[..., None]
+        effects = stack.local_effects(s, y)
+        return (mask.to(s.dtype) * (1.0 - cosine(effects, ie))).sum(-1).mean(-1)
+
+    # ----------------------------------------------------------- validation
+    def _validate(self, fold_features: list[torch.Tensor] | None) -> list[dict[str, Any]]:
+        """Each member's validation row: fit metrics and concept loss on every row; when aligning,
+        alignment on the validation subset against fold 0 through its reference model."""
+        cfg, val, M = self.cfg, self.val, len(self)
+        stack = self.stack
+        with torch.no_grad():
+            outs = [stack(val.z[i : i + cfg.chunk_rows]) for i in range(0, len(val), cfg.chunk_rows)]
+            s, c, y_hat = (torch.cat(parts, dim=1) for parts in zip(*outs, strict=True))
+            t = val.treatment.expand(M, *val.treatment.shape)
+            labelled = None if val.labelled is None else val.labelled.expand(M, *val.labelled.shape)
+            concept_loss = stack.concept_loss(s, c, t, labelled)
+            scores = stack.concept_scores(s, c)
+        rows = [fit_metrics(self.spec, val, y_hat[m], scores[m]) for m in range(M)]
+        for m, row in enumerate(rows):
+            row["concept_loss"] = float(concept_loss[m])
+            row["objective"] = row["mse"]
+        if fold_features is not None:
+            for m, extra in enumerate(self._validate_alignment(s, fold_features[0])):
+                rows[m].update(extra)
+                rows[m]["objective"] += self.configs[m].lambda_align * extra["align_loss"]
+        out = []
+        for row in rows:
+            row = {f"val_{k}": v for k, v in row.items()}
+            row.update({f"overlap_{k}": v for k, v in self.overlap.items()})
+            out.append(row)
+        return out
+
+    def _validate_alignment(self, s: torch.Tensor, donor_features: torch.Tensor) -> list[dict[str, Any]]:
+        """Per member: mean active cos(Da_j, IE_j) of the validation subset, the alignment loss,
+        cos per concept, phi_mu and the validation pool's overlap diagnostics."""
+        assert self.lagged is not None and self.donors is not None and self.val_subset is not None
+        cfg, spec, val, M = self.cfg, self.spec, self.val, len(self)
+        subset, lagged = self.val_subset, self.lagged
+        frozen = Stack(spec, self.settings, {k: v.detach() for k, v in self.params.items()})
+        pool = self.donors.val.take(subset)
+        step = self._hybrid_chunk(M, donor_features)
+        J = spec.num_concepts
+        active = spec.active_mask(val.treatment[subset]) & val.complete[subset, None]  # (n, J)
+        cos_sum = torch.zeros(M, J, dtype=torch.float64, device=cfg.device)
+        loss_sum = torch.zeros(M, dtype=torch.float64, device=cfg.device)
+        phi_sum = torch.zeros(M, dtype=torch.float64, device=cfg.device)
+        for i in range(0, len(subset), step):
+            rows = subset[i : i + step]
+            effects = frozen.local_effects(s[:, rows], create_graph=False)
+            queries = self._features(lagged, val.z[rows])
+            eff = effects_from_features(spec, lagged.combine, donor_features, val.treatment[rows],
+                                        queries, pool.take(slice(i, i + step)), cfg.samples,
+                                        self.draws)  # fmt: skip
+            cos = cosine(effects.detach(), eff.ie).double()  # (M, n, J)
+            on = active[i : i + step].double()
+            cos_sum += (cos * on).sum(1)
+            loss_sum += ((1.0 - cos) * on).sum((1, 2))
+            phi_sum += eff.phi_mu.double().sum(1)
+        counts = active.sum(0).double()  # (J,)
+        out = []
+        for m in range(M):
+            row = {"alignment": float(cos_sum[m].sum() / counts.sum()),
+                   "align_loss": float(loss_sum[m] / len(subset))}  # fmt: skip
+            for j, name in enumerate(spec.names):
+                row[f"cos_{name}"] = float(cos_sum[m, j] / counts[j]) if counts[j] > 0 else float("nan")
+            row["phi_mu"] = float(phi_sum[m] / len(subset))
+            row.update(pool.diagnostics)
+            out.append(row)
+        return out
+
+    # ---------------------------------------------------------------- files
+    def save(self, m: int, path: Path, identity: dict[str, Any] | None = None) -> None:
+        """Member m's current weights with its config, spec, history and selected epoch (None
+        while training), and `identity`, written atomically (see ccwnet.files)."""
+        save_model(path, self.model(m), self.configs[m], self.histories[m], self.selected_epochs[m],
+                   identity)  # fmt: skip
+
+
+class _Clock:
+    """Seconds of an epoch's parts, lap by lap, for its history row."""
+
+    def __init__(self) -> None:
+        self.start = self.last = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = now - self.last
+        self.last = now
+
+    def seconds(self) -> dict[str, float]:
+        """seconds (the whole epoch) and seconds_<part> (NaN for a part the epoch skipped)."""
+        parts = {f"seconds_{k}": self.laps.get(k, float("nan")) for k in _PARTS}
+        return {"seconds": self.last - self.start, **parts}
+
+
+_PARTS = ("references", "targets", "steps", "validation")
+"""An epoch's timed parts: Polyak refresh and the reference models' features, the causal
+members' targets, the training steps, the validation."""
+
+
+def _groups(M: int, causal: list[int], device: str) -> list[tuple[torch.Tensor | None, bool]]:
+    """The members whose head runs apart in a step: (None = all, False) when every member
+    trains alike, else the baseline members' indices and the causal ones'."""
+    if not causal:
+        return [(None, False)]
+    if len(causal) == M:
+        return [(None, True)]
+    baseline = [m for m in range(M) if m not in causal]
+    as_tensor = lambda ms: torch.as_tensor(ms, device=device)  # noqa: E731
+    return [(as_tensor(baseline), False), (as_tensor(causal), True)]
+
+
+def _pooled(diagnostics: list[tuple[int, dict[str, float]]]) -> dict[str, float]:
+    """Overlap diagnostics of several query sets (their sizes, theirs) as one set's."""
+    total = sum(m for m, _ in diagnostics)
+    pooled = {key: sum(m * d[key] for m, d in diagnostics) / total for key in diagnostics[0][1]}
+    pooled["dist_min"] = min(d["dist_min"] for _, d in diagnostics)
+    return pooled

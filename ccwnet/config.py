@@ -1,0 +1,94 @@
+"""The settings of one CCW-Net run (`TrainConfig`): architecture, optimisation, alignment."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["KEEP", "TrainConfig"]
+
+KEEP = ("last", "best")
+"""The values of TrainConfig.keep."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One CCW-Net run."""
+
+    head: str = "cbm"
+    """cbm, capsule or attention."""
+    concept_dim: int = 8
+    """Width d of each concept vector."""
+    hidden: tuple[int, ...] = (64,)
+    """Hidden widths of the concept module h."""
+    capsules: int = 2
+    """Action capsules K of the capsule head."""
+    routing_iters: int = 3
+    """Dynamic-routing iterations of the capsule head."""
+    logit_scale: float = 1.0
+    """Factor from a pair's block means of s to its concept logits (cbm and attention heads):
+    see CCWNet.concept_loss."""
+    epochs: int = 20
+    """Training epochs."""
+    warmup_epochs: int = 10
+    """Epochs with lambda_align = 0 before alignment starts."""
+    batch_size: int = 256
+    """Minibatch size."""
+    learning_rate: float = 1e-3
+    """Adam step size."""
+    lambda_cls: float = 1.0
+    """Weight of the concept loss."""
+    lambda_align: float = 0.05
+    """Weight of the alignment loss after warm-up (0 = the baseline regime)."""
+    samples: int = 8
+    """Monte Carlo draws S per interventional estimate."""
+    pool_size: int = 32
+    """Donors matched once per query and pair, from which each refresh takes its S draws."""
+    caliper: float = 1.5
+    """Caliper delta on the standardised distance."""
+    tau: float = 0.25
+    """Kernel bandwidth."""
+    refresh_fraction: float = 0.1
+    """Partial replacement p per epoch: the reference model, a lagged copy whose concept vectors
+    (of every reference and query row) and decoder give every target, moves a share p of the
+    way to the current weights (Polyak averaging), so that targets stay consistent and move
+    slowly."""
+    grad_clip: float = 0.0
+    """Largest gradient norm of a step, each member's own (clipped above it); 0 = no clipping."""
+    val_rows: int = 0
+    """Validation rows the per-epoch alignment is estimated on: a random subset, the same for
+    every member whatever its seed (MSE and accuracy always use every row); 0 = all."""
+    keep: str = "last"
+    """Which epoch's weights the run ends with: `last`, the final epoch's, or `best`, those of
+    the aligning epoch with the lowest validation objective: imitation MSE + lambda_align x
+    alignment loss, the two things a wrapper must do (for a baseline, lambda_align = 0: its
+    MSE alone). The concept loss is left out: its validation value drifts up from the first
+    aligning epoch in every run while accuracy stays flat (overconfidence on rows the latent
+    cannot separate), and selecting by it picked the 11th to 17th of 20 epochs and cost
+    attention 0.08 of test alignment (default profile)."""
+    checkpoint_every: int = 5
+    """Save a checkpoint every this many epochs (and at the end)."""
+    seed: int = 0
+    """Seed of initialisation, minibatch order and Monte Carlo draws (the trainer's own
+    generators: torch's global one is never touched). Members of one seed share their
+    minibatch order, so that a seed's baseline and causal runs stay paired."""
+    device: str = "cpu"
+    """torch device of the model, the data and every tensor the trainer makes."""
+    chunk_rows: int = 8192
+    """Rows per pass of the per-epoch estimates (targets, validation); each pass holds about
+    members x chunk_rows x samples x the head's block features, so this bounds their memory."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.warmup_epochs < self.epochs:
+            raise ValueError("need 0 <= warmup_epochs < epochs (alignment must start)")
+        if self.pool_size < self.samples:
+            raise ValueError("pool_size must be at least samples")
+        if not self.grad_clip >= 0.0:
+            raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip!r}")
+        if not 0.0 < self.refresh_fraction <= 1.0:
+            raise ValueError("refresh_fraction must be in (0, 1]")
+        if self.val_rows < 0:
+            raise ValueError(f"val_rows must be >= 0, got {self.val_rows!r}")
+        if self.chunk_rows < 1:
+            raise ValueError(f"chunk_rows must be >= 1, got {self.chunk_rows!r}")
+        if self.keep not in KEEP:
+            raise ValueError(f"TrainConfig.keep must be one of {KEEP}, got {self.keep!r}")

@@ -1,0 +1,53 @@
+"""One split's tensors: the frozen latent, covariates, treatment, the expert's action, labels."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+__all__ = ["Dataset"]
+
+
+class Dataset(NamedTuple):
+    """Tensors of one split: latent z, covariates x, treatment (B, P) booleans, expert action y,
+    and which pairs are labelled (B, P) booleans (None: every pair of every row).
+
+    A pair that is unlabelled on a row (say, Climb/Dive in level flight) gives that row no
+    concept loss for the pair; a row with any pair unlabelled is neither a donor nor scored for
+    alignment, since its treatment group is not defined. It still counts for imitation.
+    """
+
+    z: torch.Tensor
+    x: torch.Tensor
+    treatment: torch.Tensor
+    y: torch.Tensor
+    labelled: torch.Tensor | None = None
+
+    @classmethod
+    def from_numpy(cls, z, x, treatment, y, device: str = "cpu", labelled=None) -> Dataset:
+        f = lambda a: torch.tensor(np.asarray(a, np.float32), device=device)  # noqa: E731
+        b = lambda a: torch.tensor(np.asarray(a, bool), device=device)  # noqa: E731
+        return cls(f(z), f(x), b(treatment), f(y), None if labelled is None else b(labelled))
+
+    def __len__(self) -> int:
+        return len(self.z)
+
+    @property
+    def pair_labelled(self) -> torch.Tensor:
+        """(B, P) booleans: the pairs labelled on each row."""
+        if self.labelled is None:
+            return torch.ones_like(self.treatment, dtype=torch.bool)
+        return self.labelled.bool()
+
+    @property
+    def complete(self) -> torch.Tensor:
+        """(B,) booleans: rows with every pair labelled (a treatment group, a donor, a target)."""
+        return self.pair_labelled.all(dim=1)
+
+    def take(self, idx: torch.Tensor) -> Dataset:
+        return Dataset(*(None if t is None else t[idx] for t in self))
+
+    def to(self, device: str | torch.device) -> Dataset:
+        return Dataset(*(None if t is None else t.to(device) for t in self))

@@ -1,0 +1,78 @@
+"""CCW-Net model files: weights with their settings, spec, history and identity, tensors and
+plain data only, so that loading one can never run code."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ccwnet.concepts import ConceptSpec
+from ccwnet.config import TrainConfig
+from ccwnet.model import CCWNet
+
+__all__ = ["load_model", "read_identity", "save_model"]
+
+
+def save_model(
+    path: Path,
+    model: CCWNet,
+    config: TrainConfig,
+    history: list[dict[str, Any]],
+    selected_epoch: int | None,
+    identity: dict[str, Any] | None = None,
+) -> None:
+    """Weights with their config, spec, history and selected epoch (None while training), and
+    `identity` (plain data saying what the model is, e.g. its run and the data it was trained
+    on), written atomically.
+
+    Everything but the tensors is plain data, so that `load_model` reads it with
+    `weights_only=True`: a model file can never run code on load.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    plain = json.loads(json.dumps({"config": asdict(config), "spec": model.spec.pairs,
+                                   "model": model.settings, "history": history,
+                                   "selected_epoch": selected_epoch,
+                                   "identity": identity or {}}, default=float))  # fmt: skip
+    torch.save({**plain, "state_dict": model.state_dict()}, tmp)
+    tmp.replace(path)
+
+
+def _load(path: Path | str, device: str = "cpu") -> dict[str, Any]:
+    """A file saved by save_model: tensors and plain data only (weights_only), or ValueError."""
+    try:
+        saved = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(f"{path}: holds objects other than tensors and plain data; refused, "
+                         f"since loading them could run code") from None  # fmt: skip
+    except Exception as err:  # a damaged file fails in torch's own way
+        raise ValueError(f"{path}: not a complete model file ({type(err).__name__})") from None
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: not a CCW-Net model saved by save_model")
+    return saved
+
+
+def read_identity(path: Path | str) -> dict[str, Any]:
+    """The identity a model file was saved with (see save_model); {} if none."""
+    identity = _load(path).get("identity", {})
+    return identity if isinstance(identity, dict) else {}
+
+
+def load_model(path: Path | str, device: str = "cpu") -> tuple[CCWNet, TrainConfig]:
+    """A CCWNet saved by save_model, in eval mode, with its TrainConfig (ValueError if the
+    file is damaged, not a model, or holds anything that loading could execute)."""
+    saved = _load(path, device)
+    try:
+        cfg = TrainConfig(**{k: tuple(v) if k == "hidden" else v for k, v in saved["config"].items()})
+        settings = {**saved["model"], "hidden": tuple(saved["model"]["hidden"])}
+        model = CCWNet(spec=ConceptSpec(pairs=saved["spec"]), **settings)
+        model.load_state_dict(saved["state_dict"])
+    except (KeyError, TypeError, RuntimeError, ValueError) as err:
+        raise ValueError(f"{path}: not a CCW-Net model saved by save_model "
+                         f"({type(err).__name__})") from None  # fmt: skip
+    return model.to(device).eval(), cfg
