@@ -153,7 +153,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"ccwnet bench ({args.profile} settings): batch {cfg.batch_size}, latent {latent}, "
           f"{M} members, one thread")  # fmt: skip
     print(f"  floor: GEMM {rate / 1e9:.1f} GFLOP/s at ({M * cfg.batch_size} x {latent}) @ "
-          f"({latent} x {hidden}); {flops / 1e6:.1f} MFLOP per member-step -> {floor * 1e3:.3f} ms")  # fmt: skip
+          f"({latent} x {hidden}); {flops / 1e6:.1f} MFLOP per member-step -> "
+          f"{floor * 1e3:.3f} ms")  # fmt: skip
     print(f"  {'head':9s} {'plain ms':>9s} {'x floor':>8s} {'causal ms':>10s} {'x floor':>8s}   "
           f"targets s/1k rows  validation s/1k rows")  # fmt: skip
     for head in HEADS:

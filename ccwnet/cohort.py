@@ -70,8 +70,9 @@ def _shared(configs: Sequence[TrainConfig]) -> TrainConfig:
         other = replace(cfg, seed=0, lambda_align=0.0)
         if other != base:
             field = next(k for k, v in asdict(base).items() if asdict(other)[k] != v)
+            mine, theirs = asdict(base)[field], asdict(other)[field]
             raise ValueError(f"members of one cohort may differ only in {_PER_MEMBER}; "
-                             f"{field} differs ({asdict(base)[field]!r} vs {asdict(other)[field]!r})")  # fmt: skip
+                             f"{field} differs ({mine!r} vs {theirs!r})")  # fmt: skip
     return configs[0]
 
 
@@ -221,7 +222,8 @@ class Cohort:
         n_val = len(self.val)
         if 0 < cfg.val_rows < n_val:
             gen = _generator(cfg.device, _VAL_SUBSET_SEED)
-            self.val_subset = torch.randperm(n_val, generator=gen, device=cfg.device)[: cfg.val_rows].sort().values
+            pick = torch.randperm(n_val, generator=gen, device=cfg.device)[: cfg.val_rows]
+            self.val_subset = pick.sort().values
         else:
             self.val_subset = torch.arange(n_val, device=cfg.device)
 

@@ -2,6 +2,7 @@
 member of a cohort trains as it would alone."""
 
 import math
+import typing
 from dataclasses import replace
 
 import pandas as pd
@@ -283,7 +284,7 @@ def test_validation_alignment_on_a_subset_and_fit_metrics_on_every_row():
 class _HandSetObjective(Cohort):
     """A cohort whose validation objective is set by hand, epoch by epoch, member by member."""
 
-    objectives: dict[int, list[float]] = {}
+    objectives: typing.ClassVar[dict[int, list[float]]] = {}
 
     def _validate(self, fold_features):
         rows = super()._validate(fold_features)
