@@ -17,6 +17,12 @@ VENV = Path(sys.prefix)
 _SKIP = {".git", ".venv", "__pycache__", ".pytest_cache", ".ruff_cache"}
 
 
+def wall_clock_aside(frame):
+    """A table without its wall-clock columns (`seconds`, `seconds_<part>`): what two runs of
+    the same work may differ in."""
+    return frame.drop(columns=[c for c in frame.columns if c == "seconds" or c.startswith("seconds_")])
+
+
 def copy_project(dest: Path) -> Path:
     """The project's sources (no venv, no artifacts) copied to dest, file times kept."""
 

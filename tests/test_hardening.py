@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import VENV, copy_project, make, rerecord
+from conftest import VENV, copy_project, make, rerecord, wall_clock_aside
 
 from pipeline.backbone import Backbone
 from pipeline.config import get_profile
@@ -127,8 +127,7 @@ def test_the_command_a_corrupt_input_names_repairs_it(project, tmp_path, file, r
     assert f"pipeline.stages {maker} " in repaired.stdout
     clean = project / "data" / "smoke" / file
     if file.endswith(".parquet"):  # as the clean run's, wall-clock seconds aside
-        mine, theirs = (pd.read_parquet(p).drop(columns="seconds", errors="ignore")
-                        for p in (data / file, clean))  # fmt: skip
+        mine, theirs = (wall_clock_aside(pd.read_parquet(p)) for p in (data / file, clean))
         pd.testing.assert_frame_equal(mine, theirs, check_exact=True)
     else:  # a zip holds its write times: compare the policy it holds
         mine, theirs = (Backbone.load(p, SMOKE.expert) for p in (data / file, clean))
@@ -339,8 +338,7 @@ def _tables(data: Path) -> dict[str, pd.DataFrame]:
         rel = str(path.relative_to(data))
         if rel.startswith("timings"):
             continue
-        df = pd.read_parquet(path)
-        out[rel] = df.drop(columns=[c for c in df.columns if c == "seconds"])
+        out[rel] = wall_clock_aside(pd.read_parquet(path))
     return out
 
 
