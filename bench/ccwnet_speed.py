@@ -103,7 +103,6 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
     rows = {"gather": lambda: (data.z[idx], data.treatment[idx], data.y[idx])}
     stack = cohort.stack
     z, t, y = rows["gather"]()
-    members = torch.arange(M)
 
     def forward():
         s = stack.preactivations(z)
@@ -113,7 +112,7 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
 
     def with_effects():
         s, _, y_hat, loss = forward()
-        return loss + cohort._align_loss(stack, s, y_hat, idx, t, members)
+        return loss + cohort._align_loss(stack, s, y_hat, idx, t)
 
     def backward():
         cohort.optimizer.zero_grad()

@@ -247,19 +247,15 @@ class Cohort:
 
     def _fold_features(self) -> list[torch.Tensor]:
         """The reference models' block features of each fold's rows: fold 0 (the validation
-        references) for every member, fold 1 for the causal members alone (zero rows for the
-        others), whose targets are its queries and fold 0's donors."""
+        references) for every member, fold 1 for the causal members alone (only their targets
+        read it), in `causal` order."""
         assert self.lagged is not None and self.donors is not None
         f0, f1 = self.donors.folds
-        causal = self.causal
         first = self._features(self.lagged, self.train.z, f0)
-        if len(causal) == len(self):
-            return [first, self._features(self.lagged, self.train.z, f1)]
-        second = first.new_zeros(len(self), len(f1), *first.shape[2:])
-        if causal:
-            index = torch.as_tensor(causal, device=first.device)
-            second[index] = self._features(self.lagged.select(index), self.train.z, f1)
-        return [first, second]
+        if not self.causal:
+            return [first, first.new_zeros(0, len(f1), *first.shape[2:])]
+        index = torch.as_tensor(self.causal, device=first.device)
+        return [first, self._features(self.lagged.select(index), self.train.z, f1)]
 
     def _compute_targets(self, fold_features: list[torch.Tensor]) -> torch.Tensor:
         """IE of every training row for the causal members, each fold's rows matched against
@@ -271,8 +267,9 @@ class Cohort:
         ie = self.train.z.new_zeros(len(causal), len(self.train), J, A)
         draws = [self.draws[m] for m in causal]
         step = self._hybrid_chunk(len(causal), fold_features[0])
+        per_fold = [fold_features[0][causal], fold_features[1]]  # both folds, causal members
         for k, rows in enumerate(self.donors.folds):
-            feats, other, pool = fold_features[k][causal], fold_features[1 - k][causal], self.donors.train[k]
+            feats, other, pool = per_fold[k], per_fold[1 - k], self.donors.train[k]
             for i in range(0, len(rows), step):
                 sl = slice(i, i + step)
                 ie[:, rows[sl]] = indirect_from_features(
@@ -373,7 +370,7 @@ class Cohort:
                 part = imit + cfg.lambda_cls * stack.concept_loss(s, c, t, labelled)
                 where = torch.arange(M, device=cfg.device) if members is None else members
                 if is_causal:
-                    align = self._align_loss(stack, s, y_hat, rows, t, where)
+                    align = self._align_loss(stack, s, y_hat, rows, t)
                     part = part + lam[where] * align
                     align_sum.index_add_(0, where, align.detach() * rows.shape[1])
                 loss = loss.index_add(0, where, part)
@@ -390,11 +387,10 @@ class Cohort:
         return mse_sum / n, align
 
     def _align_loss(self, stack: Stack, s: torch.Tensor, y: torch.Tensor, rows: torch.Tensor,
-                    t: torch.Tensor, members: torch.Tensor) -> torch.Tensor:  # fmt: skip
+                    t: torch.Tensor) -> torch.Tensor:  # fmt: skip
         """(C,) per causal member: mean over its batch of sum_j m_j (1 - cos(Da_j, IE_j))."""
-        assert self.targets is not None
-        target_row = torch.as_tensor([self.causal.index(int(m)) for m in members], device=s.device)
-        ie = self.targets[target_row[:, None], rows]  # (C, B, J, A)
+        assert self.targets is not None  # its rows are the causal members, in member order
+        ie = self.targets[torch.arange(len(rows), device=s.device)[:, None], rows]  # (C, B, J, A)
         complete = self.train.complete[rows]
         C, B = rows.shape
         mask = self.spec.active_mask(t.reshape(C * B, -1)).view(C, B, -1) & complete[..., None]
@@ -446,7 +442,7 @@ class Cohort:
         for i in range(0, len(subset), step):
             rows = subset[i : i + step]
             effects = frozen.local_effects(s[:, rows], create_graph=False)
-            queries = self._features(lagged, val.z[rows])
+            queries = self._features(lagged, val.z, rows)
             eff = effects_from_features(spec, lagged.combine, donor_features, val.treatment[rows],
                                         queries, pool.take(slice(i, i + step)), cfg.samples,
                                         self.draws)  # fmt: skip

@@ -79,7 +79,6 @@ def _train_head(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
         warm.save(m, folder / f"epoch{warm_epochs:03d}.pt")
     cohort = warm.fork([cfg for _, cfg in runs], [seeds.index(cfg.seed) for _, cfg in runs],
                        [staged / key.name / "checkpoints" for key, _ in runs])  # fmt: skip
-    cohort.progress = warm.progress
     cohort.fit()
     seconds = time.perf_counter() - start
     schema = history_schema()
