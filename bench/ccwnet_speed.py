@@ -7,8 +7,10 @@ least time the step could take. Each head's cohort step (`ccwnet.Cohort`, 10 mem
 plain (imitation + concept loss, the warm-up's and a baseline's step) and causal (every member
 with the local effects and the alignment loss), and reported as a multiple of that floor. Then
 the same step split into its parts (forward, local effects, backward, optimizer, minibatch
-gather), and the per-epoch estimates per 1,000 training rows: the alignment targets (IE_j through
-each causal member's reference model, S = 32) and the validation estimate. One thread throughout.
+gather), the causal step with the effects as reverse-mode products (the formulation before
+forward mode) over the step as it is, and the per-epoch estimates per 1,000 training rows: the
+alignment targets (IE_j through each causal member's reference model, S = 32) and the
+validation estimate. One thread throughout.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import torch
 from ccwnet import HEADS, Cohort, ConceptSpec, Dataset, TrainConfig
 from ccwnet.donors import Donors
 from ccwnet.mediation import DonorPool
+from ccwnet.model import EPS, Stack
 from pipeline.config import get_profile
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
@@ -111,8 +114,11 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
         return s, c, y_hat, (y_hat - y).square().mean((1, 2)) + stack.concept_loss(s, c, t)
 
     def with_effects():
-        s, _, y_hat, loss = forward()
-        return loss + cohort._align_loss(stack, s, y_hat, idx, t)
+        s = stack.preactivations(z)
+        c = stack.normalize(s)
+        y_hat, effects = stack.decode_with_effects(s, c)
+        loss = (y_hat - y).square().mean((1, 2)) + stack.concept_loss(s, c, t)
+        return loss + cohort._align_loss(effects, idx, t)
 
     def backward():
         cohort.optimizer.zero_grad()
@@ -124,6 +130,31 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
     out["backward"] = _timed(backward, repeats) - out["forward"] - out["local effects + alignment loss"]
     out["optimizer"] = _timed(cohort.optimizer.step, repeats)
     return out
+
+
+def reverse_mode_effects(stack: Stack, s: torch.Tensor, c: torch.Tensor | None = None):
+    """The action and local effects as A vector-Jacobian products through autograd with
+    create_graph (so that training takes a double backward): the formulation before forward
+    mode, kept here as the baseline of the same step."""
+    c = stack.normalize(s) if c is None else c
+    y = stack.decode(c)
+    u = s / (s.norm(dim=-1, keepdim=True) + EPS)
+    grads = [torch.autograd.grad(y[..., a].sum(), s, create_graph=True)[0] for a in range(y.shape[-1])]
+    return y, torch.stack([(g * u).sum(-1) for g in grads], dim=-1)
+
+
+def forward_mode_gain(cohort: Cohort, repeats: int) -> float:
+    """Causal step time with reverse-mode effects over that with forward mode, interleaved."""
+    forward_mode = Stack.decode_with_effects
+    times: dict[bool, list[float]] = {True: [], False: []}
+    try:
+        for _ in range(repeats):
+            for reverse in (True, False):
+                Stack.decode_with_effects = reverse_mode_effects if reverse else forward_mode
+                times[reverse].append(_timed(lambda: cohort._epoch(True), 1, warmup=0))
+    finally:
+        Stack.decode_with_effects = forward_mode
+    return min(times[True]) / min(times[False])
 
 
 def estimate_seconds(cohort: Cohort) -> tuple[float, float]:
@@ -163,6 +194,10 @@ def main(argv: list[str] | None = None) -> None:
         targets, validation = estimate_seconds(causal_cohort)
         print(f"  {head:9s} {plain * 1e3:9.3f} {plain / floor:8.1f} {causal * 1e3:10.3f} "
               f"{causal / floor:8.1f}   {targets:17.3f}  {validation:20.3f}")  # fmt: skip
+    print("  causal step with reverse-mode effects (double backward) / with forward mode, same run:")
+    for head in HEADS:
+        gain = forward_mode_gain(cohort_for(head, M, True, args.rows, cfg, latent), args.repeats + 1)
+        print(f"  {head:9s} x{gain:.2f}")
     print("  causal step by part, ms per member-step:")
     for head in HEADS:
         parts = step_parts(cohort_for(head, M, True, args.rows, cfg, latent), 20)

@@ -241,7 +241,7 @@ class Cohort:
         parts = []
         with torch.no_grad():
             for i in range(0, n, step):
-                chunk = z[i : i + step] if rows is None else z[rows[i : i + step]]
+                chunk = z[i : i + step] if rows is None else _gather(z, rows[i : i + step])
                 parts.append(stack.features(stack.normalize(stack.preactivations(chunk))))
         return torch.cat(parts, dim=1)
 
@@ -355,22 +355,25 @@ class Cohort:
         params = list(self.params.values())
         for i in range(0, n, cfg.batch_size):
             idx = order[:, i : i + cfg.batch_size]
-            s_all = self.stack.preactivations(data.z[idx])
+            s_all = self.stack.preactivations(_gather(data.z, idx))
             loss = s_all.new_zeros(M)
             imitation = s_all.new_zeros(M)
             for members, is_causal in groups:
                 stack = self.stack if members is None else self.stack.select(members)
                 s = s_all if members is None else s_all[members]
                 rows = idx if members is None else idx[members]
-                t, y = data.treatment[rows], data.y[rows]
-                labelled = None if data.labelled is None else data.labelled[rows]
+                t, y = _gather(data.treatment, rows), _gather(data.y, rows)
+                labelled = None if data.labelled is None else _gather(data.labelled, rows)
                 c = stack.normalize(s)
-                y_hat = stack.decode(c)
+                if is_causal:
+                    y_hat, effects = stack.decode_with_effects(s, c)
+                else:
+                    y_hat = stack.decode(c)
                 imit = (y_hat - y).square().mean(dim=(1, 2))
                 part = imit + cfg.lambda_cls * stack.concept_loss(s, c, t, labelled)
                 where = torch.arange(M, device=cfg.device) if members is None else members
                 if is_causal:
-                    align = self._align_loss(stack, s, y_hat, rows, t)
+                    align = self._align_loss(effects, rows, t)
                     part = part + lam[where] * align
                     align_sum.index_add_(0, where, align.detach() * rows.shape[1])
                 loss = loss.index_add(0, where, part)
@@ -386,16 +389,17 @@ class Cohort:
             align[causal] = align_sum[causal] / n
         return mse_sum / n, align
 
-    def _align_loss(self, stack: Stack, s: torch.Tensor, y: torch.Tensor, rows: torch.Tensor,
-                    t: torch.Tensor) -> torch.Tensor:  # fmt: skip
-        """(C,) per causal member: mean over its batch of sum_j m_j (1 - cos(Da_j, IE_j))."""
+    def _align_loss(self, effects: torch.Tensor, rows: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(C,) per causal member: mean over its batch of sum_j m_j (1 - cos(Da_j, IE_j)), from
+        the causal members' local effects (C, B, J, A) of their rows (C, B)."""
         assert self.targets is not None  # its rows are the causal members, in member order
-        ie = self.targets[torch.arange(len(rows), device=s.device)[:, None], rows]  # (C, B, J, A)
-        complete = self.train.complete[rows]
-        C, B = rows.shape
+        C, N = self.targets.shape[:2]
+        offsets = torch.arange(C, device=rows.device)[:, None] * N
+        ie = _gather(self.targets.view(C * N, *self.targets.shape[2:]), rows + offsets)  # (C, B, J, A)
+        complete = _gather(self.train.complete, rows)
+        B = rows.shape[1]
         mask = self.spec.active_mask(t.reshape(C * B, -1)).view(C, B, -1) & complete[..., None]
-        effects = stack.local_effects(s, y)
-        return (mask.to(s.dtype) * (1.0 - cosine(effects, ie))).sum(-1).mean(-1)
+        return (mask.to(effects.dtype) * (1.0 - cosine(effects, ie))).sum(-1).mean(-1)
 
     # ----------------------------------------------------------- validation
     def _validate(self, fold_features: list[torch.Tensor] | None) -> list[dict[str, Any]]:
@@ -431,7 +435,6 @@ class Cohort:
         assert self.lagged is not None and self.donors is not None and self.val_subset is not None
         cfg, spec, val, M = self.cfg, self.spec, self.val, len(self)
         subset, lagged = self.val_subset, self.lagged
-        frozen = Stack(spec, self.settings, {k: v.detach() for k, v in self.params.items()})
         pool = self.donors.val.take(subset)
         step = self._hybrid_chunk(M, donor_features)
         J = spec.num_concepts
@@ -441,7 +444,8 @@ class Cohort:
         phi_sum = torch.zeros(M, dtype=torch.float64, device=cfg.device)
         for i in range(0, len(subset), step):
             rows = subset[i : i + step]
-            effects = frozen.local_effects(s[:, rows], create_graph=False)
+            with torch.no_grad():
+                effects = self.stack.local_effects(s[:, rows])
             queries = self._features(lagged, val.z, rows)
             eff = effects_from_features(spec, lagged.combine, donor_features, val.treatment[rows],
                                         queries, pool.take(slice(i, i + step)), cfg.samples,
@@ -492,6 +496,12 @@ class _Clock:
 _PARTS = ("references", "targets", "steps", "validation")
 """An epoch's timed parts: Polyak refresh and the reference models' features, the causal
 members' targets, the training steps, the validation."""
+
+
+def _gather(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """table[idx] for an index of any shape, as one index_select of whole rows (~5x faster
+    than advanced indexing for a (members, batch) index into the latent, measured)."""
+    return table.index_select(0, idx.reshape(-1)).view(*idx.shape, *table.shape[1:])
 
 
 def _groups(M: int, causal: list[int], device: str) -> list[tuple[torch.Tensor | None, bool]]:

@@ -17,9 +17,11 @@ features, computed once per row, instead of running the whole head again (ccwnet
 The arithmetic lives in `Stack`: M members of one architecture, every weight with a leading
 member axis, run as batched matrix products. A `CCWNet` is a stack of one; `ccwnet.Cohort`
 trains a stack of many. `local_effects(s)` is the directional derivative of g o psi along
-u_j = s_j / (|s_j| + eps) per concept block, (.., B, J, A), computed as A vector-Jacobian
-products with create_graph (A = 2 < J), so that it trains through. Nothing couples samples in a
-batch or members in a stack, which that formulation needs.
+u_j = s_j / (|s_j| + eps) per concept block, (.., B, J, A): J Jacobian-vector products written
+out (forward mode) beside the head's own pass, tangent j living in block j alone, so that
+training differentiates them with one ordinary backward pass. Double backward through A
+vector-Jacobian products gave the same numbers at 2-4x the cost of a causal step (measured,
+docs/results.md).
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ EPS = 1e-8
 
 Weights = dict[str, torch.Tensor]
 """Parameter name (a CCWNet's state-dict key) -> the members' values, stacked on axis 0."""
+Tangent = torch.Tensor | None
+"""A tensor that may be absent (no tangents asked for, or not at hand)."""
 
 
 class Forward(NamedTuple):
@@ -70,6 +74,21 @@ def squash(s: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Capsule squash |s|^2/(1+|s|^2) s/|s|, finite (and 0) at s = 0."""
     sq = (s * s).sum(dim, keepdim=True)
     return s * (sq / (1.0 + sq)) / torch.sqrt(sq + EPS)
+
+
+def squash_jvp(s: torch.Tensor, ds: torch.Tensor, dim: int = -1) -> tuple[torch.Tensor, torch.Tensor]:
+    """squash(s) and its derivative along ds (which may carry extra leading axes; dim < 0).
+
+    squash(s) = g(q) s with q = |s|^2 and g(q) = q / ((1 + q) sqrt(q + eps)), so the tangent is
+    g ds + s g'(q) 2 (s . ds), where g'(q) = (q + eps - q (1 + q) / 2) / ((1 + q)^2 (q + eps)^1.5)."""
+    if dim >= 0:
+        raise ValueError("squash_jvp needs a negative dim (ds may have more leading axes than s)")
+    q = (s * s).sum(dim, keepdim=True)
+    root = torch.sqrt(q + EPS)
+    g = q / ((1.0 + q) * root)
+    slope = (q + EPS - 0.5 * q * (1.0 + q)) / ((1.0 + q).square() * root * (q + EPS))
+    dq = 2.0 * (s * ds).sum(dim, keepdim=True)
+    return s * (q / (1.0 + q)) / root, g * ds + s * (slope * dq)  # the first as squash rounds it
 
 
 class Stack:
@@ -136,46 +155,80 @@ class Stack:
         return torch.einsum("mbjd,mfd->mbjf", c, scored)
 
     def combine(self, f: torch.Tensor) -> torch.Tensor:
-        """The head's mixing of the blocks' features: (M, B, J, F) -> the action (M, B, A).
+        """The head's mixing of the blocks' features: (M, B, J, F) -> the action (M, B, A)."""
+        return self._combine(f)[0]
+
+    def _combine(self, f: torch.Tensor, df: torch.Tensor | None = None) -> tuple[torch.Tensor, Tangent]:
+        """combine(f), and with tangents df (M, B, J, F) the derivatives along each block's own
+        tangent (tangent j moves block j alone), (M, B, J, A).
 
         The features are laid out rows-last, (J, F, M, B), for the mixing: every reduction
         then runs over an outer axis, vectorised along the rows, where over the tiny inner
         axes (J = 4, K = 2, A = 2) torch's kernels ran ~10x slower (measured)."""
         w, A = self.w, self.action_dim
         x = f.permute(2, 3, 0, 1).contiguous()
+        dx = None if df is None else df.permute(2, 3, 0, 1).contiguous()
         if self.head_kind == "cbm":
-            y = torch.tanh(x.sum(dim=0) + w["b"].T.unsqueeze(-1))
+            y = torch.tanh(x.sum(dim=0) + w["b"].T.unsqueeze(-1))  # (A, M, B)
+            dpre = dx  # tangent t moves block t's term of the sum alone: (T, A, M, B)
         elif self.head_kind == "capsule":
             J, _, M, B = x.shape
-            y = torch.tanh(self._route(x.view(J, -1, self.concept_dim, M, B)))
+            shape = (J, -1, self.concept_dim, M, B)
+            pre, dpre = self._route(x.view(shape), None if dx is None else dx.view(shape))
+            y = torch.tanh(pre)
         else:
             scores, values = x[:, :A], x[:, A:]
             scores = scores - scores.max(dim=0, keepdim=True).values.detach()
             weights = scores.exp()
             alpha = weights / weights.sum(dim=0, keepdim=True)  # softmax over concepts j
-            y = torch.tanh((alpha * values).sum(dim=0) + w["b"].T.unsqueeze(-1))
-        return y.permute(1, 2, 0)
+            context = (alpha * values).sum(dim=0)
+            y = torch.tanh(context + w["b"].T.unsqueeze(-1))
+            # d context along block t: alpha_t (d score_t (value_t - context) + d value_t)
+            dpre = None if dx is None else alpha * (dx[:, :A] * (values - context) + dx[:, A:])
+        effects = None if dpre is None else ((1.0 - y * y) * dpre).permute(2, 3, 0, 1)
+        return y.permute(1, 2, 0), effects
 
-    def _route(self, votes: torch.Tensor) -> torch.Tensor:
-        """Dynamic routing of votes (J, K, d, M, B) to K action capsules, read out (A, M, B)."""
+    def _route(self, votes: torch.Tensor, dvotes: Tangent = None) -> tuple[torch.Tensor, Tangent]:
+        """Dynamic routing of votes (J, K, d, M, B) to K action capsules, read out before the
+        tanh (A, M, B); with dvotes, the readout's derivative along each block's votes alone,
+        (T = J, A, M, B): the forward-mode derivative of every line below."""
         iters = self.settings["routing_iters"]
-        K = votes.shape[1]
-        logits = None  # (J, K, M, B); zero at first: every coupling 1/K
+        J, K = votes.shape[:2]
+        tangents = dvotes is not None
+        logits = dlogits = ds = None  # logits (J, K, M, B); zero at first: every coupling 1/K
         for i in range(iters):
             if logits is None:
-                s = votes.sum(dim=0) / K
+                s = votes.sum(dim=0) / K  # (K, d, M, B)
+                if tangents:
+                    ds = dvotes / K  # (T, K, d, M, B): tangent t is block t's votes
             else:  # each concept splits its vote over the capsules k: a softmax over axis 1
                 e = (logits - logits.max(dim=1, keepdim=True).values).exp()
                 coupling = e / e.sum(dim=1, keepdim=True)
                 s = (coupling.unsqueeze(2) * votes).sum(dim=0)
-            v = squash(s, dim=1)  # (K, d, M, B)
+                if tangents:
+                    dcoupling = coupling * (dlogits - (coupling * dlogits).sum(dim=2, keepdim=True))
+                    ds = (dcoupling.unsqueeze(3) * votes).sum(dim=1) + coupling.unsqueeze(2) * dvotes
+            if tangents:
+                v, dv = squash_jvp(s, ds, dim=-3)  # v (K, d, M, B), dv (T, K, d, M, B)
+            else:
+                v = squash(s, dim=1)
             if i + 1 < iters:
                 agreement = (votes * v.unsqueeze(0)).sum(dim=2)
                 logits = agreement if logits is None else logits + agreement
+                if tangents:  # u_jk . dv_k for every j, and du_tk . v_k for the tangent's own block
+                    own = (dvotes * v.unsqueeze(0)).sum(dim=2)  # (T, K, M, B)
+                    eye = torch.eye(J, dtype=votes.dtype, device=votes.device).view(J, J, 1, 1, 1)
+                    dagreement = (votes.unsqueeze(0) * dv.unsqueeze(1)).sum(dim=3) + eye * own.unsqueeze(1)
+                    dlogits = dagreement if dlogits is None else dlogits + dagreement
         M, B = v.shape[2:]
-        flat = v.permute(2, 3, 0, 1).reshape(M, B, -1)  # (M, B, K d)
-        y = torch.bmm(flat, self.w["P"].reshape(M, -1, self.action_dim)) / K
-        return y.permute(2, 0, 1)
+        P = self.w["P"].reshape(M, -1, self.action_dim)
+        pre = torch.bmm(v.permute(2, 3, 0, 1).reshape(M, B, -1), P) / K  # (M, B, A)
+        dpre = None
+        if tangents:
+            T = dv.shape[0]
+            flat = dv.permute(3, 0, 4, 1, 2).reshape(M, T * B, -1)  # (M, T B, K d)
+            dpre = (torch.bmm(flat, P) / K).view(M, T, B, -1).permute(1, 3, 0, 2)
+        return pre.permute(2, 0, 1), dpre
 
     def decode(self, c: torch.Tensor) -> torch.Tensor:
         """The head g alone: concept vectors (M, B, J, d) -> action (M, B, A)."""
@@ -189,23 +242,27 @@ class Stack:
     __call__ = forward
 
     # ----------------------------------------------------------- attribution
-    def local_effects(self, s: torch.Tensor, y: torch.Tensor | None = None,
-                      create_graph: bool = True) -> torch.Tensor:  # fmt: skip
-        """Delta a_j = J_{s_j}(g o psi)(s) u_j, (M, B, J, A); differentiable in the weights
-        (create_graph). Pass the y = decode(normalize(s)) of a forward pass (with its graph) to
-        reuse it rather than run the head again."""
-        with torch.enable_grad():
-            if y is None or not s.requires_grad:
-                if not s.requires_grad:
-                    s = s.detach().requires_grad_(True)
-                y = self.decode(self.normalize(s))
-            u = s / (s.norm(dim=-1, keepdim=True) + EPS)
-            effects = []
-            for a in range(self.action_dim):
-                (grad,) = torch.autograd.grad(y[..., a].sum(), s, create_graph=create_graph,
-                                              retain_graph=True)  # fmt: skip
-                effects.append((grad * u).sum(-1))
-        return torch.stack(effects, dim=-1)
+    def _normalize_along_direction(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """psi's derivative at s along each block's own direction u_j = s_j / (|s_j| + eps)."""
+        u = s / (s.norm(dim=-1, keepdim=True) + EPS)
+        if self.head_kind == "cbm":  # softmax
+            return c * (u - (c * u).sum(dim=-1, keepdim=True))
+        if self.head_kind == "capsule":
+            return squash_jvp(s, u)[1]
+        return (1.0 - c * c) * u  # tanh
+
+    def decode_with_effects(self, s: torch.Tensor, c: Tangent = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The action (M, B, A) and the local effects (M, B, J, A) of pre-activations s in one
+        pass (c = normalize(s) if already at hand); both differentiable in the weights and s."""
+        c = self.normalize(s) if c is None else c
+        # The features are linear in each block's concept vector, so a block's feature tangent
+        # is its features of psi's tangent.
+        return self._combine(self.features(c), self.features(self._normalize_along_direction(s, c)))
+
+    def local_effects(self, s: torch.Tensor) -> torch.Tensor:
+        """Delta a_j = J_{s_j}(g o psi)(s) u_j, (M, B, J, A); differentiable in the weights and
+        s while grad mode is on."""
+        return self.decode_with_effects(s)[1]
 
     # ------------------------------------------------------------- concepts
     def concept_scores(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
@@ -345,21 +402,12 @@ class CCWNet(nn.Module):
     def forward(self, z: torch.Tensor) -> Forward:
         s = self.preactivations(z)
         c = self.normalize(s)
-        return Forward(s, c, self.decode(c))  # y's graph starts at s: local_effects(s, y) can reuse it
+        return Forward(s, c, self.decode(c))
 
     # ----------------------------------------------------------- attribution
-    def local_effects(self, s: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
-        """Delta a_j = J_{s_j}(g o psi)(s) u_j, (B, J, A); differentiable in the parameters.
-
-        Pass the y = decode(normalize(s)) of a forward pass (with its graph) to reuse it
-        rather than run the head again.
-        """
-        with torch.enable_grad():
-            if y is None or not s.requires_grad:
-                if not s.requires_grad:
-                    s = s.detach().requires_grad_(True)
-                y = self.decode(self.normalize(s))
-            return self.stack().local_effects(s, y)
+    def local_effects(self, s: torch.Tensor) -> torch.Tensor:
+        """Delta a_j = J_{s_j}(g o psi)(s) u_j, (B, J, A); differentiable in the parameters."""
+        return self.stack().local_effects(s.unsqueeze(0))[0]
 
     # ------------------------------------------------------------- concepts
     def concept_scores(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:

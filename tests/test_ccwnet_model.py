@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ccwnet import HEADS, CCWNet, ConceptSpec
-from ccwnet.model import squash
+from ccwnet.model import squash, squash_jvp
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -95,12 +95,65 @@ def test_concept_loss_and_scores(head):
     assert ((net.concept_scores(s, c) > 0) == treatment).all()  # it can fit the labels
 
 
+def _reverse_mode_effects(net, s):
+    """Delta a_j by vector-Jacobian products of each action through autograd, block by block."""
+    s = s.detach().requires_grad_(True)
+    y = net.decode(net.normalize(s))
+    u = s / (s.norm(dim=-1, keepdim=True) + 1e-8)
+    grads = [torch.autograd.grad(y[:, a].sum(), s, retain_graph=True)[0] for a in range(y.shape[1])]
+    return torch.stack([(g * u).sum(-1) for g in grads], dim=-1)
+
+
 @pytest.mark.parametrize("head", HEADS)
-def test_local_effects_reuse_the_forward_pass(head):
+def test_forward_mode_effects_equal_reverse_mode_and_come_with_the_action(head):
     net = _net(head)
-    z = torch.randn(4, 6, dtype=torch.float64)
+    z = torch.randn(9, 6, dtype=torch.float64)
     out = net(z)
-    torch.testing.assert_close(net.local_effects(out.s, out.y), net.local_effects(out.s))
+    y, effects = net.stack().decode_with_effects(out.s.unsqueeze(0))
+    torch.testing.assert_close(y[0], out.y, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(effects[0], _reverse_mode_effects(net, out.s), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(net.local_effects(out.s), effects[0], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_alignment_gradient_of_forward_mode_equals_double_backward(head):
+    """The weights' gradient through the effects: one backward pass here, two with autograd's
+    vector-Jacobian products (create_graph); the same numbers."""
+    net = _net(head)
+    z = torch.randn(6, 6, dtype=torch.float64)
+    target = torch.randn(6, 4, 2, dtype=torch.float64)
+    params = list(net.parameters())
+
+    def grads(effects_of):
+        s = net(z).s
+        loss = (effects_of(s) * target).sum()
+        return torch.autograd.grad(loss, params, allow_unused=True)
+
+    def double_backward(s):
+        y = net.decode(net.normalize(s))
+        u = s / (s.norm(dim=-1, keepdim=True) + 1e-8)
+        gs = [torch.autograd.grad(y[:, a].sum(), s, create_graph=True)[0] for a in range(2)]
+        return torch.stack([(g * u).sum(-1) for g in gs], dim=-1)
+
+    for got, want in zip(grads(net.local_effects), grads(double_backward), strict=True):
+        if want is None:
+            assert got is None or not got.any()
+        else:
+            torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_squash_jvp_matches_central_differences():
+    g = torch.Generator().manual_seed(0)
+    s = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    s[0] = 0.0  # the origin: g'(0) is finite thanks to eps
+    ds = torch.randn(2, 5, 3, generator=g, dtype=torch.float64)  # two tangents at once
+    v, dv = squash_jvp(s, ds)
+    torch.testing.assert_close(v, squash(s), rtol=0, atol=0)
+    h = 1e-6
+    fd = (squash(s + h * ds) - squash(s - h * ds)) / (2 * h)
+    torch.testing.assert_close(dv[:, 1:], fd[:, 1:], rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError):
+        squash_jvp(s, ds, dim=1)
 
 
 @pytest.mark.parametrize("head", HEADS)
@@ -119,13 +172,13 @@ def test_a_stack_of_members_computes_what_each_member_computes_alone(head):
     labelled = torch.rand(3, 7, 2, generator=g) < 0.7
     for z in (own, shared):
         out = stack(z)
-        effects = stack.local_effects(out.s, out.y)
+        effects = stack.local_effects(out.s)
         loss = stack.concept_loss(out.s, out.c, t, labelled)
         for m, net in enumerate(nets):
             mine = net(z[m] if z.dim() == 3 else z)
             for got, want in zip(out, mine, strict=True):
                 torch.testing.assert_close(got[m], want, rtol=1e-12, atol=1e-12)
-            torch.testing.assert_close(effects[m], net.local_effects(mine.s, mine.y))
+            torch.testing.assert_close(effects[m], net.local_effects(mine.s))
             torch.testing.assert_close(loss[m], net.concept_loss(mine.s, mine.c, t[m], labelled[m]))
 
 
@@ -164,3 +217,4 @@ def test_the_logit_scale_multiplies_the_block_means_of_the_concept_logits(head):
     assert model.settings["logit_scale"] == 7.0
     with pytest.raises(ValueError, match="logit_scale"):
         CCWNet(6, SPEC, head, logit_scale=0.0)
+
