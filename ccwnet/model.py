@@ -34,6 +34,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ccwnet.concepts import ConceptSpec
+from ccwnet.routing import route_rows
 
 __all__ = ["HEADS", "CCWNet", "Forward", "Stack", "squash"]
 
@@ -160,12 +161,18 @@ class Stack:
 
     def _combine(self, f: torch.Tensor, df: torch.Tensor | None = None) -> tuple[torch.Tensor, Tangent]:
         """combine(f), and with tangents df (M, B, J, F) the derivatives along each block's own
-        tangent (tangent j moves block j alone), (M, B, J, A).
+        tangent (tangent j moves block j alone), (M, B, J, A). The capsule head's rows that need
+        no gradient go to its compiled routing (ccwnet.routing).
 
         The features are laid out rows-last, (J, F, M, B), for the mixing: every reduction
         then runs over an outer axis, vectorised along the rows, where over the tiny inner
         axes (J = 4, K = 2, A = 2) torch's kernels ran ~10x slower (measured)."""
         w, A = self.w, self.action_dim
+        compiled = f.device.type == "cpu" and not torch.is_grad_enabled()
+        if self.head_kind == "capsule" and df is None and compiled:
+            M, R, J, _ = f.shape
+            votes = f.reshape(M, R, J, self.settings["capsules"], self.concept_dim)
+            return route_rows(votes, w["P"], self.settings["routing_iters"]), None
         x = f.permute(2, 3, 0, 1).contiguous()
         dx = None if df is None else df.permute(2, 3, 0, 1).contiguous()
         if self.head_kind == "cbm":

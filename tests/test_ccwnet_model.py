@@ -218,3 +218,21 @@ def test_the_logit_scale_multiplies_the_block_means_of_the_concept_logits(head):
     with pytest.raises(ValueError, match="logit_scale"):
         CCWNet(6, SPEC, head, logit_scale=0.0)
 
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("rows", [1, 300])  # within one tile of the compiled path, and over two
+def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows):
+    net = CCWNet(6, SPEC, "capsule", concept_dim=4, hidden=(8,), capsules=3,
+                 generator=torch.Generator().manual_seed(3)).to(dtype)  # fmt: skip
+    stack = net.stack()
+    g = torch.Generator().manual_seed(4)
+    c = net.normalize(3.0 * torch.randn(1, rows, 4, 4, dtype=dtype, generator=g))
+    f = stack.features(c)
+    with torch.enable_grad():
+        want = stack.combine(f).detach()  # the torch path: its weights require grad
+    with torch.no_grad():
+        got = stack.combine(f)
+    assert got.dtype == dtype and got.shape == (1, rows, 2)
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    torch.testing.assert_close(got, want, rtol=tol, atol=tol)

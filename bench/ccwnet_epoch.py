@@ -1,0 +1,102 @@
+"""Where one epoch's time goes, per head, at a profile's own settings and on its own data.
+
+Reads a data folder's rollouts and labels (`make labels PROFILE=...` first), builds each head's
+cohort as stage `ccwnet` does (the seeds' warm-up members, then every seed's baseline and causal
+member forked from them) and times, one thread, one epoch of each part: a warm-up epoch, then
+an aligning epoch's references (the reference models' features of both folds), the causal
+members' targets, the training steps (with the local effects in forward mode, as trained, and
+as reverse-mode vector-Jacobian products through a double backward, the formulation before:
+forward, reverse, forward, each formulation's faster epoch kept) and the validation. Donors
+are drawn at random from the folds: matching happens once per stage, not per epoch, so it is
+not timed. Prints seconds per part and head, and what the profile's warm-up and aligning
+epochs come to per head at those rates.
+
+    python -m bench.ccwnet_epoch --profile paper --data data/paper [--rows 65536]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+from bench.ccwnet_speed import SPEC, _random_donors, reverse_mode_effects
+from ccwnet import Cohort, Dataset
+from ccwnet.model import Stack
+from pipeline.config import get_profile
+from pipeline.splits import load_split
+
+
+def _subset(data: Dataset, rows: int) -> Dataset:
+    """The first `rows` rows (all when rows is 0 or more than there are)."""
+    if rows <= 0 or rows >= len(data):
+        return data
+    return data.take(torch.arange(rows))
+
+
+def _seconds(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def epoch_parts(profile_name: str, data: Path, head: str, rows: int) -> dict[str, float]:
+    """Seconds of each part of one epoch of `head`'s cohort (see the module docstring)."""
+    profile = get_profile(profile_name)
+    cfg = profile.ccwnet
+    splits = load_split(data)
+    train, val = _subset(splits["train"], rows), splits["val"]
+    seeds = list(cfg.seeds)
+    warm = Cohort(SPEC, [cfg.run_config(head, s, 0.0) for s in seeds], train, val,
+                  donors=_random_donors(train, val, cfg.train.pool_size))  # fmt: skip
+    out = {"warm-up epoch": _seconds(lambda: warm._epoch(False))}
+    runs = [cfg.run_config(head, s, lam) for lam in cfg.regimes.values() for s in seeds]
+    cohort = warm.fork(runs, [seeds.index(r.seed) for r in runs])
+    cohort._start_alignment()
+    folds: list[torch.Tensor] = []
+    out["references"] = _seconds(lambda: folds.extend(cohort._fold_features()))
+    out["targets"] = _seconds(lambda: setattr(cohort, "targets", cohort._compute_targets(folds)))
+    # Forward mode before and after the double backward: the first epoch also pays for one-time
+    # allocations, so each formulation's figure is its faster epoch.
+    forward_mode = Stack.decode_with_effects
+    first = _seconds(lambda: cohort._epoch(True))
+    Stack.decode_with_effects = reverse_mode_effects
+    try:
+        out["steps, double backward"] = _seconds(lambda: cohort._epoch(True))
+    finally:
+        Stack.decode_with_effects = forward_mode
+    out["steps"] = min(first, _seconds(lambda: cohort._epoch(True)))
+    out["validation"] = _seconds(lambda: cohort._validate(folds))
+    out["train rows"] = float(len(train))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--profile", default="paper")
+    parser.add_argument("--data", type=Path, default=None, help="default: data/<profile>")
+    parser.add_argument("--rows", type=int, default=0, help="training rows to time on (0: all)")
+    parser.add_argument("--heads", nargs="*", default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    profile = get_profile(args.profile)
+    data = args.data or Path("data") / args.profile
+    train = profile.ccwnet.train
+    warmup, aligning = train.warmup_epochs, train.epochs - train.warmup_epochs
+    print(f"ccwnet epoch ({args.profile}, {data}): {len(profile.ccwnet.seeds)} seeds, one thread; seconds")
+    for head in args.heads or profile.ccwnet.heads:
+        parts = epoch_parts(args.profile, data, head, args.rows)
+        rows = parts.pop("train rows")
+        full = len(load_split(data)["train"]) / rows
+        per_aligning = sum(parts[k] for k in ("references", "targets", "steps", "validation"))
+        # Validation is on the whole validation split whatever --rows is: it does not scale.
+        scaled = full * (per_aligning - parts["validation"]) + parts["validation"]
+        total = warmup * full * parts["warm-up epoch"] + aligning * scaled
+        print(f"  {head:9s} " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
+              + f" | on {int(rows)} rows; {warmup} + {aligning} epochs on all rows: {total / 3600:.2f} h")
+
+
+if __name__ == "__main__":
+    main()

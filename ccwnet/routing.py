@@ -1,0 +1,138 @@
+"""The capsule head's dynamic routing and read-out for rows that need no gradient, compiled.
+
+The per-epoch estimates (alignment targets and validation) run the capsule head on ~10^8
+hybrid rows an epoch at the paper profile. In torch each of the routing's ~40 elementwise
+passes streams a whole chunk through memory; here the rows are routed a tile of 64 at a time
+in a rows-last scratch that stays in cache, every loop running over the tile's lanes
+(vectorised). The arithmetic is the torch path's, in its order and dtype (no fast-math), so the
+two agree to rounding (tests/test_ccwnet_model.py). `error_model="numpy"` leaves divisions
+unchecked (Python's check for a zero divisor kept every loop scalar: 2.2x slower, measured).
+Numba compiles it once per dtype and caches the machine code beside this file.
+`ccwnet.Stack.combine` takes this path on the CPU when grad mode is off; training keeps the
+torch path, whose autograd it needs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from numba import njit
+
+__all__ = ["route_rows"]
+
+_LANES = 64
+"""Rows per tile: the votes' transpose into the tile (J x K x d x 64, 16 kB in float32) stays in
+L1; 256-row tiles, whose transpose spilt to L2, ran the estimates' routing ~1.8x slower, 32-row
+ones ~1.1x slower (measured)."""
+
+
+@njit(cache=True, error_model="numpy")
+def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc):  # pragma: no cover - compiled
+    """Route a tile's votes u (J, K, d, L) and read out y (A, L) = tanh(P^T v / K)."""
+    J, K, d, L = u.shape
+    A = readout.shape[2]
+    dt = u.dtype.type
+    kf, one, eps = dt(K), dt(1.0), dt(1e-8)
+    for it in range(iters):
+        if it == 0:  # every coupling 1/K: the votes' plain sum over j, over K
+            for k in range(K):
+                for e in range(d):
+                    for lane in range(L):
+                        s[k, e, lane] = u[0, k, e, lane]
+                    for j in range(1, J):
+                        for lane in range(L):
+                            s[k, e, lane] += u[j, k, e, lane]
+                    for lane in range(L):
+                        s[k, e, lane] = s[k, e, lane] / kf
+        else:  # coupling: a softmax of the logits over the capsules k
+            for j in range(J):
+                for lane in range(L):
+                    top = logits[j, 0, lane]
+                    for k in range(1, K):
+                        top = max(top, logits[j, k, lane])
+                    total = dt(0.0)
+                    for k in range(K):
+                        x = logits[j, k, lane] - top
+                        ex = one if x == 0.0 else np.exp(x)
+                        coupling[j, k, lane] = ex
+                        total += ex
+                    for k in range(K):
+                        coupling[j, k, lane] = coupling[j, k, lane] / total
+            for k in range(K):
+                for e in range(d):
+                    for lane in range(L):
+                        s[k, e, lane] = coupling[0, k, lane] * u[0, k, e, lane]
+                    for j in range(1, J):
+                        for lane in range(L):
+                            s[k, e, lane] += coupling[j, k, lane] * u[j, k, e, lane]
+        for k in range(K):  # squash over d, rounded as ccwnet.model.squash
+            for lane in range(L):
+                acc[lane] = s[k, 0, lane] * s[k, 0, lane]
+            for e in range(1, d):
+                for lane in range(L):
+                    acc[lane] += s[k, e, lane] * s[k, e, lane]
+            for e in range(d):
+                for lane in range(L):
+                    q = acc[lane]
+                    v[k, e, lane] = s[k, e, lane] * (q / (one + q)) / np.sqrt(q + eps)
+        if it + 1 < iters:  # agreement u_jk . v_k added to the logits
+            for j in range(J):
+                for k in range(K):
+                    for lane in range(L):
+                        acc[lane] = u[j, k, 0, lane] * v[k, 0, lane]
+                    for e in range(1, d):
+                        for lane in range(L):
+                            acc[lane] += u[j, k, e, lane] * v[k, e, lane]
+                    for lane in range(L):
+                        logits[j, k, lane] = acc[lane] if it == 0 else logits[j, k, lane] + acc[lane]
+    for a in range(A):
+        for lane in range(L):
+            acc[lane] = dt(0.0)
+        for k in range(K):
+            for e in range(d):
+                w = readout[k, e, a]
+                for lane in range(L):
+                    acc[lane] += v[k, e, lane] * w
+        for lane in range(L):
+            y[a, lane] = np.tanh(acc[lane] / kf)
+
+
+@njit(cache=True, error_model="numpy")
+def _route_kernel(votes, readout, iters, out):  # pragma: no cover - compiled
+    """votes (M, R, J, K, d), readout (M, K, d, A) -> out (M, R, A), tile by tile."""
+    M, R, J, K, d = votes.shape
+    A = readout.shape[3]
+    L = _LANES
+    dt = votes.dtype
+    u = np.zeros((J, K, d, L), dtype=dt)
+    s = np.empty((K, d, L), dtype=dt)
+    v = np.empty((K, d, L), dtype=dt)
+    logits = np.empty((J, K, L), dtype=dt)
+    coupling = np.empty((J, K, L), dtype=dt)
+    acc = np.empty(L, dtype=dt)
+    y = np.empty((A, L), dtype=dt)
+    for m in range(M):
+        for r0 in range(0, R, L):
+            n = min(L, R - r0)
+            if n < L:
+                u[:] = 0.0  # the spare lanes of the last tile route zeros, harmlessly
+            for lane in range(n):
+                row = votes[m, r0 + lane]
+                for j in range(J):
+                    for k in range(K):
+                        for e in range(d):
+                            u[j, k, e, lane] = row[j, k, e]
+            _route_tile(u, readout[m], iters, y, s, v, logits, coupling, acc)
+            for lane in range(n):
+                for a in range(A):
+                    out[m, r0 + lane, a] = y[a, lane]
+
+
+def route_rows(votes: torch.Tensor, readout: torch.Tensor, iters: int) -> torch.Tensor:
+    """The capsule head's action from its votes: votes (M, R, J, K, d), readout P (M, K, d, A)
+    -> (M, R, A); CPU tensors, no gradient."""
+    v = votes.detach().contiguous().numpy()
+    p = readout.detach().contiguous().numpy()
+    out = np.empty((v.shape[0], v.shape[1], p.shape[3]), dtype=v.dtype)
+    _route_kernel(v, p, iters, out)
+    return torch.from_numpy(out)
