@@ -287,6 +287,22 @@ def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_
                                       check_exact=True)  # fmt: skip
 
 
+def test_the_splits_are_the_rows_of_the_tables_by_hand(smoke):
+    from pipeline.concepts import LABELLED_COLUMNS, TREATMENT_COLUMNS
+    from pipeline.splits import X_COLUMNS, Y_COLUMNS, load_split
+
+    rollouts, labels = pd.read_parquet(smoke / "rollouts.parquet"), pd.read_parquet(smoke / "labels.parquet")
+    z_cols = [c for c in rollouts.columns if c.startswith("z_")]
+    splits = load_split(smoke)
+    for name, data in splits.items():
+        rows = (labels["split"] == name).to_numpy()
+        for got, frame, cols in ((data.z, rollouts, z_cols), (data.x, rollouts, X_COLUMNS),
+                                 (data.y, rollouts, Y_COLUMNS), (data.treatment, labels, TREATMENT_COLUMNS),
+                                 (data.labelled, labels, LABELLED_COLUMNS)):  # fmt: skip
+            np.testing.assert_array_equal(got.numpy(), frame.loc[rows, list(cols)].to_numpy(got.numpy().dtype))
+    assert sum(len(d) for d in splits.values()) == len(rollouts)
+
+
 def test_both_regimes_go_on_from_one_warm_up(smoke):
     from pipeline.run_tables import history_schema
 
