@@ -19,8 +19,8 @@ member axis, run as batched matrix products. A `CCWNet` is a stack of one; `ccwn
 trains a stack of many. `local_effects(s)` is the directional derivative of g o psi along
 u_j = s_j / (|s_j| + eps) per concept block, (.., B, J, A): J Jacobian-vector products written
 out (forward mode) beside the head's own pass, tangent j living in block j alone, so that
-training differentiates them with one ordinary backward pass. Double backward through A
-vector-Jacobian products gave the same numbers at 2-4x the cost of a causal step (measured,
+training differentiates them with one ordinary backward pass. A double backward through A
+vector-Jacobian products gave the same numbers, its causal steps 1.05-1.33x as long (measured,
 docs/results.md).
 """
 
