@@ -42,11 +42,10 @@ def _seconds(fn) -> float:
     return time.perf_counter() - start
 
 
-def epoch_parts(profile_name: str, data: Path, head: str, rows: int) -> dict[str, float]:
-    """Seconds of each part of one epoch of `head`'s cohort (see the module docstring)."""
-    profile = get_profile(profile_name)
-    cfg = profile.ccwnet
-    splits = load_split(data)
+def epoch_parts(profile_name: str, splits: dict[str, Dataset], head: str, rows: int) -> dict[str, float]:
+    """Seconds of each part of one epoch of `head`'s cohort on `rows` of the training split (see
+    the module docstring)."""
+    cfg = get_profile(profile_name).ccwnet
     train, val = _subset(splits["train"], rows), splits["val"]
     seeds = list(cfg.seeds)
     warm = Cohort(SPEC, [cfg.run_config(head, s, 0.0) for s in seeds], train, val,
@@ -86,10 +85,11 @@ def main(argv: list[str] | None = None) -> None:
     train = profile.ccwnet.train
     warmup, aligning = train.warmup_epochs, train.epochs - train.warmup_epochs
     print(f"ccwnet epoch ({args.profile}, {data}): {len(profile.ccwnet.seeds)} seeds, one thread; seconds")
+    splits = load_split(data)
     for head in args.heads or profile.ccwnet.heads:
-        parts = epoch_parts(args.profile, data, head, args.rows)
+        parts = epoch_parts(args.profile, splits, head, args.rows)
         rows = parts.pop("train rows")
-        full = len(load_split(data)["train"]) / rows
+        full = len(splits["train"]) / rows
         per_aligning = sum(parts[k] for k in ("references", "targets", "steps", "validation"))
         # Validation is on the whole validation split whatever --rows is: it does not scale.
         scaled = full * (per_aligning - parts["validation"]) + parts["validation"]

@@ -45,10 +45,10 @@ _PER_MEMBER = ("seed", "lambda_align")
 _DRAW_STREAM = 0x5EED
 """Offset from a member's seed to that of its Monte Carlo draws (its shuffles use the seed)."""
 _VAL_SUBSET_SEED = 0
+"""Seed of the validation subset (TrainConfig.val_rows), the same for every member."""
 _HYBRID_BYTES = 2 << 20
 """Bytes of hybrid features per pass of the estimates (see Cohort._hybrid_chunk): ~L2-sized
 passes ran the capsule head's routing ~3x faster than 64 MB ones (measured)."""
-"""Seed of the validation subset (TrainConfig.val_rows), the same for every member."""
 
 
 def clip_per_member(grads: Sequence[torch.Tensor], max_norm: float) -> torch.Tensor:
@@ -356,12 +356,10 @@ class Cohort:
         for i in range(0, n, cfg.batch_size):
             idx = order[:, i : i + cfg.batch_size]
             s_all = self.stack.preactivations(_gather(data.z, idx))
-            loss = s_all.new_zeros(M)
+            loss = s_all.new_zeros(())  # each member's loss reaches its own weights alone
             imitation = s_all.new_zeros(M)
-            for members, is_causal in groups:
-                stack = self.stack if members is None else self.stack.select(members)
-                s = s_all if members is None else s_all[members]
-                rows = idx if members is None else idx[members]
+            for members, where, is_causal in groups:
+                stack, s, rows = self.stack.select(members), s_all[members], idx[members]
                 t, y = _gather(data.treatment, rows), _gather(data.y, rows)
                 labelled = None if data.labelled is None else _gather(data.labelled, rows)
                 c = stack.normalize(s)
@@ -371,15 +369,14 @@ class Cohort:
                     y_hat = stack.decode(c)
                 imit = (y_hat - y).square().mean(dim=(1, 2))
                 part = imit + cfg.lambda_cls * stack.concept_loss(s, c, t, labelled)
-                where = torch.arange(M, device=cfg.device) if members is None else members
                 if is_causal:
                     align = self._align_loss(effects, rows, t)
                     part = part + lam[where] * align
                     align_sum.index_add_(0, where, align.detach() * rows.shape[1])
-                loss = loss.index_add(0, where, part)
-                imitation = imitation.index_add(0, where, imit.detach())
+                loss = loss + part.sum()
+                imitation.index_add_(0, where, imit.detach())
             self.optimizer.zero_grad()
-            loss.sum().backward()
+            loss.backward()
             if cfg.grad_clip > 0.0:
                 clip_per_member([p.grad for p in params], cfg.grad_clip)
             self.optimizer.step()
@@ -504,16 +501,24 @@ def _gather(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return table.index_select(0, idx.reshape(-1)).view(*idx.shape, *table.shape[1:])
 
 
-def _groups(M: int, causal: list[int], device: str) -> list[tuple[torch.Tensor | None, bool]]:
-    """The members whose head runs apart in a step: (None = all, False) when every member
-    trains alike, else the baseline members' indices and the causal ones'."""
-    if not causal:
-        return [(None, False)]
-    if len(causal) == M:
-        return [(None, True)]
+def _groups(M: int, causal: list[int], device: str) -> list[tuple[slice | torch.Tensor, torch.Tensor, bool]]:
+    """The members whose head runs apart in a step, their indices, and whether they align:
+    everyone alike when no member or every member aligns, else the baseline members and the
+    causal ones. Members are a slice where contiguous (views of the weights; the stage lists
+    baselines first), else indices (copies)."""
+    everyone = torch.arange(M, device=device)
+    if not causal or len(causal) == M:
+        return [(slice(0, M), everyone, bool(causal))]
     baseline = [m for m in range(M) if m not in causal]
-    as_tensor = lambda ms: torch.as_tensor(ms, device=device)  # noqa: E731
-    return [(as_tensor(baseline), False), (as_tensor(causal), True)]
+    return [(_members(ms, device), everyone[ms], is_causal)
+            for ms, is_causal in ((baseline, False), (causal, True))]  # fmt: skip
+
+
+def _members(ms: list[int], device: str) -> slice | torch.Tensor:
+    """Members ms (ascending) as a slice when contiguous, else as an index tensor."""
+    if ms == list(range(ms[0], ms[-1] + 1)):
+        return slice(ms[0], ms[-1] + 1)
+    return torch.as_tensor(ms, device=device)
 
 
 def _pooled(diagnostics: list[tuple[int, dict[str, float]]]) -> dict[str, float]:

@@ -15,6 +15,7 @@ vectorised over queries (in chunks) and draws; nothing loops over reference rows
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -240,10 +241,7 @@ def _rows(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     stacked tensor, measured)."""
     *lead, N, J, F = features.shape
     table = features.reshape(-1, J * F)
-    members = 1
-    for n in lead:
-        members *= n
-    offsets = torch.arange(members, device=idx.device).view(*lead, 1) * N
+    offsets = torch.arange(math.prod(lead), device=idx.device).view(*lead, 1) * N
     rows = offsets + idx.expand(*lead, *idx.shape[-2:]).reshape(*lead, -1)
     return torch.nn.functional.embedding(rows.reshape(-1), table).view(*lead, -1, J * F)
 

@@ -258,7 +258,9 @@ class Stack:
             return squash_jvp(s, u)[1]
         return (1.0 - c * c) * u  # tanh
 
-    def decode_with_effects(self, s: torch.Tensor, c: Tangent = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def decode_with_effects(
+        self, s: torch.Tensor, c: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The action (M, B, A) and the local effects (M, B, J, A) of pre-activations s in one
         pass (c = normalize(s) if already at hand); both differentiable in the weights and s."""
         c = self.normalize(s) if c is None else c

@@ -95,12 +95,15 @@ def test_concept_loss_and_scores(head):
     assert ((net.concept_scores(s, c) > 0) == treatment).all()  # it can fit the labels
 
 
-def _reverse_mode_effects(net, s):
-    """Delta a_j by vector-Jacobian products of each action through autograd, block by block."""
-    s = s.detach().requires_grad_(True)
+def _reverse_mode_effects(net, s, create_graph=False):
+    """Delta a_j by vector-Jacobian products of each action through autograd, block by block;
+    create_graph: through s's own graph, differentiable in the weights (a double backward)."""
+    if not create_graph:
+        s = s.detach().requires_grad_(True)
     y = net.decode(net.normalize(s))
     u = s / (s.norm(dim=-1, keepdim=True) + 1e-8)
-    grads = [torch.autograd.grad(y[:, a].sum(), s, retain_graph=True)[0] for a in range(y.shape[1])]
+    grads = [torch.autograd.grad(y[:, a].sum(), s, create_graph=create_graph, retain_graph=True)[0]
+             for a in range(y.shape[1])]  # fmt: skip
     return torch.stack([(g * u).sum(-1) for g in grads], dim=-1)
 
 
@@ -129,12 +132,7 @@ def test_alignment_gradient_of_forward_mode_equals_double_backward(head):
         loss = (effects_of(s) * target).sum()
         return torch.autograd.grad(loss, params, allow_unused=True)
 
-    def double_backward(s):
-        y = net.decode(net.normalize(s))
-        u = s / (s.norm(dim=-1, keepdim=True) + 1e-8)
-        gs = [torch.autograd.grad(y[:, a].sum(), s, create_graph=True)[0] for a in range(2)]
-        return torch.stack([(g * u).sum(-1) for g in gs], dim=-1)
-
+    double_backward = lambda s: _reverse_mode_effects(net, s, create_graph=True)  # noqa: E731
     for got, want in zip(grads(net.local_effects), grads(double_backward), strict=True):
         if want is None:
             assert got is None or not got.any()
@@ -222,7 +220,12 @@ def test_the_logit_scale_multiplies_the_block_means_of_the_concept_logits(head):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("rows", [1, 300])  # within one tile of the compiled path, and over two
-def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows):
+def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows, monkeypatch):
+    import ccwnet.model
+
+    calls = []
+    compiled = ccwnet.model.route_rows
+    monkeypatch.setattr(ccwnet.model, "route_rows", lambda *a: calls.append(1) or compiled(*a))
     net = CCWNet(6, SPEC, "capsule", concept_dim=4, hidden=(8,), capsules=3,
                  generator=torch.Generator().manual_seed(3)).to(dtype)  # fmt: skip
     stack = net.stack()
@@ -231,8 +234,10 @@ def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows):
     f = stack.features(c)
     with torch.enable_grad():
         want = stack.combine(f).detach()  # the torch path: its weights require grad
+    assert not calls
     with torch.no_grad():
         got = stack.combine(f)
+    assert len(calls) == 1  # and this the compiled one
     assert got.dtype == dtype and got.shape == (1, rows, 2)
     tol = 1e-12 if dtype == torch.float64 else 2e-6
     torch.testing.assert_close(got, want, rtol=tol, atol=tol)
