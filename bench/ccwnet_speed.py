@@ -116,7 +116,7 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
     def with_effects():
         s = stack.preactivations(z)
         c = stack.normalize(s)
-        y_hat, effects = stack.decode_with_effects(s, c)
+        y_hat, effects = stack.decode_with_effects(s, c, t)
         loss = (y_hat - y).square().mean((1, 2)) + stack.concept_loss(s, c, t)
         return loss + cohort._align_loss(effects, idx, t)
 
@@ -132,10 +132,11 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
     return out
 
 
-def reverse_mode_effects(stack: Stack, s: torch.Tensor, c: torch.Tensor | None = None):
+def reverse_mode_effects(stack: Stack, s: torch.Tensor, c: torch.Tensor | None = None, treatment=None):
     """The action and local effects as A vector-Jacobian products through autograd with
     create_graph (so that training takes a double backward): the formulation before forward
-    mode, kept here as the baseline of the same step."""
+    mode, kept here as the baseline of the same step. Every concept's effects, whatever the
+    treatment (the alignment loss masks the inactive ones)."""
     c = stack.normalize(s) if c is None else c
     y = stack.decode(c)
     u = s / (s.norm(dim=-1, keepdim=True) + EPS)

@@ -364,7 +364,7 @@ class Cohort:
                 labelled = None if data.labelled is None else _gather(data.labelled, rows)
                 c = stack.normalize(s)
                 if is_causal:
-                    y_hat, effects = stack.decode_with_effects(s, c)
+                    y_hat, effects = stack.decode_with_effects(s, c, t)  # the active concepts
                 else:
                     y_hat = stack.decode(c)
                 imit = (y_hat - y).square().mean(dim=(1, 2))

@@ -246,6 +246,19 @@ def _rows(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.embedding(rows.reshape(-1), table).view(*lead, -1, J * F)
 
 
+def _donor_table(
+    spec: ConceptSpec, lead: int, donors: dict[int, torch.Tensor]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The donors as (M, B, S, P) rows, and (J,) which of them block j takes (-1: its own)."""
+    first = next(iter(donors.values()))
+    shape = (lead, *first.shape[-2:])
+    rows = torch.stack([idx.expand(shape) for idx in donors.values()], dim=-1)
+    block_pair = torch.full((spec.num_concepts,), -1, dtype=torch.long)
+    for i, p in enumerate(donors):
+        block_pair[spec.blocks(p)] = i
+    return rows, block_pair
+
+
 def _hybrid_mean(
     spec: ConceptSpec,
     combine: Callable[[torch.Tensor], torch.Tensor],
@@ -260,6 +273,11 @@ def _hybrid_mean(
     the N rows, or (.., B, S) per member."""
     *lead, B, J, F = features.shape
     S = next(iter(donors.values())).shape[-1]
+    compiled = getattr(getattr(combine, "__self__", None), "hybrid_mean", None)
+    if compiled is not None and len(lead) == 1:
+        y = compiled(features, donor_features, *_donor_table(spec, lead[0], donors))
+        if y is not None:
+            return y
     hybrid = features.new_empty(*lead, B, S, J, F)
     hybrid.copy_(features.unsqueeze(-3))
     for p, idx in donors.items():

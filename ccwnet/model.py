@@ -34,6 +34,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ccwnet.concepts import ConceptSpec
+from ccwnet.hybrids import mean_over_hybrids
 from ccwnet.routing import route_rows
 
 __all__ = ["HEADS", "CCWNet", "Forward", "Stack", "squash"]
@@ -159,10 +160,25 @@ class Stack:
         """The head's mixing of the blocks' features: (M, B, J, F) -> the action (M, B, A)."""
         return self._combine(f)[0]
 
-    def _combine(self, f: torch.Tensor, df: torch.Tensor | None = None) -> tuple[torch.Tensor, Tangent]:
+    def hybrid_mean(
+        self, f: torch.Tensor, donor_f: torch.Tensor, donor_rows: torch.Tensor, block_pair: torch.Tensor
+    ) -> torch.Tensor | None:
+        """The action averaged over hybrids of the queries' features f (M, B, J, F): hybrid
+        (b, s)'s block j from donor_f's row donor_rows[m, b, s, block_pair[j]] (-1: the query's
+        own), compiled and never written out (ccwnet.hybrids) for the CBM and attention heads
+        on the CPU without gradient; None elsewhere (the caller writes the hybrids out)."""
+        if self.head_kind == "capsule" or f.device.type != "cpu" or torch.is_grad_enabled():
+            return None
+        return mean_over_hybrids(self.head_kind, f, donor_f, donor_rows, block_pair, self.w["b"])
+
+    def _combine(
+        self, f: torch.Tensor, df: torch.Tensor | None = None, owner: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, Tangent]:
         """combine(f), and with tangents df (M, B, J, F) the derivatives along each block's own
-        tangent (tangent j moves block j alone), (M, B, J, A). The capsule head's rows that need
-        no gradient go to its compiled routing (ccwnet.routing).
+        tangent (tangent j moves block j alone), (M, B, J, A); with owner (M, B, T) block
+        indices, only those blocks' (0 on the others), which the capsule head's routing
+        carries alone (T tangents instead of J). The capsule head's rows that need no gradient
+        go to its compiled routing (ccwnet.routing).
 
         The features are laid out rows-last, (J, F, M, B), for the mixing: every reduction
         then runs over an outer axis, vectorised along the rows, where over the tiny inner
@@ -179,9 +195,12 @@ class Stack:
             y = torch.tanh(x.sum(dim=0) + w["b"].T.unsqueeze(-1))  # (A, M, B)
             dpre = dx  # tangent t moves block t's term of the sum alone: (T, A, M, B)
         elif self.head_kind == "capsule":
-            J, _, M, B = x.shape
-            shape = (J, -1, self.concept_dim, M, B)
-            pre, dpre = self._route(x.view(shape), None if dx is None else dx.view(shape))
+            J, F, M, B = x.shape
+            shape = (-1, self.settings["capsules"], self.concept_dim, M, B)
+            own = None if owner is None or dx is None else owner.permute(2, 0, 1)  # (T, M, B)
+            if own is not None:  # tangent t moves block own[t] alone
+                dx = dx.gather(0, own.unsqueeze(1).expand(-1, F, M, B))
+            pre, dpre = self._route(x.view(shape), None if dx is None else dx.view(shape), own)
             y = torch.tanh(pre)
         else:
             scores, values = x[:, :A], x[:, A:]
@@ -193,15 +212,27 @@ class Stack:
             # d context along block t: alpha_t (d score_t (value_t - context) + d value_t)
             dpre = None if dx is None else alpha * (dx[:, :A] * (values - context) + dx[:, A:])
         effects = None if dpre is None else ((1.0 - y * y) * dpre).permute(2, 3, 0, 1)
+        if effects is not None and owner is not None:  # the owners' effects in place, 0 elsewhere
+            index = owner.unsqueeze(-1).expand(*owner.shape, A)
+            if effects.shape[2] != owner.shape[2]:
+                effects = effects.gather(2, index)
+            effects = effects.new_zeros(*effects.shape[:2], x.shape[0], A).scatter(2, index, effects)
         return y.permute(1, 2, 0), effects
 
-    def _route(self, votes: torch.Tensor, dvotes: Tangent = None) -> tuple[torch.Tensor, Tangent]:
+    def _route(
+        self, votes: torch.Tensor, dvotes: Tangent = None, owner: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, Tangent]:
         """Dynamic routing of votes (J, K, d, M, B) to K action capsules, read out before the
-        tanh (A, M, B); with dvotes, the readout's derivative along each block's votes alone,
-        (T = J, A, M, B): the forward-mode derivative of every line below."""
+        tanh (A, M, B); with dvotes (T, K, d, M, B), the readout's derivative along each
+        tangent, (T, A, M, B): tangent t moves the votes of block owner[t] (T, M, B) alone
+        (owner None: T = J, tangent t moves block t). The forward-mode derivative of every
+        line below."""
         iters = self.settings["routing_iters"]
-        J, K = votes.shape[:2]
+        K = votes.shape[1]
         tangents = dvotes is not None
+        if tangents:  # which tangent moves which block, and the index of its block's couplings
+            owns = self._owns(owner, votes)
+            at_owner = None if owner is None else owner.unsqueeze(1).expand(-1, K, -1, -1)
         logits = dlogits = ds = None  # logits (J, K, M, B); zero at first: every coupling 1/K
         for i in range(iters):
             if logits is None:
@@ -214,7 +245,8 @@ class Stack:
                 s = (coupling.unsqueeze(2) * votes).sum(dim=0)
                 if tangents:
                     dcoupling = coupling * (dlogits - (coupling * dlogits).sum(dim=2, keepdim=True))
-                    ds = (dcoupling.unsqueeze(3) * votes).sum(dim=1) + coupling.unsqueeze(2) * dvotes
+                    mine = coupling if at_owner is None else coupling.gather(0, at_owner)  # (T, K, M, B)
+                    ds = (dcoupling.unsqueeze(3) * votes).sum(dim=1) + mine.unsqueeze(2) * dvotes
             if tangents:
                 v, dv = squash_jvp(s, ds, dim=-3)  # v (K, d, M, B), dv (T, K, d, M, B)
             else:
@@ -224,8 +256,7 @@ class Stack:
                 logits = agreement if logits is None else logits + agreement
                 if tangents:  # u_jk . dv_k for every j, and du_tk . v_k for the tangent's own block
                     own = (dvotes * v.unsqueeze(0)).sum(dim=2)  # (T, K, M, B)
-                    eye = torch.eye(J, dtype=votes.dtype, device=votes.device).view(J, J, 1, 1, 1)
-                    dagreement = (votes.unsqueeze(0) * dv.unsqueeze(1)).sum(dim=3) + eye * own.unsqueeze(1)
+                    dagreement = (votes.unsqueeze(0) * dv.unsqueeze(1)).sum(dim=3) + owns * own.unsqueeze(1)
                     dlogits = dagreement if dlogits is None else dlogits + dagreement
         M, B = v.shape[2:]
         P = self.w["P"].reshape(M, -1, self.action_dim)
@@ -236,6 +267,15 @@ class Stack:
             flat = dv.permute(3, 0, 4, 1, 2).reshape(M, T * B, -1)  # (M, T B, K d)
             dpre = (torch.bmm(flat, P) / K).view(M, T, B, -1).permute(1, 3, 0, 2)
         return pre.permute(2, 0, 1), dpre
+
+    @staticmethod
+    def _owns(owner: torch.Tensor | None, votes: torch.Tensor) -> torch.Tensor:
+        """(T, J, 1, M, B) or (J, J, 1, 1, 1): 1 where tangent t moves block j."""
+        J = votes.shape[0]
+        if owner is None:
+            return torch.eye(J, dtype=votes.dtype, device=votes.device).view(J, J, 1, 1, 1)
+        blocks = torch.arange(J, device=votes.device).view(1, J, 1, 1)
+        return (owner.unsqueeze(1) == blocks).to(votes.dtype).unsqueeze(2)
 
     def decode(self, c: torch.Tensor) -> torch.Tensor:
         """The head g alone: concept vectors (M, B, J, d) -> action (M, B, A)."""
@@ -259,14 +299,21 @@ class Stack:
         return (1.0 - c * c) * u  # tanh
 
     def decode_with_effects(
-        self, s: torch.Tensor, c: torch.Tensor | None = None
+        self, s: torch.Tensor, c: torch.Tensor | None = None, treatment: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The action (M, B, A) and the local effects (M, B, J, A) of pre-activations s in one
-        pass (c = normalize(s) if already at hand); both differentiable in the weights and s."""
+        pass (c = normalize(s) if already at hand); both differentiable in the weights and s.
+        With treatment (M, B, P), only the active concepts' effects, 0 on the others: all the
+        alignment loss reads, at P tangents of the capsule routing instead of J."""
         c = self.normalize(s) if c is None else c
+        owner = None
+        if treatment is not None:  # pair p's active block: 2p (its first concept) or 2p + 1
+            P = treatment.shape[-1]
+            owner = 2 * torch.arange(P, device=s.device) + (~treatment.bool()).long()
         # The features are linear in each block's concept vector, so a block's feature tangent
         # is its features of psi's tangent.
-        return self._combine(self.features(c), self.features(self._normalize_along_direction(s, c)))
+        f, df = self.features(c), self.features(self._normalize_along_direction(s, c))
+        return self._combine(f, df, owner)
 
     def local_effects(self, s: torch.Tensor) -> torch.Tensor:
         """Delta a_j = J_{s_j}(g o psi)(s) u_j, (M, B, J, A); differentiable in the weights and

@@ -4,12 +4,16 @@ The per-epoch estimates (alignment targets and validation) run the capsule head 
 hybrid rows an epoch at the paper profile. In torch each of the routing's ~40 elementwise
 passes streams a whole chunk through memory; here the rows are routed a tile of 64 at a time
 in a rows-last scratch that stays in cache, every loop running over the tile's lanes
-(vectorised). The arithmetic is the torch path's, in its order and dtype (no fast-math), so the
-two agree to rounding (tests/test_ccwnet_model.py). `error_model="numpy"` leaves divisions
-unchecked (Python's check for a zero divisor kept every loop scalar: 2.2x slower, measured).
-Numba compiles it once per dtype and caches the machine code beside this file.
-`ccwnet.Stack.combine` takes this path on the CPU when grad mode is off; training keeps the
-torch path, whose autograd it needs.
+(vectorised). (Building the hybrids in the tile too, from the queries' and donors' votes,
+was measured at x1.04 over writing them out first: the routing's arithmetic is the cost.) The
+arithmetic is the torch path's except where a vectorised form is needed: in
+float32, exp and tanh are ccwnet.fastmath's (a libm call per lane kept every loop that held
+one scalar), and the squash's scale is taken once per capsule; the two paths agree
+to ~1e-7 (tests/test_ccwnet_model.py). `error_model="numpy"` leaves divisions unchecked
+(Python's check for a zero divisor kept every loop scalar: 2.2x slower, measured). Numba
+compiles it once per dtype and caches the machine code beside this file. `ccwnet.Stack` takes
+this path on the CPU when grad mode is off; training keeps the torch path, whose autograd it
+needs.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 from numba import njit
+
+from ccwnet.fastmath import exp_nonpositive, tanh
 
 __all__ = ["route_rows"]
 
@@ -27,7 +33,7 @@ ones ~1.1x slower (measured)."""
 
 
 @njit(cache=True, error_model="numpy")
-def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc):  # pragma: no cover - compiled
+def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc, top):  # pragma: no cover - compiled
     """Route a tile's votes u (J, K, d, L) and read out y (A, L) = tanh(P^T v / K)."""
     J, K, d, L = u.shape
     A = readout.shape[2]
@@ -44,20 +50,23 @@ def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc):  # pragma: n
                             s[k, e, lane] += u[j, k, e, lane]
                     for lane in range(L):
                         s[k, e, lane] = s[k, e, lane] / kf
-        else:  # coupling: a softmax of the logits over the capsules k
+        else:  # coupling: a softmax of the logits over the capsules k, lanes innermost
             for j in range(J):
                 for lane in range(L):
-                    top = logits[j, 0, lane]
-                    for k in range(1, K):
-                        top = max(top, logits[j, k, lane])
-                    total = dt(0.0)
-                    for k in range(K):
-                        x = logits[j, k, lane] - top
-                        ex = one if x == 0.0 else np.exp(x)
+                    top[lane] = logits[j, 0, lane]
+                for k in range(1, K):
+                    for lane in range(L):
+                        top[lane] = max(top[lane], logits[j, k, lane])
+                for lane in range(L):
+                    acc[lane] = dt(0.0)
+                for k in range(K):
+                    for lane in range(L):
+                        ex = exp_nonpositive(logits[j, k, lane] - top[lane])
                         coupling[j, k, lane] = ex
-                        total += ex
-                    for k in range(K):
-                        coupling[j, k, lane] = coupling[j, k, lane] / total
+                        acc[lane] += ex
+                for k in range(K):
+                    for lane in range(L):
+                        coupling[j, k, lane] = coupling[j, k, lane] / acc[lane]
             for k in range(K):
                 for e in range(d):
                     for lane in range(L):
@@ -71,10 +80,12 @@ def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc):  # pragma: n
             for e in range(1, d):
                 for lane in range(L):
                     acc[lane] += s[k, e, lane] * s[k, e, lane]
+            for lane in range(L):
+                q = acc[lane]
+                acc[lane] = (q / (one + q)) / np.sqrt(q + eps)
             for e in range(d):
                 for lane in range(L):
-                    q = acc[lane]
-                    v[k, e, lane] = s[k, e, lane] * (q / (one + q)) / np.sqrt(q + eps)
+                    v[k, e, lane] = s[k, e, lane] * acc[lane]
         if it + 1 < iters:  # agreement u_jk . v_k added to the logits
             for j in range(J):
                 for k in range(K):
@@ -94,7 +105,7 @@ def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc):  # pragma: n
                 for lane in range(L):
                     acc[lane] += v[k, e, lane] * w
         for lane in range(L):
-            y[a, lane] = np.tanh(acc[lane] / kf)
+            y[a, lane] = tanh(acc[lane] / kf)
 
 
 @njit(cache=True, error_model="numpy")
@@ -110,6 +121,7 @@ def _route_kernel(votes, readout, iters, out):  # pragma: no cover - compiled
     logits = np.empty((J, K, L), dtype=dt)
     coupling = np.empty((J, K, L), dtype=dt)
     acc = np.empty(L, dtype=dt)
+    top = np.empty(L, dtype=dt)
     y = np.empty((A, L), dtype=dt)
     for m in range(M):
         for r0 in range(0, R, L):
@@ -122,7 +134,7 @@ def _route_kernel(votes, readout, iters, out):  # pragma: no cover - compiled
                     for k in range(K):
                         for e in range(d):
                             u[j, k, e, lane] = row[j, k, e]
-            _route_tile(u, readout[m], iters, y, s, v, logits, coupling, acc)
+            _route_tile(u, readout[m], iters, y, s, v, logits, coupling, acc, top)
             for lane in range(n):
                 for a in range(A):
                     out[m, r0 + lane, a] = y[a, lane]

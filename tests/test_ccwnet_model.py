@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from ccwnet import HEADS, CCWNet, ConceptSpec
-from ccwnet.model import squash, squash_jvp
+from ccwnet.model import Stack, squash, squash_jvp
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -116,6 +116,36 @@ def test_forward_mode_effects_equal_reverse_mode_and_come_with_the_action(head):
     torch.testing.assert_close(y[0], out.y, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(effects[0], _reverse_mode_effects(net, out.s), rtol=1e-10, atol=1e-12)
     torch.testing.assert_close(net.local_effects(out.s), effects[0], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_active_concepts_effects_are_the_full_effects_on_active_blocks_and_zero_elsewhere(head):
+    """With the treatment, the effects of each pair's active block only (the capsule head then
+    routes P tangents, not J): their values and the weights' gradient through them equal the
+    full effects masked."""
+    net = _net(head)
+    z = torch.randn(23, 6, dtype=torch.float64)
+    treatment = torch.rand(1, 23, 2, generator=torch.Generator().manual_seed(1)) < 0.5
+    target = torch.randn(1, 23, 4, 2, dtype=torch.float64)
+    mask = SPEC.active_mask(treatment[0]).view(1, 23, 4, 1).double()
+    params = list(net.parameters())
+    stack = net.stack()
+
+    def run(active):
+        s = stack.preactivations(z)
+        y, eff = stack.decode_with_effects(s, None, treatment if active else None)
+        eff = eff if active else eff * mask
+        return y, eff, torch.autograd.grad((eff * target).sum() + y.sum(), params, allow_unused=True)
+
+    (y, got, got_grads), (want_y, want, want_grads) = run(True), run(False)
+    torch.testing.assert_close(y, want_y, rtol=0, atol=0)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-14)
+    assert (got[mask.expand_as(got) == 0] == 0).all()
+    for g, w in zip(got_grads, want_grads, strict=True):
+        if w is None:
+            assert g is None or not g.any()
+        else:
+            torch.testing.assert_close(g, w, rtol=1e-10, atol=1e-13)
 
 
 @pytest.mark.parametrize("head", HEADS)
@@ -241,3 +271,54 @@ def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows, mon
     assert got.dtype == dtype and got.shape == (1, rows, 2)
     tol = 1e-12 if dtype == torch.float64 else 2e-6
     torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("head", HEADS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("draws", [5, 32, 100])  # capsule tiles of 12 queries, of 2, and over 64 lanes
+def test_compiled_hybrid_mean_equals_the_mean_over_built_hybrids(head, dtype, draws):
+    """Each head's compiled hybrids (never written out) against the hybrids written out and
+    combined by the autograd path: single swaps of either pair and the joint swap, two members
+    with their own donors or shared ones, a capsule head's last tile part full."""
+    from ccwnet.mediation import _hybrid_mean
+
+    torch.manual_seed(5)
+    nets = [CCWNet(6, SPEC, head, concept_dim=4, hidden=(8,), capsules=3,
+                   generator=torch.Generator().manual_seed(s)).to(dtype) for s in (1, 2)]  # fmt: skip
+    for net in nets:  # a bias that matters
+        with torch.no_grad():
+            for name, p in net.named_parameters():
+                if name == "b":
+                    p.normal_()
+    weights = [dict(n.named_parameters()) for n in nets]
+    joined = Stack(SPEC, nets[0].settings, {k: torch.stack([w[k] for w in weights]) for k in weights[0]})
+    B, N = 7, 11
+    f = joined.features(nets[0].normalize(3.0 * torch.randn(2, B, 4, 4, dtype=dtype)))
+    donor_f = joined.features(nets[0].normalize(3.0 * torch.randn(2, N, 4, 4, dtype=dtype)))
+    idx = [torch.randint(N, (2, B, draws)) for _ in range(2)]
+    tol = 1e-12 if dtype == torch.float64 else 2e-6
+    for donors in ({0: idx[0]}, {1: idx[1]}, {0: idx[0], 1: idx[1]}, {1: idx[1][0]}):
+        with torch.no_grad():
+            got = _hybrid_mean(SPEC, joined.combine, f, donor_f, donors)
+        with torch.enable_grad():  # the written-out hybrids, through the torch path
+            want = _hybrid_mean(SPEC, lambda x: joined.combine(x).detach(), f, donor_f, donors)
+        assert got.shape == (2, B, 2) and got.dtype == dtype
+        torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+
+
+def test_the_compiled_exp_and_tanh_are_within_an_ulp_or_two_of_libm():
+    import numba
+    import numpy as np
+
+    from ccwnet import fastmath
+
+    exp = numba.njit(lambda x: np.array([fastmath.exp_nonpositive(t) for t in x], dtype=np.float32))
+    tanh = numba.njit(lambda x: np.array([fastmath.tanh(t) for t in x], dtype=np.float32))
+    x = -np.linspace(0.0, 87.0, 200_001).astype(np.float32)
+    ref = np.exp(x.astype(np.float64))
+    assert np.max(np.abs(exp(x) - ref) / ref) < 1.5 * 2.0**-23
+    assert exp(np.zeros(1, np.float32))[0] == 1.0
+    assert np.isnan(exp(np.array([np.nan], np.float32))[0])
+    t = np.linspace(-12.0, 12.0, 200_001).astype(np.float32)
+    assert np.max(np.abs(tanh(t) - np.tanh(t.astype(np.float64)))) < 2.0**-22
+    assert np.array_equal(np.sign(tanh(t)), np.sign(t))
