@@ -4,9 +4,11 @@ Reads a data folder's rollouts and labels (`make labels PROFILE=...` first), bui
 cohort as stage `ccwnet` does (the seeds' warm-up members, then every seed's baseline and causal
 member forked from them) and times, one thread, one epoch of each part: a warm-up epoch, then
 an aligning epoch's references (the reference models' features of both folds), the causal
-members' targets, the training steps (with the local effects in forward mode, as trained, and
-as reverse-mode vector-Jacobian products through a double backward, the formulation before:
-forward, reverse, forward, each formulation's faster epoch kept) and the validation. Donors
+members' targets, the training steps (with the local effects in forward mode, as trained, and,
+unless the profile compiles its steps, as reverse-mode vector-Jacobian products through a
+double backward, the formulation before) and the validation; each kind of training epoch
+runs twice, and what the first took more (allocations and, with TrainConfig.compile,
+compiling) is reported as `compiling`, counted once in the projection. Donors
 are drawn at random from the folds: matching happens once per stage, not per epoch, so it is
 not timed. Prints seconds per part and head, and what the profile's warm-up and aligning
 epochs come to per head at those rates.
@@ -50,23 +52,27 @@ def epoch_parts(profile_name: str, splits: dict[str, Dataset], head: str, rows: 
     seeds = list(cfg.seeds)
     warm = Cohort(SPEC, [cfg.run_config(head, s, 0.0) for s in seeds], train, val,
                   donors=_random_donors(train, val, cfg.train.pool_size))  # fmt: skip
+    # Every kind of epoch twice: the first also pays for one-time allocations and, with
+    # TrainConfig.compile, for compiling its steps (the difference is reported as such).
+    first = _seconds(lambda: warm._epoch(False))
     out = {"warm-up epoch": _seconds(lambda: warm._epoch(False))}
+    compiling = first - out["warm-up epoch"]
     runs = [cfg.run_config(head, s, lam) for lam in cfg.regimes.values() for s in seeds]
     cohort = warm.fork(runs, [seeds.index(r.seed) for r in runs])
     cohort._start_alignment()
     folds: list[torch.Tensor] = []
     out["references"] = _seconds(lambda: folds.extend(cohort._fold_features()))
     out["targets"] = _seconds(lambda: setattr(cohort, "targets", cohort._compute_targets(folds)))
-    # Forward mode before and after the double backward: the first epoch also pays for one-time
-    # allocations, so each formulation's figure is its faster epoch.
-    forward_mode = Stack.decode_with_effects
     first = _seconds(lambda: cohort._epoch(True))
-    Stack.decode_with_effects = reverse_mode_effects
-    try:
-        out["steps, double backward"] = _seconds(lambda: cohort._epoch(True))
-    finally:
-        Stack.decode_with_effects = forward_mode
-    out["steps"] = min(first, _seconds(lambda: cohort._epoch(True)))
+    if not cfg.train.compile:  # the formulation before forward mode (a compiled step has no double backward)
+        forward_mode = Stack.decode_with_effects
+        Stack.decode_with_effects = reverse_mode_effects
+        try:
+            out["steps, double backward"] = _seconds(lambda: cohort._epoch(True))
+        finally:
+            Stack.decode_with_effects = forward_mode
+    out["steps"] = _seconds(lambda: cohort._epoch(True))
+    out["compiling"] = compiling + max(0.0, first - out["steps"])
     out["validation"] = _seconds(lambda: cohort._validate(folds))
     out["train rows"] = float(len(train))
     return out
@@ -93,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         per_aligning = sum(parts[k] for k in ("references", "targets", "steps", "validation"))
         # Validation is on the whole validation split whatever --rows is: it does not scale.
         scaled = full * (per_aligning - parts["validation"]) + parts["validation"]
-        total = warmup * full * parts["warm-up epoch"] + aligning * scaled
+        total = warmup * full * parts["warm-up epoch"] + aligning * scaled + parts["compiling"]
         print(f"  {head:9s} " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
               + f" | on {int(rows)} rows; {warmup} + {aligning} epochs on all rows: {total / 3600:.2f} h")
 

@@ -22,6 +22,7 @@ from dataclasses import replace
 import torch
 
 from ccwnet import HEADS, Cohort, ConceptSpec, Dataset, TrainConfig
+from ccwnet.cohort import _alignment
 from ccwnet.donors import Donors
 from ccwnet.mediation import DonorPool
 from ccwnet.model import EPS, Stack
@@ -118,7 +119,7 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
         c = stack.normalize(s)
         y_hat, effects = stack.decode_with_effects(s, c, t)
         loss = (y_hat - y).square().mean((1, 2)) + stack.concept_loss(s, c, t)
-        return loss + cohort._align_loss(effects, idx, t)
+        return loss + _alignment(effects, *cohort._align_rows(idx))
 
     def backward():
         cohort.optimizer.zero_grad()

@@ -142,6 +142,8 @@ class Cohort:
         """(C, N, J, A) IE_j of every training row for the C causal members (in member order)."""
         self.overlap: dict[str, float] = {}
         self.val_subset: torch.Tensor | None = None
+        self._compiled: dict[tuple, Callable[..., tuple[torch.Tensor, ...]]] = {}
+        """The compiled step losses (TrainConfig.compile), by member grouping."""
 
     def _set_params(self, params: dict[str, torch.Tensor]) -> None:
         self.params = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
@@ -278,8 +280,11 @@ class Cohort:
         return ie
 
     def _hybrid_chunk(self, members: int, features: torch.Tensor) -> int:
-        """Queries per pass of the estimates: their hybrids' features (members x queries x S
-        x J x F) near _HYBRID_BYTES, so that each pass over them stays in cache."""
+        """Queries per pass of the estimates: TrainConfig.chunk_rows where the hybrids are never
+        written out (Stack.compiled_hybrids), else as many as keep their features (members x
+        queries x S x J x F) near _HYBRID_BYTES, so that each pass over them stays in cache."""
+        if Stack.compiled_hybrids(features.device):
+            return self.cfg.chunk_rows
         per_query = members * self.cfg.samples * features[0, 0].numel() * features.element_size()
         return max(1, _HYBRID_BYTES // per_query)
 
@@ -353,28 +358,19 @@ class Cohort:
         lam = data.z.new_tensor([c.lambda_align for c in self.configs])
         mse_sum, align_sum = data.z.new_zeros(M), data.z.new_zeros(M)
         params = list(self.params.values())
+        step_loss = self._step_fn(groups)
         for i in range(0, n, cfg.batch_size):
             idx = order[:, i : i + cfg.batch_size]
-            s_all = self.stack.preactivations(_gather(data.z, idx))
-            loss = s_all.new_zeros(())  # each member's loss reaches its own weights alone
-            imitation = s_all.new_zeros(M)
-            for members, where, is_causal in groups:
-                stack, s, rows = self.stack.select(members), s_all[members], idx[members]
-                t, y = _gather(data.treatment, rows), _gather(data.y, rows)
-                labelled = None if data.labelled is None else _gather(data.labelled, rows)
-                c = stack.normalize(s)
-                if is_causal:
-                    y_hat, effects = stack.decode_with_effects(s, c, t)  # the active concepts
-                else:
-                    y_hat = stack.decode(c)
-                imit = (y_hat - y).square().mean(dim=(1, 2))
-                part = imit + cfg.lambda_cls * stack.concept_loss(s, c, t, labelled)
-                if is_causal:
-                    align = self._align_loss(effects, rows, t)
-                    part = part + lam[where] * align
-                    align_sum.index_add_(0, where, align.detach() * rows.shape[1])
-                loss = loss + part.sum()
-                imitation.index_add_(0, where, imit.detach())
+            ie = on = None
+            if causal:
+                ie, on = self._align_rows(idx[causal])
+            labelled = None if data.labelled is None else _gather(data.labelled, idx)
+            batch = (_gather(data.z, idx), _gather(data.treatment, idx), _gather(data.y, idx), labelled)
+            # The compiled step has the full batch's shapes; the epoch's last, shorter, runs eagerly.
+            fn = step_loss if idx.shape[1] == cfg.batch_size else _step_loss
+            loss, imitation, align = fn(self.params, *batch, ie, on, lam, **self._step_settings(groups))
+            if causal:
+                align_sum += align * idx.shape[1]
             self.optimizer.zero_grad()
             loss.backward()
             if cfg.grad_clip > 0.0:
@@ -386,17 +382,34 @@ class Cohort:
             align[causal] = align_sum[causal] / n
         return mse_sum / n, align
 
-    def _align_loss(self, effects: torch.Tensor, rows: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """(C,) per causal member: mean over its batch of sum_j m_j (1 - cos(Da_j, IE_j)), from
-        the causal members' local effects (C, B, J, A) of their rows (C, B)."""
+    def _align_rows(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The causal members' targets IE (C, B, J, A) at their rows (C, B), and where the
+        alignment loss reads them (C, B, J): each pair's active concept, on complete rows."""
         assert self.targets is not None  # its rows are the causal members, in member order
         C, N = self.targets.shape[:2]
         offsets = torch.arange(C, device=rows.device)[:, None] * N
-        ie = _gather(self.targets.view(C * N, *self.targets.shape[2:]), rows + offsets)  # (C, B, J, A)
-        complete = _gather(self.train.complete, rows)
-        B = rows.shape[1]
-        mask = self.spec.active_mask(t.reshape(C * B, -1)).view(C, B, -1) & complete[..., None]
-        return (mask.to(effects.dtype) * (1.0 - cosine(effects, ie))).sum(-1).mean(-1)
+        ie = _gather(self.targets.view(C * N, *self.targets.shape[2:]), rows + offsets)
+        t, complete = _gather(self.train.treatment, rows), _gather(self.train.complete, rows)
+        mask = self.spec.active_mask(t.reshape(-1, t.shape[-1])).view(*rows.shape, -1) & complete[..., None]
+        return ie, mask.to(ie.dtype)
+
+    def _step_settings(self, groups: Groups) -> dict[str, Any]:
+        return {"spec": self.spec, "settings": self.settings, "groups": groups,
+                "lambda_cls": self.cfg.lambda_cls}  # fmt: skip
+
+    def _step_fn(self, groups: Groups) -> Callable[..., tuple[torch.Tensor, ...]]:
+        """_step_loss, compiled once per member grouping when TrainConfig.compile asks."""
+        if not self.cfg.compile:
+            return _step_loss
+        key = tuple((str(m), tuple(w.tolist()), c) for m, w, c in groups)
+        if key not in self._compiled:
+            import torch._inductor.config
+
+            # In this process: the stage's workers are pool processes, which may not start the
+            # compiler's own worker processes.
+            torch._inductor.config.compile_threads = 1
+            self._compiled[key] = torch.compile(_step_loss, dynamic=False)
+        return self._compiled[key]
 
     # ----------------------------------------------------------- validation
     def _validate(self, fold_features: list[torch.Tensor] | None) -> list[dict[str, Any]]:
@@ -442,7 +455,7 @@ class Cohort:
         for i in range(0, len(subset), step):
             rows = subset[i : i + step]
             with torch.no_grad():
-                effects = self.stack.local_effects(s[:, rows])
+                effects = self.stack.local_effects(s[:, rows], val.treatment[rows].expand(M, -1, -1))
             queries = self._features(lagged, val.z, rows)
             eff = effects_from_features(spec, lagged.combine, donor_features, val.treatment[rows],
                                         queries, pool.take(slice(i, i + step)), cfg.samples,
@@ -495,13 +508,66 @@ _PARTS = ("references", "targets", "steps", "validation")
 members' targets, the training steps, the validation."""
 
 
+def _alignment(effects: torch.Tensor, ie: torch.Tensor, on: torch.Tensor) -> torch.Tensor:
+    """(C,) mean over the batch of sum_j on_j (1 - cos(Da_j, IE_j))."""
+    return (on * (1.0 - cosine(effects, ie))).sum(-1).mean(-1)
+
+
+def _step_loss(
+    params: dict[str, torch.Tensor],
+    z: torch.Tensor,
+    t: torch.Tensor,
+    y: torch.Tensor,
+    labelled: torch.Tensor | None,
+    ie: torch.Tensor | None,
+    on: torch.Tensor | None,
+    lam: torch.Tensor,
+    *,
+    spec: ConceptSpec,
+    settings: dict,
+    groups: Groups,
+    lambda_cls: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step's loss of a cohort over its members' rows (z, t, y, labelled: (M, B, ...)),
+    a sum in which each member's loss reaches its own weights alone; and per member, detached,
+    the imitation MSE and the alignment loss (0 where not aligning). ie and on: the causal
+    members' targets and loss mask (see Cohort._align_rows). A plain function of tensors, so
+    that torch.compile can take it whole."""
+    stack = Stack(spec, settings, params)
+    s_all = stack.preactivations(z)
+    M = s_all.shape[0]
+    loss = s_all.new_zeros(())
+    imitation, alignment = s_all.new_zeros(M), s_all.new_zeros(M)
+    for members, where, is_causal in groups:
+        sub, s, tm = stack.select(members), s_all[members], t[members]
+        c = sub.normalize(s)
+        if is_causal:
+            y_hat, effects = sub.decode_with_effects(s, c, tm)  # the active concepts alone
+        else:
+            y_hat = sub.decode(c)
+        imit = (y_hat - y[members]).square().mean(dim=(1, 2))
+        part = imit + lambda_cls * sub.concept_loss(s, c, tm, None if labelled is None else labelled[members])
+        if is_causal:
+            align = _alignment(effects, ie, on)
+            part = part + lam[where] * align
+            alignment = alignment.index_add(0, where, align.detach())
+        loss = loss + part.sum()
+        imitation = imitation.index_add(0, where, imit.detach())
+    return loss, imitation, alignment
+
+
 def _gather(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """table[idx] for an index of any shape, as one index_select of whole rows (~5x faster
     than advanced indexing for a (members, batch) index into the latent, measured)."""
     return table.index_select(0, idx.reshape(-1)).view(*idx.shape, *table.shape[1:])
 
 
-def _groups(M: int, causal: list[int], device: str) -> list[tuple[slice | torch.Tensor, torch.Tensor, bool]]:
+Groups = list[tuple[slice | torch.Tensor, torch.Tensor, bool]]
+"""Members whose head runs apart in a step (a slice or indices), their indices, whether they
+align."""
+
+
+def _groups(M: int, causal: list[int], device: str) -> Groups:
     """The members whose head runs apart in a step, their indices, and whether they align:
     everyone alike when no member or every member aligns, else the baseline members and the
     causal ones. Members are a slice where contiguous (views of the weights; the stage lists

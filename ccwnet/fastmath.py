@@ -9,13 +9,21 @@ njit code only.
 from __future__ import annotations
 
 import numpy as np
+from llvmlite import ir
 from numba import types
-from numba.extending import overload
+from numba.extending import intrinsic, overload
 
 __all__ = ["exp_nonpositive", "tanh"]
 
-_POW2 = np.array([2.0**-i for i in range(128)], dtype=np.float32)
-"""2^-n for the float32 exp's range reduction, n = 0..127."""
+@intrinsic
+def _float32_from_bits(typingctx, bits):
+    """The float32 whose bits are the int32 `bits` (a bitcast, which vector loops keep: a
+    table of powers of two cost the exp's loops their vectorisation, measured 1.2x slower)."""
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return types.float32(types.int32), codegen
 
 
 def exp_nonpositive(x):  # pragma: no cover - compiled code takes the overload below
@@ -43,7 +51,7 @@ def _exp_overload(x):
         p = p * r + np.float32(1.6666665459e-1)
         p = p * r + np.float32(5.0000001201e-1)
         p = p * r * r + r + np.float32(1.0)
-        return p * _POW2[n]
+        return p * _float32_from_bits(np.int32((127 - n) << 23))  # 2^-n
 
     return exp32
 

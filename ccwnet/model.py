@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from ccwnet.concepts import ConceptSpec
 from ccwnet.hybrids import mean_over_hybrids
-from ccwnet.routing import route_rows
+from ccwnet.routing import route_hybrid_mean, route_rows
 
 __all__ = ["HEADS", "CCWNet", "Forward", "Stack", "squash"]
 
@@ -165,11 +165,21 @@ class Stack:
     ) -> torch.Tensor | None:
         """The action averaged over hybrids of the queries' features f (M, B, J, F): hybrid
         (b, s)'s block j from donor_f's row donor_rows[m, b, s, block_pair[j]] (-1: the query's
-        own), compiled and never written out (ccwnet.hybrids) for the CBM and attention heads
-        on the CPU without gradient; None elsewhere (the caller writes the hybrids out)."""
-        if self.head_kind == "capsule" or f.device.type != "cpu" or torch.is_grad_enabled():
+        own), compiled and never written out (ccwnet.routing, ccwnet.hybrids) where
+        `compiled_hybrids`; None elsewhere (the caller writes the hybrids out)."""
+        if not self.compiled_hybrids(f.device) or torch.is_grad_enabled():
             return None
-        return mean_over_hybrids(self.head_kind, f, donor_f, donor_rows, block_pair, self.w["b"])
+        if self.head_kind != "capsule":
+            return mean_over_hybrids(self.head_kind, f, donor_f, donor_rows, block_pair, self.w["b"])
+        shape = (self.settings["capsules"], self.concept_dim)
+        return route_hybrid_mean(f.unflatten(-1, shape), donor_f.unflatten(-1, shape), donor_rows,
+                                 block_pair, self.w["P"], self.settings["routing_iters"])  # fmt: skip
+
+    @staticmethod
+    def compiled_hybrids(device: torch.device | str) -> bool:
+        """Whether hybrid_mean combines hybrids where they are read (on the CPU, grad off):
+        then a pass of the estimates needs no memory for them."""
+        return torch.device(device).type == "cpu"
 
     def _combine(
         self, f: torch.Tensor, df: torch.Tensor | None = None, owner: torch.Tensor | None = None
@@ -315,10 +325,11 @@ class Stack:
         f, df = self.features(c), self.features(self._normalize_along_direction(s, c))
         return self._combine(f, df, owner)
 
-    def local_effects(self, s: torch.Tensor) -> torch.Tensor:
+    def local_effects(self, s: torch.Tensor, treatment: torch.Tensor | None = None) -> torch.Tensor:
         """Delta a_j = J_{s_j}(g o psi)(s) u_j, (M, B, J, A); differentiable in the weights and
-        s while grad mode is on."""
-        return self.decode_with_effects(s)[1]
+        s while grad mode is on. With treatment (M, B, P), the active concepts' alone (0 on the
+        others), as decode_with_effects."""
+        return self.decode_with_effects(s, None, treatment)[1]
 
     # ------------------------------------------------------------- concepts
     def concept_scores(self, s: torch.Tensor, c: torch.Tensor) -> torch.Tensor:

@@ -4,9 +4,9 @@ The per-epoch estimates (alignment targets and validation) run the capsule head 
 hybrid rows an epoch at the paper profile. In torch each of the routing's ~40 elementwise
 passes streams a whole chunk through memory; here the rows are routed a tile of 64 at a time
 in a rows-last scratch that stays in cache, every loop running over the tile's lanes
-(vectorised). (Building the hybrids in the tile too, from the queries' and donors' votes,
-was measured at x1.04 over writing them out first: the routing's arithmetic is the cost.) The
-arithmetic is the torch path's except where a vectorised form is needed: in
+(vectorised), and the estimates' hybrids are built in the tile itself (`route_hybrid_mean`),
+never written out, so that a pass holds thousands of queries instead of the ~50 whose
+hybrids fit in cache. The arithmetic is the torch path's except where a vectorised form is needed: in
 float32, exp and tanh are ccwnet.fastmath's (a libm call per lane kept every loop that held
 one scalar), and the squash's scale is taken once per capsule; the two paths agree
 to ~1e-7 (tests/test_ccwnet_model.py). `error_model="numpy"` leaves divisions unchecked
@@ -24,7 +24,7 @@ from numba import njit
 
 from ccwnet.fastmath import exp_nonpositive, tanh
 
-__all__ = ["route_rows"]
+__all__ = ["route_hybrid_mean", "route_rows"]
 
 _LANES = 64
 """Rows per tile: the votes' transpose into the tile (J x K x d x 64, 16 kB in float32) stays in
@@ -147,4 +147,89 @@ def route_rows(votes: torch.Tensor, readout: torch.Tensor, iters: int) -> torch.
     p = readout.detach().contiguous().numpy()
     out = np.empty((v.shape[0], v.shape[1], p.shape[3]), dtype=v.dtype)
     _route_kernel(v, p, iters, out)
+    return torch.from_numpy(out)
+
+
+@njit(cache=True, error_model="numpy")
+def _hybrid_kernel(base, donor, donor_rows, block_pair, readout, iters, out):  # pragma: no cover
+    """out (M, B, A): mean over draws s of the routed hybrid (b, s), whose block j is the
+    query's own (block_pair[j] = -1) or donor row donor_rows[m, b, s, block_pair[j]]'s.
+    Returns the sum of the early reads (below), which nobody needs: it keeps them.
+
+    A tile holds whole queries, each query's S draws on adjacent lanes: the query's own blocks
+    are one broadcast store per element, and only the swapped blocks are gathered. The donor
+    rows of a tile are read once before they are copied, so that their cache misses overlap
+    (the copy alone waited on them one by one: ~1.3x slower at the paper profile's sizes)."""
+    M, B, J, K, d = base.shape
+    S = donor_rows.shape[2]
+    A = readout.shape[3]
+    dt = base.dtype
+    per_tile = max(1, _LANES // S)  # queries per tile
+    L = per_tile * S
+    u = np.zeros((J, K, d, L), dtype=dt)
+    s = np.empty((K, d, L), dtype=dt)
+    v = np.empty((K, d, L), dtype=dt)
+    logits = np.empty((J, K, L), dtype=dt)
+    coupling = np.empty((J, K, L), dtype=dt)
+    acc = np.empty(L, dtype=dt)
+    top = np.empty(L, dtype=dt)
+    y = np.empty((A, L), dtype=dt)
+    draws = dt.type(S)
+    touch = dt.type(0.0)
+    for m in range(M):
+        for b0 in range(0, B, per_tile):
+            n = min(per_tile, B - b0)
+            if n < per_tile:
+                u[:] = 0.0  # the spare lanes of the last tile route zeros, harmlessly
+            for q in range(n):
+                for j in range(J):
+                    if block_pair[j] >= 0:
+                        for draw in range(S):
+                            r = donor_rows[m, b0 + q, draw, block_pair[j]]
+                            touch += donor[m, r, j, 0, 0] + donor[m, r, j, K - 1, d - 1]
+            for q in range(n):
+                lane0 = q * S
+                for j in range(J):
+                    p = block_pair[j]
+                    if p < 0:
+                        for k in range(K):
+                            for e in range(d):
+                                x = base[m, b0 + q, j, k, e]
+                                for lane in range(lane0, lane0 + S):
+                                    u[j, k, e, lane] = x
+                    else:
+                        for draw in range(S):
+                            r = donor_rows[m, b0 + q, draw, p]
+                            for k in range(K):
+                                for e in range(d):
+                                    u[j, k, e, lane0 + draw] = donor[m, r, j, k, e]
+            _route_tile(u, readout[m], iters, y, s, v, logits, coupling, acc, top)
+            for q in range(n):
+                for a in range(A):
+                    total = dt.type(0.0)
+                    for lane in range(q * S, q * S + S):
+                        total += y[a, lane]
+                    out[m, b0 + q, a] = total / draws
+    return touch
+
+
+def route_hybrid_mean(
+    votes: torch.Tensor,
+    donor_votes: torch.Tensor,
+    donor_rows: torch.Tensor,
+    block_pair: torch.Tensor,
+    readout: torch.Tensor,
+    iters: int,
+) -> torch.Tensor:
+    """The capsule head's action averaged over hybrids, built in the tile, never written out:
+    votes (M, B, J, K, d) of the queries, donor_votes (M, N, J, K, d) of the reference rows,
+    donor_rows (M, B, S, P) the donors of each query's S hybrids, block_pair (J,) which of the P
+    donors block j comes from (-1: the query's own) -> (M, B, A); CPU, no gradient."""
+    v = votes.detach().contiguous().numpy()
+    dv = donor_votes.detach().contiguous().numpy()
+    rows = donor_rows.contiguous().numpy()
+    pairs = block_pair.contiguous().numpy()
+    p = readout.detach().contiguous().numpy()
+    out = np.empty((v.shape[0], v.shape[1], p.shape[3]), dtype=v.dtype)
+    _hybrid_kernel(v, dv, rows, pairs, p, iters, out)
     return torch.from_numpy(out)

@@ -472,8 +472,9 @@ _PAPER = Profile(
         seeds=(0, 1, 2, 3, 4),
         # Per-epoch validation alignment on 20k of the ~76k validation rows (MSE and accuracy on
         # all): the estimate's cost scales with the rows, its standard error is ~0.002 at 20k.
+        # Compiled steps: 100 epochs of 1,364 steps repay the minutes of compiling many times.
         train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4,
-                          samples=32, grad_clip=5.0, keep="best", val_rows=20_000),
+                          samples=32, grad_clip=5.0, keep="best", val_rows=20_000, compile=True),
     ),
 )
 PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}

@@ -329,3 +329,33 @@ def test_keep_last_and_the_objective_of_each_regime():
         assert history[-1]["val_align_loss"] > 0  # measured for the baseline too, never weighed
     with pytest.raises(ValueError, match=r"TrainConfig\.keep"):
         TrainConfig(keep="first")
+
+
+@pytest.mark.slow  # ~1 min of compiling
+def test_the_compiled_step_trains_as_the_eager_one():
+    """TrainConfig.compile: the capsule head (the most operations) warmed up and forked into
+    both regimes, one seed each, with an epoch's last batch short (run eagerly), in float64:
+    the same weights, history and selected epochs as the eager step's, to rounding."""
+    double = lambda d: Dataset(d.z.double(), d.x.double(), d.treatment, d.y.double())  # noqa: E731
+    train, val = double(_data(300, 0)), double(_data(100, 1))
+    base = TrainConfig(head="capsule", concept_dim=4, hidden=(12,), epochs=5, warmup_epochs=2,
+                       batch_size=64, learning_rate=3e-3, grad_clip=1.0, samples=8, pool_size=16,
+                       keep="best")  # fmt: skip
+    runs = []
+    for compiled in (False, True):
+        cfg = replace(base, compile=compiled)
+        warm = Cohort(SPEC, [replace(cfg, lambda_align=0.0)], train, val)
+        warm.fit(until=cfg.warmup_epochs)
+        cohort = warm.fork([replace(cfg, lambda_align=lam) for lam in (0.0, 0.1)], [0, 0])
+        cohort.fit()
+        runs.append(cohort)
+        assert bool(cohort._compiled) == compiled
+    eager, compiled = runs
+    for k, v in eager.params.items():
+        torch.testing.assert_close(compiled.params[k], v, rtol=1e-9, atol=1e-11)
+    for ours, theirs in zip(compiled.histories, eager.histories, strict=True):
+        for key in ("train_mse", "val_mse", "val_alignment"):
+            assert ours[-1][key] == pytest.approx(theirs[-1][key], rel=1e-9, abs=1e-12), key
+    assert compiled.selected_epochs == eager.selected_epochs
+    assert math.isnan(compiled.histories[0][-1]["train_align_loss"])
+    assert compiled.histories[1][-1]["train_align_loss"] > 0
