@@ -5,8 +5,9 @@ hidden), timed in this process; its rate turns a member-step's FLOPs (trunk forw
 gradients and the hidden layer's input gradient: ~24 MFLOP at batch 256, latent 320) into the
 least time the step could take. Each head's cohort step (`ccwnet.Cohort`, 10 members) is timed
 plain (imitation + concept loss, the warm-up's and a baseline's step) and causal (every member
-with the local effects and the alignment loss), and reported as a multiple of that floor. Then
-the same step split into its parts (forward, local effects, backward, optimizer, minibatch
+with the local effects and the alignment loss), eager and, when the profile compiles its steps
+(TrainConfig.compile), compiled (its first epoch, which compiles, untimed), and reported as a
+multiple of that floor. Then the eager step split into its parts (forward, local effects, backward, optimizer, minibatch
 gather), the causal step with the effects as reverse-mode products (the formulation before
 forward mode) over the step as it is, and the per-epoch estimates per 1,000 training rows: the
 alignment targets (IE_j through each causal member's reference model, S = 32) and the
@@ -187,22 +188,28 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  floor: GEMM {rate / 1e9:.1f} GFLOP/s at ({M * cfg.batch_size} x {latent}) @ "
           f"({latent} x {hidden}); {flops / 1e6:.1f} MFLOP per member-step -> "
           f"{floor * 1e3:.3f} ms")  # fmt: skip
-    print(f"  {'head':9s} {'plain ms':>9s} {'x floor':>8s} {'causal ms':>10s} {'x floor':>8s}   "
+    eager = replace(cfg, compile=False)
+    kinds = [("eager", eager)] + ([("compiled", cfg)] if cfg.compile else [])
+    print(f"  {'head':9s} {'steps':9s} {'plain ms':>9s} {'x floor':>8s} {'causal ms':>10s} {'x floor':>8s}   "
           f"targets s/1k rows  validation s/1k rows")  # fmt: skip
     for head in HEADS:
-        plain = step_seconds(cohort_for(head, M, False, args.rows, cfg, latent), False, args.repeats) / M
-        causal_cohort = cohort_for(head, M, True, args.rows, cfg, latent)
-        causal = step_seconds(causal_cohort, True, args.repeats) / M
-        targets, validation = estimate_seconds(causal_cohort)
-        print(f"  {head:9s} {plain * 1e3:9.3f} {plain / floor:8.1f} {causal * 1e3:10.3f} "
-              f"{causal / floor:8.1f}   {targets:17.3f}  {validation:20.3f}")  # fmt: skip
-    print("  causal step with reverse-mode effects (double backward) / with forward mode, same run:")
+        for kind, kcfg in kinds:
+            plain = step_seconds(cohort_for(head, M, False, args.rows, kcfg, latent), False, args.repeats) / M
+            causal_cohort = cohort_for(head, M, True, args.rows, kcfg, latent)
+            causal = step_seconds(causal_cohort, True, args.repeats) / M
+            estimates = ""
+            if kind == "eager":  # the estimates never train: the same either way
+                targets, validation = estimate_seconds(causal_cohort)
+                estimates = f"{targets:17.3f}  {validation:20.3f}"
+            print(f"  {head:9s} {kind:9s} {plain * 1e3:9.3f} {plain / floor:8.1f} {causal * 1e3:10.3f} "
+                  f"{causal / floor:8.1f}   {estimates}")  # fmt: skip
+    print("  eager causal step with reverse-mode effects (double backward) / with forward mode, same run:")
     for head in HEADS:
-        gain = forward_mode_gain(cohort_for(head, M, True, args.rows, cfg, latent), args.repeats + 1)
+        gain = forward_mode_gain(cohort_for(head, M, True, args.rows, eager, latent), args.repeats + 1)
         print(f"  {head:9s} x{gain:.2f}")
-    print("  causal step by part, ms per member-step:")
+    print("  eager causal step by part, ms per member-step:")
     for head in HEADS:
-        parts = step_parts(cohort_for(head, M, True, args.rows, cfg, latent), 20)
+        parts = step_parts(cohort_for(head, M, True, args.rows, eager, latent), 20)
         print(f"  {head:9s} " + ", ".join(f"{k} {v / M * 1e3:.3f}" for k, v in parts.items()))
 
 

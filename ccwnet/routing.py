@@ -108,21 +108,23 @@ def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc, top):  # prag
             y[a, lane] = tanh(acc[lane] / kf)
 
 
+@njit(cache=True)
+def _scratch(like, J, K, d, A, L):  # pragma: no cover - compiled
+    """_route_tile's scratch for tiles of L lanes, in like's dtype: the votes u (zeros), s, v,
+    logits, coupling, acc, top and the read-out y."""
+    dt = like.dtype
+    return (np.zeros((J, K, d, L), dtype=dt), np.empty((K, d, L), dtype=dt), np.empty((K, d, L), dtype=dt),
+            np.empty((J, K, L), dtype=dt), np.empty((J, K, L), dtype=dt), np.empty(L, dtype=dt),
+            np.empty(L, dtype=dt), np.empty((A, L), dtype=dt))  # fmt: skip
+
+
 @njit(cache=True, error_model="numpy")
 def _route_kernel(votes, readout, iters, out):  # pragma: no cover - compiled
     """votes (M, R, J, K, d), readout (M, K, d, A) -> out (M, R, A), tile by tile."""
     M, R, J, K, d = votes.shape
     A = readout.shape[3]
     L = _LANES
-    dt = votes.dtype
-    u = np.zeros((J, K, d, L), dtype=dt)
-    s = np.empty((K, d, L), dtype=dt)
-    v = np.empty((K, d, L), dtype=dt)
-    logits = np.empty((J, K, L), dtype=dt)
-    coupling = np.empty((J, K, L), dtype=dt)
-    acc = np.empty(L, dtype=dt)
-    top = np.empty(L, dtype=dt)
-    y = np.empty((A, L), dtype=dt)
+    u, s, v, logits, coupling, acc, top, y = _scratch(votes, J, K, d, A, L)
     for m in range(M):
         for r0 in range(0, R, L):
             n = min(L, R - r0)
@@ -166,14 +168,7 @@ def _hybrid_kernel(base, donor, donor_rows, block_pair, readout, iters, out):  #
     dt = base.dtype
     per_tile = max(1, _LANES // S)  # queries per tile
     L = per_tile * S
-    u = np.zeros((J, K, d, L), dtype=dt)
-    s = np.empty((K, d, L), dtype=dt)
-    v = np.empty((K, d, L), dtype=dt)
-    logits = np.empty((J, K, L), dtype=dt)
-    coupling = np.empty((J, K, L), dtype=dt)
-    acc = np.empty(L, dtype=dt)
-    top = np.empty(L, dtype=dt)
-    y = np.empty((A, L), dtype=dt)
+    u, s, v, logits, coupling, acc, top, y = _scratch(base, J, K, d, A, L)
     draws = dt.type(S)
     touch = dt.type(0.0)
     for m in range(M):
