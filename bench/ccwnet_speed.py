@@ -7,11 +7,11 @@ least time the step could take. Each head's cohort step (`ccwnet.Cohort`, 10 mem
 plain (imitation + concept loss, the warm-up's and a baseline's step) and causal (every member
 with the local effects and the alignment loss), eager and, when the profile compiles its steps
 (TrainConfig.compile), compiled (its first epoch, which compiles, untimed), and reported as a
-multiple of that floor. Then the eager step split into its parts (forward, local effects, backward, optimizer, minibatch
-gather), the causal step with the effects as reverse-mode products (the formulation before
-forward mode) over the step as it is, and the per-epoch estimates per 1,000 training rows: the
-alignment targets (IE_j through each causal member's reference model, S = 32) and the
-validation estimate. One thread throughout.
+multiple of that floor. Then the eager step split into its parts (forward, local effects,
+backward, optimizer, minibatch gather), the causal step with the effects as reverse-mode
+products (the formulation before forward mode) over the step as it is, and the per-epoch
+estimates per 1,000 training rows: the alignment targets (IE_j through each causal member's
+reference model, S = 32) and the validation estimate. One thread throughout.
 """
 
 from __future__ import annotations

@@ -300,6 +300,7 @@ def test_the_splits_are_the_rows_of_the_tables_by_hand(smoke):
                                  (data.y, rollouts, Y_COLUMNS), (data.treatment, labels, TREATMENT_COLUMNS),
                                  (data.labelled, labels, LABELLED_COLUMNS)):  # fmt: skip
             np.testing.assert_array_equal(got.numpy(), frame.loc[rows, list(cols)].to_numpy(got.numpy().dtype))
+            assert got.is_contiguous()  # row-major: minibatches gather rows (the frame is column-major)
     assert sum(len(d) for d in splits.values()) == len(rollouts)
 
 
