@@ -56,7 +56,7 @@ def epoch_parts(profile_name: str, splits: dict[str, Dataset], head: str, rows: 
     # TrainConfig.compile, for compiling its steps (the difference is reported as such).
     first = _seconds(lambda: warm._epoch(False))
     out = {"warm-up epoch": _seconds(lambda: warm._epoch(False))}
-    compiling = first - out["warm-up epoch"]
+    compiling = max(0.0, first - out["warm-up epoch"])
     runs = [cfg.run_config(head, s, lam) for lam in cfg.regimes.values() for s in seeds]
     cohort = warm.fork(runs, [seeds.index(r.seed) for r in runs])
     cohort._start_alignment()

@@ -68,6 +68,12 @@ class ConceptSpec:
         first = treatment.bool()
         return torch.stack((first, ~first), dim=-1).reshape(len(first), self.num_concepts)
 
+    def active_blocks(self, treatment: torch.Tensor) -> torch.Tensor:
+        """(.., P) booleans -> (.., P) block indices: each pair's active concept (its first
+        block where the treatment is true, else its second)."""
+        first = torch.as_tensor(self.first_blocks, device=treatment.device)
+        return first + (~treatment.bool()).long()
+
     def to_active(self, per_pair: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
         """(B, P, ...) values per pair -> (B, J, ...): on each pair's active block, 0 on the other."""
         mask = self.active_mask(treatment)

@@ -316,10 +316,7 @@ class Stack:
         With treatment (M, B, P), only the active concepts' effects, 0 on the others: all the
         alignment loss reads, at P tangents of the capsule routing instead of J."""
         c = self.normalize(s) if c is None else c
-        owner = None
-        if treatment is not None:  # pair p's active block: 2p (its first concept) or 2p + 1
-            P = treatment.shape[-1]
-            owner = 2 * torch.arange(P, device=s.device) + (~treatment.bool()).long()
+        owner = None if treatment is None else self.spec.active_blocks(treatment)
         # The features are linear in each block's concept vector, so a block's feature tangent
         # is its features of psi's tangent.
         f, df = self.features(c), self.features(self._normalize_along_direction(s, c))
