@@ -4,13 +4,13 @@ Samples are grouped by treatment (one boolean per concept pair, coded as bits). 
 covariates C* and a target group a', mediators are drawn from a' 's reference rows near C*:
 covariates standardised within a', D_i = |C~* - C~_i|^2 / p, eligible if D_i <= caliper^2,
 weights proportional to exp(-D_i / (2 tau^2)) on the eligible set (nearest neighbour when it is
-empty), S draws with replacement (multinomial, equivalent to Gumbel-max).
+empty), S draws with replacement (by inverse CDF, compiled: ccwnet.matching).
 
 Hybrids swap a whole pair's blocks: Y_{p<-p'} takes pair p's two blocks from donors of the group
 with pair p flipped; Y_both takes every pair's blocks from its own, independent donors. Then
 TE = Y_obs - Y_both, Delta_p = Y_obs - Y_{p<-p'}, IE of the pair's active concept = Delta_p (0 for
-the inactive one), IE_mu = TE - sum_j IE_j and phi_mu = <IE_mu, TE> / |TE|^2. Everything is
-vectorised over queries (in chunks) and draws; nothing loops over reference rows or samples.
+the inactive one), IE_mu = TE - sum_j IE_j and phi_mu = <IE_mu, TE> / |TE|^2. The estimates are
+vectorised over queries (in chunks) and draws.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from typing import NamedTuple
 import torch
 
 from ccwnet.concepts import ConceptSpec
+from ccwnet.matching import match_rows
 
 __all__ = [
     "DIAGNOSTICS",
@@ -76,7 +77,10 @@ class Matches(NamedTuple):
     ess: torch.Tensor
     """(B,) 1 / sum w^2 of each query's weights."""
     distances: torch.Tensor
-    """Distances D of the eligible (query, neighbour) pairs of every 8th query, flattened."""
+    """Distances D of eligible (query, neighbour) pairs, flattened: of every 8th query, an even
+    stride of the group's rows (ccwnet.matching.DISTANCE_ROWS), for the quantiles."""
+    closest: torch.Tensor
+    """(B,) each query's smallest eligible distance D (inf: none eligible)."""
 
 
 @dataclass
@@ -134,40 +138,25 @@ class ReferenceSet:
         group: int,
         samples: int,
         generator: torch.Generator | None = None,
-        chunk: int = 256,
     ) -> Matches:
-        """Draw `samples` donors from `group` for each query row of covariates.
+        """Draw `samples` donors from `group` for each query row of covariates (ccwnet.matching,
+        on the CPU whatever the tensors' device; as many threads as torch's).
 
         Distances and weights are float64. Two float32 builds of the default profile's donors
         from the same inputs, in different processes, differed in 314 of their 11.4 M draws
         (all in fold 0's first pair), and a draw that lands on another donor changes every
         causal run trained on it. Rounding in the distances is the one input to the draws that
         can vary; in float64 it sits some 1e-16 of a weight, far below where a draw turns."""
-        ref = self.standardized[group]
-        q_all = ((covariates - self.mean[group]) / self.std[group]).double()
-        p = ref.shape[1]
-        out: dict[str, list[torch.Tensor]] = {k: [] for k in ("donors", "accepts", "ess", "distances")}
-        delta_sq, two_tau_sq = self.caliper**2, 2.0 * self.tau**2
-        for start in range(0, len(q_all), chunk):
-            q = q_all[start : start + chunk]
-            dist = torch.cdist(q, ref).square_().div_(p)  # (n, N_g)
-            eligible = dist <= delta_sq
-            nearest = dist.argmin(dim=1)
-            logw = dist.mul(-1.0 / two_tau_sq).masked_fill_(~eligible, float("-inf"))
-            none = ~eligible.any(dim=1)
-            if none.any():  # nearest-neighbour fallback
-                logw[none] = float("-inf")
-                logw[none, nearest[none]] = 0.0
-            w = torch.softmax(logw, dim=1)
-            draws = torch.multinomial(w, samples, replacement=True, generator=generator)
-            out["donors"].append(self.rows[group][draws])
-            out["accepts"].append(eligible.sum(dim=1))
-            out["ess"].append((1.0 / (w * w).sum(dim=1)).to(covariates.dtype))
-            # Distance quantiles from every 8th query: gathering all eligible pairs costs more
-            # than the matching itself when most of the group is within the caliper.
-            out["distances"].append(dist[::8][eligible[::8]].to(covariates.dtype))
-        return Matches(*(torch.cat(out[k]) for k in ("donors", "accepts")), len(ref),
-                       *(torch.cat(out[k]) for k in ("ess", "distances")))  # fmt: skip
+        ref = self.standardized[group].cpu().numpy()
+        q = ((covariates - self.mean[group]) / self.std[group]).double().cpu().numpy()
+        device = generator.device if generator is not None else torch.device("cpu")
+        uniforms = torch.rand(len(q), samples, generator=generator, dtype=torch.float64, device=device)
+        draws, accepts, ess, closest, kept = match_rows(ref, q, uniforms.cpu().numpy(), self.caliper,
+                                                        self.tau, torch.get_num_threads())  # fmt: skip
+        home, dtype = covariates.device, covariates.dtype
+        return Matches(self.rows[group][torch.from_numpy(draws).to(home)], torch.from_numpy(accepts).to(home),
+                       len(ref), torch.from_numpy(ess).to(home, dtype), torch.from_numpy(kept).to(home, dtype),
+                       torch.from_numpy(closest).to(home, dtype))  # fmt: skip
 
 
 class References(NamedTuple):
@@ -293,6 +282,8 @@ def summarize(matches: list[Matches]) -> dict[str, float]:
     fraction = torch.cat([m.accepts.double() / m.group_size for m in matches])
     ess = torch.cat([m.ess for m in matches]).double()
     dist = torch.cat([m.distances for m in matches]).double()
+    closest = torch.cat([m.closest for m in matches]).double()
+    closest = closest[torch.isfinite(closest)]
     covered = (accepts > 0).double().mean().item()
     # torch.quantile takes at most ~16M values; an even stride over the pool keeps it faithful.
     dist_q = dist[:: max(1, -(-len(dist) // 1_000_000))]
@@ -307,7 +298,7 @@ def summarize(matches: list[Matches]) -> dict[str, float]:
         "accepts_fraction": fraction.mean().item(),
         "ess": ess.mean().item(),
         "fallback_rate": 1.0 - covered,
-        "dist_min": dist.min().item() if len(dist) else float("nan"),
+        "dist_min": closest.min().item() if len(closest) else float("nan"),
         "dist_median": quantiles[0],
         "dist_p90": quantiles[1],
     }

@@ -128,6 +128,8 @@ def test_active_concepts_effects_are_the_full_effects_on_active_blocks_and_zero_
     treatment = torch.rand(1, 23, 2, generator=torch.Generator().manual_seed(1)) < 0.5
     target = torch.randn(1, 23, 4, 2, dtype=torch.float64)
     mask = SPEC.active_mask(treatment[0]).view(1, 23, 4, 1).double()
+    one_hot = torch.nn.functional.one_hot(SPEC.active_blocks(treatment[0]), 4).sum(-2).bool()
+    assert torch.equal(one_hot, SPEC.active_mask(treatment[0]))  # the active blocks, by index
     params = list(net.parameters())
     stack = net.stack()
 
@@ -276,12 +278,17 @@ def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows, mon
 @pytest.mark.parametrize("head", HEADS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("draws", [5, 32, 100])  # capsule tiles of 12 queries, of 2, and over 64 lanes
-def test_compiled_hybrid_mean_equals_the_mean_over_built_hybrids(head, dtype, draws):
+def test_compiled_hybrid_mean_equals_the_mean_over_built_hybrids(head, dtype, draws, monkeypatch):
     """Each head's compiled hybrids (never written out) against the hybrids written out and
     combined by the autograd path: single swaps of either pair and the joint swap, two members
     with their own donors or shared ones, a capsule head's last tile part full."""
+    import ccwnet.model
     from ccwnet.mediation import _hybrid_mean
 
+    calls = []
+    for name in ("mean_over_hybrids", "route_hybrid_mean"):  # count the compiled path's calls
+        kernel = getattr(ccwnet.model, name)
+        monkeypatch.setattr(ccwnet.model, name, lambda *a, k=kernel: calls.append(1) or k(*a))
     torch.manual_seed(5)
     nets = [CCWNet(6, SPEC, head, concept_dim=4, hidden=(8,), capsules=3,
                    generator=torch.Generator().manual_seed(s)).to(dtype) for s in (1, 2)]  # fmt: skip
@@ -300,8 +307,11 @@ def test_compiled_hybrid_mean_equals_the_mean_over_built_hybrids(head, dtype, dr
     for donors in ({0: idx[0]}, {1: idx[1]}, {0: idx[0], 1: idx[1]}, {1: idx[1][0]}):
         with torch.no_grad():
             got = _hybrid_mean(SPEC, joined.combine, f, donor_f, donors)
+        assert len(calls) == 1  # the compiled path, never writing the hybrids out
         with torch.enable_grad():  # the written-out hybrids, through the torch path
             want = _hybrid_mean(SPEC, lambda x: joined.combine(x).detach(), f, donor_f, donors)
+        assert len(calls) == 1
+        calls.clear()
         assert got.shape == (2, B, 2) and got.dtype == dtype
         torch.testing.assert_close(got, want, rtol=tol, atol=tol)
 
@@ -319,6 +329,10 @@ def test_the_compiled_exp_and_tanh_are_within_an_ulp_or_two_of_libm():
     assert np.max(np.abs(exp(x) - ref) / ref) < 1.5 * 2.0**-23
     assert exp(np.zeros(1, np.float32))[0] == 1.0
     assert np.isnan(exp(np.array([np.nan], np.float32))[0])
+    exp64 = numba.njit(lambda x: np.array([fastmath.exp_nonpositive(t) for t in x]))
+    x64 = -np.linspace(0.0, 708.0, 400_001)
+    assert np.max(np.abs(exp64(x64) - np.exp(x64)) / np.exp(x64)) < 2.0 * 2.0**-52
+    assert exp64(np.zeros(1))[0] == 1.0 and np.isnan(exp64(np.array([np.nan]))[0])
     t = np.linspace(-12.0, 12.0, 200_001).astype(np.float32)
     assert np.max(np.abs(tanh(t) - np.tanh(t.astype(np.float64)))) < 2.0**-22
     assert np.array_equal(np.sign(tanh(t)), np.sign(t))

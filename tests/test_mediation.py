@@ -178,3 +178,58 @@ def test_intervening_on_a_pair_moves_the_action_by_the_known_effect(data):
         assert err < 0.2, f"pair {p}: relative error {err:.3f}"
         same = intervene(SPEC, references, C, M, T, p, samples=32)
         assert (linear(M) - same).norm(dim=1).mean() < 0.2 * truth.norm(dim=1).mean()
+
+
+def _kernel_draws(ref, queries, uniforms, caliper, tau):
+    """The matching written out in torch: weights over the caliper (nearest row when none),
+    then each uniform's first row whose cumulative weight exceeds it."""
+    dist = ((queries[:, None, :] - ref[None]) ** 2).mean(-1)
+    eligible = dist <= caliper**2
+    logw = (-dist / (2 * tau**2)).masked_fill(~eligible, float("-inf"))
+    none = ~eligible.any(1)
+    logw[none, dist[none].argmin(1)] = 0.0
+    w = torch.softmax(logw, 1)
+    draws = torch.searchsorted(w.cumsum(1), uniforms * w.sum(1, keepdim=True), right=True)
+    return draws.clamp_max(len(ref) - 1), eligible.sum(1), 1.0 / (w * w).sum(1)
+
+
+def test_compiled_matching_draws_the_kernels_inverse_cdf_on_any_thread_count():
+    from ccwnet.matching import match_rows
+
+    g = torch.Generator().manual_seed(11)
+    ref = torch.randn(700, 3, generator=g, dtype=torch.float64)
+    queries = torch.randn(90, 3, generator=g, dtype=torch.float64) * 1.5
+    queries[0] = 40.0  # beyond every row's caliper: the nearest-row fallback
+    uniforms = torch.rand(90, 16, generator=g, dtype=torch.float64)
+    want, accepts, ess = _kernel_draws(ref, queries, uniforms, caliper=1.0, tau=0.25)
+    runs = [match_rows(ref.numpy(), queries.numpy(), uniforms.numpy(), 1.0, 0.25, threads)
+            for threads in (1, 2)]  # fmt: skip
+    for a, b in zip(*runs, strict=True):
+        assert (a == b).all() or (torch.isnan(torch.from_numpy(a)) == torch.isnan(torch.from_numpy(b))).all()
+    draws, got_accepts, got_ess, closest, kept = (torch.from_numpy(x) for x in runs[0])
+    # A uniform within rounding of a cumulative weight may land on either side: all but a few.
+    assert (draws == want).double().mean() > 0.999
+    assert (draws[0] == ((ref - 40.0) ** 2).sum(1).argmin()).all() and got_accepts[0] == 0
+    assert torch.equal(got_accepts, accepts) and torch.allclose(got_ess, ess, rtol=1e-12)
+    dist = ((queries[:, None, :] - ref[None]) ** 2).mean(-1)
+    inside = torch.where(dist <= 1.0, dist, float("inf")).min(1).values
+    assert torch.equal(torch.isinf(closest), torch.isinf(inside))
+    assert torch.allclose(closest, inside, rtol=1e-14)
+    # The quantiles' sample: every 8th query's distances at every ceil(700 / 256) = 3rd row.
+    sample = dist[::8, ::3]
+    assert torch.allclose(kept.sort().values, sample[sample <= 1.0].sort().values, rtol=1e-14)
+
+
+def test_matching_draws_follow_the_kernels_weights():
+    """Two rows at known distances from the query: draws split as exp(-D / 2 tau^2) says."""
+    C = torch.tensor([[0.0], [1.0], [-1.0]], dtype=torch.float64)
+    T = torch.tensor([[True], [True], [False]])
+    ref = ReferenceSet.build(C, T, torch.zeros(3, 2, 1, dtype=torch.float64), caliper=5.0, tau=1.0)
+    # Group 1 (rows at 0 and 1) standardises to -1 and 1, the query at 0.25 to -0.5.
+    q = torch.tensor([[0.25]], dtype=torch.float64)
+    m = ref.match(q, 1, samples=20_000, generator=torch.Generator().manual_seed(0))
+    d = torch.tensor([(-0.5 + 1.0) ** 2, (-0.5 - 1.0) ** 2], dtype=torch.float64)
+    w = torch.softmax(-d / 2.0, 0)
+    share = (m.donors == 0).double().mean()
+    assert abs(share - w[0]) < 4 * (w[0] * w[1] / 20_000) ** 0.5
+    assert set(m.donors.unique().tolist()) == {0, 1}
