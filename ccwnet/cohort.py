@@ -7,8 +7,9 @@ itself (its reference model); the complete training rows are split into two fold
 donors, see ccwnet.donors), and a fold's queries are matched only against the other fold
 (cross-fitting). Every aligning epoch moves each reference model a share of the way to its
 member (Polyak), re-reads the reference rows' and queries' concept vectors through it and
-re-estimates the targets IE of every training row through its decoder. Baseline members
-(lambda_align = 0) keep a reference model too, so that both regimes report alignment the same way.
+re-estimates the targets IE of every training row through its decoder. Validation alignment
+goes through each member's own current weights, as the held-out estimates go through the
+trained model's, for either regime (baseline members, lambda_align = 0, read no targets).
 
 A cohort is one stacked model (`ccwnet.Stack`): every step is one batched pass and one Adam step
 for all members, while each member keeps its own minibatch order (shared by the members of one
@@ -142,8 +143,8 @@ class Cohort:
         """(C, N, J, A) IE_j of every training row for the C causal members (in member order)."""
         self.overlap: dict[str, float] = {}
         self.val_subset: torch.Tensor | None = None
-        self._compiled: dict[tuple, Callable[..., tuple[torch.Tensor, ...]]] = {}
-        """The compiled step losses (TrainConfig.compile), by member grouping."""
+        self._compiled: dict[tuple[int, ...], Callable[..., tuple[torch.Tensor, ...]]] = {}
+        """The compiled step losses (TrainConfig.compile), by aligning members."""
 
     def _set_params(self, params: dict[str, torch.Tensor]) -> None:
         self.params = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
@@ -248,16 +249,11 @@ class Cohort:
         return torch.cat(parts, dim=1)
 
     def _fold_features(self) -> list[torch.Tensor]:
-        """The reference models' block features of each fold's rows: fold 0 (the validation
-        references) for every member, fold 1 for the causal members alone (only their targets
-        read it), in `causal` order."""
+        """The causal members' reference models' block features of each fold's rows (what
+        their targets read), in `causal` order."""
         assert self.lagged is not None and self.donors is not None
-        f0, f1 = self.donors.folds
-        first = self._features(self.lagged, self.train.z, f0)
-        if not self.causal:
-            return [first, first.new_zeros(0, len(f1), *first.shape[2:])]
-        index = torch.as_tensor(self.causal, device=first.device)
-        return [first, self._features(self.lagged.select(index), self.train.z, f1)]
+        lagged = self.lagged.select(torch.as_tensor(self.causal, device=self.cfg.device))
+        return [self._features(lagged, self.train.z, rows) for rows in self.donors.folds]
 
     def _compute_targets(self, fold_features: list[torch.Tensor]) -> torch.Tensor:
         """IE of every training row for the causal members, each fold's rows matched against
@@ -269,9 +265,8 @@ class Cohort:
         ie = self.train.z.new_zeros(len(causal), len(self.train), J, A)
         draws = [self.draws[m] for m in causal]
         step = self._hybrid_chunk(len(causal), fold_features[0])
-        per_fold = [fold_features[0][causal], fold_features[1]]  # both folds, causal members
         for k, rows in enumerate(self.donors.folds):
-            feats, other, pool = per_fold[k], per_fold[1 - k], self.donors.train[k]
+            feats, other, pool = fold_features[k], fold_features[1 - k], self.donors.train[k]
             for i in range(0, len(rows), step):
                 sl = slice(i, i + step)
                 ie[:, rows[sl]] = indirect_from_features(
@@ -296,20 +291,20 @@ class Cohort:
         for epoch in range(self.epochs_done, cfg.epochs if until is None else until):
             clock = _Clock()
             aligning = epoch >= cfg.warmup_epochs
-            fold_features = None
             if aligning:
                 if self.lagged is None:
                     self._start_alignment()
                 else:
                     self._refresh()
-                fold_features = self._fold_features()
+                fold_features = self._fold_features() if self.causal else None
                 clock.lap("references")
-                if self.causal:
+                if fold_features is not None:
                     self.targets = self._compute_targets(fold_features)
+                    del fold_features  # the validation's features take their place
                 clock.lap("targets")
             train_mse, train_align = self._epoch(aligning)
             clock.lap("steps")
-            rows = self._validate(fold_features)
+            rows = self._validate(aligning)
             clock.lap("validation")
             for m, row in enumerate(rows):
                 row = {"epoch": epoch, "aligning": aligning, "train_mse": float(train_mse[m]),
@@ -358,7 +353,9 @@ class Cohort:
         lam = data.z.new_tensor([c.lambda_align for c in self.configs])
         mse_sum, align_sum = data.z.new_zeros(M), data.z.new_zeros(M)
         params = list(self.params.values())
-        step_loss = self._step_fn(groups)
+        step_loss = self._step_fn(causal)
+        settings = {"spec": self.spec, "settings": self.settings, "groups": groups,
+                    "lambda_cls": cfg.lambda_cls}  # fmt: skip
         for i in range(0, n, cfg.batch_size):
             idx = order[:, i : i + cfg.batch_size]
             ie = on = None
@@ -368,7 +365,7 @@ class Cohort:
             batch = (_gather(data.z, idx), _gather(data.treatment, idx), _gather(data.y, idx), labelled)
             # The compiled step has the full batch's shapes; the epoch's last, shorter, runs eagerly.
             fn = step_loss if idx.shape[1] == cfg.batch_size else _step_loss
-            loss, imitation, align = fn(self.params, *batch, ie, on, lam, **self._step_settings(groups))
+            loss, imitation, align = fn(self.params, *batch, ie, on, lam, **settings)
             if causal:
                 align_sum += align * idx.shape[1]
             self.optimizer.zero_grad()
@@ -393,15 +390,12 @@ class Cohort:
         mask = self.spec.active_mask(t.reshape(-1, t.shape[-1])).view(*rows.shape, -1) & complete[..., None]
         return ie, mask.to(ie.dtype)
 
-    def _step_settings(self, groups: Groups) -> dict[str, Any]:
-        return {"spec": self.spec, "settings": self.settings, "groups": groups,
-                "lambda_cls": self.cfg.lambda_cls}  # fmt: skip
-
-    def _step_fn(self, groups: Groups) -> Callable[..., tuple[torch.Tensor, ...]]:
-        """_step_loss, compiled once per member grouping when TrainConfig.compile asks."""
+    def _step_fn(self, causal: list[int]) -> Callable[..., tuple[torch.Tensor, ...]]:
+        """_step_loss, compiled once per set of aligning members (which fixes the grouping)
+        when TrainConfig.compile asks."""
         if not self.cfg.compile:
             return _step_loss
-        key = tuple((str(m), tuple(w.tolist()), c) for m, w, c in groups)
+        key = tuple(causal)
         if key not in self._compiled:
             import torch._inductor.config
 
@@ -412,9 +406,10 @@ class Cohort:
         return self._compiled[key]
 
     # ----------------------------------------------------------- validation
-    def _validate(self, fold_features: list[torch.Tensor] | None) -> list[dict[str, Any]]:
+    def _validate(self, aligning: bool) -> list[dict[str, Any]]:
         """Each member's validation row: fit metrics and concept loss on every row; when aligning,
-        alignment on the validation subset against fold 0 through its reference model."""
+        alignment on the validation subset against fold 0, through the member's own current
+        weights (see _validate_alignment)."""
         cfg, val, M = self.cfg, self.val, len(self)
         stack = self.stack
         with torch.no_grad():
@@ -428,8 +423,8 @@ class Cohort:
         for m, row in enumerate(rows):
             row["concept_loss"] = float(concept_loss[m])
             row["objective"] = row["mse"]
-        if fold_features is not None:
-            for m, extra in enumerate(self._validate_alignment(s, fold_features[0])):
+        if aligning:
+            for m, extra in enumerate(self._validate_alignment(s, c)):
                 rows[m].update(extra)
                 rows[m]["objective"] += self.configs[m].lambda_align * extra["align_loss"]
         out = []
@@ -439,12 +434,21 @@ class Cohort:
             out.append(row)
         return out
 
-    def _validate_alignment(self, s: torch.Tensor, donor_features: torch.Tensor) -> list[dict[str, Any]]:
+    def _validate_alignment(self, s: torch.Tensor, c: torch.Tensor) -> list[dict[str, Any]]:
         """Per member: mean active cos(Da_j, IE_j) of the validation subset, the alignment loss,
-        cos per concept, phi_mu and the validation pool's overlap diagnostics."""
-        assert self.lagged is not None and self.donors is not None and self.val_subset is not None
+        cos per concept, phi_mu and the validation pool's overlap diagnostics.
+
+        IE_j goes through the member's current weights (decoder, and concept vectors of the
+        queries and of fold 0's reference rows), as the held-out estimates go through the
+        trained model's (ccwnet.explain.final_references): the epoch kept is then the one whose
+        explanations agree with themselves. Through the reference model instead, a member
+        still catching up with a moving target scored high against that target: the paper
+        profile's attention head kept epochs 60-70 of 100 on validation alignment 0.88-0.91,
+        whose own (test) alignment was 0.53-0.76, and 0.85-0.91 by epoch 100."""
+        assert self.donors is not None and self.val_subset is not None
         cfg, spec, val, M = self.cfg, self.spec, self.val, len(self)
-        subset, lagged = self.val_subset, self.lagged
+        subset, stack = self.val_subset, self.stack
+        donor_features = self._features(stack, self.train.z, self.donors.folds[0])
         pool = self.donors.val.take(subset)
         step = self._hybrid_chunk(M, donor_features)
         J = spec.num_concepts
@@ -455,12 +459,12 @@ class Cohort:
         for i in range(0, len(subset), step):
             rows = subset[i : i + step]
             with torch.no_grad():
-                effects = self.stack.local_effects(s[:, rows], val.treatment[rows].expand(M, -1, -1))
-            queries = self._features(lagged, val.z, rows)
-            eff = effects_from_features(spec, lagged.combine, donor_features, val.treatment[rows],
-                                        queries, pool.take(slice(i, i + step)), cfg.samples,
-                                        self.draws)  # fmt: skip
-            cos = cosine(effects.detach(), eff.ie).double()  # (M, n, J)
+                effects = stack.local_effects(s[:, rows], val.treatment[rows].expand(M, -1, -1))
+                queries = stack.features(c[:, rows])
+                eff = effects_from_features(spec, stack.combine, donor_features, val.treatment[rows],
+                                            queries, pool.take(slice(i, i + step)), cfg.samples,
+                                            self.draws)  # fmt: skip
+            cos = cosine(effects, eff.ie).double()  # (M, n, J)
             on = active[i : i + step].double()
             cos_sum += (cos * on).sum(1)
             loss_sum += ((1.0 - cos) * on).sum((1, 2))

@@ -223,7 +223,8 @@ def test_one_warm_up_forked_into_both_regimes_equals_two_runs_from_scratch():
         for k, v in scratch.params.items():
             torch.testing.assert_close(forked.params[k][m], v[0], rtol=1e-5, atol=1e-6)
         a, b = _drop_seconds(scratch.histories[0]), _drop_seconds(forked.histories[m])
-        pd.testing.assert_frame_equal(a, b, rtol=1e-4)
+        # atol: phi_mu is a small residual share (~0.01), whose float32 rounding is absolute.
+        pd.testing.assert_frame_equal(a, b, rtol=1e-4, atol=1e-6)
     with pytest.raises(ValueError, match="alignment has started"):
         forked.fork(configs, [0, 1])
 
@@ -359,3 +360,28 @@ def test_the_compiled_step_trains_as_the_eager_one():
     assert compiled.selected_epochs == eager.selected_epochs
     assert math.isnan(compiled.histories[0][-1]["train_align_loss"])
     assert compiled.histories[1][-1]["train_align_loss"] > 0
+
+
+@pytest.mark.parametrize("head", ["cbm", "capsule"])
+def test_validation_alignment_is_the_held_out_estimate_through_the_members_own_weights(head):
+    """After an aligning epoch the reference model lags the member; the validation estimate is
+    explain's, with fold 0's rows (concept vectors from the member) as references and the
+    member's own decoder: what the held-out alignment measures, not the lag's."""
+    from ccwnet import References, explain
+    from ccwnet.mediation import ReferenceSet
+
+    train, val = _data(600, 0), _data(200, 1)
+    cfg = TrainConfig(head=head, concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128,
+                      samples=8, pool_size=8)  # every pooled donor drawn: no Monte Carlo choice  # fmt: skip
+    run = _one(cfg, train, val)
+    run.fit()
+    row = run._validate(aligning=True)[0]
+    model, fold0 = run.model(0), run.donors.folds[0]
+    mediators = model(train.z[fold0]).c.detach()
+    own = References(ReferenceSet.build(train.x[fold0], train.treatment[fold0], mediators, cfg.caliper,
+                                        cfg.tau), model.frozen_decoder())  # fmt: skip
+    ex = explain(model, val, cfg, own, pool=run.donors.val)
+    assert row["val_alignment"] == pytest.approx(float(ex.cos[ex.active].mean()), abs=1e-5)
+    lagged = References(own.reference, run.lagged.select(slice(0, 1)))  # the reference model
+    lag = explain(model, val, cfg, lagged, pool=run.donors.val)
+    assert abs(float(lag.cos[lag.active].mean()) - row["val_alignment"]) > 1e-3  # the lag shows
