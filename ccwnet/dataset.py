@@ -30,8 +30,8 @@ class Dataset(NamedTuple):
         """Row-major (C-order) tensors whatever the arrays' order: a DataFrame's to_numpy() is
         column-major, and gathering a minibatch's rows from a column-major latent took 5 ms
         a step at the paper profile against 0.3 row-major (measured)."""
-        f = lambda a: torch.tensor(np.ascontiguousarray(a, np.float32), device=device)  # noqa: E731
-        b = lambda a: torch.tensor(np.ascontiguousarray(a, bool), device=device)  # noqa: E731
+        f = lambda a: _tensor(a, np.float32, device)  # noqa: E731
+        b = lambda a: _tensor(a, bool, device)  # noqa: E731
         return cls(f(z), f(x), b(treatment), f(y), None if labelled is None else b(labelled))
 
     def __len__(self) -> int:
@@ -54,3 +54,9 @@ class Dataset(NamedTuple):
 
     def to(self, device: str | torch.device) -> Dataset:
         return Dataset(*(None if t is None else t.to(device) for t in self))
+
+
+def _tensor(a, dtype, device: str) -> torch.Tensor:
+    """a as a row-major tensor of dtype, never sharing the caller's memory, copied once at most."""
+    arr = np.ascontiguousarray(a, dtype)
+    return torch.from_numpy(arr.copy() if np.may_share_memory(arr, a) else arr).to(device)

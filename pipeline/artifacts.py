@@ -319,6 +319,7 @@ def read_table(
         missing = [c for c in wanted if c not in names]
         if missing:
             raise ArtifactError(path, f"missing column '{missing[0]}'", schema.target)
-        df = pq.read_table(path, columns=wanted).to_pandas()
+        # One column per block, each freed from Arrow as it converts: the table is not held twice.
+        df = pq.read_table(path, columns=wanted).to_pandas(split_blocks=True, self_destruct=True)
     schema.select(wanted).check(df, path)
     return df

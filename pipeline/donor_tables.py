@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import torch
 
 from ccwnet import DIAGNOSTICS, Dataset, Donors
@@ -157,6 +158,8 @@ def read_donors(data: Path, splits: dict[str, Dataset], pool_size: int) -> Donor
                                 "donors")  # fmt: skip
         pools[key] = _pool(sets[key], base, len(train), pool_size,
                            {d: float(diag[d].iloc[0]) for d in DIAGNOSTICS}, path)  # fmt: skip
+    del table, sets
+    pa.default_memory_pool().release_unused()  # the table's buffers, back to the system
     return Donors(folds, (pools[("train", 0)], pools[("train", 1)]), pools[("val", -1)],
                   pools[("test", -1)])  # fmt: skip
 

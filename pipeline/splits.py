@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pyarrow as pa
+import torch
+
 from aircraft.trail_env import ACTION_NAMES, OBSERVATION_NAMES
 from ccwnet import Dataset
 from pipeline.artifacts import ArtifactError, read_table
 from pipeline.concepts import LABELLED_COLUMNS, TREATMENT_COLUMNS
 from pipeline.label_tables import LABEL_SCHEMA
-from pipeline.tables import SPLITS, read_rollouts
+from pipeline.tables import SPLITS, latent_width, read_rollouts
 
 __all__ = ["X_COLUMNS", "Y_COLUMNS", "load_split"]
 
@@ -20,21 +23,35 @@ Y_COLUMNS = tuple(f"y_{n}" for n in ACTION_NAMES)
 
 
 def load_split(data: Path) -> dict[str, Dataset]:
-    """train / val / test Datasets (latent Z, covariates X, treatment, action Y, labelled pairs)."""
-    rollouts = read_rollouts(data / "rollouts.parquet")
-    z_cols = [c for c in rollouts.columns if c.startswith("z_")]
-    labels = read_table(data / "labels.parquet", LABEL_SCHEMA)
+    """train / val / test Datasets (latent Z, covariates X, treatment, action Y, labelled pairs),
+    read a few columns at a time (see _COLUMNS_PER_READ)."""
+    path = data / "rollouts.parquet"
+    z_cols = [f"z_{i}" for i in range(latent_width(path))]
     keys = ["episode", "step"]
-    if len(labels) != len(rollouts) or not labels[keys].equals(rollouts[keys]):
+    order = read_rollouts(path, keys)
+    labels = read_table(data / "labels.parquet", LABEL_SCHEMA)
+    if len(labels) != len(order) or not labels[keys].equals(order[keys]):
         raise ArtifactError(data / "labels.parquet", "rows do not match rollouts.parquet", "labels")
-    out = {}
-    for split in SPLITS:
-        rows = (labels["split"] == split).to_numpy()
-        out[split] = Dataset.from_numpy(
-            rollouts.loc[rows, z_cols].to_numpy(),
-            rollouts.loc[rows, list(X_COLUMNS)].to_numpy(),
-            labels.loc[rows, list(TREATMENT_COLUMNS)].to_numpy(),
-            rollouts.loc[rows, list(Y_COLUMNS)].to_numpy(),
-            labelled=labels.loc[rows, list(LABELLED_COLUMNS)].to_numpy(),
-        )
-    return out
+    rows = {split: (labels["split"] == split).to_numpy() for split in SPLITS}
+    matrices = {split: {} for split in SPLITS}
+    for name, columns in (("z", z_cols), ("x", X_COLUMNS), ("y", Y_COLUMNS)):
+        for split, mine in rows.items():
+            matrices[split][name] = torch.empty(int(mine.sum()), len(columns), dtype=torch.float32)
+        for start in range(0, len(columns), _COLUMNS_PER_READ):
+            part = list(columns[start : start + _COLUMNS_PER_READ])
+            frame = read_rollouts(path, part)
+            for split, mine in rows.items():
+                for i, col in enumerate(part, start):
+                    matrices[split][name].numpy()[:, i] = frame[col].to_numpy()[mine]
+            del frame
+            pa.default_memory_pool().release_unused()  # the part's buffers, back to the system
+    flags = lambda cols, split: torch.from_numpy(labels.loc[rows[split], list(cols)].to_numpy(bool))  # noqa: E731
+    return {split: Dataset(m["z"], m["x"], flags(TREATMENT_COLUMNS, split), m["y"],
+                           flags(LABELLED_COLUMNS, split))
+            for split, m in matrices.items()}  # fmt: skip
+
+
+_COLUMNS_PER_READ = 64
+"""Columns of rollouts.parquet read at once: the splits are written a part at a time, so that
+loading holds the splits and one part, not the table twice over (whole, it peaked at 3.7 GB at
+the paper profile and kept 2.1 GB, for 0.7 GB of splits)."""

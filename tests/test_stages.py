@@ -287,10 +287,13 @@ def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_
                                       check_exact=True)  # fmt: skip
 
 
-def test_the_splits_are_the_rows_of_the_tables_by_hand(smoke):
+@pytest.mark.parametrize("per_read", [64, 3])  # 3: the latent and covariates in several parts, one short
+def test_the_splits_are_the_rows_of_the_tables_by_hand(smoke, per_read, monkeypatch):
+    from pipeline import splits as module
     from pipeline.concepts import LABELLED_COLUMNS, TREATMENT_COLUMNS
     from pipeline.splits import X_COLUMNS, Y_COLUMNS, load_split
 
+    monkeypatch.setattr(module, "_COLUMNS_PER_READ", per_read)
     rollouts, labels = pd.read_parquet(smoke / "rollouts.parquet"), pd.read_parquet(smoke / "labels.parquet")
     z_cols = [c for c in rollouts.columns if c.startswith("z_")]
     splits = load_split(smoke)
