@@ -269,13 +269,7 @@ class CCWNetConfig:
     lambda_align: float = 0.05
     """lambda_align of the causal regime (the baseline has 0)."""
     workers: int = 2
-    """Cohorts trained side by side (processes, one torch thread each)."""
-    seeds_per_cohort: int = 0
-    """Most seeds of one head trained as one cohort (0: all of them): a head's seeds split
-    into cohorts of at most this many (as even as can be), the largest first, so that the
-    workers' loads even out. One cohort per head put the paper profile's capsule head (2,861 s)
-    on one worker and CBM and attention (3,830 s) on the other; per member, a compiled step
-    of a cohort of 6 cost within ~10% of one of 10 (bench.ccwnet_speed --members)."""
+    """Heads trained side by side (processes, one torch thread each)."""
     head_logit_scales: tuple[tuple[str, float], ...] = (("attention", 10.0),)
     """(head, logit_scale) for the heads whose runs take another concept logit scale than
     `train`'s (see ccwnet.TrainConfig.logit_scale). The attention head's tanh saturates under
@@ -298,22 +292,11 @@ class CCWNetConfig:
     0.0073 and 0.571, taking the head's test alignment to 0.756."""
 
     def __post_init__(self) -> None:
-        if self.seeds_per_cohort < 0:
-            raise ValueError(f"seeds_per_cohort must be >= 0 (0: all), got {self.seeds_per_cohort}")
         for head, scale in self.head_logit_scales:
             if head not in self.heads:
                 raise ValueError(f"head_logit_scales names {head!r}, not one of the heads {self.heads}")
             if not scale > 0.0:
                 raise ValueError(f"head_logit_scales: the scale of {head} must be > 0, got {scale!r}")
-
-    @property
-    def cohorts(self) -> list[tuple[int, ...]]:
-        """The seeds of each cohort of a head (see seeds_per_cohort), largest first."""
-        k = self.seeds_per_cohort or len(self.seeds)
-        n = -(-len(self.seeds) // k)  # cohorts
-        sizes = [len(self.seeds) // n + (i < len(self.seeds) % n) for i in range(n)]
-        starts = [sum(sizes[:i]) for i in range(n)]
-        return [self.seeds[a : a + b] for a, b in zip(starts, sizes, strict=True)]
 
     @property
     def regimes(self) -> dict[str, float]:
@@ -487,7 +470,6 @@ _PAPER = Profile(
     rollouts=RolloutConfig(samples=500_000),
     ccwnet=CCWNetConfig(
         seeds=(0, 1, 2, 3, 4),
-        seeds_per_cohort=3,
         # Per-epoch validation alignment on 20k of the ~76k validation rows (MSE and accuracy on
         # all): the estimate's cost scales with the rows, its standard error is ~0.002 at 20k.
         # Compiled steps: 100 epochs of 1,364 steps repay the minutes of compiling many times.

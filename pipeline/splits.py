@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import torch
 
@@ -45,7 +46,10 @@ def load_split(data: Path) -> dict[str, Dataset]:
                     matrices[split][name].numpy()[:, i] = frame[col].to_numpy()[mine]
             del frame
             pa.default_memory_pool().release_unused()  # the part's buffers, back to the system
-    flags = lambda cols, split: torch.from_numpy(labels.loc[rows[split], list(cols)].to_numpy(bool))  # noqa: E731
+    # Row-major, as the matrices: a frame's to_numpy() is column-major, whose rows a minibatch
+    # gathers 6x slower.
+    flags = lambda cols, split: torch.from_numpy(  # noqa: E731
+        np.ascontiguousarray(labels.loc[rows[split], list(cols)].to_numpy(bool)))
     return {split: Dataset(m["z"], m["x"], flags(TREATMENT_COLUMNS, split), m["y"],
                            flags(LABELLED_COLUMNS, split))
             for split, m in matrices.items()}  # fmt: skip

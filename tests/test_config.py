@@ -85,16 +85,3 @@ def test_latent_layers_are_checked_against_the_experts_depth_and_give_the_latent
         bad = dataclasses.replace(default.rollouts, latent_layers=layers)
         with pytest.raises(ValueError, match=r"RolloutConfig\.latent_layers must name"):
             dataclasses.replace(default, rollouts=bad)
-
-
-def test_a_heads_seeds_split_into_even_cohorts_largest_first():
-    seeds = (0, 1, 2, 3, 4)
-    assert CCWNetConfig(seeds=seeds).cohorts == [seeds]  # 0: one cohort of every seed
-    assert CCWNetConfig(seeds=seeds, seeds_per_cohort=3).cohorts == [(0, 1, 2), (3, 4)]
-    assert CCWNetConfig(seeds=seeds, seeds_per_cohort=2).cohorts == [(0, 1), (2, 3), (4,)]
-    assert CCWNetConfig(seeds=(0, 1, 2, 3), seeds_per_cohort=3).cohorts == [(0, 1), (2, 3)]
-    for k in range(1, 7):  # every seed in exactly one cohort, in order
-        cohorts = CCWNetConfig(seeds=seeds, seeds_per_cohort=k).cohorts
-        assert sum(cohorts, ()) == seeds and max(map(len, cohorts)) <= k
-    with pytest.raises(ValueError, match="seeds_per_cohort"):
-        CCWNetConfig(seeds_per_cohort=-1)

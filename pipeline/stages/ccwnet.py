@@ -53,9 +53,9 @@ stage's epoch bar (pipeline.progress)."""
 def _inputs(data: Path, pool_size: int, channel: Any) -> Inputs:
     return (*splits_and_donors(data, pool_size), channel)
 
-Job = tuple[Path, str, int, list[tuple[RunKey, TrainConfig]], dict[str, Any]]
-"""One cohort: the staging folder, the head, the cohort's number within the head, its runs and
-what their model files say they learnt (identity)."""
+Job = tuple[Path, str, list[tuple[RunKey, TrainConfig]], dict[str, Any]]
+"""One head's cohort: the staging folder, the head, its runs and what their model files say
+they learnt (identity)."""
 
 
 def _train_head(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
@@ -66,7 +66,7 @@ def _train_head(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
 
     torch.set_num_threads(1)
     splits, donors, channel = inputs
-    staged, head, number, runs, identity = job
+    staged, head, runs, identity = job
     seeds = sorted({cfg.seed for _, cfg in runs})
     warm_cfgs = [dataclasses.replace(runs[0][1], seed=s, lambda_align=0.0) for s in seeds]
     warm_dirs = [staged / "warmup" / f"{head}-s{s}" / "checkpoints" for s in seeds]
@@ -99,7 +99,7 @@ def _train_head(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
                      "path": str(Path("ccwnet") / key.name), "epoch": int(kept["epoch"]),
                      "val_mse": float(kept["val_mse"]), "val_alignment": float(kept["val_alignment"]),
                      **{f"test_{k}": float(test[k]) for k in _TEST_METRICS},
-                     "cohort": number, "seconds": seconds})  # fmt: skip
+                     "seconds": seconds})  # fmt: skip
     return rows
 
 
@@ -110,13 +110,11 @@ def trained_on(data: Path) -> dict[str, str]:
 
 
 def _jobs(profile: Profile, staged: Path, identity: dict[str, Any]) -> list[Job]:
-    """The cohorts of every head (each its seeds' regimes, baselines first), the largest
-    first: the workers take them in this order."""
+    """One cohort per head: its regimes x seeds, baselines first."""
     cfg = profile.ccwnet
-    jobs = [(staged, head, number, [(RunKey(head, regime, seed), cfg.run_config(head, seed, lam))
-                                    for regime, lam in cfg.regimes.items() for seed in seeds], identity)
-            for head in cfg.heads for number, seeds in enumerate(cfg.cohorts)]  # fmt: skip
-    return sorted(jobs, key=lambda job: -len(job[3]))
+    return [(staged, head, [(RunKey(head, regime, seed), cfg.run_config(head, seed, lam))
+                            for regime, lam in cfg.regimes.items() for seed in cfg.seeds],
+             identity) for head in cfg.heads]  # fmt: skip
 
 
 def run(profile: Profile, data: Path) -> None:
@@ -133,13 +131,11 @@ def run(profile: Profile, data: Path) -> None:
         try:
             with UnitBar(total, "ccwnet: member-epochs", "epoch") as bar:
                 rows = [row for head_rows in fan_out(
-                    _train_head, jobs, cfg.workers, desc="ccwnet: cohorts", unit="cohort",
+                    _train_head, jobs, cfg.workers, desc="ccwnet: heads", unit="head",
                     make_state=_inputs, args=(data, cfg.train.pool_size, bar.channel))
                     for row in head_rows]  # fmt: skip
         except NoOverlapError as err:
             raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
-        # Head by head, baselines first, by seed, whichever cohort finished first.
-        rows.sort(key=lambda r: (cfg.heads.index(r["head"]), list(cfg.regimes).index(r["regime"]), r["seed"]))
         table = pd.DataFrame(rows)[RUNS_SCHEMA.names]
         write_table(table, staged / "runs.parquet", RUNS_SCHEMA)
         write_record(profile, profile, data, "ccwnet", staged=staged)
@@ -161,8 +157,8 @@ def show(profile: Profile, data: Path) -> None:
         sd = std.loc[(head, regime)]
         cells = " ".join(f"{row[c]:10.4f} ({sd[c]:.4f})" for c in cols)
         print(f"  {head:9s} {regime:8s} {cells}")
-    cohorts = table.groupby(["head", "cohort"])["seconds"].first()
-    print(f"  training: {cohorts.sum() / 60:.1f} min of cohort time over {len(cohorts)} cohorts")
+    per_head = table.groupby("head")["seconds"].first()
+    print(f"  training: {per_head.sum() / 60:.1f} min of cohort time over {len(per_head)} heads")
 
 
 def main(argv: list[str] | None = None) -> None:
