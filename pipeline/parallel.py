@@ -13,13 +13,14 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from multiprocessing.pool import TERMINATE
 from typing import Any
 
 from tqdm import tqdm
 
-__all__ = ["WorkerPool", "ignoring_sigint", "imap_jobs"]
+__all__ = ["WorkerPool", "ignoring_sigint", "imap_jobs", "quiet_broken_connections"]
 
 _STATE: Any = None  # a worker process's own state
 _PR_SET_PDEATHSIG = 1
@@ -44,6 +45,27 @@ def ignoring_sigint() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def quiet_broken_connections() -> None:
+    """From now on, drop the tracebacks of broken pipes and sockets that multiprocessing's
+    helper threads report: killing workers that are still receiving breaks them. (Seen: the
+    resource sharer thread, which hands workers the file descriptors of torch tensors over a
+    socket, printed a ConnectionResetError when Ctrl-C killed the workers mid-handshake.)"""
+    if getattr(sys.excepthook, "quiet_broken_connections", False):
+        return
+    previous, previous_thread = sys.excepthook, threading.excepthook
+
+    def hook(kind, value, tb) -> None:
+        if not issubclass(kind, (ConnectionError, EOFError)):
+            previous(kind, value, tb)
+
+    def thread_hook(args) -> None:
+        if not issubclass(args.exc_type, (ConnectionError, EOFError)):
+            previous_thread(args)
+
+    hook.quiet_broken_connections = True  # type: ignore[attr-defined]
+    sys.excepthook, threading.excepthook = hook, thread_hook
 
 
 def _init(make_state: Callable[..., Any] | None, args: tuple, parent: int) -> None:
@@ -95,6 +117,7 @@ class WorkerPool:
         # one that a signal killed never gives it back. Stop the pool's upkeep (no respawns),
         # drop its exit handler (it would wait on that lock too) and kill every worker.
         pool = self._pool
+        quiet_broken_connections()
         pool._state = pool._worker_handler._state = TERMINATE
         pool._change_notifier.put(None)
         pool._terminate.cancel()

@@ -46,3 +46,20 @@ def test_a_pool_closes_gracefully_when_all_is_done():
     with WorkerPool(2, None) as pool:
         assert list(pool.imap(_square, [4, 5])) == [16, 25]
     assert all(not w.is_alive() for w in pool._pool._pool)
+
+
+def test_killed_workers_broken_connections_print_no_traceback(monkeypatch):
+    """Ctrl-C kills workers that may still be receiving (a torch tensor's file descriptor over
+    multiprocessing's resource-sharer socket); the helper thread's broken connection is not
+    reported, anything else still is."""
+    import threading
+
+    seen = []
+    monkeypatch.setattr(sys, "excepthook", lambda kind, value, tb: seen.append(kind))
+    monkeypatch.setattr(threading, "excepthook", lambda args: seen.append(args.exc_type))
+    pool = WorkerPool(2)
+    pool.close(graceful=False)
+    for kind in (ConnectionResetError, BrokenPipeError, EOFError, ValueError):
+        sys.excepthook(kind, kind(), None)
+        threading.excepthook(threading.ExceptHookArgs([kind, kind(), None, None]))
+    assert seen == [ValueError, ValueError]
