@@ -209,9 +209,17 @@ def test_compiled_matching_draws_the_kernels_inverse_cdf_on_any_thread_count():
     draws, got_accepts, got_ess, closest, kept = (torch.from_numpy(x) for x in runs[0])
     # A uniform within rounding of a cumulative weight may land on either side: all but a few.
     assert (draws == want).double().mean() > 0.999
+    # torch.multinomial with replacement inverts the same uniforms of the same generator.
+    dist = ((queries[:, None, :] - ref[None]) ** 2).mean(-1)
+    some = (dist <= 1.0).any(1)  # queries with a row in the caliper (multinomial needs a weight)
+    w = torch.softmax((-dist[some] / 0.125).masked_fill(dist[some] > 1.0, float("-inf")), 1)
+    multinomial = torch.multinomial(w, 16, replacement=True, generator=torch.Generator().manual_seed(3))
+    same_stream = torch.rand(int(some.sum()), 16, generator=torch.Generator().manual_seed(3),
+                             dtype=torch.float64)
+    ours = match_rows(ref.numpy(), queries[some].numpy(), same_stream.numpy(), 1.0, 0.25, 1)[0]
+    assert (torch.from_numpy(ours) == multinomial).double().mean() > 0.999
     assert (draws[0] == ((ref - 40.0) ** 2).sum(1).argmin()).all() and got_accepts[0] == 0
     assert torch.equal(got_accepts, accepts) and torch.allclose(got_ess, ess, rtol=1e-12)
-    dist = ((queries[:, None, :] - ref[None]) ** 2).mean(-1)
     inside = torch.where(dist <= 1.0, dist, float("inf")).min(1).values
     assert torch.equal(torch.isinf(closest), torch.isinf(inside))
     assert torch.allclose(closest, inside, rtol=1e-14)
