@@ -8,7 +8,7 @@ plain (imitation + concept loss, the warm-up's and a baseline's step) and causal
 with the local effects and the alignment loss), eager and, when the profile compiles its steps
 (TrainConfig.compile), compiled (its first epoch, which compiles, untimed), and reported as a
 multiple of that floor. Then the eager step split into its parts (forward, local effects,
-backward, optimizer, minibatch gather), the causal step with the effects as reverse-mode
+backward, clipping and Adam, minibatch gather), the causal step with the effects as reverse-mode
 products (the formulation before forward mode) over the step as it is, and the per-epoch
 estimates per 1,000 training rows: the alignment targets (IE_j through each causal member's
 reference model, S = 32) and the validation estimate. One thread throughout.
@@ -23,7 +23,7 @@ from dataclasses import replace
 import torch
 
 from ccwnet import HEADS, Cohort, ConceptSpec, Dataset, TrainConfig
-from ccwnet.cohort import _alignment
+from ccwnet.cohort import _adam_, _alignment, clip_per_member
 from ccwnet.donors import Donors
 from ccwnet.mediation import DonorPool
 from ccwnet.model import EPS, Stack
@@ -102,12 +102,13 @@ def step_seconds(cohort: Cohort, aligning: bool, repeats: int) -> float:
 
 
 def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
-    """Seconds per cohort step of each part of a causal step, timed apart."""
+    """Seconds per cohort step of each part of an eager causal step, timed apart."""
     cfg, data, M = cohort.cfg, cohort.train, len(cohort)
     idx = torch.stack([torch.randperm(len(data))[: cfg.batch_size] for _ in range(M)])
     rows = {"gather": lambda: (data.z[idx], data.treatment[idx], data.y[idx])}
     stack = cohort.stack
     z, t, y = rows["gather"]()
+    params = list(cohort.params.values())
 
     def forward():
         s = stack.preactivations(z)
@@ -120,17 +121,23 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
         c = stack.normalize(s)
         y_hat, effects = stack.decode_with_effects(s, c, t)
         loss = (y_hat - y).square().mean((1, 2)) + stack.concept_loss(s, c, t)
-        return loss + _alignment(effects, *cohort._align_rows(idx))
+        return loss + _alignment(effects, *cohort._align_rows(idx, t))
 
-    def backward():
-        cohort.optimizer.zero_grad()
-        with_effects().sum().backward()
+    grads = torch.autograd.grad(with_effects().sum(), params)
+    state = (cohort.adam.exp_avg, cohort.adam.exp_avg_sq)
+
+    def update():
+        clip_per_member([g.clone() for g in grads], cfg.grad_clip)
+        with torch.no_grad():
+            _adam_(cohort.params, dict(zip(cohort.params, grads, strict=True)), state,
+                   *cohort.adam.next_step(cfg.learning_rate))  # fmt: skip
 
     out = {name: _timed(fn, repeats) for name, fn in rows.items()}
     out["forward"] = _timed(forward, repeats)
     out["local effects + alignment loss"] = _timed(with_effects, repeats) - out["forward"]
-    out["backward"] = _timed(backward, repeats) - out["forward"] - out["local effects + alignment loss"]
-    out["optimizer"] = _timed(cohort.optimizer.step, repeats)
+    out["backward"] = (_timed(lambda: torch.autograd.grad(with_effects().sum(), params), repeats)
+                       - out["forward"] - out["local effects + alignment loss"])  # fmt: skip
+    out["clipping + Adam"] = _timed(update, repeats)
     return out
 
 

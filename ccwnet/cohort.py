@@ -14,14 +14,18 @@ trained model's, for either regime (baseline members, lambda_align = 0, read no 
 A cohort is one stacked model (`ccwnet.Stack`): every step is one batched pass and one Adam step
 for all members, while each member keeps its own minibatch order (shared by the members of one
 seed), gradient clipping by its own norm, reference model, targets, validation, best epoch,
-checkpoints and history. Members never mix, so a member's result does not depend on which
-others share its cohort (up to the rounding of batched matrix products): a single run is a
-cohort of one.
+checkpoints and history. With TrainConfig.compile a whole step (loss, gradients by torch.func,
+clipping and Adam's update in place) is one compiled graph (`_compiled_step`): at the paper
+profile a step took 0.66-0.82x the time of a compiled loss with autograd's backward, clipping
+and torch.optim.Adam apart (measured). Members never mix, so a member's result does not depend
+on which others share its cohort (up to the rounding of batched matrix products): a single run
+is a cohort of one.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
@@ -52,6 +56,12 @@ _HYBRID_BYTES = 2 << 20
 passes ran the capsule head's routing ~3x faster than 64 MB ones (measured)."""
 
 
+_BETAS = (0.9, 0.999)
+"""Adam's moment decays (torch.optim.Adam's defaults)."""
+_ADAM_EPS = 1e-8
+"""Adam's denominator guard (torch.optim.Adam's default)."""
+
+
 def clip_per_member(grads: Sequence[torch.Tensor], max_norm: float) -> torch.Tensor:
     """Scale each member's gradients (axis 0 of every tensor) to norm <= max_norm, in place, as
     torch.nn.utils.clip_grad_norm_ would for that member alone; returns the norms before, (M,)."""
@@ -60,6 +70,53 @@ def clip_per_member(grads: Sequence[torch.Tensor], max_norm: float) -> torch.Ten
     for g in grads:
         g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
     return norms
+
+
+class AdamState:
+    """Adam's moments per weight (members on axis 0, as the weights) and the steps taken: the
+    update is torch.optim.Adam's (no weight decay), written out (_adam_) so that a compiled
+    step can take it into its graph (_compiled_step)."""
+
+    def __init__(self, params: dict[str, torch.Tensor], steps: int = 0) -> None:
+        self.exp_avg = {k: torch.zeros_like(v) for k, v in params.items()}
+        self.exp_avg_sq = {k: torch.zeros_like(v) for k, v in params.items()}
+        self.steps = steps
+
+    def select(self, members: torch.Tensor) -> AdamState:
+        """The moments of some members (copies), at the same step count."""
+        new = AdamState({}, self.steps)
+        new.exp_avg = {k: v[members].clone() for k, v in self.exp_avg.items()}
+        new.exp_avg_sq = {k: v[members].clone() for k, v in self.exp_avg_sq.items()}
+        return new
+
+    def next_step(self, lr: float) -> tuple[float, float]:
+        """Count a step; its step size lr / (1 - beta1^t) and bias correction sqrt(1 - beta2^t)."""
+        self.steps += 1
+        beta1, beta2 = _BETAS
+        return lr / (1.0 - beta1**self.steps), (1.0 - beta2**self.steps) ** 0.5
+
+
+def _adam_(
+    params: dict[str, torch.Tensor],
+    grads: dict[str, torch.Tensor],
+    state: tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]],
+    step_size: float | torch.Tensor,
+    bias2_sqrt: float | torch.Tensor,
+) -> None:
+    """torch.optim.Adam's update of every weight, in place (its single-tensor arithmetic); a
+    compiled step gives step size and bias correction as 0-d tensors, which it reads as inputs
+    instead of compiling each step's values in."""
+    beta1, beta2 = _BETAS
+    exp_avg, exp_avg_sq = state
+    for k, p in params.items():
+        g = grads[k]
+        exp_avg[k].lerp_(g, 1.0 - beta1)
+        exp_avg_sq[k].mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
+        denom = (exp_avg_sq[k].sqrt() / bias2_sqrt).add_(_ADAM_EPS)
+        if isinstance(step_size, torch.Tensor):
+            p.sub_(step_size * exp_avg[k] / denom)
+        else:
+            p.addcdiv_(exp_avg[k], denom, value=-step_size)
 
 
 def _shared(configs: Sequence[TrainConfig]) -> TrainConfig:
@@ -146,9 +203,10 @@ class Cohort:
         self._compiled: dict[tuple[int, ...], Callable[..., tuple[torch.Tensor, ...]]] = {}
         """The compiled step losses (TrainConfig.compile), by aligning members."""
 
-    def _set_params(self, params: dict[str, torch.Tensor]) -> None:
+    def _set_params(self, params: dict[str, torch.Tensor], adam: AdamState | None = None) -> None:
+        """The members' weights (copies, leaves of autograd) and their Adam state (None: fresh)."""
         self.params = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
-        self.optimizer = torch.optim.Adam(self.params.values(), lr=self.cfg.learning_rate)
+        self.adam = AdamState(self.params) if adam is None else adam
 
     def __len__(self) -> int:
         return len(self.configs)
@@ -193,12 +251,7 @@ class Cohort:
         if replace(new.cfg, seed=0, lambda_align=0.0) != replace(self.cfg, seed=0, lambda_align=0.0):
             raise ValueError("a fork changes only seed and lambda_align")
         idx = torch.as_tensor(list(sources), device=self.cfg.device)
-        new._set_params({k: v[idx] for k, v in self.params.items()})
-        old_state = self.optimizer.state_dict()
-        if old_state["state"]:
-            state = {i: {k: (v[idx].clone() if k != "step" else v.clone()) for k, v in s.items()}
-                     for i, s in old_state["state"].items()}  # fmt: skip
-            new.optimizer.load_state_dict({"state": state, "param_groups": old_state["param_groups"]})
+        new._set_params({k: v[idx] for k, v in self.params.items()}, self.adam.select(idx))
         copies = {s: _copy_generator(self.streams[s]) for s in sorted({self.stream_of[m] for m in sources})}
         order = sorted(copies)
         new.streams = [copies[s] for s in order]
@@ -346,55 +399,65 @@ class Cohort:
         alignment loss (NaN where not in the loss)."""
         cfg, data, M = self.cfg, self.train, len(self)
         n = len(data)
-        perms = [torch.randperm(n, generator=g, device=cfg.device) for g in self.streams]
-        order = torch.stack([perms[s] for s in self.stream_of])  # (M, N)
+        orders = torch.stack([torch.randperm(n, generator=g, device=cfg.device) for g in self.streams])
+        stream_of = torch.as_tensor(self.stream_of, device=cfg.device)
+        own = self.stream_of == list(range(M))  # every member a seed of its own: no copies
+
+        def per_member(table: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+            gathered = _gather(table, rows)
+            return gathered if own else gathered.index_select(0, stream_of)
+
         causal = self.causal if aligning else []
-        groups = _groups(M, causal, cfg.device)
+        at_causal = torch.as_tensor(causal, dtype=torch.long, device=cfg.device)
         lam = data.z.new_tensor([c.lambda_align for c in self.configs])
         mse_sum, align_sum = data.z.new_zeros(M), data.z.new_zeros(M)
-        params = list(self.params.values())
-        step_loss = self._step_fn(causal)
-        settings = {"spec": self.spec, "settings": self.settings, "groups": groups,
-                    "lambda_cls": cfg.lambda_cls}  # fmt: skip
+        compiled = self._compiled_fn(causal)
+        settings = {"spec": self.spec, "settings": self.settings, "groups": _groups(M, causal, cfg.device),
+                    "lambda_cls": cfg.lambda_cls, "max_norm": cfg.grad_clip}  # fmt: skip
+        state = (self.adam.exp_avg, self.adam.exp_avg_sq)
         for i in range(0, n, cfg.batch_size):
-            idx = order[:, i : i + cfg.batch_size]
+            # A seed's members read the same rows: each stream's are gathered from the (large)
+            # tables once, then copied per member from the (cached) gathered ones.
+            rows = orders[:, i : i + cfg.batch_size]
+            width = rows.shape[1]
+            z, t, y = (per_member(tab, rows) for tab in (data.z, data.treatment, data.y))
+            labelled = None if data.labelled is None else per_member(data.labelled, rows)
             ie = on = None
             if causal:
-                ie, on = self._align_rows(idx[causal])
-            labelled = None if data.labelled is None else _gather(data.labelled, idx)
-            batch = (_gather(data.z, idx), _gather(data.treatment, idx), _gather(data.y, idx), labelled)
+                ie, on = self._align_rows(rows.index_select(0, stream_of[at_causal]), t[at_causal])
             # The compiled step has the full batch's shapes; the epoch's last, shorter, runs eagerly.
-            fn = step_loss if idx.shape[1] == cfg.batch_size else _step_loss
-            loss, imitation, align = fn(self.params, *batch, ie, on, lam, **settings)
+            if compiled is not None and width == cfg.batch_size:
+                step_size, bias2_sqrt = map(data.z.new_tensor, self.adam.next_step(cfg.learning_rate))
+                imitation, align = compiled(self.params, state, z, t, y, labelled, ie, on, lam, step_size,
+                                            bias2_sqrt, **settings)  # fmt: skip
+            else:
+                imitation, align = _train_step(self.params, self.adam, z, t, y, labelled, ie, on, lam,
+                                               lr=cfg.learning_rate, **settings)  # fmt: skip
             if causal:
-                align_sum += align * idx.shape[1]
-            self.optimizer.zero_grad()
-            loss.backward()
-            if cfg.grad_clip > 0.0:
-                clip_per_member([p.grad for p in params], cfg.grad_clip)
-            self.optimizer.step()
-            mse_sum += imitation * idx.shape[1]
+                align_sum += align * width
+            mse_sum += imitation * width
         align = torch.full_like(mse_sum, float("nan"))
         if causal:
             align[causal] = align_sum[causal] / n
         return mse_sum / n, align
 
-    def _align_rows(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _align_rows(self, rows: torch.Tensor, treatment: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The causal members' targets IE (C, B, J, A) at their rows (C, B), and where the
-        alignment loss reads them (C, B, J): each pair's active concept, on complete rows."""
+        alignment loss reads them (C, B, J): each pair's active concept (of treatment, the
+        rows' (C, B, P)), on complete rows."""
         assert self.targets is not None  # its rows are the causal members, in member order
         C, N = self.targets.shape[:2]
         offsets = torch.arange(C, device=rows.device)[:, None] * N
         ie = _gather(self.targets.view(C * N, *self.targets.shape[2:]), rows + offsets)
-        t, complete = _gather(self.train.treatment, rows), _gather(self.train.complete, rows)
-        mask = self.spec.active_mask(t.reshape(-1, t.shape[-1])).view(*rows.shape, -1) & complete[..., None]
-        return ie, mask.to(ie.dtype)
+        complete = _gather(self.train.complete, rows)
+        mask = self.spec.active_mask(treatment.reshape(-1, treatment.shape[-1])).view(*rows.shape, -1)
+        return ie, (mask & complete[..., None]).to(ie.dtype)
 
-    def _step_fn(self, causal: list[int]) -> Callable[..., tuple[torch.Tensor, ...]]:
-        """_step_loss, compiled once per set of aligning members (which fixes the grouping)
-        when TrainConfig.compile asks."""
+    def _compiled_fn(self, causal: list[int]) -> Callable[..., tuple[torch.Tensor, torch.Tensor]] | None:
+        """_compiled_step, compiled once per set of aligning members (which fixes the grouping),
+        when TrainConfig.compile asks; else None (every step is _train_step)."""
         if not self.cfg.compile:
-            return _step_loss
+            return None
         key = tuple(causal)
         if key not in self._compiled:
             import torch._inductor.config
@@ -402,7 +465,7 @@ class Cohort:
             # In this process: the stage's workers are pool processes, which may not start the
             # compiler's own worker processes.
             torch._inductor.config.compile_threads = 1
-            self._compiled[key] = torch.compile(_step_loss, dynamic=False)
+            self._compiled[key] = _without_outer_loop_fusion(torch.compile(_compiled_step, dynamic=False))
         return self._compiled[key]
 
     # ----------------------------------------------------------- validation
@@ -558,6 +621,88 @@ def _step_loss(
         loss = loss + part.sum()
         imitation = imitation.index_add(0, where, imit.detach())
     return loss, imitation, alignment
+
+
+def _train_step(
+    params: dict[str, torch.Tensor],
+    adam: AdamState,
+    z: torch.Tensor,
+    t: torch.Tensor,
+    y: torch.Tensor,
+    labelled: torch.Tensor | None,
+    ie: torch.Tensor | None,
+    on: torch.Tensor | None,
+    lam: torch.Tensor,
+    *,
+    lr: float,
+    max_norm: float,
+    **loss_settings: Any,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One training step of a cohort, in place: the gradients of _step_loss, each member's
+    clipped to norm max_norm by its own norm (0: no clipping), and Adam's update of the weights
+    and of its moments; returns, per member, the imitation MSE and the
+    alignment loss. The eager step; _compiled_step is the same step as one graph."""
+    loss, imitation, alignment = _step_loss(params, z, t, y, labelled, ie, on, lam, **loss_settings)
+    grads = torch.autograd.grad(loss, list(params.values()))
+    if max_norm > 0.0:
+        clip_per_member(grads, max_norm)
+    step_size, bias2_sqrt = adam.next_step(lr)
+    with torch.no_grad():
+        _adam_(params, dict(zip(params, grads, strict=True)), (adam.exp_avg, adam.exp_avg_sq), step_size,
+               bias2_sqrt)  # fmt: skip
+    return imitation.detach(), alignment.detach()
+
+
+def _compiled_step(
+    params: dict[str, torch.Tensor],
+    state: tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]],
+    z: torch.Tensor,
+    t: torch.Tensor,
+    y: torch.Tensor,
+    labelled: torch.Tensor | None,
+    ie: torch.Tensor | None,
+    on: torch.Tensor | None,
+    lam: torch.Tensor,
+    step_size: torch.Tensor,
+    bias2_sqrt: torch.Tensor,
+    *,
+    max_norm: float,
+    **loss_settings: Any,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """_train_step as a function of tensors that torch.compile takes whole (forward, backward,
+    clipping and Adam's update as one graph): gradients by torch.func, Adam's arithmetic
+    written out (_adam_) on the moments `state`, its step size and bias correction given."""
+
+    def loss(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        total, imitation, alignment = _step_loss(p, z, t, y, labelled, ie, on, lam, **loss_settings)
+        return total, (imitation, alignment)
+
+    grads, (imitation, alignment) = torch.func.grad(loss, has_aux=True)(params)
+    if max_norm > 0.0:
+        clip_per_member(list(grads.values()), max_norm)
+    with torch.no_grad():
+        _adam_(params, grads, state, step_size, bias2_sqrt)
+    return imitation, alignment
+
+
+def _without_outer_loop_fusion(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """fn (a torch.compile'd function), compiling with the C++ backend's outer-loop fusion off.
+
+    Torch 2.13's inductor fails (KeyError in CppScheduling's outer-loop fusion with a local
+    buffer) on the attention head's step, whose clipped Adam update fuses over the member
+    axis; without that fusion every head compiles, and the steps ran as fast (measured)."""
+    from torch._inductor.codegen.cpp import CppScheduling
+
+    @functools.wraps(fn)
+    def call(*args: Any, **kwargs: Any) -> Any:
+        saved = CppScheduling.can_fuse_vertical_outer_loop
+        CppScheduling.can_fuse_vertical_outer_loop = lambda self, node1, node2: False
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            CppScheduling.can_fuse_vertical_outer_loop = saved
+
+    return call
 
 
 def _gather(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
