@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 
@@ -70,6 +70,23 @@ def clip_per_member(grads: Sequence[torch.Tensor], max_norm: float) -> torch.Ten
     for g in grads:
         g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
     return norms
+
+
+class Batch(NamedTuple):
+    """One training step's rows, per member (axis 0), and what the causal members align to."""
+
+    z: torch.Tensor
+    """Latent rows, (M, B, latent)."""
+    t: torch.Tensor
+    """Treatments, (M, B, P)."""
+    y: torch.Tensor
+    """The expert's actions, (M, B, A)."""
+    labelled: torch.Tensor | None
+    """Which pairs each row labels, (M, B, P); None: all."""
+    ie: torch.Tensor | None
+    """The causal members' targets IE_j, (C, B, J, A); None when no member aligns."""
+    on: torch.Tensor | None
+    """Where the alignment loss reads them, (C, B, J) (see Cohort._align_rows)."""
 
 
 class AdamState:
@@ -425,14 +442,14 @@ class Cohort:
             ie = on = None
             if causal:
                 ie, on = self._align_rows(rows.index_select(0, stream_of[at_causal]), t[at_causal])
+            batch = Batch(z, t, y, labelled, ie, on)
             # The compiled step has the full batch's shapes; the epoch's last, shorter, runs eagerly.
             if compiled is not None and width == cfg.batch_size:
                 step_size, bias2_sqrt = map(data.z.new_tensor, self.adam.next_step(cfg.learning_rate))
-                imitation, align = compiled(self.params, state, z, t, y, labelled, ie, on, lam, step_size,
-                                            bias2_sqrt, **settings)  # fmt: skip
+                imitation, align = compiled(self.params, state, batch, lam, step_size, bias2_sqrt, **settings)
             else:
-                imitation, align = _train_step(self.params, self.adam, z, t, y, labelled, ie, on, lam,
-                                               lr=cfg.learning_rate, **settings)  # fmt: skip
+                imitation, align = _train_step(self.params, self.adam, batch, lam, lr=cfg.learning_rate,
+                                               **settings)  # fmt: skip
             if causal:
                 align_sum += align * width
             mse_sum += imitation * width
@@ -582,12 +599,7 @@ def _alignment(effects: torch.Tensor, ie: torch.Tensor, on: torch.Tensor) -> tor
 
 def _step_loss(
     params: dict[str, torch.Tensor],
-    z: torch.Tensor,
-    t: torch.Tensor,
-    y: torch.Tensor,
-    labelled: torch.Tensor | None,
-    ie: torch.Tensor | None,
-    on: torch.Tensor | None,
+    batch: Batch,
     lam: torch.Tensor,
     *,
     spec: ConceptSpec,
@@ -595,11 +607,11 @@ def _step_loss(
     groups: Groups,
     lambda_cls: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One step's loss of a cohort over its members' rows (z, t, y, labelled: (M, B, ...)),
-    a sum in which each member's loss reaches its own weights alone; and per member, detached,
-    the imitation MSE and the alignment loss (0 where not aligning). ie and on: the causal
-    members' targets and loss mask (see Cohort._align_rows). A plain function of tensors, so
-    that torch.compile can take it whole."""
+    """One step's loss of a cohort over its members' rows, a sum in which each member's loss
+    reaches its own weights alone; and per member, detached, the imitation MSE and the
+    alignment loss (0 where not aligning). A plain function of tensors, so that torch.compile
+    can take it whole."""
+    z, t, y, labelled, ie, on = batch
     stack = Stack(spec, settings, params)
     s_all = stack.preactivations(z)
     M = s_all.shape[0]
@@ -626,12 +638,7 @@ def _step_loss(
 def _train_step(
     params: dict[str, torch.Tensor],
     adam: AdamState,
-    z: torch.Tensor,
-    t: torch.Tensor,
-    y: torch.Tensor,
-    labelled: torch.Tensor | None,
-    ie: torch.Tensor | None,
-    on: torch.Tensor | None,
+    batch: Batch,
     lam: torch.Tensor,
     *,
     lr: float,
@@ -642,7 +649,7 @@ def _train_step(
     clipped to norm max_norm by its own norm (0: no clipping), and Adam's update of the weights
     and of its moments; returns, per member, the imitation MSE and the
     alignment loss. The eager step; _compiled_step is the same step as one graph."""
-    loss, imitation, alignment = _step_loss(params, z, t, y, labelled, ie, on, lam, **loss_settings)
+    loss, imitation, alignment = _step_loss(params, batch, lam, **loss_settings)
     grads = torch.autograd.grad(loss, list(params.values()))
     if max_norm > 0.0:
         clip_per_member(grads, max_norm)
@@ -656,12 +663,7 @@ def _train_step(
 def _compiled_step(
     params: dict[str, torch.Tensor],
     state: tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]],
-    z: torch.Tensor,
-    t: torch.Tensor,
-    y: torch.Tensor,
-    labelled: torch.Tensor | None,
-    ie: torch.Tensor | None,
-    on: torch.Tensor | None,
+    batch: Batch,
     lam: torch.Tensor,
     step_size: torch.Tensor,
     bias2_sqrt: torch.Tensor,
@@ -674,7 +676,7 @@ def _compiled_step(
     written out (_adam_) on the moments `state`, its step size and bias correction given."""
 
     def loss(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        total, imitation, alignment = _step_loss(p, z, t, y, labelled, ie, on, lam, **loss_settings)
+        total, imitation, alignment = _step_loss(p, batch, lam, **loss_settings)
         return total, (imitation, alignment)
 
     grads, (imitation, alignment) = torch.func.grad(loss, has_aux=True)(params)
