@@ -74,11 +74,13 @@ class TrainConfig:
     device: str = "cpu"
     """torch device of the model, the data and every tensor the trainer makes."""
     compile: bool = False
-    """Compile each training step's loss with torch.compile (a C++ compiler on the CPU): the
-    head's ~100 small tensor operations fused into a few loops. Measured on this project's
-    2-core machine: causal steps 1.4x (CBM, attention) to 1.8x (capsule) faster, for ~10-50 s
-    of compiling per head and member grouping (cached on disk across runs). Rounding differs
-    from the eager step's (~1e-7 per step)."""
+    """Compile each whole training step (loss, gradients, per-member clipping, Adam's update)
+    with torch.compile (a C++ compiler on the CPU): the head's ~100 small tensor operations and
+    the update's ~50 fused into a few loops. Measured on this project's 2-core machine: causal
+    steps 1.4x (CBM, attention) to 1.8x (capsule) faster than eager with the loss alone
+    compiled, and the whole step 1.15-1.5x faster again, for ~40-110 s of compiling per head
+    with a cold cache (cached on disk across runs). Rounding differs from the eager step's
+    (~1e-7 per step)."""
     chunk_rows: int = 8192
     """Rows per pass of the per-epoch estimates (targets, validation); each pass holds about
     members x chunk_rows x samples x the head's block features, so this bounds their memory."""
