@@ -385,3 +385,32 @@ def test_validation_alignment_is_the_held_out_estimate_through_the_members_own_w
     lagged = References(own.reference, run.lagged.select(slice(0, 1)))  # the reference model
     lag = explain(model, val, cfg, lagged, pool=run.donors.val)
     assert abs(float(lag.cos[lag.active].mean()) - row["val_alignment"]) > 1e-3  # the lag shows
+
+
+@pytest.mark.parametrize("as_tensors", [False, True])
+def test_the_written_out_adam_update_is_torch_optim_adams(as_tensors):
+    """_adam_ (both the eager form, step size as floats, and the compiled step's, as 0-d
+    tensors) against torch.optim.Adam on the same gradients for 20 steps, float64: an error in
+    its bias corrections would pass the cohort-versus-alone tests, which share it."""
+    from ccwnet.cohort import AdamState, _adam_
+
+    g = torch.Generator().manual_seed(0)
+    start = {"a": torch.randn(3, 4, 5, generator=g, dtype=torch.float64),
+             "b": torch.randn(3, 7, generator=g, dtype=torch.float64)}  # fmt: skip
+    ours = {k: v.clone() for k, v in start.items()}
+    theirs = [torch.nn.Parameter(v.clone()) for v in start.values()]
+    reference = torch.optim.Adam(theirs, lr=0.01)
+    adam = AdamState(ours)
+    for _ in range(20):
+        grads = {k: torch.randn(v.shape, generator=g, dtype=torch.float64) * 0.1 for k, v in start.items()}
+        for p, gr in zip(theirs, grads.values(), strict=True):
+            p.grad = gr.clone()
+        reference.step()
+        step_size, bias2_sqrt = adam.next_step(0.01)
+        if as_tensors:
+            # In the weights' dtype, as the cohort hands them (data.z.new_tensor).
+            step_size, bias2_sqrt = start["a"].new_tensor(step_size), start["a"].new_tensor(bias2_sqrt)
+        _adam_(ours, grads, (adam.exp_avg, adam.exp_avg_sq), step_size, bias2_sqrt)
+    assert adam.steps == 20
+    for got, want in zip(ours.values(), theirs, strict=True):
+        torch.testing.assert_close(got, want.detach(), rtol=1e-12, atol=1e-14)
