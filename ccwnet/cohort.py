@@ -374,7 +374,7 @@ class Cohort:
                 clock.lap("targets")
             train_mse, train_align = self._epoch(aligning)
             clock.lap("steps")
-            rows = self._validate(aligning)
+            rows = self._validate(aligning, self._estimating(epoch) if aligning else None)
             clock.lap("validation")
             for m, row in enumerate(rows):
                 row = {"epoch": epoch, "aligning": aligning, "train_mse": float(train_mse[m]),
@@ -399,8 +399,16 @@ class Cohort:
             weights = {k: v[m].detach().clone() for k, v in self.params.items()}
             self.best[m] = (row["val_objective"], row["epoch"], weights)
 
+    def _estimating(self, epoch: int) -> list[int]:
+        """The members whose validation alignment an aligning epoch estimates: the causal ones,
+        and the others every cfg.baseline_alignment_every epochs and on the last."""
+        cfg = self.cfg
+        due = (epoch + 1 - cfg.warmup_epochs) % cfg.baseline_alignment_every == 0 or epoch + 1 == cfg.epochs
+        return [m for m, c in enumerate(self.configs) if due or c.lambda_align > 0.0]
+
     def _select(self) -> None:
-        """End each member on the epoch cfg.keep names (the final checkpoints keep the last)."""
+        """End each member on the epoch cfg.keep names (the final checkpoints keep the last),
+        and estimate the kept epoch's validation alignment where that epoch skipped it."""
         for m in range(len(self)):
             best = self.best[m]
             if self.cfg.keep == "best" and best is not None:
@@ -410,6 +418,12 @@ class Cohort:
                 self.selected_epochs[m] = best[1]
             else:
                 self.selected_epochs[m] = self.epochs_done - 1
+        kept = [self.histories[m][self.selected_epochs[m]] for m in range(len(self))]
+        missing = [m for m, row in enumerate(kept) if row["aligning"] and "val_alignment" not in row]
+        if missing:
+            rows = self._validate(True, missing)
+            for m in missing:
+                kept[m].update({k: v for k, v in rows[m].items() if k not in kept[m]})
 
     def _epoch(self, aligning: bool) -> tuple[torch.Tensor, torch.Tensor]:
         """One pass over the training rows, every member on its own order; (M,) mean MSE and
@@ -486,10 +500,10 @@ class Cohort:
         return self._compiled[key]
 
     # ----------------------------------------------------------- validation
-    def _validate(self, aligning: bool) -> list[dict[str, Any]]:
+    def _validate(self, aligning: bool, estimating: list[int] | None = None) -> list[dict[str, Any]]:
         """Each member's validation row: fit metrics and concept loss on every row; when aligning,
         alignment on the validation subset against fold 0, through the member's own current
-        weights (see _validate_alignment)."""
+        weights (see _validate_alignment), of the members `estimating` names (None: all)."""
         cfg, val, M = self.cfg, self.val, len(self)
         stack = self.stack
         with torch.no_grad():
@@ -503,8 +517,9 @@ class Cohort:
         for m, row in enumerate(rows):
             row["concept_loss"] = float(concept_loss[m])
             row["objective"] = row["mse"]
-        if aligning:
-            for m, extra in enumerate(self._validate_alignment(s, c)):
+        members = list(range(M)) if estimating is None else estimating
+        if aligning and members:
+            for m, extra in zip(members, self._validate_alignment(s, c, members), strict=True):
                 rows[m].update(extra)
                 rows[m]["objective"] += self.configs[m].lambda_align * extra["align_loss"]
         out = []
@@ -514,9 +529,10 @@ class Cohort:
             out.append(row)
         return out
 
-    def _validate_alignment(self, s: torch.Tensor, c: torch.Tensor) -> list[dict[str, Any]]:
-        """Per member: mean active cos(Da_j, IE_j) of the validation subset, the alignment loss,
-        cos per concept, phi_mu and the validation pool's overlap diagnostics.
+    def _validate_alignment(self, s: torch.Tensor, c: torch.Tensor, members: list[int]) -> list[dict[str, Any]]:
+        """For each of `members`: mean active cos(Da_j, IE_j) of the validation subset, the
+        alignment loss, cos per concept, phi_mu and the validation pool's overlap diagnostics;
+        s and c are every member's concept scores and vectors of the validation rows.
 
         IE_j goes through the member's current weights (decoder, and concept vectors of the
         queries and of fold 0's reference rows), as the held-out estimates go through the
@@ -526,8 +542,11 @@ class Cohort:
         profile's attention head kept epochs 60-70 of 100 on validation alignment 0.88-0.91,
         whose own (test) alignment was 0.53-0.76, and 0.85-0.91 by epoch 100."""
         assert self.donors is not None and self.val_subset is not None
-        cfg, spec, val, M = self.cfg, self.spec, self.val, len(self)
-        subset, stack = self.val_subset, self.stack
+        cfg, spec, val, M = self.cfg, self.spec, self.val, len(members)
+        subset, stack, draws = self.val_subset, self.stack, [self.draws[m] for m in members]
+        if len(self) > M:
+            idx = torch.as_tensor(members, device=cfg.device)
+            stack, s, c = stack.select(idx), s[idx], c[idx]
         donor_features = self._features(stack, self.train.z, self.donors.folds[0])
         pool = self.donors.val.take(subset)
         step = self._hybrid_chunk(M, donor_features)
@@ -543,7 +562,7 @@ class Cohort:
                 queries = stack.features(c[:, rows])
                 eff = effects_from_features(spec, stack.combine, donor_features, val.treatment[rows],
                                             queries, pool.take(slice(i, i + step)), cfg.samples,
-                                            self.draws)  # fmt: skip
+                                            draws)  # fmt: skip
             cos = cosine(effects, eff.ie).double()  # (M, n, J)
             on = active[i : i + step].double()
             cos_sum += (cos * on).sum(1)

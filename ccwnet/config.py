@@ -57,6 +57,11 @@ class TrainConfig:
     val_rows: int = 0
     """Validation rows the per-epoch alignment is estimated on: a random subset, the same for
     every member whatever its seed (MSE and accuracy always use every row); 0 = all."""
+    baseline_alignment_every: int = 1
+    """Aligning epochs between validation alignment estimates of the members with lambda_align
+    = 0 (the causal members estimate theirs every epoch): a baseline selects by MSE alone, so
+    its alignment only draws its curve, and is always estimated on its last and its kept
+    epoch."""
     keep: str = "last"
     """Which epoch's weights the run ends with: `last`, the final epoch's, or `best`, those of
     the aligning epoch with the lowest validation objective: imitation MSE + lambda_align x
@@ -96,6 +101,8 @@ class TrainConfig:
             raise ValueError("refresh_fraction must be in (0, 1]")
         if self.val_rows < 0:
             raise ValueError(f"val_rows must be >= 0, got {self.val_rows!r}")
+        if self.baseline_alignment_every < 1:
+            raise ValueError(f"baseline_alignment_every must be >= 1, got {self.baseline_alignment_every!r}")
         if self.chunk_rows < 1:
             raise ValueError(f"chunk_rows must be >= 1, got {self.chunk_rows!r}")
         if self.keep not in KEEP:

@@ -269,7 +269,12 @@ class CCWNetConfig:
     lambda_align: float = 0.05
     """lambda_align of the causal regime (the baseline has 0)."""
     workers: int = 2
-    """Heads trained side by side (processes, one torch thread each)."""
+    """Cohorts trained side by side (processes, one torch thread each)."""
+    head_costs: tuple[tuple[str, float], ...] = (("cbm", 1.0), ("capsule", 2.4), ("attention", 1.3))
+    """(head, relative seconds of a seed's runs) by which the heads' seeds are split into
+    cohorts that keep every worker busy to the end (pipeline.parallel.split_longest_first);
+    the ratios of runs.parquet's cohort seconds per seed. They set which runs share a process,
+    never what a run learns (a member trains as it would alone, tests/test_cohort.py)."""
     head_logit_scales: tuple[tuple[str, float], ...] = (("attention", 10.0),)
     """(head, logit_scale) for the heads whose runs take another concept logit scale than
     `train`'s (see ccwnet.TrainConfig.logit_scale). The attention head's tanh saturates under
@@ -279,7 +284,8 @@ class CCWNetConfig:
     """Seed of the cross-fitting folds and the donor draws that every run shares (stage
     `donors`); a run's own seed sets its initialisation, shuffling and draws from the pool."""
     train: TrainConfig = field(
-        default_factory=lambda: TrainConfig(samples=32, grad_clip=5.0, keep="best")
+        default_factory=lambda: TrainConfig(samples=32, grad_clip=5.0, keep="best",
+                                            baseline_alignment_every=5)
     )
     """Settings shared by every run (its head, seed and lambda_align are set per run). S = 32
     Monte Carlo draws per interventional estimate, not the paper's 8: measured on the default
@@ -292,6 +298,11 @@ class CCWNetConfig:
     0.0073 and 0.571, taking the head's test alignment to 0.756."""
 
     def __post_init__(self) -> None:
+        for head, cost in self.head_costs:
+            if head not in self.heads:
+                raise ValueError(f"head_costs names {head!r}, not one of the heads {self.heads}")
+            if not cost > 0.0:
+                raise ValueError(f"head_costs: the cost of {head} must be > 0, got {cost!r}")
         for head, scale in self.head_logit_scales:
             if head not in self.heads:
                 raise ValueError(f"head_logit_scales names {head!r}, not one of the heads {self.heads}")
@@ -470,11 +481,13 @@ _PAPER = Profile(
     rollouts=RolloutConfig(samples=500_000),
     ccwnet=CCWNetConfig(
         seeds=(0, 1, 2, 3, 4),
+        head_costs=(("cbm", 1.0), ("capsule", 1.8), ("attention", 1.4)),
         # Per-epoch validation alignment on 20k of the ~76k validation rows (MSE and accuracy on
         # all): the estimate's cost scales with the rows, its standard error is ~0.002 at 20k.
         # Compiled steps: 100 epochs of 1,364 steps repay the minutes of compiling many times.
         train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4,
-                          samples=32, grad_clip=5.0, keep="best", val_rows=20_000, compile=True),
+                          samples=32, grad_clip=5.0, keep="best", val_rows=20_000, compile=True,
+                          baseline_alignment_every=5),
     ),
 )
 PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}

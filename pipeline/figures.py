@@ -85,7 +85,7 @@ def training(histories: pd.DataFrame, panels: list[tuple[str, str]], warmup: int
     styles = dict(zip(heads, ("-", "--", ":", "-."), strict=False))
     for ax, (col, title) in zip(axes[0], panels, strict=True):
         for (head, regime), g in histories.groupby(["head", "regime"], sort=False):
-            by_epoch = g.groupby("epoch")[col]
+            by_epoch = g.dropna(subset=[col]).groupby("epoch")[col]  # a baseline's alignment is sparse
             mean = by_epoch.mean()
             ax.plot(mean.index, mean.to_numpy(), styles[head], color=REGIME_COLOURS.get(regime),
                     label=f"{head} {regime}")  # fmt: skip

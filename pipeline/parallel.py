@@ -20,7 +20,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-__all__ = ["WorkerPool", "ignoring_sigint", "imap_jobs", "quiet_broken_connections"]
+__all__ = ["WorkerPool", "ignoring_sigint", "imap_jobs", "quiet_broken_connections", "split_longest_first"]
 
 _STATE: Any = None  # a worker process's own state
 _PR_SET_PDEATHSIG = 1
@@ -152,3 +152,33 @@ def imap_jobs(
         for out in pool.imap(fn, jobs):
             bar.update()
             yield out
+
+
+Job = tuple[Any, tuple[Any, ...]]
+
+
+def _schedule_length(jobs: Sequence[Job], cost: dict[Any, float], workers: int) -> float:
+    """When the last of `workers` processes ends, each taking the next job (longest first)."""
+    loads = [0.0] * workers
+    for key, members in sorted(jobs, key=lambda j: -cost[j[0]] * len(j[1])):
+        loads[loads.index(min(loads))] += cost[key] * len(members)
+    return max(loads)
+
+
+def split_longest_first(groups: Sequence[tuple[Any, Sequence[Any], float]], workers: int) -> list[Job]:
+    """Groups (key, members, cost of a member) as jobs (key, members) for `workers` processes
+    that take them longest first, in that order: the longest job that has several members is
+    halved (its first half apart from the rest) as long as that shortens the schedule."""
+    cost = {key: c for key, _, c in groups}
+    jobs: list[Job] = [(key, tuple(members)) for key, members, _ in groups]
+    while True:
+        splittable = [j for j in jobs if len(j[1]) > 1]
+        if not splittable:
+            break
+        key, members = max(splittable, key=lambda j: cost[j[0]] * len(j[1]))
+        half = (len(members) + 1) // 2
+        split = [j for j in jobs if j != (key, members)] + [(key, members[:half]), (key, members[half:])]
+        if _schedule_length(split, cost, workers) >= _schedule_length(jobs, cost, workers):
+            break
+        jobs = split
+    return sorted(jobs, key=lambda j: -cost[j[0]] * len(j[1]))

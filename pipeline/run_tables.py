@@ -45,7 +45,8 @@ RUNS_SCHEMA = Schema(
           for p in SPEC.pair_names),
         Column("test_alignment", "float64", "test mean active cos(Da_j, IE_j), training references"),
         Column("test_phi_mu", "float64", "test mean interaction share"),
-        Column("seconds", "float64", "wall-clock seconds of the head's cohort (all its runs together)"),
+        Column("cohort", "int64", "the cohort the run trained in (one process, one stacked model)"),
+        Column("seconds", "float64", "wall-clock seconds of the run's cohort (all its runs together)"),
     ),
     target="ccwnet",
     nonempty=True,
@@ -53,7 +54,8 @@ RUNS_SCHEMA = Schema(
 
 
 def history_schema() -> Schema:
-    """Columns of each run's history.parquet (alignment columns are NaN during warm-up)."""
+    """Columns of each run's history.parquet (alignment columns are NaN during warm-up, and
+    on a baseline's aligning epochs between its estimates: TrainConfig.baseline_alignment_every)."""
     f = lambda name, doc: Column(name, "float64", doc, nullable=True)  # noqa: E731
     cols = [
         Column("epoch", "int64", "epoch index"),
@@ -74,7 +76,7 @@ def history_schema() -> Schema:
         f("val_phi_mu", "validation mean interaction share"),
         *(f(f"val_{d}", f"validation overlap diagnostic {d}") for d in DIAGNOSTICS),
         *(f(f"overlap_{d}", f"training-target overlap diagnostic {d}") for d in DIAGNOSTICS),
-        Column("seconds", "float64", "wall-clock seconds of the epoch (the cohort's: all the head's runs)"),
+        Column("seconds", "float64", "wall-clock seconds of the epoch (the cohort's: all its runs)"),
         f("seconds_references", "of which: Polyak refresh and the reference models' features"),
         f("seconds_targets", "of which: the causal runs' alignment targets (aligning epochs)"),
         Column("seconds_steps", "float64", "of which: the training steps"),

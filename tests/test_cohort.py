@@ -287,10 +287,11 @@ class _HandSetObjective(Cohort):
 
     objectives: typing.ClassVar[dict[int, list[float]]] = {}
 
-    def _validate(self, fold_features):
-        rows = super()._validate(fold_features)
+    def _validate(self, *args):
+        rows = super()._validate(*args)
         for m, row in enumerate(rows):
-            row["val_objective"] = self.objectives[m][self.epochs_done]
+            if self.epochs_done < len(self.objectives[m]):  # not the kept epoch's late estimate
+                row["val_objective"] = self.objectives[m][self.epochs_done]
         return rows
 
 
@@ -315,6 +316,34 @@ def test_keep_best_ends_each_member_on_its_own_best_aligning_epoch(tmp_path):
         assert not _weights_equal(run.model(m), last)
     val = _data(200, 1)
     assert evaluate(run.model(0), val, cfg)["mse"] == pytest.approx(run.histories[0][3]["val_mse"])
+
+
+def test_a_baseline_estimates_its_alignment_every_few_epochs_and_on_its_kept_one():
+    """Skipping a baseline's estimates changes no member's training, and its kept epoch (3,
+    set by hand, between estimates) is estimated once training is done."""
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=7, warmup_epochs=2, batch_size=128, keep="best")
+    _HandSetObjective.objectives = {0: [0.0, 0.0, 5.0, 1.0, 3.0, 2.0, 4.0],
+                                    1: [0.0, 0.0, 5.0, 4.0, 3.0, 2.0, 1.0]}  # fmt: skip
+    runs = []
+    for every in (1, 3):
+        configs = [replace(cfg, baseline_alignment_every=every, lambda_align=lam) for lam in (0.0, 0.1)]
+        run = _HandSetObjective(SPEC, configs, _data(600, 0), _data(200, 1))
+        run.fit()
+        runs.append(run)
+    every_epoch, sparse = runs
+    assert sparse.selected_epochs == every_epoch.selected_epochs == [3, 6]
+    estimated = [r["epoch"] for r in sparse.histories[0] if "val_alignment" in r]
+    assert estimated == [3, 4, 6]  # kept; (4 + 1 - 2) % 3 == 0; last
+    assert -1.0 <= sparse.histories[0][3]["val_alignment"] <= 1.0
+    assert all("val_alignment" in r for r in sparse.histories[1] if r["aligning"])
+    for k, v in sparse.params.items():
+        assert torch.equal(v, every_epoch.params[k])
+    # The causal member's estimates go through one member's passes here and two there: float32 rounding.
+    pd.testing.assert_frame_equal(_drop_seconds(sparse.histories[1]), _drop_seconds(every_epoch.histories[1]),
+                                  rtol=1e-4, atol=1e-6)  # fmt: skip
+    assert [r["val_mse"] for r in sparse.histories[0]] == [r["val_mse"] for r in every_epoch.histories[0]]
+    with pytest.raises(ValueError, match="baseline_alignment_every"):
+        TrainConfig(baseline_alignment_every=0)
 
 
 def test_keep_last_and_the_objective_of_each_regime():

@@ -4,7 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipeline.parallel import WorkerPool, imap_jobs
+from pipeline.parallel import WorkerPool, imap_jobs, split_longest_first
 
 ROOT = Path(__file__).parents[1]
 
@@ -63,3 +63,18 @@ def test_killed_workers_broken_connections_print_no_traceback(monkeypatch):
         sys.excepthook(kind, kind(), None)
         threading.excepthook(threading.ExceptHookArgs([kind, kind(), None, None]))
     assert seen == [ValueError, ValueError]
+
+
+def test_a_long_group_is_split_only_where_that_evens_the_workers():
+    heads = lambda n, costs: [(k, range(n), c) for k, c in costs]  # noqa: E731
+    costs = (("cbm", 1.0), ("capsule", 1.8), ("attention", 1.4))
+    # Whole heads on two workers: capsule (9) against cbm + attention (12). Capsule halved
+    # (5.4 + 3.6): 10.6 against 10.4; attention halved as well would give 11.8, so it stays.
+    assert split_longest_first(heads(5, costs), 2) == [
+        ("attention", (0, 1, 2, 3, 4)), ("capsule", (0, 1, 2)), ("cbm", (0, 1, 2, 3, 4)), ("capsule", (3, 4))]
+    # One worker gains nothing from a split; one member each cannot be split; longest first.
+    assert split_longest_first(heads(3, costs), 1) == [
+        ("capsule", (0, 1, 2)), ("attention", (0, 1, 2)), ("cbm", (0, 1, 2))]
+    assert split_longest_first(heads(1, costs), 2) == [("capsule", (0,)), ("attention", (0,)), ("cbm", (0,))]
+    # One group of four on two workers: two halves, and no further.
+    assert split_longest_first([("a", "wxyz", 1.0)], 2) == [("a", ("w", "x")), ("a", ("y", "z"))]

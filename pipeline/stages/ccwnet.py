@@ -4,7 +4,8 @@ Inputs: rollouts.parquet (the frozen latent Z, the observations X as covariates,
 action Y), labels.parquet (the treatment: Lead?, Climb?; the split) and donors/ (the folds and
 donor pools every run shares, from stage `donors`). Every run of a head trains in one cohort
 (`ccwnet.Cohort`: one stacked model, each run with its own order, clipping, references and
-selection). Each head and seed warms up once (imitation and concept losses, which never read
+selection); a head's seeds are split between two cohorts where that evens the workers' shares
+(CCWNetConfig.head_costs). Each head and seed warms up once (imitation and concept losses, which never read
 lambda_align) into <data>/ccwnet/warmup/<head>-s<seed>/checkpoints/, and both regimes go on from
 that state: what two runs from scratch would give, at half the warm-up time. Each run trains on the train split
 and logs per-epoch metrics on the validation split, into <data>/ccwnet/<head>-<regime>-s<seed>/:
@@ -18,6 +19,7 @@ beside data/ccwnet and replaces it whole when every run is done.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import time
 from dataclasses import asdict
@@ -32,8 +34,9 @@ from pipeline.artifacts import atomic_path, read_table, staged_folder, write_tab
 from pipeline.cli import StageError, stage_main
 from pipeline.cluster import connect, fan_out
 from pipeline.concepts import SPEC
-from pipeline.config import Profile
+from pipeline.config import CCWNetConfig, Profile
 from pipeline.donor_tables import splits_and_donors
+from pipeline.parallel import split_longest_first
 from pipeline.progress import UnitBar, advance
 from pipeline.provenance import read_record, status, write_record
 from pipeline.run_tables import RUNS_SCHEMA, history_schema
@@ -53,20 +56,20 @@ stage's epoch bar (pipeline.progress)."""
 def _inputs(data: Path, pool_size: int, channel: Any) -> Inputs:
     return (*splits_and_donors(data, pool_size), channel)
 
-Job = tuple[Path, str, list[tuple[RunKey, TrainConfig]], dict[str, Any]]
-"""One head's cohort: the staging folder, the head, its runs and what their model files say
+Job = tuple[Path, int, str, list[tuple[RunKey, TrainConfig]], dict[str, Any]]
+"""One cohort: the staging folder, its index, the head, its runs and what their model files say
 they learnt (identity)."""
 
 
-def _train_head(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
-    """Every run of one head as one cohort: each seed warms up once (imitation and concept
+def _train_cohort(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
+    """Some seeds' runs of one head as one cohort: each seed warms up once (imitation and concept
     losses, which never read lambda_align) into warmup/<head>-s<seed>/, and both regimes go on
     from that state; returns the runs' rows of runs.parquet."""
     import torch
 
     torch.set_num_threads(1)
     splits, donors, channel = inputs
-    staged, head, runs, identity = job
+    staged, index, head, runs, identity = job
     seeds = sorted({cfg.seed for _, cfg in runs})
     warm_cfgs = [dataclasses.replace(runs[0][1], seed=s, lambda_align=0.0) for s in seeds]
     warm_dirs = [staged / "warmup" / f"{head}-s{s}" / "checkpoints" for s in seeds]
@@ -99,7 +102,7 @@ def _train_head(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
                      "path": str(Path("ccwnet") / key.name), "epoch": int(kept["epoch"]),
                      "val_mse": float(kept["val_mse"]), "val_alignment": float(kept["val_alignment"]),
                      **{f"test_{k}": float(test[k]) for k in _TEST_METRICS},
-                     "seconds": seconds})  # fmt: skip
+                     "cohort": index, "seconds": seconds})  # fmt: skip
     return rows
 
 
@@ -110,11 +113,20 @@ def trained_on(data: Path) -> dict[str, str]:
 
 
 def _jobs(profile: Profile, staged: Path, identity: dict[str, Any]) -> list[Job]:
-    """One cohort per head: its regimes x seeds, baselines first."""
+    """The cohorts, longest first: each some seeds of one head, both regimes (baselines first),
+    the heads' seeds split where that shortens the stage on cfg.workers processes."""
     cfg = profile.ccwnet
-    return [(staged, head, [(RunKey(head, regime, seed), cfg.run_config(head, seed, lam))
-                            for regime, lam in cfg.regimes.items() for seed in cfg.seeds],
-             identity) for head in cfg.heads]  # fmt: skip
+    costs = dict(cfg.head_costs)
+    groups = [(head, cfg.seeds, costs.get(head, 1.0)) for head in cfg.heads]
+    return [(staged, i, head, [(RunKey(head, regime, seed), cfg.run_config(head, seed, lam))
+                               for regime, lam in cfg.regimes.items() for seed in seeds], identity)
+            for i, (head, seeds) in enumerate(split_longest_first(groups, cfg.workers))]  # fmt: skip
+
+
+def _in_order(rows: list[dict[str, Any]], cfg: CCWNetConfig) -> list[dict[str, Any]]:
+    """runs.parquet's rows head by head, then regime, then seed, however the cohorts ran."""
+    rank = {(h, r, s): i for i, (h, r, s) in enumerate(itertools.product(cfg.heads, cfg.regimes, cfg.seeds))}
+    return sorted(rows, key=lambda row: rank[(row["head"], row["regime"], row["seed"])])
 
 
 def run(profile: Profile, data: Path) -> None:
@@ -130,13 +142,13 @@ def run(profile: Profile, data: Path) -> None:
         total = len(cfg.heads) * len(cfg.seeds) * (train.warmup_epochs + len(cfg.regimes) * aligning)
         try:
             with UnitBar(total, "ccwnet: member-epochs", "epoch") as bar:
-                rows = [row for head_rows in fan_out(
-                    _train_head, jobs, cfg.workers, desc="ccwnet: heads", unit="head",
+                rows = [row for cohort_rows in fan_out(
+                    _train_cohort, jobs, cfg.workers, desc="ccwnet: cohorts", unit="cohort",
                     make_state=_inputs, args=(data, cfg.train.pool_size, bar.channel))
-                    for row in head_rows]  # fmt: skip
+                    for row in cohort_rows]  # fmt: skip
         except NoOverlapError as err:
             raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
-        table = pd.DataFrame(rows)[RUNS_SCHEMA.names]
+        table = pd.DataFrame(_in_order(rows, cfg))[RUNS_SCHEMA.names]
         write_table(table, staged / "runs.parquet", RUNS_SCHEMA)
         write_record(profile, profile, data, "ccwnet", staged=staged)
     summary = table.groupby(["head", "regime"])[[f"test_{k}" for k in _TEST_METRICS]].mean()
@@ -157,8 +169,8 @@ def show(profile: Profile, data: Path) -> None:
         sd = std.loc[(head, regime)]
         cells = " ".join(f"{row[c]:10.4f} ({sd[c]:.4f})" for c in cols)
         print(f"  {head:9s} {regime:8s} {cells}")
-    per_head = table.groupby("head")["seconds"].first()
-    print(f"  training: {per_head.sum() / 60:.1f} min of cohort time over {len(per_head)} heads")
+    per_cohort = table.groupby("cohort")["seconds"].first()
+    print(f"  training: {per_cohort.sum() / 60:.1f} min of cohort time over {len(per_cohort)} cohorts")
 
 
 def main(argv: list[str] | None = None) -> None:
