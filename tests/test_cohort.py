@@ -321,7 +321,8 @@ def test_keep_best_ends_each_member_on_its_own_best_aligning_epoch(tmp_path):
 def test_a_baseline_estimates_its_alignment_every_few_epochs_and_on_its_kept_one():
     """Skipping a baseline's estimates changes no member's training, and its kept epoch (3,
     set by hand, between estimates) is estimated once training is done."""
-    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=7, warmup_epochs=2, batch_size=128, keep="best")
+    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=7, warmup_epochs=2, batch_size=128, keep="best",
+                      samples=8, pool_size=8)  # every pooled donor drawn: no Monte Carlo choice  # fmt: skip
     _HandSetObjective.objectives = {0: [0.0, 0.0, 5.0, 1.0, 3.0, 2.0, 4.0],
                                     1: [0.0, 0.0, 5.0, 4.0, 3.0, 2.0, 1.0]}  # fmt: skip
     runs = []
@@ -335,6 +336,10 @@ def test_a_baseline_estimates_its_alignment_every_few_epochs_and_on_its_kept_one
     estimated = [r["epoch"] for r in sparse.histories[0] if "val_alignment" in r]
     assert estimated == [3, 4, 6]  # kept; (4 + 1 - 2) % 3 == 0; last
     assert -1.0 <= sparse.histories[0][3]["val_alignment"] <= 1.0
+    # Estimated after training through the kept (epoch 3) weights: what estimating it then gave.
+    late, then = sparse.histories[0][3]["val_alignment"], every_epoch.histories[0][3]["val_alignment"]
+    assert late == pytest.approx(then, abs=1e-5)
+    assert abs(late - every_epoch.histories[0][6]["val_alignment"]) > 1e-4  # the last weights would differ
     assert all("val_alignment" in r for r in sparse.histories[1] if r["aligning"])
     for k, v in sparse.params.items():
         assert torch.equal(v, every_epoch.params[k])

@@ -78,3 +78,24 @@ def test_a_long_group_is_split_only_where_that_evens_the_workers():
     assert split_longest_first(heads(1, costs), 2) == [("capsule", (0,)), ("attention", (0,)), ("cbm", (0,))]
     # One group of four on two workers: two halves, and no further.
     assert split_longest_first([("a", "wxyz", 1.0)], 2) == [("a", ("w", "x")), ("a", ("y", "z"))]
+
+
+def test_the_paper_profiles_cohorts_and_runs_parquets_order_whatever_order_they_ran_in():
+    """The ccwnet stage's jobs at the paper profile: capsule's seeds split 0-2 / 3-4, every run
+    in exactly one cohort; rows handed back cohort by cohort come out head, regime, seed."""
+    import itertools
+
+    from pipeline.config import get_profile
+    from pipeline.stages import ccwnet
+
+    cfg = get_profile("paper").ccwnet
+    jobs = ccwnet._jobs(get_profile("paper"), Path("/staged"), {})
+    layout = [(head, sorted({key.seed for key, _ in runs})) for _, _, head, runs, _ in jobs]
+    assert layout == [("attention", [0, 1, 2, 3, 4]), ("capsule", [0, 1, 2]), ("cbm", [0, 1, 2, 3, 4]),
+                      ("capsule", [3, 4])]  # fmt: skip
+    assert [index for _, index, *_ in jobs] == [0, 1, 2, 3]
+    keys = [key for *_, runs, _ in jobs for key, _ in runs]
+    want = list(itertools.product(cfg.heads, cfg.regimes, cfg.seeds))
+    assert sorted(tuple(k) for k in keys) == sorted(want)  # each run once
+    rows = [{"head": k.head, "regime": k.regime, "seed": k.seed} for k in keys]
+    assert [(r["head"], r["regime"], r["seed"]) for r in ccwnet._in_order(rows, cfg)] == want
