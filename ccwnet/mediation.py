@@ -468,9 +468,12 @@ def intervene(
     """
     reference, decoder = references
     donors, _ = _draw_from(reference, covariates, treatment_codes(target), samples, generator)
+    # Only the drawn rows' features are read: features are row by row, and computing them for
+    # the whole reference set made each closed-loop step cost ~0.1 s on the paper profile.
+    drawn, rows = torch.unique(donors, return_inverse=True)
     features, combine = split_decoder(decoder, mediators)
-    return _hybrid_mean(spec, combine, features(mediators), features(reference.mediators),
-                        {pair: donors})  # fmt: skip
+    return _hybrid_mean(spec, combine, features(mediators), features(reference.mediators[drawn]),
+                        {pair: rows})  # fmt: skip
 
 
 @torch.no_grad()

@@ -241,3 +241,26 @@ def test_matching_draws_follow_the_kernels_weights():
     share = (m.donors == 0).double().mean()
     assert abs(share - w[0]) < 4 * (w[0] * w[1] / 20_000) ** 0.5
     assert set(m.donors.unique().tolist()) == {0, 1}
+
+
+@pytest.mark.parametrize("head", ["cbm", "capsule", "attention"])
+def test_intervening_reads_only_the_drawn_donors_features(data, head):
+    """The swap through a head's frozen decoder equals its hybrids built from the features of
+    the whole reference set, for the same draws."""
+    from ccwnet import CCWNet, References, intervene
+    from ccwnet.mediation import _draw_from, _hybrid_mean, split_decoder
+
+    ref, (C, T, M) = data
+    reference = ReferenceSet.build(*ref, tau=0.05)
+    net = CCWNet(3, SPEC, head, concept_dim=D, hidden=(8,),
+                 generator=torch.Generator().manual_seed(3)).double()  # fmt: skip
+    decoder = net.frozen_decoder()
+    flipped = T[:50].clone()
+    flipped[:, 1] = ~flipped[:, 1]
+    got = intervene(SPEC, References(reference, decoder), C[:50], M[:50], flipped, 1, samples=16,
+                    generator=torch.Generator().manual_seed(4))  # fmt: skip
+    donors, _ = _draw_from(reference, C[:50], treatment_codes(flipped), 16,
+                           torch.Generator().manual_seed(4))  # fmt: skip
+    features, combine = split_decoder(decoder, M[:50])
+    want = _hybrid_mean(SPEC, combine, features(M[:50]), features(reference.mediators), {1: donors})
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
