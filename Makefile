@@ -10,6 +10,8 @@ PYTHON_BOOT ?= $(shell command -v python3.11 2>/dev/null || echo python3)
 ## Variables: PROFILE (smoke|default|paper), TORCH_SPEC (the CPU torch wheel installed first)
 ## make debrief: RUN=<head>-<regime>-s<seed>, FLIGHT=<held-out seed>, WHATIF="Lag@40:10,Dive@70:5"
 ## PARALLEL=local|ray: where ccwnet's and evaluate's runs go (ray: the cluster RAY_ADDRESS names, else a local Ray)
+## SET="key=value ...": change settings of PROFILE for this run, e.g. make ccwnet SET="ccwnet.train.epochs=40";
+##   its data go to their own folder, data/<profile>+<what changed> (every stage runs there once)
 PROFILES := smoke default paper
 PROFILE ?= default
 TORCH_SPEC ?= torch==2.13.0
@@ -18,6 +20,11 @@ FLIGHT ?=
 WHATIF ?=
 PARALLEL ?= local
 export PARALLEL
+SET ?=
+# SET reaches Python through the environment only, and $(shell) gets it single-quoted: no value
+# can break out into the shell.
+export CCW_SET := $(SET)
+quote = '$(subst ','\'',$(1))'
 VENV := .venv
 PY := $(VENV)/bin/python
 
@@ -28,7 +35,16 @@ endif
 ifeq ($(PROFILE),)
 $(error PROFILE is empty; use one of: $(PROFILES))
 endif
+ifeq ($(strip $(SET)),)
 DATA := data/$(PROFILE)
+else ifeq ($(wildcard $(PY)),)
+$(error SET needs the virtual environment: run make venv first)
+else
+DATA := $(shell CCW_SET=$(call quote,$(SET)) $(PY) -m pipeline.infra.provenance --profile $(PROFILE) --folder 2>&1 || echo FAILED)
+ifneq ($(filter FAILED,$(DATA)),)
+$(error SET: $(filter-out FAILED,$(DATA)))
+endif
+endif
 
 # Provenance stamps (pipeline/provenance.py): each stage's settings, code and library versions.
 # They are refreshed (rewritten only when their content changes) before Make plans, so that a
@@ -37,7 +53,7 @@ STAMP = $(DATA)/provenance/$(1).json
 PIPELINE_GOALS := all expert rollouts labels donors ccwnet evaluate report debrief data/%
 ifneq ($(filter $(PIPELINE_GOALS),$(MAKECMDGOALS)),)
 ifneq ($(wildcard $(PY)),)
-STAMPED := $(shell $(PY) -m pipeline.provenance --profile $(PROFILE) --data $(DATA) 2>&1 || echo FAILED)
+STAMPED := $(shell CCW_SET=$(call quote,$(SET)) $(PY) -m pipeline.infra.provenance --profile $(PROFILE) --data $(DATA) 2>&1 || echo FAILED)
 ifneq ($(filter FAILED,$(STAMPED)),)
 $(error provenance stamps could not be written: $(filter-out FAILED,$(STAMPED)))
 endif
@@ -75,7 +91,7 @@ all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels ->
 
 # A stamp the refresh above could not write yet (no venv when Make started).
 $(DATA)/provenance/%.json: | $(VENV)/.installed
-	$(PY) -m pipeline.provenance --profile $(PROFILE) --data $(DATA) --stage $*
+	$(PY) -m pipeline.infra.provenance --profile $(PROFILE) --data $(DATA) --stage $*
 
 expert: $(EXPERT) ## Train the RL expert: BC + DAgger from the lookahead planner, then PPO-Lagrangian
 $(EXPERT): $(call STAMP,expert) | $(VENV)/.installed
@@ -102,7 +118,7 @@ $(EVALUATE): $(CCWNET) $(EXPERT) $(LABELS) $(DONORS) $(call STAMP,evaluate) | $(
 	$(call STAGE,evaluate)
 
 report: $(REPORT) ## REPORT.md and figures from the parquet files alone (tables 3-4, closed loop, H1-H5)
-$(REPORT): $(EVALUATE) $(call STAMP,report) | $(VENV)/.installed
+$(REPORT): $(EXPERT) $(CCWNET) $(EVALUATE) $(call STAMP,report) | $(VENV)/.installed
 	$(call STAGE,report)
 
 debrief: $(EVALUATE) | $(VENV)/.installed ## One explained flight as a Tacview replay (flight.acmi) and a debrief, with what-if flights
@@ -124,8 +140,8 @@ bench: $(VENV)/.installed ## Env vs bare JSBSim; rollout samples/s, parallel eff
 	$(PY) -m bench.planner_speed
 
 teacher-eval: $(VENV)/.installed ## Teacher and planner over 20 held-out flights and the hand-written plans: the task (chase autothrottle), then the paper's fixed throttle
-	$(PY) -m aircraft.teacher_eval --episodes 20
-	$(PY) -m aircraft.teacher_eval --episodes 20 --env-set chase_autothrottle=false
+	$(PY) -m pipeline.reporting.teacher_eval --episodes 20
+	$(PY) -m pipeline.reporting.teacher_eval --episodes 20 --env-set chase_autothrottle=false
 
-clean: ## Remove the artifacts of PROFILE (data/<PROFILE>/ only)
-	rm -rf -- data/$(filter $(PROFILES),$(PROFILE))/
+clean: ## Remove the artifacts of PROFILE (data/<PROFILE>/ only; with SET, that run's folder only)
+	rm -rf -- $(DATA)/

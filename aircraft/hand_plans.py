@@ -8,7 +8,10 @@ data, as `TrailEnv(lead_plan=...)` takes it, and lasts at least the 2-minute epi
 
 from __future__ import annotations
 
-__all__ = ["HAND_PLANS"]
+__all__ = ["GENERATED", "HAND_PLANS"]
+
+GENERATED = "generated"
+"""The plan name of a flight whose lead plan the env draws from its seed (else a HAND_PLANS name)."""
 
 HAND_PLANS: dict[str, tuple[dict, ...]] = {
     "hard_reversals": (

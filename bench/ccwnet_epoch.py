@@ -28,7 +28,7 @@ from bench.ccwnet_speed import SPEC, _random_donors, reverse_mode_effects
 from ccwnet import Cohort, Dataset
 from ccwnet.model import Stack
 from pipeline.config import get_profile
-from pipeline.splits import load_split
+from pipeline.tables.splits import load_split
 
 
 def _subset(data: Dataset, rows: int) -> Dataset:

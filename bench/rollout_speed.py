@@ -19,8 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.backbone import Backbone
-from pipeline.config import get_profile, read_profile
+from pipeline.config import get_profile
+from pipeline.flying.backbone import Backbone
+from pipeline.infra.provenance import read_profile
 from pipeline.stages.rollouts import collect
 
 

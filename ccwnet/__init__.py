@@ -1,63 +1,33 @@
 """CCW-Net: causal concept wrappers for frozen policies. Domain-free: concepts arrive as names.
 
-Wrap any differentiable policy whose latent Z you can read: give the concept pairs
-(`ConceptSpec`), a `Dataset` of (Z, covariates X, treatment, action Y) per split, and a
+Wrap any differentiable policy whose latent Z you can read: name the concept pairs
+(`ConceptSpec`), give a `Dataset` of (Z, covariates X, treatment, action Y) per split and a
 `TrainConfig` per run; `Cohort(spec, configs, train, val).fit()` trains the runs (one or many,
-as one stacked model), `explain` says per row what each concept does to the action (Da_j) and
-what the data say it does (IE_j, matched against `final_references`), and `evaluate` /
-`held_out_metrics` summarise that as alignment.
+as one stacked model), and `cohort.wrapper(m)` is run m fitted: `wrapper.explain(rows)` says
+per row what each concept does to the action (Da_j) and what the data say it does (IE_j),
+`wrapper.metrics(rows)` sums that up as alignment beside the imitation error and the concept
+accuracies. `save_model` / `Wrapper.load` keep a run. examples/wrap_a_policy.py shows it all;
+the parts (matching, mediation, donors, the stacked model) are in the submodules.
 """
 
 from ccwnet.cohort import Cohort
-from ccwnet.concepts import ConceptSpec
 from ccwnet.config import TrainConfig
 from ccwnet.dataset import Dataset
-from ccwnet.donors import Donors, build_donors
-from ccwnet.explain import (
-    Explanation,
-    cosine,
-    evaluate,
-    explain,
-    final_references,
-    held_out_metrics,
-)
-from ccwnet.files import load_model, read_identity, save_model
-from ccwnet.mediation import (
-    DIAGNOSTICS,
-    Effects,
-    NoOverlapError,
-    References,
-    ReferenceSet,
-    intervene,
-    interventional_effects,
-)
-from ccwnet.model import HEADS, CCWNet, Forward, Stack
+from ccwnet.explain import Explanation
+from ccwnet.files import load_model, save_model
+from ccwnet.model import HEADS, CCWNet
+from ccwnet.spec import ConceptSpec
+from ccwnet.wrapper import Wrapper
 
 __all__ = [
-    "DIAGNOSTICS",
     "HEADS",
     "CCWNet",
     "Cohort",
     "ConceptSpec",
     "Dataset",
-    "Donors",
-    "Effects",
     "Explanation",
-    "Forward",
-    "NoOverlapError",
-    "ReferenceSet",
-    "References",
-    "Stack",
     "TrainConfig",
-    "build_donors",
-    "cosine",
-    "evaluate",
-    "explain",
-    "final_references",
-    "held_out_metrics",
-    "intervene",
-    "interventional_effects",
+    "Wrapper",
     "load_model",
-    "read_identity",
     "save_model",
 ]

@@ -34,7 +34,6 @@ from typing import Any, NamedTuple
 
 import torch
 
-from ccwnet.concepts import ConceptSpec
 from ccwnet.config import TrainConfig
 from ccwnet.dataset import Dataset
 from ccwnet.donors import Donors, build_donors
@@ -42,6 +41,8 @@ from ccwnet.explain import cosine, fit_metrics
 from ccwnet.files import save_model
 from ccwnet.mediation import effects_from_features, indirect_from_features
 from ccwnet.model import CCWNet, Stack
+from ccwnet.spec import ConceptSpec
+from ccwnet.wrapper import Wrapper
 
 __all__ = ["Cohort", "clip_per_member"]
 
@@ -248,6 +249,10 @@ class Cohort:
         with torch.no_grad():
             net.load_state_dict({k: v[m].detach().clone() for k, v in self.params.items()})
         return net.eval()
+
+    def wrapper(self, m: int) -> Wrapper:
+        """Member m, trained, as a fitted Wrapper against the cohort's training rows."""
+        return Wrapper.of(self.model(m), self.configs[m], self.train)
 
     # -------------------------------------------------------------- forking
     def fork(self, configs: Sequence[TrainConfig], sources: Sequence[int],

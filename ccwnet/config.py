@@ -64,12 +64,8 @@ class TrainConfig:
     epoch."""
     keep: str = "last"
     """Which epoch's weights the run ends with: `last`, the final epoch's, or `best`, those of
-    the aligning epoch with the lowest validation objective: imitation MSE + lambda_align x
-    alignment loss, the two things a wrapper must do (for a baseline, lambda_align = 0: its
-    MSE alone). The concept loss is left out: its validation value drifts up from the first
-    aligning epoch in every run while accuracy stays flat (overconfidence on rows the latent
-    cannot separate), and selecting by it picked the 11th to 17th of 20 epochs and cost
-    attention 0.08 of test alignment (default profile)."""
+    the aligning epoch with the lowest validation imitation MSE + lambda_align x alignment loss
+    (the concept loss left out: why, in docs/definitions.md)."""
     checkpoint_every: int = 5
     """Save a checkpoint every this many epochs (and at the end)."""
     seed: int = 0

@@ -8,7 +8,6 @@ from typing import Any, NamedTuple
 
 import torch
 
-from ccwnet.concepts import ConceptSpec
 from ccwnet.config import TrainConfig
 from ccwnet.dataset import Dataset
 from ccwnet.mediation import (
@@ -20,6 +19,7 @@ from ccwnet.mediation import (
     split_decoder,
 )
 from ccwnet.model import CCWNet
+from ccwnet.spec import ConceptSpec
 
 __all__ = [
     "Explanation",

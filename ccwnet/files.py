@@ -11,9 +11,9 @@ from typing import Any
 
 import torch
 
-from ccwnet.concepts import ConceptSpec
 from ccwnet.config import TrainConfig
 from ccwnet.model import CCWNet
+from ccwnet.spec import ConceptSpec
 
 __all__ = ["load_model", "read_identity", "save_model"]
 

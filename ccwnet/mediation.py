@@ -22,8 +22,8 @@ from typing import NamedTuple
 
 import torch
 
-from ccwnet.concepts import ConceptSpec
 from ccwnet.matching import match_rows
+from ccwnet.spec import ConceptSpec
 
 __all__ = [
     "DIAGNOSTICS",

@@ -33,9 +33,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ccwnet.concepts import ConceptSpec
 from ccwnet.hybrids import mean_over_hybrids
 from ccwnet.routing import route_hybrid_mean, route_rows
+from ccwnet.spec import ConceptSpec
 
 __all__ = ["HEADS", "CCWNet", "Forward", "Stack", "squash"]
 

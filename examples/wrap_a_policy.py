@@ -19,7 +19,7 @@ from dataclasses import replace
 
 import torch
 
-from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig, held_out_metrics
+from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig
 
 SPEC = ConceptSpec(pairs=(("Ahead", "Behind"), ("Left", "Right")))
 
@@ -61,11 +61,19 @@ def main(argv: list[str] | None = None) -> None:
     regimes = {"baseline": replace(base, lambda_align=0.0), "causal": replace(base, lambda_align=0.2)}
     cohort = Cohort(SPEC, list(regimes.values()), train, val)  # both runs as one stacked model
     cohort.fit()
-    for m_idx, (regime, cfg) in enumerate(regimes.items()):
-        m = held_out_metrics(cohort.model(m_idx), cfg, train, test)
+    wrappers = {regime: cohort.wrapper(m) for m, regime in enumerate(regimes)}
+    for regime, wrapper in wrappers.items():
+        m = wrapper.metrics(test)
         print(f"{regime:9s} {m['mse']:9.4f} {m['acc_Ahead_Behind']:7.3f} {m['acc_Left_Right']:7.3f} "
               f"{m['alignment']:9.3f}")  # fmt: skip
-
+    # Explaining new rows needs only the rows: the fitted wrapper holds its references.
+    row = wrappers["causal"].explain(test.take(torch.arange(1)))
+    active = [2 * p + (0 if on else 1) for p, on in enumerate(test.treatment[0].tolist())]
+    print("\nfirst test row: what each active concept does to the action, the wrapper's local "
+          "effect against the data's interventional effect:")  # fmt: skip
+    for j in active:
+        local, data = (f"{v[0, j, 0]:+.3f}, {v[0, j, 1]:+.3f}" for v in (row.effects, row.ie))
+        print(f"  {SPEC.names[j]:7s} ({local}) against ({data})")
 
 if __name__ == "__main__":
     main()

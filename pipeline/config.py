@@ -1,25 +1,26 @@
 """Every setting of every stage, as frozen dataclasses, and the named profiles that bundle them.
 
 `make <stage> PROFILE=name` picks one of PROFILES; each stage records the resolved profile it
-ran with in its provenance record (see pipeline.provenance), so that an artifact says how it
+ran with in its provenance record (see pipeline.infra.provenance), so that an artifact says how it
 was made.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import re
+import shlex
 import types
 import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from aircraft.lead import PlanConfig
 from aircraft.planner import COACHES, PlannerConfig
 from aircraft.trail_env import HELD_OUT_SEED, SAFETY_NAMES, TrailConfig
 from ccwnet import TrainConfig
-from pipeline.artifacts import ArtifactError, require
 from pipeline.concepts import LEAD_RULES
 
 __all__ = [
@@ -38,7 +39,10 @@ __all__ = [
     "from_dict",
     "get_profile",
     "latent_layer_indices",
-    "read_profile",
+    "override",
+    "override_items",
+    "profile_from",
+    "resolve_profile",
     "to_json",
 ]
 
@@ -127,8 +131,8 @@ class ExpertConfig:
     """Initial conditions (seeds held_out_seed up) flown per hand-written lead plan in the
     held-out evaluation."""
     n_envs: int = 8
-    """Simulator processes. More than the 2 cores on purpose: PPO's per-step overhead in the
-    main process is shared by more envs (measured 1,078 steps/s with 2, 1,548 with 8)."""
+    """Simulator processes: more than the cores, so that PPO's per-step overhead in the main
+    process is shared by more envs (docs/results.md, stage expert)."""
     hidden: tuple[int, ...] = (256, 256)
     """Widths of the policy's hidden layers before the latent."""
     latent_dim: int = 64
@@ -272,7 +276,7 @@ class CCWNetConfig:
     """Cohorts trained side by side (processes, one torch thread each)."""
     head_costs: tuple[tuple[str, float], ...] = (("cbm", 1.0), ("capsule", 2.4), ("attention", 1.3))
     """(head, relative seconds of a seed's runs) by which the heads' seeds are split into
-    cohorts that keep every worker busy to the end (pipeline.parallel.split_longest_first);
+    cohorts that keep every worker busy to the end (pipeline.infra.parallel.split_longest_first);
     the ratios of runs.parquet's cohort seconds per seed. They set which runs share a process,
     never what a run learns (a member trains as it would alone, tests/test_cohort.py)."""
     head_logit_scales: tuple[tuple[str, float], ...] = (("attention", 10.0),)
@@ -287,15 +291,10 @@ class CCWNetConfig:
         default_factory=lambda: TrainConfig(samples=32, grad_clip=5.0, keep="best",
                                             baseline_alignment_every=5)
     )
-    """Settings shared by every run (its head, seed and lambda_align are set per run). S = 32
-    Monte Carlo draws per interventional estimate, not the paper's 8: measured on the default
-    profile, two independent estimates of the same IE agree to a cosine of 0.81-0.84 with 8
-    draws and 0.93-0.95 with 32, and test alignment rises by 0.04-0.08 per head. Gradients
-    clipped at norm 5: without it a capsule causal run blew up in its last epoch (test MSE
-    0.058, alignment 0.558; clipped: 0.0017 and 0.812), and CBM is unchanged (see
-    docs/definitions.md). Each run keeps its best validated aligning epoch: with the last,
-    one capsule seed's last epoch jumped from validation MSE 0.0026 and alignment 0.837 to
-    0.0073 and 0.571, taking the head's test alignment to 0.756."""
+    """Settings shared by every run (its head, seed and lambda_align are set per run): S = 32
+    Monte Carlo draws (not the paper's 8: two estimates of one effect agree far better),
+    gradients clipped at norm 5 and the best validated aligning epoch kept (each against a
+    run that failed without it: docs/definitions.md and docs/results.md, stage ccwnet)."""
 
     def __post_init__(self) -> None:
         for head, cost in self.head_costs:
@@ -324,7 +323,7 @@ class CCWNetConfig:
 @dataclass(frozen=True)
 class MatchingConfig:
     """Stage `donors`: the matching every CCW-Net run on one dataset shares. Not set on its own:
-    `Profile.donors` reads it off the ccwnet settings, so that the runs and their donors can
+    `Profile.matching` reads it off the ccwnet settings, so that the runs and their donors can
     never disagree, and only these fields (not epochs or seeds) remake the donors."""
 
     caliper: float
@@ -422,6 +421,10 @@ class Profile:
     """Stage `report`."""
     debrief: DebriefConfig = field(default_factory=DebriefConfig)
     """`make debrief`."""
+    overrides: tuple[str, ...] = ()
+    """The key=value settings (`make ... SET=`, `--set`) that made this profile from the named
+    one; `name` is then that profile's name with them, so that its data have a folder of their
+    own (see `resolve_profile`)."""
 
     def __post_init__(self) -> None:
         try:
@@ -430,13 +433,28 @@ class Profile:
             raise ValueError(f"RolloutConfig.{err}") from None
 
     @property
+    def base(self) -> str:
+        """The named profile this one was made from (itself when there are no overrides)."""
+        return self.name.split(OVERRIDE_MARK, 1)[0]
+
+    def make_args(self) -> str:
+        """What `make` needs to name this profile: PROFILE=, and SET= for its overrides."""
+        if not self.overrides:
+            return f"PROFILE={self.name}"
+        return f"PROFILE={self.base} SET={shlex.quote(shlex.join(self.overrides))}"
+
+    def stage_args(self) -> str:
+        """What `python -m pipeline.stages` needs to name this profile."""
+        return f"--profile {self.base}" + "".join(f" --set {shlex.quote(o)}" for o in self.overrides)
+
+    @property
     def latent_width(self) -> int:
         """Width of the latent Z the rollouts log: the widths of RolloutConfig.latent_layers."""
         widths = (*self.expert.hidden, self.expert.latent_dim)
         return sum(widths[i] for i in latent_layer_indices(self.rollouts.latent_layers, len(widths)))
 
     @property
-    def donors(self) -> MatchingConfig:
+    def matching(self) -> MatchingConfig:
         """Stage `donors`: the matching settings of the ccwnet runs."""
         train = self.ccwnet.train
         return MatchingConfig(train.caliper, train.tau, train.pool_size, self.ccwnet.donor_seed)
@@ -493,6 +511,13 @@ _PAPER = Profile(
 PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}
 
 
+OVERRIDE_MARK = "+"
+"""What joins a profile's name to its overrides in a folder name: data/default+ccwnet.train.epochs-40."""
+OVERRIDES_ENV = "CCW_SET"
+"""The environment variable through which Make hands SET to every stage (never through a shell
+command line, which a value could break out of)."""
+
+
 def get_profile(name: str) -> Profile:
     """The named profile; a ValueError lists the known names."""
     try:
@@ -534,20 +559,137 @@ def _typed(tp: Any, value: Any) -> Any:
     return value
 
 
-def read_profile(path: Path, target: str, base: Profile | None = None,
-                 sections: tuple[str, ...] = ()) -> Profile:  # fmt: skip
-    """The resolved profile an earlier stage recorded in `path` (its provenance record, under
-    "profile"); ArtifactError naming `target` if it is missing or unreadable. With `sections`,
-    only those (e.g. env, expert) are read from the record, into `base`: a stage reads of an
-    upstream record just what it uses, so that a settings class the record's stage never ran
-    (a later stage's) may change without making the record unreadable."""
-    require(path, target)
+# ------------------------------------------------------------------ overrides
+def setting_keys(cls: type, prefix: str = "") -> list[str]:
+    """Every leaf setting of a settings dataclass, as dotted keys (e.g. ccwnet.train.epochs)."""
+    keys = []
+    for f in dataclasses.fields(cls):
+        tp = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(tp):
+            keys += setting_keys(tp, f"{prefix}{f.name}.")
+        else:
+            keys.append(f"{prefix}{f.name}")
+    return keys
+
+
+def _parse(tp: Any, text: str, key: str) -> Any:
+    """A command-line value as the field's type; ValueError naming the key."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (types.UnionType, typing.Union):
+        if text.strip().lower() in ("none", "null"):
+            return None
+        return _parse(next(a for a in args if a is not type(None)), text, key)
+    if tp is bool:
+        value = text.strip().lower()
+        if value not in ("true", "false", "1", "0", "yes", "no"):
+            raise ValueError(f"{key}={text!r}: must be true or false")
+        return value in ("true", "1", "yes")
+    if tp in (int, float):
+        try:
+            number = float(text)
+        except ValueError:
+            raise ValueError(f"{key}={text!r}: must be a number") from None
+        if tp is int:
+            if not number.is_integer():
+                raise ValueError(f"{key}={text!r}: must be a whole number")
+            return int(number)
+        return number
+    if tp is str:
+        return text
+    if origin is tuple:
+        if text.strip().startswith("["):  # JSON, for tuples of tuples such as head_costs
+            try:
+                return _typed(tp, json.loads(text))
+            except (json.JSONDecodeError, TypeError, ValueError) as err:
+                raise ValueError(f"{key}={text!r}: not a list of the field's values ({err})") from None
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        return _typed_items(tp, items, key)
+    raise ValueError(f"{key}: settings of type {tp} cannot be set from the command line")
+
+
+def _typed_items(tp: Any, items: list[str], key: str) -> tuple:
+    args = typing.get_args(tp)
+    if len(args) == 2 and args[1] is Ellipsis:
+        return tuple(_parse(args[0], i, key) for i in items)
+    if len(items) != len(args):
+        raise ValueError(f"must be {len(args)} values, got {len(items)}")
+    return tuple(_parse(a, i, key) for a, i in zip(args, items, strict=True))
+
+
+def override(config: Any, items: list[str] | tuple[str, ...]) -> Any:
+    """The settings dataclass `config` with `key=value` items applied (dotted keys into nested
+    settings, values typed from the fields); ValueError, one line, naming the bad item and,
+    for an unknown key, the closest known ones."""
+    import difflib
+
+    known = [k for k in setting_keys(type(config)) if k != "name"]  # a profile's is its folder's
+    changes: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise ValueError(f"{item!r}: write a setting as key=value, e.g. {known[0]}=...")
+        if key not in known:  # a leaf name alone (epochs: ccwnet.train.epochs), else a typo
+            close = [k for k in known if k.rsplit(".", 1)[-1] == key.rsplit(".", 1)[-1]][:3]
+            close = close or difflib.get_close_matches(key, known, n=3, cutoff=0.5)
+            hint = f"; did you mean {' or '.join(close)}?" if close else ""
+            raise ValueError(f"unknown setting {key!r}{hint}")
+        changes[key] = text
+    return _apply(config, changes, "")
+
+
+def _apply(config: Any, changes: dict[str, str], prefix: str) -> Any:
+    hints = typing.get_type_hints(type(config))
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        key = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(hints[f.name]):
+            mine = {k: v for k, v in changes.items() if k.startswith(key + ".")}
+            if mine:
+                values[f.name] = _apply(getattr(config, f.name), mine, key + ".")
+        elif key in changes:
+            values[f.name] = _parse(hints[f.name], changes[key], key)
+    if not values:
+        return config
     try:
-        recorded = json.loads(path.read_text())["profile"]
-        if not sections:
-            return from_dict(Profile, recorded)
-        assert base is not None, "read_profile: sections need a base profile"
-        hints = typing.get_type_hints(Profile)
-        return dataclasses.replace(base, **{s: from_dict(hints[s], recorded[s]) for s in sections})
-    except (ValueError, TypeError, KeyError, AttributeError) as err:
-        raise ArtifactError(path, f"not a readable profile ({err})", target) from None
+        return dataclasses.replace(config, **values)
+    except ValueError as err:
+        raise ValueError(f"{', '.join(f'{prefix}{k}' for k in values)}: {err}") from None
+
+
+def override_items(text: str) -> tuple[str, ...]:
+    """SET's text as key=value items: separated by spaces, a value with spaces quoted
+    (SET="a=1 ccwnet.head_costs='[[\\"cbm\\", 1.0]]'")."""
+    try:
+        return tuple(shlex.split(text))
+    except ValueError as err:
+        raise ValueError(f"SET={text!r}: {err}") from None
+
+
+def _folder_name(name: str, items: tuple[str, ...]) -> str:
+    """data/<this>: the profile's name and what changed, in characters safe in a path and in a
+    Make target; a short hash when that would be long."""
+    slug = OVERRIDE_MARK.join(re.sub(r"[^A-Za-z0-9._,-]+", "_", i.replace("=", "-", 1)) for i in items)
+    if len(slug) > 80:
+        slug = "set-" + hashlib.sha256("\n".join(items).encode()).hexdigest()[:10]
+    return f"{name}{OVERRIDE_MARK}{slug}"
+
+
+def resolve_profile(name: str, overrides: tuple[str, ...] | list[str] = ()) -> Profile:
+    """The named profile with key=value overrides applied and named for its own data folder
+    (ValueError, one line, for an unknown profile, key or value)."""
+    base = get_profile(name)
+    items = tuple(dict.fromkeys(i.strip() for i in overrides if i.strip()))
+    if not items:
+        return base
+    changed = override(base, items)
+    return dataclasses.replace(changed, name=_folder_name(base.name, items), overrides=items)
+
+
+def profile_from(name: str, sets: list[str] | None = None) -> Profile:
+    """The profile a command names: `name` with the `--set` items given, else with those Make
+    hands over in OVERRIDES_ENV (ValueError, one line, when any is wrong)."""
+    import os
+
+    texts = sets if sets else [os.environ.get(OVERRIDES_ENV, "")]
+    return resolve_profile(name, [i for t in texts for i in override_items(t)])

@@ -48,7 +48,7 @@ def rerecord(data: Path, file: Path) -> None:
     absence): a corruption that gets past the record's hash check to the reader's own."""
     import json
 
-    from pipeline.provenance import STAGES, digest
+    from pipeline.infra.provenance import STAGES, digest
 
     rel = str(file.relative_to(data))
     stage = next(s for s in STAGES.values() if rel in s.outputs or rel.split("/")[0] in s.outputs)

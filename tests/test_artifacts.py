@@ -4,7 +4,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.artifacts import ArtifactError, Column, Schema, TableWriter, read_table, write_table
+from pipeline.infra.artifacts import (
+    ArtifactError,
+    Column,
+    Schema,
+    TableWriter,
+    read_table,
+    write_table,
+)
 
 SCHEMA = Schema(
     "demo",
@@ -138,7 +145,7 @@ def test_files_get_the_users_mode_not_mkstemps(tmp_path):
 
 
 def test_staged_folder_replaces_whole_or_not_at_all(tmp_path):
-    from pipeline.artifacts import leftovers, staged_folder
+    from pipeline.infra.artifacts import leftovers, staged_folder
 
     folder = tmp_path / "out"
     folder.mkdir()

@@ -13,9 +13,9 @@ import torch.nn as nn
 from stable_baselines3 import PPO
 
 from aircraft.trail_env import OBSERVATION_NAMES
-from pipeline.artifacts import ArtifactError
-from pipeline.backbone import Backbone
 from pipeline.config import ExpertConfig
+from pipeline.flying.backbone import Backbone
+from pipeline.infra.artifacts import ArtifactError
 
 
 class _Boxes(gymnasium.Env):

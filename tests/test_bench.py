@@ -12,7 +12,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_one_epoch_of_a_head_is_timed_part_by_part_on_the_smoke_data(smoke):
-    from pipeline.splits import load_split
+    from pipeline.tables.splits import load_split
 
     parts = epoch_parts("smoke", load_split(smoke), "capsule", rows=0)
     timed = ("warm-up epoch", "references", "targets", "steps", "steps, double backward", "validation")

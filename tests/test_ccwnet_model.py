@@ -188,7 +188,7 @@ def test_squash_jvp_matches_central_differences():
 
 @pytest.mark.parametrize("head", HEADS)
 def test_a_stack_of_members_computes_what_each_member_computes_alone(head):
-    from ccwnet import Stack
+    from ccwnet.model import Stack
 
     nets = [CCWNet(6, SPEC, head, concept_dim=4, hidden=(8, 5),
                    generator=torch.Generator().manual_seed(s)).double() for s in range(3)]  # fmt: skip

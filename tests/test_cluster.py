@@ -10,8 +10,8 @@ import pandas as pd
 import pytest
 import torch
 
-from pipeline import cluster
-from pipeline.run_tables import RUNS_SCHEMA
+from pipeline.infra import cluster
+from pipeline.tables.ccwnet import RUNS_SCHEMA
 
 
 def _free_port() -> int:

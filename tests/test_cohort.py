@@ -9,8 +9,9 @@ import pandas as pd
 import pytest
 import torch
 
-from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig, evaluate, load_model
+from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig, load_model
 from ccwnet.cohort import clip_per_member
+from ccwnet.explain import evaluate
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -143,7 +144,7 @@ def test_an_unlabelled_pair_gives_no_concept_loss():
 
 
 def test_rows_with_an_unlabelled_pair_are_no_donors_targets_or_scores():
-    from ccwnet import explain, final_references
+    from ccwnet.explain import explain, final_references
 
     train, val = _unlabelled(_data(900, 0)), _unlabelled(_data(300, 1))
     cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=256,
@@ -401,8 +402,8 @@ def test_validation_alignment_is_the_held_out_estimate_through_the_members_own_w
     """After an aligning epoch the reference model lags the member; the validation estimate is
     explain's, with fold 0's rows (concept vectors from the member) as references and the
     member's own decoder: what the held-out alignment measures, not the lag's."""
-    from ccwnet import References, explain
-    from ccwnet.mediation import ReferenceSet
+    from ccwnet.explain import explain
+    from ccwnet.mediation import References, ReferenceSet
 
     train, val = _data(600, 0), _data(200, 1)
     cfg = TrainConfig(head=head, concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128,

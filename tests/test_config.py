@@ -2,10 +2,16 @@
 
 import dataclasses
 import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
 
 import pytest
 
 from pipeline.config import PROFILES, CCWNetConfig, get_profile, to_json
+
+ROOT = Path(__file__).parents[1]
 
 
 def test_profiles_are_named_frozen_and_json():
@@ -37,18 +43,19 @@ def test_every_table_column_is_documented_in_data_readme():
     import re
     from pathlib import Path
 
-    from pipeline.label_tables import BALANCE_SCHEMA, LABEL_SCHEMA
-    from pipeline.run_tables import (
+    from pipeline.infra.cli import TIMING_SCHEMA
+    from pipeline.tables.ccwnet import RUNS_SCHEMA, history_schema
+    from pipeline.tables.debrief import WHATIF_SCHEMA
+    from pipeline.tables.evaluate import (
         CLOSED_LOOP_SCHEMA,
         FLIGHTS_SCHEMA,
         INTERVENTIONS_SCHEMA,
         METRICS_SCHEMA,
-        RUNS_SCHEMA,
-        SUMMARY_SCHEMA,
-        WHATIF_SCHEMA,
-        history_schema,
     )
-    from pipeline.tables import EVAL_SCHEMA, TIMING_SCHEMA, TRAINING_SCHEMA, rollout_schema
+    from pipeline.tables.expert import EVAL_SCHEMA, TRAINING_SCHEMA
+    from pipeline.tables.labels import BALANCE_SCHEMA, LABEL_SCHEMA
+    from pipeline.tables.report import SUMMARY_SCHEMA
+    from pipeline.tables.rollouts import rollout_schema
 
     text = Path(__file__).parents[1].joinpath("data", "README.md").read_text()
     documented = set(re.findall(r"`([A-Za-z0-9_<>]+)`", text))
@@ -85,3 +92,72 @@ def test_latent_layers_are_checked_against_the_experts_depth_and_give_the_latent
         bad = dataclasses.replace(default.rollouts, latent_layers=layers)
         with pytest.raises(ValueError, match=r"RolloutConfig\.latent_layers must name"):
             dataclasses.replace(default, rollouts=bad)
+
+
+def test_a_setting_changes_by_key_typed_from_its_field_and_bad_ones_are_one_line():
+    from pipeline.config import get_profile, override
+
+    base = get_profile("default")
+    got = override(base, ["ccwnet.train.epochs=40", "labels.climb_deadband_deg=1", "ccwnet.seeds=0,1",
+                          "rollouts.latent_layers=-1", "expert.train_plan=none",
+                          'ccwnet.head_costs=[["cbm", 1], ["capsule", 2], ["attention", 1]]'])  # fmt: skip
+    assert got.ccwnet.train.epochs == 40 and got.labels.climb_deadband_deg == 1.0
+    assert got.ccwnet.seeds == (0, 1) and got.rollouts.latent_layers == (-1,)
+    assert got.expert.train_plan is None
+    assert got.ccwnet.head_costs == (("cbm", 1.0), ("capsule", 2.0), ("attention", 1.0))
+    assert got.ccwnet.train.learning_rate == base.ccwnet.train.learning_rate  # the rest as it was
+    for item, message in [
+        ("ccwnet.train.epoch=3", "unknown setting 'ccwnet.train.epoch'; did you mean ccwnet.train.epochs"),
+        ("epochs=3", "did you mean ccwnet.train.epochs?"),
+        ("ccwnet.train.epochs=2.5", "ccwnet.train.epochs='2.5': must be a whole number"),
+        ("env.episode_s=twenty", "env.episode_s='twenty': must be a number"),
+        ("labels.climb_deadband_deg=-1", "labels.climb_deadband_deg: climb_deadband_deg must be >= 0"),
+        ("ccwnet.train.compile=maybe", "must be true or false"),
+        ("expert", "write a setting as key=value"),
+        ("name=other", "unknown setting 'name'"),
+    ]:  # fmt: skip
+        with pytest.raises(ValueError, match=re.escape(message)) as err:
+            override(base, [item])
+        assert "\n" not in str(err.value)
+
+
+def test_a_profile_with_changed_settings_has_a_folder_of_its_own_and_says_how_to_remake_it():
+    import shlex
+
+    from pipeline.config import from_dict, override_items, resolve_profile, to_json
+
+    costs = '[["cbm", 1], ["capsule", 2], ["attention", 1]]'
+    items = override_items(f"ccwnet.train.epochs=40 'ccwnet.head_costs={costs}'")
+    profile = resolve_profile("default", items)
+    assert profile.base == "default" and profile.overrides == items
+    assert profile.name.startswith("default+ccwnet.train.epochs-40+")
+    assert re.fullmatch(r"[A-Za-z0-9._,+-]+", profile.name), "a folder name safe in a path and in Make"
+    assert resolve_profile("default", items).name == profile.name  # the same folder every time
+    assert resolve_profile("default", ["ccwnet.train.epochs=41"]).name != profile.name
+    assert len(resolve_profile("default", [f"ccwnet.seeds={','.join(map(str, range(40)))}"]).name) < 100
+    assert resolve_profile("default", []) is resolve_profile("default")  # no overrides: the profile
+    # The commands it names give back the same items, through Make's SET and through --set.
+    make_set = shlex.split(profile.make_args())[1].removeprefix("SET=")
+    assert override_items(make_set) == items
+    stage = shlex.split(profile.stage_args())
+    assert tuple(stage[i + 1] for i, a in enumerate(stage) if a == "--set") == items
+    assert from_dict(type(profile), json.loads(to_json(profile))) == profile  # records round-trip
+
+
+def test_make_hands_set_to_python_without_a_shell_in_between():
+    """A value that would end a shell quote and run a command stays a value."""
+    folder = f"data/smoke+debrief.run-x_touch_{'INJECTED'}_"
+    try:
+        done = subprocess.run(["make", "-n", "-C", str(ROOT), "report", "PROFILE=smoke",
+                               "SET=debrief.run=x' ; touch INJECTED ; '"],
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert not (ROOT / "INJECTED").exists()
+        assert "--data data/smoke+debrief.run-x_" in done.stdout, done.stdout + done.stderr
+        bad = subprocess.run(["make", "-n", "-C", str(ROOT), "report", "PROFILE=smoke",
+                              "SET=report.alph=0.1"], capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert bad.returncode != 0
+        assert "SET: unknown setting 'report.alph'; did you mean report.alpha" in bad.stderr
+    finally:
+        for path in ROOT.glob("data/smoke+debrief.run-x*"):
+            shutil.rmtree(path)
+    assert not (ROOT / folder).exists()

@@ -14,15 +14,16 @@ from conftest import make
 from pyacmi import Acmi
 
 from aircraft.trail_env import STATE_NAMES
-from pipeline.acmi import Event, Recording, escape
-from pipeline.artifacts import read_table
 from pipeline.concepts import SPEC, joint_name
-from pipeline.flights import Flight
-from pipeline.interventions import Case, draw_cases, score_cases
-from pipeline.run_tables import FLIGHTS_SCHEMA, WHATIF_SCHEMA
-from pipeline.stages.debrief import moments, narrate, stick_words
-from pipeline.tables import RunKey
-from pipeline.whatif import WhatIf, parse_whatifs
+from pipeline.flying.flights import Flight
+from pipeline.flying.interventions import Case, draw_cases, score_cases
+from pipeline.flying.whatif import WhatIf, parse_whatifs
+from pipeline.infra.artifacts import read_table
+from pipeline.reporting.acmi import Event, Recording, escape
+from pipeline.reporting.debrief import moments, narrate, stick_words
+from pipeline.tables.debrief import WHATIF_SCHEMA
+from pipeline.tables.evaluate import FLIGHTS_SCHEMA
+from pipeline.tables.shared import RunKey
 
 ROOT = Path(__file__).parents[1]
 M_PER_DEG = 111_320.0  # metres per degree of latitude, near enough for a 1 m check at 37 N
@@ -203,9 +204,9 @@ def test_the_replay_is_jsbsims_flight(debriefed):
     import torch  # noqa: F401 - the wrapped policy's own
 
     from aircraft.trail_env import TrailEnv
-    from pipeline.backbone import Backbone
-    from pipeline.config import read_profile
-    from pipeline.wrapped import WrappedPolicy
+    from pipeline.flying.backbone import Backbone
+    from pipeline.flying.wrapped import WrappedPolicy
+    from pipeline.infra.provenance import read_profile
 
     folder, _ = debriefed
     smoke = folder.parents[2]
@@ -317,14 +318,14 @@ def test_bad_debrief_requests_are_one_line_errors(project, smoke, args, expected
 def test_h5_cases_are_the_same_for_every_run_and_agree_with_the_explained_flights(smoke):
     from aircraft.teacher import Teacher
     from aircraft.trail_env import TrailEnv
-    from ccwnet import final_references
-    from pipeline.backbone import Backbone
-    from pipeline.config import read_profile
-    from pipeline.flights import Sortie, fly
-    from pipeline.run_tables import INTERVENTIONS_SCHEMA
-    from pipeline.splits import load_split
-    from pipeline.whatif import InterveningPilot
-    from pipeline.wrapped import WrappedPolicy
+    from ccwnet.explain import final_references
+    from pipeline.flying.backbone import Backbone
+    from pipeline.flying.flights import Sortie, fly
+    from pipeline.flying.whatif import InterveningPilot
+    from pipeline.flying.wrapped import WrappedPolicy
+    from pipeline.infra.provenance import read_profile
+    from pipeline.tables.evaluate import INTERVENTIONS_SCHEMA
+    from pipeline.tables.splits import load_split
 
     cases = read_table(smoke / "eval" / "interventions.parquet", INTERVENTIONS_SCHEMA)
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)

@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig, build_donors
+from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig
+from ccwnet.donors import build_donors
 from ccwnet.mediation import draw_pool, effects_from_pool, indirect_from_pool, treatment_codes
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))

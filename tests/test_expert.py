@@ -5,7 +5,7 @@ import pytest
 
 from aircraft.trail_env import SAFETY_NAMES
 from pipeline.config import ExpertConfig, PPOConfig
-from pipeline.stages.expert import Multipliers
+from pipeline.learning.ppo import Multipliers
 
 
 def test_multipliers_rise_over_their_limit_and_fall_to_zero_under_it():
@@ -61,7 +61,7 @@ def test_the_warm_start_flies_the_training_plans_and_nothing_else_changes():
 def test_the_multipliers_reach_the_env_processes_reward():
     """The callback pushes multipliers with env_method through SB3's wrappers: they must land."""
     from pipeline.config import get_profile
-    from pipeline.stages.expert import make_vec_env
+    from pipeline.learning.ppo import make_vec_env
 
     vec_env = make_vec_env(get_profile("smoke"), 1, seed=0)
     try:
@@ -79,12 +79,12 @@ class _RecordingPool:
         self.sorties, self.obs_dim = [], obs_dim
 
     def map(self, sorties):
-        from pipeline.flights import Flight
+        from pipeline.flying.flights import Flight
 
         for s in sorties:
             self.sorties.append(s)
             trace = {"obs": np.zeros((4, self.obs_dim), np.float32),
-                     "teacher": np.zeros((4, 2), np.float32), "in_cone": np.ones(4, bool)}  # fmt: skip
+                     "coach": np.zeros((4, 2), np.float32), "in_cone": np.ones(4, bool)}  # fmt: skip
             summary = {"steps": 4, "return": 0.0, "termination": "time_limit",
                        "safety_violations": 0}  # fmt: skip
             yield Flight(summary, trace)
@@ -96,7 +96,9 @@ def test_dagger_rounds_hand_over_to_the_student_by_beta_decay():
     from dataclasses import replace
 
     from pipeline.config import get_profile
-    from pipeline.stages.expert import _Log, build_model, make_vec_env, warm_start
+    from pipeline.learning.imitation import warm_start
+    from pipeline.learning.log import TrainingLog
+    from pipeline.learning.ppo import build_model, make_vec_env
 
     smoke = get_profile("smoke")
     cfg = replace(smoke.expert, bc_episodes=1, dagger_rounds=3, dagger_episodes=2,
@@ -106,7 +108,7 @@ def test_dagger_rounds_hand_over_to_the_student_by_beta_decay():
     try:
         model = build_model(profile, vec_env)
         pool = _RecordingPool(vec_env.observation_space.shape[0])
-        warm_start(model, pool, profile, _Log(start=time.perf_counter(), rows=[]))
+        warm_start(model, pool, profile, TrainingLog(start=time.perf_counter(), rows=[]))
     finally:
         vec_env.close()
     betas = [s.beta for s in pool.sorties]

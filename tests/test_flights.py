@@ -8,8 +8,8 @@ from aircraft.lead import parse_plan
 from aircraft.planner import Planner, PlannerConfig
 from aircraft.teacher import Teacher
 from aircraft.trail_env import OBSERVATION_NAMES, TrailConfig, TrailEnv
-from pipeline.backbone import Backbone
-from pipeline.flights import FlightPool, Sortie, fly
+from pipeline.flying.backbone import Backbone
+from pipeline.flying.flights import FlightPool, Sortie, fly
 
 CONFIG = TrailConfig(episode_s=5.0)
 
@@ -41,10 +41,10 @@ def test_trace_and_summary_agree():
     np.testing.assert_allclose(s["return"], tr["reward"].sum())
     np.testing.assert_allclose(tr["y"], bb.act(tr["obs"]), atol=1e-6)  # batched vs one by one
     np.testing.assert_array_equal(tr["flown"], tr["y"])
-    assert np.isfinite(tr["teacher"]).all() and tr["truncated"][-1]
+    assert np.isfinite(tr["coach"]).all() and tr["truncated"][-1]
     assert s["termination"] == "time_limit"
     teacher_flight = fly(env, teacher, Sortie(seed=4))
-    np.testing.assert_array_equal(teacher_flight.trace["flown"], teacher_flight.trace["teacher"])
+    np.testing.assert_array_equal(teacher_flight.trace["flown"], teacher_flight.trace["coach"])
     assert np.isnan(teacher_flight.trace["y"]).all()
 
 
@@ -57,12 +57,12 @@ def test_a_planner_sortie_labels_every_state_as_the_planner_flown_alone_would():
     planner = Planner(CONFIG, PLANNER)
     flight = fly(env, planner, Sortie(seed=6, coach="planner", plan="hard_reversals"))
     assert env.plan == parse_plan(HAND_PLANS["hard_reversals"])
-    np.testing.assert_array_equal(flight.trace["flown"], flight.trace["teacher"])
+    np.testing.assert_array_equal(flight.trace["flown"], flight.trace["coach"])
     assert flight.summary["plan"] == "hard_reversals"
     again = Planner(CONFIG, PLANNER)
     _, info = TrailEnv(CONFIG).reset(seed=6, options={"lead_plan": HAND_PLANS["hard_reversals"]})
     again.reset(env.plan, env.lead_ic, 6)
-    np.testing.assert_array_equal(again.act(info), flight.trace["teacher"][0])
+    np.testing.assert_array_equal(again.act(info), flight.trace["coach"][0])
 
 
 def test_a_pool_flies_the_planner_only_when_given_its_config():
@@ -86,7 +86,7 @@ def test_a_coach_that_is_never_asked_is_not_reset_and_counts_no_fallbacks():
     planner.reset = lambda *a: resets.append(a)
     flight = fly(env, planner, Sortie(seed=3, backbone=_tiny_backbone(), coach="planner"))
     assert resets == [] and flight.summary["fallbacks"] == 0
-    assert np.isnan(flight.trace["teacher"]).all()
+    assert np.isnan(flight.trace["coach"]).all()
 
 
 def test_a_replayed_prefix_lands_on_the_recorded_state_and_until_cuts_the_flight():

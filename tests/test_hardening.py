@@ -16,9 +16,9 @@ import pandas as pd
 import pytest
 from conftest import VENV, copy_project, make, rerecord, wall_clock_aside
 
-from pipeline.backbone import Backbone
 from pipeline.config import get_profile
-from pipeline.provenance import check_upstream, digest
+from pipeline.flying.backbone import Backbone
+from pipeline.infra.provenance import check_upstream, digest
 
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")

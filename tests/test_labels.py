@@ -7,7 +7,7 @@ import pytest
 from pipeline.concepts import label
 from pipeline.config import LabelConfig
 from pipeline.stages.labels import balance, split
-from pipeline.tables import SPLITS
+from pipeline.tables.shared import SPLITS
 
 
 def _rows(chase_vel, chase_euler, lead_pos=(1000.0, 500.0, 0.0), lead_vel=(600.0, 0.0, 0.0)):
@@ -79,7 +79,7 @@ def test_sample_split_and_too_few_episodes():
     labels = _synthetic_labels(episodes=2)
     sample = split(labels, LabelConfig(split_by="sample"))
     assert labels.assign(split=sample).groupby("episode")["split"].nunique().max() == 3
-    from pipeline.cli import StageError
+    from pipeline.infra.cli import StageError
 
     with pytest.raises(StageError, match="2 episodes cannot fill 3 splits"):
         split(labels, LabelConfig())

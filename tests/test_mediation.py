@@ -164,7 +164,7 @@ def test_pooled_fast_path_agrees_with_direct_draws(data):
 def test_intervening_on_a_pair_moves_the_action_by_the_known_effect(data):
     """Flying the swap: Y_obs - Y_{p<-flipped} is pair p's known effect; swapping a pair to the
     concept it already has changes the action only by the donors' noise."""
-    from ccwnet import References, intervene
+    from ccwnet.mediation import References, intervene
 
     ref, (C, T, M) = data
     references = References(ReferenceSet.build(*ref, tau=0.05), linear)
@@ -247,8 +247,8 @@ def test_matching_draws_follow_the_kernels_weights():
 def test_intervening_reads_only_the_drawn_donors_features(data, head):
     """The swap through a head's frozen decoder equals its hybrids built from the features of
     the whole reference set, for the same draws."""
-    from ccwnet import CCWNet, References, intervene
-    from ccwnet.mediation import _draw_from, _hybrid_mean, split_decoder
+    from ccwnet import CCWNet
+    from ccwnet.mediation import References, _draw_from, _hybrid_mean, intervene, split_decoder
 
     ref, (C, T, M) = data
     reference = ReferenceSet.build(*ref, tau=0.05)

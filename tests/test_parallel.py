@@ -4,7 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipeline.parallel import WorkerPool, imap_jobs, split_longest_first
+from pipeline.infra.parallel import WorkerPool, imap_jobs, split_longest_first
 
 ROOT = Path(__file__).parents[1]
 
@@ -24,7 +24,7 @@ def test_an_interrupt_after_workers_were_killed_still_ends_the_pool():
     killed (as a SIGTERM to a stage's process group kills them); WorkerPool must not."""
     script = (
         "import os, signal, time\n"
-        "from pipeline.parallel import WorkerPool\n"
+        "from pipeline.infra.parallel import WorkerPool\n"
         "from tests.test_parallel import _square\n"
         "try:\n"
         "    with WorkerPool(2) as pool:\n"

@@ -153,17 +153,19 @@ def test_the_hand_written_plans_go_outside_the_generators_ranges():
 
 
 def test_teacher_eval_flies_the_generated_and_the_hand_written_plans(capsys):
-    from aircraft import teacher_eval
     from aircraft.hand_plans import HAND_PLANS
+    from pipeline.reporting import teacher_eval
 
     teacher_eval.main(["--policy", "teacher", "--episodes", "1", "--hand-seeds", "1",
                        "--workers", "1"])  # fmt: skip
-    out = capsys.readouterr().out
-    assert "teacher generated seed 10000: in cone" in out
-    for name in HAND_PLANS:
-        assert f"teacher {name} seed 10000: in cone" in out
-    assert "over 1 flights, generated plans" in out
-    assert f"over {len(HAND_PLANS)} flights, hand-written plans" in out
+    lines = capsys.readouterr().out.splitlines()
+    flown = {tuple(line.split()[:2]) for line in lines[1:] if line.startswith("  ") and
+             len(line.split()) == 3}  # fmt: skip
+    assert flown == {("generated", "10000"), *((name, "10000") for name in HAND_PLANS)}
+    assert "held-out seeds, in-cone fraction over 1 flights:" in lines
+    assert f"hand-written plans, in-cone fraction over {len(HAND_PLANS)} flights:" in lines
+    with pytest.raises(SystemExit, match="unknown setting 'horizon'; did you mean horizon_s"):
+        teacher_eval.main(["--set", "horizon=3"])
 
 
 def _held_state(chase_pos, speed=600.0):

@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import provenance
-from pipeline.artifacts import ArtifactError
 from pipeline.config import get_profile
-from pipeline.provenance import STAGES, check_upstream, refresh, stamp, stamp_path
+from pipeline.infra import provenance
+from pipeline.infra.artifacts import ArtifactError
+from pipeline.infra.provenance import STAGES, check_upstream, refresh, stamp, stamp_path
 
 SMOKE = get_profile("smoke")
 
@@ -64,16 +64,16 @@ def test_code_hashes_follow_the_imports_and_ignore_docs(tmp_path, monkeypatch):
 
 
 def test_code_hashes_resolve_names_a_package_only_gathers():
-    """`from ccwnet import ConceptSpec` depends on ccwnet.concepts, not on all of ccwnet: editing
+    """`from ccwnet import ConceptSpec` depends on ccwnet.spec, not on all of ccwnet: editing
     the wrapper's training or mediation must not rerun the expert, its rollouts or the labels."""
     code = {s: set(provenance.code_hashes(f"pipeline.stages.{s}")) for s in STAGES}
     assert not any(m.startswith("ccwnet") for m in code["expert"] | code["rollouts"])
-    assert "ccwnet.concepts" in code["labels"] and "ccwnet.mediation" not in code["labels"]
+    assert "ccwnet.spec" in code["labels"] and "ccwnet.mediation" not in code["labels"]
     assert {"ccwnet.mediation", "ccwnet.model", "ccwnet.cohort"} <= code["ccwnet"]
     assert "ccwnet" not in code["ccwnet"]  # its __init__ only gathers names
     assert "aircraft" in code["expert"]  # an __init__ with code of its own (the registration)
     assert provenance._defining("ccwnet", "TrainConfig") == "ccwnet.config"
-    assert provenance._defining("pipeline", "figures") == "pipeline.figures"
+    assert provenance._defining("pipeline.reporting", "figures") == "pipeline.reporting.figures"
     assert provenance._defining("aircraft", "Cone") == "aircraft"
 
 

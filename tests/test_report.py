@@ -7,17 +7,10 @@ import pandas as pd
 import pytest
 
 from pipeline.config import ReportConfig
-from pipeline.stages.report import (
-    _md_table3,
-    _md_table4,
-    _md_timings,
-    closed_loop_table,
-    explained_table,
-    table3,
-    table4,
-    verdicts,
-)
-from pipeline.stats import mean_ci, paired, stars
+from pipeline.reporting.markdown import _md_table3, _md_table4, _md_timings
+from pipeline.reporting.stats import mean_ci, paired, stars
+from pipeline.reporting.summary import closed_loop_table, explained_table, table3, table4
+from pipeline.reporting.verdicts import verdicts
 
 
 def test_mean_ci_and_paired_test_match_hand_computation():

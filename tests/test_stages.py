@@ -15,21 +15,16 @@ import pandas as pd
 import pytest
 from conftest import make, rerecord
 
-from aircraft import teacher_eval
 from aircraft.hand_plans import HAND_PLANS
 from aircraft.teacher import Teacher
 from aircraft.trail_env import OBSERVATION_NAMES, SAFETY_NAMES, TrailEnv
-from pipeline.artifacts import read_table
-from pipeline.backbone import Backbone
 from pipeline.config import get_profile, to_json
+from pipeline.flying.backbone import Backbone
+from pipeline.flying.flights import episode_frame
+from pipeline.infra.artifacts import read_table
 from pipeline.stages import rollouts
-from pipeline.tables import (
-    EVAL_SCHEMA,
-    TRAINING_SCHEMA,
-    episode_frame,
-    read_rollouts,
-    rollout_schema,
-)
+from pipeline.tables.expert import EVAL_SCHEMA, TRAINING_SCHEMA
+from pipeline.tables.rollouts import read_rollouts, rollout_schema
 
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")
@@ -135,8 +130,14 @@ def test_expert_outputs(smoke):
     assert SMOKE.env.chase_autothrottle
     fixed = replace(SMOKE.env, chase_autothrottle=False)
     first = evaluation[(evaluation["policy"] == "paper_teacher") & (evaluation["plan"] == "generated")].iloc[0]
-    alone = teacher_eval.fly(TrailEnv(fixed), Teacher(fixed), int(first["seed"]))
-    assert alone["in_cone"] == first["in_cone"] and alone["steps"] == first["steps"]
+    env, teacher = TrailEnv(fixed), Teacher(fixed)  # flown here by hand, not by the pipeline
+    _, info = env.reset(seed=int(first["seed"]))
+    steps = in_cone = 0
+    done = False
+    while not done:
+        _, _, terminated, truncated, info = env.step(teacher.act(info))
+        steps, in_cone, done = steps + 1, in_cone + bool(info["in_cone"]), terminated or truncated
+    assert in_cone / fixed.max_steps == first["in_cone"] and steps == first["steps"]
     # The smoke expert need not fly well: only that it flies and is measured.
     assert evaluation["in_cone"].between(0.0, 1.0).all()
 
@@ -222,7 +223,7 @@ def test_missing_expert_names_its_target(tmp_path):
 
 
 def test_labels_key_every_rollout_row(smoke):
-    from pipeline.label_tables import BALANCE_SCHEMA, LABEL_SCHEMA
+    from pipeline.tables.labels import BALANCE_SCHEMA, LABEL_SCHEMA
 
     labels = read_table(smoke / "labels.parquet", LABEL_SCHEMA)
     rows = read_rollouts(smoke / "rollouts.parquet", columns=["episode", "step"])
@@ -233,8 +234,8 @@ def test_labels_key_every_rollout_row(smoke):
 
 
 def test_ccwnet_runs(smoke):
-    from pipeline.run_tables import RUNS_SCHEMA, history_schema
-    from pipeline.tables import RunKey
+    from pipeline.tables.ccwnet import RUNS_SCHEMA, history_schema
+    from pipeline.tables.shared import RunKey
 
     runs = read_table(smoke / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
     cfg = SMOKE.ccwnet
@@ -258,8 +259,8 @@ def test_ccwnet_runs(smoke):
 def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_path):
     """donors.parquet against labels.parquet by hand, and the stage rerun on the same inputs."""
     from pipeline.concepts import TREATMENT_COLUMNS
-    from pipeline.donor_tables import donor_columns, donors_schema, read_donors
-    from pipeline.splits import load_split
+    from pipeline.tables.donors import donor_columns, donors_schema, read_donors
+    from pipeline.tables.splits import load_split
 
     pool = SMOKE.ccwnet.train.pool_size
     table = read_table(smoke / "donors" / "donors.parquet", donors_schema(pool))
@@ -289,9 +290,9 @@ def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_
 
 @pytest.mark.parametrize("per_read", [64, 3])  # 3: the latent and covariates in several parts, one short
 def test_the_splits_are_the_rows_of_the_tables_by_hand(smoke, per_read, monkeypatch):
-    from pipeline import splits as module
     from pipeline.concepts import LABELLED_COLUMNS, TREATMENT_COLUMNS
-    from pipeline.splits import X_COLUMNS, Y_COLUMNS, load_split
+    from pipeline.tables import splits as module
+    from pipeline.tables.splits import X_COLUMNS, Y_COLUMNS, load_split
 
     monkeypatch.setattr(module, "_COLUMNS_PER_READ", per_read)
     rollouts, labels = pd.read_parquet(smoke / "rollouts.parquet"), pd.read_parquet(smoke / "labels.parquet")
@@ -308,7 +309,7 @@ def test_the_splits_are_the_rows_of_the_tables_by_hand(smoke, per_read, monkeypa
 
 
 def test_both_regimes_go_on_from_one_warm_up(smoke):
-    from pipeline.run_tables import history_schema
+    from pipeline.tables.ccwnet import history_schema
 
     cfg = SMOKE.ccwnet
     for head in cfg.heads:
@@ -323,7 +324,8 @@ def test_both_regimes_go_on_from_one_warm_up(smoke):
 
 
 def test_evaluate_agrees_with_the_stages_before_it(smoke):
-    from pipeline.run_tables import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA, RUNS_SCHEMA
+    from pipeline.tables.ccwnet import RUNS_SCHEMA
+    from pipeline.tables.evaluate import CLOSED_LOOP_SCHEMA, METRICS_SCHEMA
 
     metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
     runs = read_table(smoke / "ccwnet" / "runs.parquet", RUNS_SCHEMA)
@@ -355,12 +357,12 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     """flights.parquet re-derived independently: re-fly one flight, relabel it, re-explain it."""
     import torch
 
-    from ccwnet import final_references
+    from ccwnet.explain import final_references
     from pipeline.concepts import SPEC, label
-    from pipeline.flights import FlightPool, Sortie
-    from pipeline.run_tables import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA
-    from pipeline.splits import load_split
-    from pipeline.wrapped import WrappedPolicy
+    from pipeline.flying.flights import FlightPool, Sortie
+    from pipeline.flying.wrapped import WrappedPolicy
+    from pipeline.tables.evaluate import CLOSED_LOOP_SCHEMA, FLIGHTS_SCHEMA
+    from pipeline.tables.splits import load_split
 
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
     loop = read_table(smoke / "eval" / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
@@ -407,7 +409,8 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
 
 
 def test_report_numbers_equal_a_recomputation_from_metrics(smoke):
-    from pipeline.run_tables import METRICS_SCHEMA, SUMMARY_SCHEMA
+    from pipeline.tables.evaluate import METRICS_SCHEMA
+    from pipeline.tables.report import SUMMARY_SCHEMA
 
     metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
     summary = read_table(smoke / "report" / "summary.parquet", SUMMARY_SCHEMA)
@@ -527,6 +530,7 @@ def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke, tmp_pat
     are run with now."""
     from dataclasses import replace
 
+    from pipeline.reporting.drawing import _warmup_epochs
     from pipeline.stages import evaluate, report
 
     other = replace(SMOKE, env=replace(SMOKE.env, episode_s=99.0),
@@ -541,7 +545,7 @@ def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke, tmp_pat
     assert resolved.evaluate == other.evaluate  # its own settings are today's
     inputs = report.load_inputs(smoke)
     assert inputs.evaluated.env == SMOKE.env
-    assert report._warmup_epochs(inputs.histories) == SMOKE.ccwnet.train.warmup_epochs
+    assert _warmup_epochs(inputs.histories) == SMOKE.ccwnet.train.warmup_epochs
     # The report built under the other profile still tells the flights as they were flown.
     data = tmp_path / "smoke"
     shutil.copytree(smoke, data)
@@ -555,3 +559,26 @@ def test_make_venv_needs_python_3_11(tmp_path):
     assert done.returncode != 0 and not (tmp_path / "venv").exists()
     lines = [line for line in done.stderr.splitlines() if not line.startswith(("make:", "make["))]
     assert len(lines) == 1 and "needs Python 3.11" in lines[0]
+
+
+def test_set_runs_the_chain_in_a_folder_of_its_own_and_the_report_says_so(project, smoke):
+    """make report SET=...: every stage in data/smoke+report.alpha-0.1, the smoke data untouched."""
+    from pipeline.infra.provenance import read_profile
+
+    before = {p: p.stat().st_mtime_ns for p in smoke.rglob("*") if p.is_file()}
+    done = make(project, "report", "SET=report.alpha=0.1")
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    other = project / "data" / "smoke+report.alpha-0.1"
+    assert f"--data {other.relative_to(project)}" in done.stdout
+    assert {p: p.stat().st_mtime_ns for p in smoke.rglob("*") if p.is_file()} == before
+    text = (other / "report" / "REPORT.md").read_text()
+    assert "Settings changed from profile `smoke` for this run (`SET=`): `report.alpha=0.1`" in text
+    assert "the 90% t interval" in text
+    recorded = read_profile(other / "report" / "config.json", "report")
+    assert recorded.overrides == ("report.alpha=0.1",) and recorded.report.alpha == 0.1
+    assert make(project, "-q", "report", "SET=report.alpha=0.1").returncode == 0  # current
+    refused = subprocess.run([sys.executable, "-m", "pipeline.stages", "report", "--profile", "smoke",
+                              "--set", "report.alpha=0.1", "--data", "data/smoke"], cwd=project,
+                             capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
+    assert "never into the smoke profile's data/smoke" in refused.stderr

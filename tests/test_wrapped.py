@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from ccwnet import CCWNet, ConceptSpec, Dataset, final_references
-from pipeline.backbone import Backbone
-from pipeline.wrapped import WrappedPolicy
+from ccwnet import CCWNet, ConceptSpec, Dataset
+from ccwnet.explain import final_references
+from pipeline.flying.backbone import Backbone
+from pipeline.flying.wrapped import WrappedPolicy
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 

@@ -29,18 +29,21 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ccwnet import Cohort, Dataset, Donors, NoOverlapError, TrainConfig, held_out_metrics
-from pipeline.artifacts import atomic_path, read_table, staged_folder, write_table
-from pipeline.cli import StageError, stage_main
-from pipeline.cluster import connect, fan_out
+from ccwnet import Cohort, Dataset, TrainConfig
+from ccwnet.donors import Donors
+from ccwnet.explain import held_out_metrics
+from ccwnet.mediation import NoOverlapError
 from pipeline.concepts import SPEC
 from pipeline.config import CCWNetConfig, Profile
-from pipeline.donor_tables import splits_and_donors
-from pipeline.parallel import split_longest_first
-from pipeline.progress import UnitBar, advance
-from pipeline.provenance import read_record, status, write_record
-from pipeline.run_tables import RUNS_SCHEMA, history_schema
-from pipeline.tables import RunKey
+from pipeline.infra.artifacts import atomic_path, read_table, staged_folder, write_table
+from pipeline.infra.cli import StageError, stage_main
+from pipeline.infra.cluster import connect, fan_out
+from pipeline.infra.parallel import split_longest_first
+from pipeline.infra.progress import UnitBar, advance
+from pipeline.infra.provenance import read_record, status, write_record
+from pipeline.tables.ccwnet import RUNS_SCHEMA, history_schema
+from pipeline.tables.donors import splits_and_donors
+from pipeline.tables.shared import RunKey
 
 __all__ = ["main"]
 
@@ -50,7 +53,7 @@ _TEST_METRICS = ("mse", *(f"acc_{p}" for p in SPEC.pair_names),
 
 Inputs = tuple[dict[str, Dataset], Donors, Any]
 """What a worker holds: the splits and the donors every run shares, and the channel of the
-stage's epoch bar (pipeline.progress)."""
+stage's epoch bar (pipeline.infra.progress)."""
 
 
 def _inputs(data: Path, pool_size: int, channel: Any) -> Inputs:

@@ -20,153 +20,42 @@ eval/flights.parquet's own.
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from aircraft.teacher import Teacher
-from aircraft.trail_env import ACTION_NAMES, TrailEnv
-from ccwnet import final_references
-from pipeline import figures
-from pipeline.acmi import Event, Recording
-from pipeline.artifacts import read_table, staged_folder, write_table
-from pipeline.backbone import Backbone
-from pipeline.cli import StageError, parse_stage_args, run_stage
-from pipeline.concepts import SPEC, TREATMENT_COLUMNS, joint_name
-from pipeline.config import LabelConfig, Profile, read_profile
-from pipeline.explained import explain_frame, flight_frame, track_flight
-from pipeline.flights import Flight, Sortie, fly
-from pipeline.provenance import check_upstream
-from pipeline.run_tables import FLIGHTS_SCHEMA, POSITION_COLUMNS, RUNS_SCHEMA, WHATIF_SCHEMA
-from pipeline.splits import load_split
-from pipeline.tables import RunKey
-from pipeline.whatif import InterveningPilot, WhatIf, parse_whatifs
-from pipeline.wrapped import WrappedPolicy, load_run
+from aircraft.trail_env import TrailEnv
+from ccwnet.explain import final_references
+from pipeline.concepts import SPEC
+from pipeline.config import LabelConfig, Profile
+from pipeline.flying.backbone import Backbone
+from pipeline.flying.explained import explain_frame, flight_frame, track_flight
+from pipeline.flying.flights import Flight, Sortie, fly
+from pipeline.flying.whatif import InterveningPilot, WhatIf, parse_whatifs
+from pipeline.flying.wrapped import WrappedPolicy, load_run
+from pipeline.infra.artifacts import read_table, staged_folder, write_table
+from pipeline.infra.cli import StageError, parse_stage_args, run_stage
+from pipeline.infra.provenance import check_upstream, read_profile
+from pipeline.reporting import figures
+from pipeline.reporting.debrief import debrief_markdown, whatif_changes
+from pipeline.reporting.replay import recording
+from pipeline.tables.ccwnet import RUNS_SCHEMA
+from pipeline.tables.debrief import WHATIF_SCHEMA
+from pipeline.tables.evaluate import FLIGHTS_SCHEMA, POSITION_COLUMNS
+from pipeline.tables.shared import RunKey
+from pipeline.tables.splits import load_split
 
-__all__ = ["main", "narrate", "stick_words"]
+__all__ = ["main", "run"]
 
-_LEAD_ID, _CHASE_ID, _WHATIF_ID = "101", "102", 0x201
 _POSITION_TOLERANCE_FT = 1e-6
 
 
-# ------------------------------------------------------------------ words
-def stick_words(da: np.ndarray, floor: float = 1e-3) -> str:
-    """What a local effect (pitch, roll) asks of the stick, in a pilot's words."""
-    words = []
-    order = np.argsort(-np.abs(da))
-    for k in order:
-        if abs(da[k]) < max(floor, 0.25 * float(np.abs(da).max())):
-            continue
-        if ACTION_NAMES[k] == "pitch":
-            words.append("pull harder" if da[k] > 0 else "ease off the pull")
-        else:
-            words.append("roll right" if da[k] > 0 else "roll left")
-    return ", ".join(words)
 
 
-def _agreement(cos: float) -> str:
-    if math.isnan(cos):
-        return "no interventional estimate"
-    word = "agrees" if cos >= 0.5 else "partly agrees" if cos > 0.0 else "disagrees"
-    return f"the data's interventional effect {word} (cos {cos:+.2f})"
 
 
-def active_names(row: pd.Series) -> list[str]:
-    """The concepts the geometry labels active at a step, pair by pair."""
-    return [SPEC.names[2 * p + (0 if row[c] else 1)] for p, c in enumerate(TREATMENT_COLUMNS)]
-
-
-def _concept_line(row: pd.Series, name: str) -> str:
-    pair = SPEC.pair_names[SPEC.names.index(name) // 2]
-    score = row[f"score_{pair}"]
-    believes = pair.split("_")[0 if score > 0 else 1]
-    da = np.array([row[f"da_{name}_{a}"] for a in ACTION_NAMES])
-    held = "holds it too" if believes == name else f"reads {believes}"
-    words = stick_words(da)
-    does = f"pushes the stick to {words}" if words else "barely moves the stick"
-    return (f"**{name}** (the wrapper {held}, score {score:+.1f}): {does} (Δâ pitch "
-            f"{da[0]:+.3f}, roll {da[1]:+.3f}); {_agreement(row[f'cos_{name}'])}")  # fmt: skip
-
-
-def _joints(steps: pd.DataFrame) -> list[str]:
-    """Each step's joint concept label, e.g. Lag-Dive."""
-    return [joint_name(bool(a), bool(b)) for a, b in
-            zip(steps["concept_lead"], steps["concept_climb"], strict=True)]  # fmt: skip
-
-
-def moments(steps: pd.DataFrame) -> list[tuple[int, str]]:
-    """(row index, what happened) at each change of the active concepts and each exit from or
-    return to the cone, in time order; the first step opens the flight."""
-    joint = _joints(steps)
-    cone = steps["in_cone"].to_numpy()
-    out = [(0, f"Start: {joint[0]}, {'inside' if cone[0] else 'outside'} the cone")]
-    for i in range(1, len(steps)):
-        if joint[i] != joint[i - 1]:
-            out.append((i, f"{joint[i - 1]} → {joint[i]}"))
-        if cone[i] != cone[i - 1]:
-            out.append((i, "back inside the cone" if cone[i] else "cone violation: leaves the cone"))
-    return out
-
-
-def narrate(steps: pd.DataFrame) -> list[str]:
-    """The flight in a pilot's words, one Markdown item per moment (see `moments`)."""
-    lines, last = [], -1
-    for i, what in moments(steps):
-        row = steps.iloc[i]
-        head = f"- **t = {row['t_s']:.1f} s**, {what}: range {row['range_ft']:.0f} ft, aspect " \
-               f"{row['aspect_deg']:.1f}°"
-        lines.append(head + ".")
-        if i != last:  # a second moment at the same step: its concepts are already told
-            lines += [f"  - {_concept_line(row, n)}" for n in active_names(row)]
-        last = i
-    return lines
-
-
-# ------------------------------------------------------------------ replay
-def _recording(cfg_time: str, flight: Flight, steps: pd.DataFrame, run: str,
-               whatifs: list[tuple[WhatIf, Flight]], hz: int) -> Recording:  # fmt: skip
-    """The flight, its what-ifs' chases (from their start) and the moments as ACMI."""
-    tr = flight.trace
-    lon0, lat0 = (float(v) for v in tr["lead_geodetic"][0, :2])
-    rec = Recording(cfg_time, round(lon0, 2), round(lat0, 2),
-                    f"Extended trail: {run}, held-out flight {flight.summary['seed']}")  # fmt: skip
-    plane = {"Name": "F-16C", "Type": "Air+FixedWing"}
-    rec.add_object(_LEAD_ID, **plane, Color="Blue", CallSign="Lead")
-    rec.add_object(_CHASE_ID, **plane, Color="Green", CallSign=f"Chase ({run})")
-    ids = {}
-    for k, (w, _) in enumerate(whatifs):
-        ids[w.label] = f"{_WHATIF_ID + k:x}"
-        rec.add_object(ids[w.label], **plane, Color="Orange", CallSign=f"What-if {w.label}")
-    said: dict[int, list[str]] = {}
-    for i, what in moments(steps):
-        said.setdefault(i, []).append(what)
-    joint = _joints(steps)
-    for i in range(len(steps)):
-        row = steps.iloc[i]
-        props = {"InCone": bool(row["in_cone"]), "Active": joint[i],
-                 **{f"Score_{p}": row[f"score_{p}"] for p in SPEC.pair_names},
-                 **{f"{kind}_{n}_{a}": row[f"{col}_{n}_{a}"] for kind, col in (("Da", "da"),
-                    ("IE", "ie")) for n in SPEC.names for a in ACTION_NAMES}}  # fmt: skip
-        poses = {_LEAD_ID: tr["lead_geodetic"][i], _CHASE_ID: tr["chase_geodetic"][i]}
-        events = []
-        where = f"range {row['range_ft']:.0f} ft, aspect {row['aspect_deg']:.1f}°"
-        for what in said.get(i, []) if i > 0 else []:
-            events.append(Event("Message", f"{what} ({where})", _CHASE_ID))
-        if i > 0 and not row["in_cone"] and steps["in_cone"].iloc[i - 1]:
-            events.append(Event("Bookmark", f"Cone violation at {row['t_s']:.1f} s ({where})"))
-        for w, f in whatifs:
-            k0 = round(w.start_s * hz)
-            if k0 <= i < len(f.trace["t_s"]):
-                poses[ids[w.label]] = f.trace["chase_geodetic"][i]
-            if i == k0:
-                events.append(Event("Message", f"What-if {w.label} starts", ids[w.label]))
-        rec.frame(float(row["t_s"]), poses, {_CHASE_ID: props}, events)
-    return rec
-
-
-# ------------------------------------------------------------------ what-ifs
 def _whatif_frame(flight: Flight, whatif: WhatIf, policy: WrappedPolicy, references,
                   rules: LabelConfig, key: RunKey) -> pd.DataFrame:  # fmt: skip
     frame = explain_frame(policy.model, policy.config, flight_frame(flight, rules),
@@ -174,24 +63,6 @@ def _whatif_frame(flight: Flight, whatif: WhatIf, policy: WrappedPolicy, referen
     return frame.assign(**key._asdict(), whatif=whatif.label)[WHATIF_SCHEMA.names]
 
 
-def _changes(factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapped: tuple[int, int],
-             hz: int) -> list[str]:  # fmt: skip
-    k0, k1 = round(whatif.start_s * hz), min(round(whatif.end_s * hz), len(factual) - 1, len(f) - 1)
-    win = slice(k0, k1)
-
-    def cells(g: pd.DataFrame) -> list[str]:
-        return [f"{g['in_cone'].mean():.3f}", f"{g['in_cone'].iloc[win].mean():.3f}",
-                f"{g['range_ft'].iloc[k1]:.0f}", f"{g['aspect_deg'].iloc[k1]:.1f}",
-                f"{-(g['chase_pos_d'].iloc[k1] - g['chase_pos_d'].iloc[k0]):+.0f}"]  # fmt: skip
-
-    note = f"{swapped[0]} steps swapped, {swapped[1]} of them already {whatif.concept}"
-    if swapped[1] == swapped[0]:
-        note += ": the flight flew it anyway, so the swap only redraws it"
-    return [f"| {whatif.label} | as flown | " + " | ".join(cells(factual)) + " | |",
-            f"| {whatif.label} | what-if | " + " | ".join(cells(f)) + f" | {note} |"]
-
-
-# ------------------------------------------------------------------ stage
 def _resolve_run(flights: pd.DataFrame, runs: pd.DataFrame, name: str) -> tuple[RunKey, str]:
     explained = flights[["head", "regime", "seed"]].drop_duplicates()
     keys = {RunKey(r.head, r.regime, int(r.seed)).name: RunKey(r.head, r.regime, int(r.seed))
@@ -254,12 +125,12 @@ def run(
             cf = fly(env, coach, Sortie(seed=seed, backbone=pilot))
             flown_whatifs.append((w, cf))
             frames[w.label] = _whatif_frame(cf, w, policy, references, flown.labels, key)
-            table += _changes(steps, w, frames[w.label], (pilot.swapped, pilot.already),
+            table += whatif_changes(steps, w, frames[w.label], (pilot.swapped, pilot.already),
                               flown.env.agent_hz)  # fmt: skip
 
     folder = data / "debrief" / key.name / str(seed)
     with staged_folder(folder) as out:
-        _recording(profile.debrief.reference_time, flight, steps, key.name, flown_whatifs,
+        recording(profile.debrief.reference_time, flight, steps, key.name, flown_whatifs,
                    flown.env.agent_hz).write(out / "flight.acmi")  # fmt: skip
         panel = {f"{key.name}, flight {seed}": steps}
         figures.save(figures.track(panel, f"Held-out flight {seed}"), out / "track.png")
@@ -269,55 +140,12 @@ def run(
                         WHATIF_SCHEMA)  # fmt: skip
             windows = {w.label: (w.start_s, w.end_s) for w in whatifs}
             figures.save(figures.whatif(steps, frames, windows, flown.env.cone), out / "whatif.png")
-        text = _markdown(key, seed, steps, flight, table, clipped)
+        text = debrief_markdown(key, seed, steps, flight, table, clipped)
         (out / "debrief.md").write_text(text)
     print(f"debrief: {folder}/ (flight.acmi, debrief.md{', whatif.parquet' if frames else ''})")
     for label in clipped:
         print(f"debrief: what-if {label}: clipped at the flight's end")
     return folder
-
-
-def _markdown(key: RunKey, seed: int, steps: pd.DataFrame, flight: Flight, table: list[str],
-              clipped: list[str]) -> str:  # fmt: skip
-    s = flight.summary
-    parts = [
-        f"# Debrief: {key.name}, held-out flight {seed}",
-        "",
-        f"{s['steps']} steps, in the cone {s['in_cone']:.1%} of the flight, "
-        f"{s['time_outside_s']:.1f} s outside; ended by `{s['termination']}`. The replay is "
-        f"`flight.acmi` (Tacview). Active concepts are the geometry's labels; the wrapper's "
-        f"score is > 0 for a pair's first concept. Δâ is what the concept does to the stick "
-        f"(pitch > 0 pulls, roll > 0 rolls right); the interventional effect is what the data "
-        f"say it does.",
-        "",
-        "![track](track.png)",
-        "",
-        "![timeline](timeline.png)",
-        "",
-        "## The flight",
-        "",
-        *narrate(steps),
-        "",
-    ]
-    if table:
-        parts += [
-            "## What if",
-            "",
-            "Each what-if flies the same seed from the same state; inside its window the pair's "
-            "concept vectors are swapped for matched donors' of the named concept (rematched "
-            "every step). Range, aspect and the height change (over the window) are read at "
-            "the window's end.",
-            "",
-            "| what-if | flight | in-cone, whole flight | in-cone, window | range at end, ft | "
-            "aspect at end, deg | height change, ft | |",
-            "|---|---|---|---|---|---|---|---|",
-            *table,
-            "",
-            *(f"The what-if {c} ran past the flight's end and was clipped to it.\n" for c in clipped),
-            "![whatif](whatif.png)",
-            "",
-        ]
-    return "\n".join(parts)
 
 
 def _arguments(parser: argparse.ArgumentParser) -> None:

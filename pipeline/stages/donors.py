@@ -18,13 +18,14 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from ccwnet import NoOverlapError, build_donors
-from pipeline.artifacts import read_table, staged_folder
-from pipeline.cli import StageError, stage_main
+from ccwnet.donors import build_donors
+from ccwnet.mediation import NoOverlapError
 from pipeline.config import Profile
-from pipeline.donor_tables import OVERLAP_SCHEMA, matched_on, write_donors
-from pipeline.provenance import status, write_record
-from pipeline.splits import load_split
+from pipeline.infra.artifacts import read_table, staged_folder
+from pipeline.infra.cli import StageError, stage_main
+from pipeline.infra.provenance import status, write_record
+from pipeline.tables.donors import OVERLAP_SCHEMA, matched_on, write_donors
+from pipeline.tables.splits import load_split
 
 __all__ = ["main"]
 
@@ -33,7 +34,7 @@ def run(profile: Profile, data: Path) -> None:
     import torch
 
     torch.set_num_threads(max(1, profile.ccwnet.workers))  # the only work running: use the cores
-    cfg = profile.donors
+    cfg = profile.matching
     splits = load_split(data)
     sources = matched_on(data)
     start = time.perf_counter()

@@ -16,7 +16,7 @@ against the same training references -> eval/flights.parquet.
 H5 (beyond the paper): for the same runs, `evaluate.interventions` cases (flight, t0, concept
 pair), the same for every run, each flown as a what-if from t0 for the window with the pair
 swapped to its other concept, scored against the explanation at t0 and the factual flight
-(`pipeline.interventions`) -> eval/interventions.parquet.
+(`pipeline.flying.interventions`) -> eval/interventions.parquet.
 """
 
 from __future__ import annotations
@@ -29,38 +29,38 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from ccwnet import (
-    Dataset,
-    Donors,
-    final_references,
-    held_out_metrics,
-    load_model,
+from aircraft.hand_plans import GENERATED
+from ccwnet import Dataset, load_model
+from ccwnet.donors import Donors
+from ccwnet.explain import final_references, held_out_metrics
+from pipeline.config import Profile
+from pipeline.flying.backbone import Backbone
+from pipeline.flying.explained import explain_frame, flight_frame
+from pipeline.flying.flights import Flight, FlightPool, Pilot, Sortie
+from pipeline.flying.interventions import (
+    CaseJob,
+    case_kit,
+    draw_cases,
+    fly_cases,
+    score_cases,
+    targets_of,
 )
-from pipeline.artifacts import (
-    ArtifactError,
-    read_table,
-    require,
-    staged_folder,
-    write_table,
-)
-from pipeline.backbone import Backbone
-from pipeline.cli import stage_main
-from pipeline.cluster import connect, fan_out
-from pipeline.config import Profile, read_profile
-from pipeline.donor_tables import splits_and_donors
-from pipeline.explained import explain_frame, flight_frame
-from pipeline.flights import GENERATED, Flight, FlightPool, Pilot, Sortie
-from pipeline.interventions import CaseJob, case_kit, draw_cases, fly_cases, score_cases, targets_of
-from pipeline.provenance import status, write_record
-from pipeline.run_tables import (
+from pipeline.flying.wrapped import WrappedPolicy, load_run
+from pipeline.infra.artifacts import ArtifactError, read_table, require, staged_folder, write_table
+from pipeline.infra.cli import stage_main
+from pipeline.infra.cluster import connect, fan_out
+from pipeline.infra.provenance import read_profile, status, write_record
+from pipeline.tables.ccwnet import RUNS_SCHEMA
+from pipeline.tables.donors import splits_and_donors
+from pipeline.tables.evaluate import (
     CLOSED_LOOP_SCHEMA,
     FLIGHTS_SCHEMA,
     INTERVENTIONS_SCHEMA,
     METRICS_SCHEMA,
-    RUNS_SCHEMA,
 )
-from pipeline.tables import EVAL_SCHEMA, EXPERT_RUN, RunKey, latent_width
-from pipeline.wrapped import WrappedPolicy, load_run
+from pipeline.tables.expert import EVAL_SCHEMA
+from pipeline.tables.rollouts import latent_width
+from pipeline.tables.shared import EXPERT_RUN, RunKey
 
 __all__ = ["main"]
 

@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.artifacts import read_table, write_table
-from pipeline.cli import StageError, stage_main
 from pipeline.concepts import GEOMETRY_COLUMNS, JOINT_LABELS, joint_name, label
 from pipeline.config import LabelConfig, Profile
-from pipeline.label_tables import BALANCE_SCHEMA, LABEL_SCHEMA
-from pipeline.provenance import status, write_record
-from pipeline.tables import SPLITS, read_rollouts
+from pipeline.infra.artifacts import read_table, write_table
+from pipeline.infra.cli import StageError, stage_main
+from pipeline.infra.provenance import status, write_record
+from pipeline.tables.labels import BALANCE_SCHEMA, LABEL_SCHEMA
+from pipeline.tables.rollouts import read_rollouts
+from pipeline.tables.shared import SPLITS
 
 __all__ = ["balance", "main", "split"]
 

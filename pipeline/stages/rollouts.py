@@ -18,13 +18,13 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from pipeline.artifacts import TableWriter
-from pipeline.backbone import Backbone
-from pipeline.cli import StageError, stage_main
-from pipeline.config import Profile, read_profile
-from pipeline.flights import FlightPool, Sortie
-from pipeline.provenance import status, write_record
-from pipeline.tables import episode_frame, read_rollouts, rollout_schema
+from pipeline.config import Profile
+from pipeline.flying.backbone import Backbone
+from pipeline.flying.flights import FlightPool, Sortie, episode_frame
+from pipeline.infra.artifacts import TableWriter
+from pipeline.infra.cli import StageError, stage_main
+from pipeline.infra.provenance import read_profile, status, write_record
+from pipeline.tables.rollouts import read_rollouts, rollout_schema
 
 __all__ = ["collect", "main"]
 

@@ -10,10 +10,11 @@ import torch
 
 from aircraft.trail_env import ACTION_NAMES, OBSERVATION_NAMES
 from ccwnet import Dataset
-from pipeline.artifacts import ArtifactError, read_table
 from pipeline.concepts import LABELLED_COLUMNS, TREATMENT_COLUMNS
-from pipeline.label_tables import LABEL_SCHEMA
-from pipeline.tables import SPLITS, latent_width, read_rollouts
+from pipeline.infra.artifacts import ArtifactError, read_table
+from pipeline.tables.labels import LABEL_SCHEMA
+from pipeline.tables.rollouts import latent_width, read_rollouts
+from pipeline.tables.shared import SPLITS
 
 __all__ = ["X_COLUMNS", "Y_COLUMNS", "load_split"]
 

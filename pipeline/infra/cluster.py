@@ -1,5 +1,5 @@
 """The job fan-out of the stages whose runs are independent (`ccwnet`, `evaluate`): local
-processes (`pipeline.parallel`, the default) or a Ray cluster.
+processes (`pipeline.infra.parallel`, the default) or a Ray cluster.
 
 The backend is the environment's `PARALLEL` (`make ccwnet PARALLEL=ray`): `local` or `ray`. With
 Ray, the jobs go to the cluster that `RAY_ADDRESS` names (`ray start --head` prints it), or to a
@@ -20,8 +20,8 @@ from urllib.parse import urlsplit
 
 from tqdm import tqdm
 
-from pipeline.cli import StageError
-from pipeline.parallel import imap_jobs
+from pipeline.infra.cli import StageError
+from pipeline.infra.parallel import imap_jobs
 
 __all__ = ["BACKENDS", "ClusterError", "backend", "connect", "fan_out"]
 

@@ -13,21 +13,37 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
+import pandas as pd
 
 from aircraft.geometry import aspect_overshoot_deg, range_overshoot_ft
-from aircraft.hand_plans import HAND_PLANS
+from aircraft.hand_plans import GENERATED, HAND_PLANS
 from aircraft.planner import COACHES, Planner, PlannerConfig
 from aircraft.teacher import Teacher
-from aircraft.trail_env import TrailConfig, TrailEnv
-from pipeline.parallel import WorkerPool
+from aircraft.trail_env import (
+    ACTION_NAMES,
+    OBSERVATION_NAMES,
+    SAFETY_NAMES,
+    STATE_NAMES,
+    TrailConfig,
+    TrailEnv,
+)
+from pipeline.infra.parallel import WorkerPool
 
-__all__ = ["COACHES", "GENERATED", "UNTIL", "Coach", "Flight", "FlightPool", "Pilot", "Sortie", "fly",
-           "summary_frame"]  # fmt: skip
+__all__ = [
+    "COACHES",
+    "UNTIL",
+    "Coach",
+    "Flight",
+    "FlightPool",
+    "Pilot",
+    "Sortie",
+    "episode_frame",
+    "fly",
+    "summary_frame",
+]  # fmt: skip
 
 UNTIL = "until"
 """The end of a flight that its sortie's `until_s` cut short."""
-GENERATED = "generated"
-"""The `plan` of a sortie whose lead plan the env draws from its seed (else a HAND_PLANS name)."""
 
 
 class Coach(Protocol):
@@ -40,7 +56,7 @@ class Coach(Protocol):
 class Pilot(Protocol):
     """What can fly a sortie: the expert's Backbone, or a CCW-Net wrapped around it.
 
-    A pilot that steers by the step itself (a what-if flight, `pipeline.whatif`) also has
+    A pilot that steers by the step itself (a what-if flight, `pipeline.flying.whatif`) also has
     `head_at(z, obs, info)`, which `fly` then asks instead of `head`.
     """
 
@@ -55,13 +71,13 @@ class Sortie:
     seed: int
     """Seed of env.reset (lead plan and initial conditions) and of the sortie's own noise."""
     backbone: Pilot | None = None
-    """The policy flying (latent, then head); None = the teacher flies."""
+    """The policy flying (latent, then head); None = the coach flies."""
     beta: float = 0.0
-    """Probability per step that the teacher flies instead of the backbone (DAgger)."""
+    """Probability per step that the coach flies instead of the backbone (DAgger)."""
     noise: float = 0.0
     """Std of Gaussian noise added to the flown action (clipped to [-1, 1])."""
     label: bool = False
-    """Record the teacher's action at every visited state."""
+    """Record the coach's action at every visited state (the trace's `coach`)."""
     episode: int = 0
     """The episode's index in its dataset (carried through to the trace)."""
     coach: str = "teacher"
@@ -92,13 +108,13 @@ class Flight(NamedTuple):
     safety_violations, return, termination."""
     trace: dict[str, np.ndarray]
     """Per step t (the state the action was chosen in): obs, z, y (the expert's action, NaN
-    when the teacher flies alone), flown, teacher (NaN where it was not asked), t_s, range_ft,
+    when the coach flies alone), flown, coach (the coach's action; NaN where it was not asked), t_s, range_ft,
     aspect_deg, in_cone, safety, lead, chase (STATE_NAMES), lead_geodetic, chase_geodetic
     (GEODETIC_NAMES); and of the step's transition: reward, terminated, truncated."""
 
 
-def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
-    """Fly one sortie to its end (termination or the time limit); `teacher` is the sortie's
+def fly(env: TrailEnv, coach: Coach, sortie: Sortie) -> Flight:
+    """Fly one sortie to its end (termination or the time limit); `coach` is the sortie's
     coach. Where the coach is asked at all it is asked at every step, so that a planner's
     warm start follows the flight; where it is never asked it is not reset either."""
     rng = np.random.default_rng((sortie.seed, 0x5EED))
@@ -107,7 +123,7 @@ def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
     cfg, bb = env.config, sortie.backbone
     coached = bb is None or sortie.beta > 0.0 or sortie.label
     if coached:  # a planner's reset flies the lead ahead: only when it will be asked
-        teacher.reset(env.plan, env.lead_ic, sortie.seed)
+        coach.reset(env.plan, env.lead_ic, sortie.seed)
     rows: dict[str, list] = {k: [] for k in _STEP_KEYS}
     nan2 = np.full(2, np.nan, np.float32)
     ret, terminated, truncated = 0.0, False, False
@@ -118,15 +134,15 @@ def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
                              f"({info['termination']}): nothing is left to fly")  # fmt: skip
     until = np.inf if sortie.until_s is None else sortie.until_s
     while not (terminated or truncated):
-        use_teacher = bb is None or (sortie.beta > 0.0 and rng.random() < sortie.beta)
-        teach = teacher.act(info) if (use_teacher or sortie.label) else nan2
+        use_coach = bb is None or (sortie.beta > 0.0 and rng.random() < sortie.beta)
+        coached_action = coach.act(info) if (use_coach or sortie.label) else nan2
         z = None if bb is None else bb.latent(obs[None])[0]
         y = nan2 if z is None else _head(bb, z, obs, info)
-        flown = teach if use_teacher else y
+        flown = coached_action if use_coach else y
         if sortie.noise > 0.0:
             flown = np.clip(flown + rng.normal(0.0, sortie.noise, 2), -1.0, 1.0)
         flown = np.asarray(flown, np.float32)
-        _append(rows, obs, z, y, flown, teach, info)
+        _append(rows, obs, z, y, flown, coached_action, info)
         obs, reward, terminated, truncated, next_info = env.step(flown)
         rows["reward"].append(reward)
         rows["terminated"].append(terminated)
@@ -136,12 +152,12 @@ def fly(env: TrailEnv, teacher: Coach, sortie: Sortie) -> Flight:
         info = next_info
     trace = {k: np.asarray(v) for k, v in rows.items() if v and v[0] is not None}
     summary = _summary(sortie, cfg, trace, ret, info.get("termination", UNTIL))
-    summary["fallbacks"] = int(getattr(teacher, "fallbacks", 0)) if coached else 0
+    summary["fallbacks"] = int(getattr(coach, "fallbacks", 0)) if coached else 0
     return Flight(summary, trace)
 
 
 _STEP_KEYS = (
-    "obs", "z", "y", "flown", "teacher", "t_s", "range_ft", "aspect_deg", "in_cone", "safety",
+    "obs", "z", "y", "flown", "coach", "t_s", "range_ft", "aspect_deg", "in_cone", "safety",
     "lead", "chase", "lead_geodetic", "chase_geodetic", "reward", "terminated", "truncated",
 )  # fmt: skip
 
@@ -151,9 +167,9 @@ def _head(pilot: Pilot, z: np.ndarray, obs: np.ndarray, info: dict[str, Any]) ->
     return pilot.head(z[None])[0] if at is None else at(z, obs, info)
 
 
-def _append(rows: dict[str, list], obs, z, y, flown, teach, info) -> None:
+def _append(rows: dict[str, list], obs, z, y, flown, coached, info) -> None:
     for key, value in (
-        ("obs", obs), ("z", z), ("y", y), ("flown", flown), ("teacher", teach),
+        ("obs", obs), ("z", z), ("y", y), ("flown", flown), ("coach", coached),
         ("t_s", info["t_s"]), ("range_ft", info["range_ft"]), ("aspect_deg", info["aspect_deg"]),
         ("in_cone", info["in_cone"]), ("safety", info["safety"]), ("lead", info["lead"]),
         ("chase", info["chase"]), ("lead_geodetic", info["lead_geodetic"]),
@@ -240,3 +256,31 @@ class FlightPool:
 
     def __exit__(self, exc_type, *exc) -> None:
         self.close(graceful=exc_type is None)
+
+
+def episode_frame(flight: Flight) -> pd.DataFrame:
+    """One flight's trace as rollout rows."""
+    tr, steps = flight.trace, flight.summary["steps"]
+    cols: dict[str, np.ndarray] = {
+        "episode": np.full(steps, flight.summary["episode"], np.int64),
+        "seed": np.full(steps, flight.summary["seed"], np.int64),
+        "step": np.arange(steps, dtype=np.int64),
+        "t_s": tr["t_s"].astype(np.float64),
+    }
+    for block, names, key in (
+        ("x", OBSERVATION_NAMES, "obs"), ("y", ACTION_NAMES, "y"), ("a", ACTION_NAMES, "flown"),
+        ("lead", STATE_NAMES, "lead"), ("chase", STATE_NAMES, "chase"),
+        ("safety", SAFETY_NAMES, "safety"),
+    ):  # fmt: skip
+        cols.update({f"{block}_{n}": tr[key][:, i] for i, n in enumerate(names)})
+    cols.update({f"z_{i}": tr["z"][:, i] for i in range(tr["z"].shape[1])})
+    cols.update(
+        range_ft=tr["range_ft"], aspect_deg=tr["aspect_deg"], in_cone=tr["in_cone"].astype(bool),
+        reward=tr["reward"].astype(np.float64), terminated=tr["terminated"].astype(bool),
+        truncated=tr["truncated"].astype(bool),
+    )  # fmt: skip
+    ending = np.full(steps, "", dtype=object)
+    ending[-1] = flight.summary["termination"]
+    cols["termination"] = ending
+    return pd.DataFrame(cols)
+

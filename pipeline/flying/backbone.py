@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from aircraft.trail_env import ACTION_BOUNDS, ACTION_NAMES
-from pipeline.artifacts import ArtifactError, reading
 from pipeline.config import ExpertConfig, latent_layer_indices
+from pipeline.infra.artifacts import ArtifactError, reading
 
 __all__ = ["Backbone"]
 

@@ -17,16 +17,17 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.artifacts import ArtifactError, leftovers, replaced, write_table
-from pipeline.config import Profile, get_profile
-from pipeline.provenance import STAGES, check_upstream, invalidate, refresh
-from pipeline.tables import TIMING_SCHEMA
+from pipeline.config import Profile, profile_from
+from pipeline.infra.artifacts import ArtifactError, Column, Schema, leftovers, replaced, write_table
+from pipeline.infra.provenance import STAGES, check_upstream, invalidate, refresh
 
 __all__ = [
+    "TIMING_SCHEMA",
     "StageError",
     "parse_stage_args",
     "remake_command",
     "run_stage",
+    "set_option",
     "show_option",
     "stage_main",
 ]
@@ -45,17 +46,28 @@ def parse_stage_args(
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--profile", default="default", help="smoke, default or paper")
     parser.add_argument("--data", type=Path, default=None, help="data folder (data/<profile>)")
+    set_option(parser)
     if extra is not None:
         extra(parser)
     args = parser.parse_args(argv)
     try:
-        profile = get_profile(args.profile)
+        profile = profile_from(args.profile, args.set)
     except ValueError as err:
-        parser.error(str(err))
+        parser.exit(2, f"{parser.prog}: error: {err}\n")
     data = args.data or Path("data") / profile.name
     if data.exists() and not data.is_dir():
-        parser.error(f"--data {data}: is a file, not a folder")
+        parser.exit(2, f"{parser.prog}: error: --data {data}: is a file, not a folder\n")
+    if profile.overrides and data.resolve() == (Path.cwd() / "data" / profile.base).resolve():
+        parser.exit(2, f"{parser.prog}: error: settings changed by --set go to data/{profile.name}, "
+                       f"never into the {profile.base} profile's data/{profile.base}\n")  # fmt: skip
     return profile, data, args
+
+
+def set_option(parser: argparse.ArgumentParser) -> None:
+    """--set key=value (repeatable; Make's SET= arrives through the environment instead)."""
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="change a setting of the profile, e.g. ccwnet.train.epochs=40; the "
+                             "run's data go to a folder of their own")  # fmt: skip
 
 
 def show_option(parser: argparse.ArgumentParser) -> None:
@@ -66,8 +78,8 @@ def show_option(parser: argparse.ArgumentParser) -> None:
 def remake_command(stage: str, profile: Profile, data: Path) -> str:
     """The command that (re)makes a stage's outputs in data."""
     if data.resolve() == (Path.cwd() / "data" / profile.name).resolve():
-        return f"make {stage} PROFILE={profile.name}"
-    return f"python -m pipeline.stages {stage} --profile {profile.name} --data {data}"
+        return f"make {stage} {profile.make_args()}"
+    return f"python -m pipeline.stages {stage} {profile.stage_args()} --data {data}"
 
 
 def _disk_problem(err: OSError) -> str:
@@ -158,3 +170,14 @@ def stage_main(
         run_stage(name, lambda: show(profile, data), profile, data, writes=False)
     else:
         run_stage(name, lambda: run(profile, data), profile, data)
+
+
+TIMING_SCHEMA = Schema(
+    "timings/<stage>",
+    (
+        Column("stage", "string", "the stage (its Make target)", values=tuple(STAGES)),
+        Column("seconds", "float64", "wall-clock seconds of the stage's last successful run"),
+        Column("finished_utc", "string", "when it finished, ISO 8601 UTC"),
+    ),
+    target="all",
+)

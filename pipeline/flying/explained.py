@@ -8,13 +8,14 @@ import pandas as pd
 import torch
 
 from aircraft.trail_env import ACTION_NAMES
-from ccwnet import CCWNet, Dataset, Explanation, References, TrainConfig, explain
+from ccwnet import CCWNet, Dataset, Explanation, TrainConfig
+from ccwnet.explain import explain
+from ccwnet.mediation import References
 from pipeline.concepts import LABELLED_COLUMNS, SPEC, TREATMENT_COLUMNS, label
 from pipeline.config import LabelConfig
-from pipeline.flights import Flight
-from pipeline.run_tables import POSITION_COLUMNS
-from pipeline.splits import X_COLUMNS
-from pipeline.tables import episode_frame
+from pipeline.flying.flights import Flight, episode_frame
+from pipeline.tables.evaluate import POSITION_COLUMNS
+from pipeline.tables.splits import X_COLUMNS
 
 __all__ = ["explain_frame", "explanation_columns", "flight_frame", "track_flight"]
 

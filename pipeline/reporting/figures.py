@@ -12,9 +12,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from pipeline.artifacts import atomic_path
 from pipeline.concepts import JOINT_LABELS, joint_name
-from pipeline.stats import mean_ci
+from pipeline.infra.artifacts import atomic_path
+from pipeline.reporting.stats import mean_ci
 
 __all__ = ["alignment", "deltas", "phi_mu", "save", "timeline", "track", "training"]
 

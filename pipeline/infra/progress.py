@@ -14,7 +14,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from pipeline.cluster import backend
+from pipeline.infra.cluster import backend
 
 __all__ = ["UnitBar", "advance"]
 

@@ -6,8 +6,8 @@ columns (see that module); data/README.md documents each column.
 
 from __future__ import annotations
 
-from pipeline.artifacts import Column, Schema
-from pipeline.tables import SPLITS
+from pipeline.infra.artifacts import Column, Schema
+from pipeline.tables.shared import SPLITS
 
 __all__ = ["BALANCE_SCHEMA", "LABEL_SCHEMA"]
 

@@ -3,7 +3,7 @@
 A stage's *stamp* (`<data>/provenance/<stage>.json`) holds everything its outputs depend on
 besides its input files: its resolved settings (its own part of the profile and that of every
 stage upstream of it), a hash of each source module it runs and the versions of the libraries
-that compute it. `python -m pipeline.provenance` (run by Make before it plans) rewrites a stamp
+that compute it. `python -m pipeline.infra.provenance` (run by Make before it plans) rewrites a stamp
 only when that content changed, and each stage's Make target depends on its stamp, so Make
 reruns exactly the stages whose inputs, settings or code changed.
 
@@ -22,6 +22,7 @@ import importlib.metadata
 import json
 import os
 import sys
+import typing
 from collections.abc import Iterable
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -29,8 +30,8 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
-from pipeline.artifacts import ArtifactError, atomic_path, reading, require
-from pipeline.config import Profile, get_profile
+from pipeline.config import Profile, from_dict, profile_from
+from pipeline.infra.artifacts import ArtifactError, atomic_path, reading, require
 
 __all__ = [
     "STAGES",
@@ -39,6 +40,7 @@ __all__ = [
     "code_hashes",
     "digest",
     "invalidate",
+    "read_profile",
     "read_record",
     "refresh",
     "stamp",
@@ -47,13 +49,13 @@ __all__ = [
     "write_record",
 ]
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 _PACKAGES_OF_PROJECT = ("aircraft", "ccwnet", "pipeline")
 LIBRARIES = ("jsbsim", "numpy", "pandas", "pyarrow", "torch", "gymnasium", "stable_baselines3")
 """Third-party libraries whose version is part of every stamp."""
 RESULT_FREE = frozenset({"workers", "n_workers"})
 """Settings that change how fast a stage runs, never what it computes: not in the stamps."""
-NOT_CODE = frozenset({"pipeline.config", "pipeline.provenance"})
+NOT_CODE = frozenset({"pipeline.config", "pipeline.infra.provenance"})
 """Modules whose hash is left out of the code hashes: the profiles' values are the stamps'
 settings already (editing one stage's settings must not rerun every stage), and provenance
 only records how outputs were made."""
@@ -85,7 +87,7 @@ STAGES: dict[str, Stage] = {
               ("rollouts.parquet", "rollouts.json")),
         Stage("labels", ("labels",), ("rollouts",), "labels.parquet", "labels.json",
               ("label_balance.parquet", "labels.parquet", "labels.json")),
-        Stage("donors", ("donors",), ("rollouts", "labels"), "donors/donors.parquet",
+        Stage("donors", ("matching",), ("rollouts", "labels"), "donors/donors.parquet",
               "donors/config.json", ("donors",)),
         Stage("ccwnet", ("ccwnet",), ("rollouts", "labels", "donors"), "ccwnet/runs.parquet",
               "ccwnet/config.json", ("ccwnet",)),
@@ -420,15 +422,40 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profile", default="default")
     parser.add_argument("--data", type=Path, default=None)
     parser.add_argument("--stage", choices=list(STAGES), action="append")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--folder", action="store_true",
+                        help="print the profile's data folder (with --set or SET) and stop")  # fmt: skip
     args = parser.parse_args(argv)
     try:
-        profile = get_profile(args.profile)
+        profile = profile_from(args.profile, args.set)
     except ValueError as err:
-        parser.error(str(err))
+        parser.exit(2, f"{err}\n")
+    if args.folder:
+        print(Path("data") / profile.name)
+        return
     try:
         refresh(profile, args.data or Path("data") / profile.name, args.stage or list(STAGES))
     except OSError as err:
         sys.exit(f"provenance: error: {err.filename}: {err.strerror}")
+
+
+def read_profile(path: Path, target: str, base: Profile | None = None,
+                 sections: tuple[str, ...] = ()) -> Profile:  # fmt: skip
+    """The resolved profile an earlier stage recorded in `path` (its provenance record, under
+    "profile"); ArtifactError naming `target` if it is missing or unreadable. With `sections`,
+    only those (e.g. env, expert) are read from the record, into `base`: a stage reads of an
+    upstream record just what it uses, so that a settings class the record's stage never ran
+    (a later stage's) may change without making the record unreadable."""
+    require(path, target)
+    try:
+        recorded = json.loads(path.read_text())["profile"]
+        if not sections:
+            return from_dict(Profile, recorded)
+        assert base is not None, "read_profile: sections need a base profile"
+        hints = typing.get_type_hints(Profile)
+        return dataclasses.replace(base, **{s: from_dict(hints[s], recorded[s]) for s in sections})
+    except (ValueError, TypeError, KeyError, AttributeError) as err:
+        raise ArtifactError(path, f"not a readable profile ({err})", target) from None
 
 
 if __name__ == "__main__":

@@ -1,18 +1,14 @@
-"""The tables of CCW-Net's runs and of what is made from them: ccwnet, evaluate, debrief, report.
-
-Schemas in the order of data/README.md, which documents each column. They name the concepts and
-the wrapper's heads and diagnostics; apart from `pipeline.tables`, so that editing the concepts
-or the wrapper never reruns the expert, its rollouts or the labels.
-"""
+"""Stage `evaluate`'s tables: test metrics, closed-loop flights and their explanations, H5 (data/README.md)."""
 
 from __future__ import annotations
 
 from aircraft.trail_env import ACTION_NAMES
-from ccwnet import DIAGNOSTICS, HEADS
-from pipeline.artifacts import Column, Schema
+from ccwnet import HEADS
+from ccwnet.mediation import DIAGNOSTICS
 from pipeline.concepts import SPEC
 from pipeline.config import REGIMES
-from pipeline.tables import EXPERT_RUN, FLIGHT_COLUMNS
+from pipeline.infra.artifacts import Column, Schema
+from pipeline.tables.shared import EXPERT_RUN, FLIGHT_COLUMNS
 
 __all__ = [
     "CLOSED_LOOP_SCHEMA",
@@ -20,73 +16,10 @@ __all__ = [
     "INTERVENTIONS_SCHEMA",
     "METRICS_SCHEMA",
     "POSITION_COLUMNS",
-    "RUNS_SCHEMA",
-    "SUMMARY_SCHEMA",
-    "WHATIF_SCHEMA",
-    "history_schema",
+    "RUN_KEY_COLUMNS",
 ]
 
-# ------------------------------------------------------------------ ccwnet
-RUNS_SCHEMA = Schema(
-    "ccwnet/runs",
-    (
-        Column("head", "string", "cbm, capsule or attention", values=HEADS),
-        Column("regime", "string", "baseline or causal", values=REGIMES),
-        Column("seed", "int64", "run seed"),
-        Column("lambda_align", "float64", "alignment weight after warm-up"),
-        Column("path", "string", "run folder, relative to the data folder"),
-        Column("epoch", "int64", "the epoch whose weights model.pt holds (TrainConfig.keep)"),
-        Column("val_mse", "float64", "validation MSE at that epoch"),
-        Column("val_alignment", "float64", "validation mean active alignment at that epoch"),
-        Column("test_mse", "float64", "test imitation MSE"),
-        *(Column(f"test_acc_{p}", "float64", f"test accuracy of the {p} pair, rows where it is labelled")
-          for p in SPEC.pair_names),
-        *(Column(f"test_acc_all_{p}", "float64", f"test accuracy of the {p} pair, all rows (sign rule)")
-          for p in SPEC.pair_names),
-        Column("test_alignment", "float64", "test mean active cos(Da_j, IE_j), training references"),
-        Column("test_phi_mu", "float64", "test mean interaction share"),
-        Column("cohort", "int64", "the cohort the run trained in (one process, one stacked model)"),
-        Column("seconds", "float64", "wall-clock seconds of the run's cohort (all its runs together)"),
-    ),
-    target="ccwnet",
-    nonempty=True,
-)  # fmt: skip
-
-
-def history_schema() -> Schema:
-    """Columns of each run's history.parquet (alignment columns are NaN during warm-up, and
-    on a baseline's aligning epochs between its estimates: TrainConfig.baseline_alignment_every)."""
-    f = lambda name, doc: Column(name, "float64", doc, nullable=True)  # noqa: E731
-    cols = [
-        Column("epoch", "int64", "epoch index"),
-        Column("aligning", "bool", "alignment phase (after warm-up)"),
-        Column("train_mse", "float64", "train imitation MSE"),
-        f("train_align_loss", "mean masked alignment loss (NaN when not in the loss)"),
-        Column("val_mse", "float64", "validation imitation MSE"),
-        *(Column(f"val_acc_{p}", "float64", f"validation accuracy of pair {p} (labelled rows)")
-          for p in SPEC.pair_names),
-        *(Column(f"val_acc_all_{p}", "float64", f"validation accuracy of pair {p}, all rows")
-          for p in SPEC.pair_names),
-        Column("val_concept_loss", "float64", "validation concept loss"),
-        f("val_align_loss", "validation alignment loss: per row, the sum of 1 - cos over active concepts"),
-        Column("val_objective", "float64",
-               "validation MSE (+ lambda_align alignment loss when aligning): what keep='best' selects by"),
-        f("val_alignment", "validation mean active cos(Da_j, IE_j)"),
-        *(f(f"val_cos_{n}", f"validation cos for concept {n} where active") for n in SPEC.names),
-        f("val_phi_mu", "validation mean interaction share"),
-        *(f(f"val_{d}", f"validation overlap diagnostic {d}") for d in DIAGNOSTICS),
-        *(f(f"overlap_{d}", f"training-target overlap diagnostic {d}") for d in DIAGNOSTICS),
-        Column("seconds", "float64", "wall-clock seconds of the epoch (the cohort's: all its runs)"),
-        f("seconds_references", "of which: Polyak refresh and the reference models' features"),
-        f("seconds_targets", "of which: the causal runs' alignment targets (aligning epochs)"),
-        Column("seconds_steps", "float64", "of which: the training steps"),
-        Column("seconds_validation", "float64", "of which: the validation"),
-    ]  # fmt: skip
-    return Schema("ccwnet/history", tuple(cols), target="ccwnet")
-
-
-# ---------------------------------------------------------------- evaluate
-_RUN_KEYS = (
+RUN_KEY_COLUMNS = (
     Column(
         "head",
         "string",
@@ -104,7 +37,7 @@ _RUN_KEYS = (
 METRICS_SCHEMA = Schema(
     "eval/metrics",
     (
-        *_RUN_KEYS,
+        *RUN_KEY_COLUMNS,
         Column("mse", "float64", "test imitation MSE"),
         *(Column(f"acc_{a}_{b}", "float64", f"test accuracy, {a}/{b}, rows where it is labelled")
           for a, b in SPEC.pairs),
@@ -124,7 +57,7 @@ METRICS_SCHEMA = Schema(
 CLOSED_LOOP_SCHEMA = Schema(
     "eval/closed_loop",
     (
-        *_RUN_KEYS,
+        *RUN_KEY_COLUMNS,
         Column("flight_seed", "int64", "held-out env seed"),
         *FLIGHT_COLUMNS,
     ),
@@ -135,7 +68,7 @@ POSITION_COLUMNS = tuple(f"{who}_pos_{a}" for who in ("lead", "chase") for a in 
 FLIGHTS_SCHEMA = Schema(
     "eval/flights",
     (
-        *_RUN_KEYS,
+        *RUN_KEY_COLUMNS,
         Column("flight_seed", "int64", "held-out env seed"),
         Column("step", "int64", "agent step within the flight, from 0"),
         Column("t_s", "float64", "time since reset, s"),
@@ -167,7 +100,7 @@ FLIGHTS_SCHEMA = Schema(
 INTERVENTIONS_SCHEMA = Schema(
     "eval/interventions",
     (
-        *_RUN_KEYS,
+        *RUN_KEY_COLUMNS,
         Column("case", "int64", "the case's index: the same case for every run"),
         Column("flight_seed", "int64", "held-out env seed"),
         Column("step", "int64", "t0 as an agent step"),
@@ -201,38 +134,3 @@ INTERVENTIONS_SCHEMA = Schema(
     target="evaluate",
 )  # fmt: skip
 
-# ------------------------------------------------------------------ debrief
-WHATIF_SCHEMA = Schema(
-    "debrief/<run>/<flight>/whatif",
-    (
-        Column("whatif", "string", "the what-if, Concept@start_s:duration_s"),
-        *FLIGHTS_SCHEMA.columns,
-    ),
-    target="debrief",
-    nonempty=True,
-)
-"""The what-if flights of a debrief: eval/flights.parquet's columns, per what-if."""
-
-# ------------------------------------------------------------------ report
-SUMMARY_SCHEMA = Schema(
-    "report/summary",
-    (
-        Column("table", "string", "table3, table4, closed_loop, explained or h5"),
-        Column(
-            "head", "string", "cbm, capsule, attention, or expert", values=(*HEADS, EXPERT_RUN.head)
-        ),
-        Column(
-            "row",
-            "string",
-            "baseline, causal, delta (causal - baseline), delta_expert "
-            "(wrapper - expert, paired by flight) or expert",
-        ),
-        Column("metric", "string", "the metrics column summarised"),
-        Column("mean", "float64", "mean over seeds (table3, table4) or flights (closed_loop)"),
-        Column("low", "float64", "lower bound of the t interval (NaN when n < 2)", True),
-        Column("high", "float64", "upper bound of the t interval (NaN when n < 2)", True),
-        Column("n", "int64", "seeds, pairs or flights behind the mean"),
-        Column("p", "float64", "two-sided paired t-test p (delta rows; NaN: no test run)", True),
-    ),
-    target="report",
-)

@@ -13,20 +13,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ccwnet import (
-    CCWNet,
-    Dataset,
-    Explanation,
-    References,
-    TrainConfig,
-    explain,
-    load_model,
-    read_identity,
-)
-from pipeline.artifacts import ArtifactError, reading
-from pipeline.backbone import Backbone
-from pipeline.provenance import read_record
-from pipeline.tables import RunKey
+from ccwnet import CCWNet, Dataset, Explanation, TrainConfig, load_model
+from ccwnet.explain import explain
+from ccwnet.files import read_identity
+from ccwnet.mediation import References
+from pipeline.flying.backbone import Backbone
+from pipeline.infra.artifacts import ArtifactError, reading
+from pipeline.infra.provenance import read_record
+from pipeline.tables.shared import RunKey
 
 __all__ = ["WrappedPolicy", "load_run"]
 
@@ -71,7 +65,7 @@ class WrappedPolicy:
     ) -> Explanation:
         """Per row of observations x with their (B, P) treatment: concepts, Da_j and IE_j.
 
-        references: what the IE_j are matched against, e.g. `ccwnet.final_references` of the
+        references: what the IE_j are matched against, e.g. `ccwnet.explain.final_references` of the
         training rows.
         """
         z = self.latent(x)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.artifacts import atomic_path
+from pipeline.infra.artifacts import atomic_path
 
 __all__ = ["Event", "Recording", "escape"]
 

@@ -4,7 +4,7 @@
 `InterveningPilot` answers it in closed loop: inside the window, at every step, the pair's
 concept vectors are swapped for those of donors matched (on the step's observations) in the
 treatment group where the pair is the named concept and the other pair is as the geometry
-labels it: the swap the mediation estimator makes for IE_j (`ccwnet.intervene`), the action
+labels it: the swap the mediation estimator makes for IE_j (`ccwnet.mediation.intervene`), the action
 flown being the mean over the run's `samples` donors. Donors are rematched at every step to
 the state the chase is in, from one generator seeded per flight and what-if. Outside the
 window it is the wrapped policy itself, so a what-if flight of the same seed is the factual
@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ccwnet import References, intervene
+from ccwnet.mediation import References, intervene
 from pipeline.concepts import SPEC, treatment_of
-from pipeline.wrapped import WrappedPolicy
+from pipeline.flying.wrapped import WrappedPolicy
 
 __all__ = ["InterveningPilot", "WhatIf", "parse_whatifs"]
 

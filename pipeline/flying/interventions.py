@@ -3,7 +3,7 @@
 A case is (held-out flight, step t0, concept pair). For each explained run, the case's flight
 is replayed to t0 (the factual flight's own actions, open loop: the env is deterministic) and
 flown on for the window with the pair swapped to the concept it is not at t0 (a what-if,
-`pipeline.whatif`). Scored against the factual flight and its explanation at t0:
+`pipeline.flying.whatif`). Scored against the factual flight and its explanation at t0:
 
 - action level: the change of the action at t0, dy = y_whatif - y_factual, against what the
   explanation says leaving the active concept j does: -IE_j (the data's effect) and -Da_j (the
@@ -23,15 +23,16 @@ import pandas as pd
 
 from aircraft.teacher import Teacher
 from aircraft.trail_env import ACTION_NAMES, TrailConfig, TrailEnv, state_index
-from ccwnet import Dataset, final_references, load_model
-from pipeline.backbone import Backbone
+from ccwnet import Dataset, load_model
+from ccwnet.explain import final_references
 from pipeline.concepts import SPEC, TREATMENT_COLUMNS
 from pipeline.config import ExpertConfig
-from pipeline.flights import Flight, Sortie, fly
-from pipeline.splits import load_split
-from pipeline.tables import RunKey
-from pipeline.whatif import InterveningPilot, WhatIf
-from pipeline.wrapped import WrappedPolicy
+from pipeline.flying.backbone import Backbone
+from pipeline.flying.flights import Flight, Sortie, fly
+from pipeline.flying.whatif import InterveningPilot, WhatIf
+from pipeline.flying.wrapped import WrappedPolicy
+from pipeline.tables.shared import RunKey
+from pipeline.tables.splits import load_split
 
 __all__ = ["Case", "CaseJob", "case_kit", "draw_cases", "fly_cases", "score_cases", "targets_of"]
 

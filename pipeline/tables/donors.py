@@ -18,9 +18,11 @@ import pandas as pd
 import pyarrow as pa
 import torch
 
-from ccwnet import DIAGNOSTICS, Dataset, Donors
-from ccwnet.mediation import DonorPool
-from pipeline.artifacts import (
+from ccwnet import Dataset
+from ccwnet.donors import Donors
+from ccwnet.mediation import DIAGNOSTICS, DonorPool
+from pipeline.concepts import SPEC
+from pipeline.infra.artifacts import (
     ArtifactError,
     Column,
     Schema,
@@ -29,10 +31,9 @@ from pipeline.artifacts import (
     reading,
     write_table,
 )
-from pipeline.concepts import SPEC
-from pipeline.provenance import read_record
-from pipeline.splits import load_split
-from pipeline.tables import SPLITS
+from pipeline.infra.provenance import read_record
+from pipeline.tables.shared import SPLITS
+from pipeline.tables.splits import load_split
 
 __all__ = ["OVERLAP_SCHEMA", "donor_columns", "donors_schema", "matched_on", "read_donors",
            "splits_and_donors", "write_donors"]  # fmt: skip
@@ -40,7 +41,6 @@ __all__ = ["OVERLAP_SCHEMA", "donor_columns", "donors_schema", "matched_on", "re
 SWAPS = ("single", "both")
 """single: donors for swapping one pair's blocks (IE_j); both: independent donors per pair for
 swapping every pair at once (TE)."""
-_QUERY_SETS = (("train", 0), ("train", 1), ("val", -1), ("test", -1))
 
 
 def donor_columns(pair: str, swap: str, pool_size: int) -> list[str]:
