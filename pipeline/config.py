@@ -217,10 +217,8 @@ class RolloutConfig:
     latent_layers: tuple[int, ...] = (0, -1)
     """The expert's hidden layers whose outputs, side by side, are logged as the latent Z that
     CCW-Net reads (0 = the first, -1 = the last, which must be among them). (-1,) is the
-    paper's cut, the input of the action layer alone; it keeps only what the action needs, and
-    a free classifier on it reads Climb/Dive at 0.76-0.79 on the default profile. The first
-    layer carries the labels (1.000 from it), and the last keeps the wrapper's fidelity
-    (see docs/definitions.md)."""
+    paper's cut; the first layer carries the concept labels that the last drops, the last keeps
+    the wrapper's fidelity (docs/definitions.md, "The latent CCW-Net reads")."""
 
     def __post_init__(self) -> None:
         if self.samples < 1 or self.n_workers < 1 or self.action_noise < 0.0:
@@ -281,9 +279,8 @@ class CCWNetConfig:
     never what a run learns (a member trains as it would alone, tests/test_cohort.py)."""
     head_logit_scales: tuple[tuple[str, float], ...] = (("attention", 10.0),)
     """(head, logit_scale) for the heads whose runs take another concept logit scale than
-    `train`'s (see ccwnet.TrainConfig.logit_scale). The attention head's tanh saturates under
-    unscaled logits: on the default profile, half its concept entries sat above 0.99 and its
-    causal alignment was 0.39 (test MSE 0.010); at 10, 0.2% and 0.83 (MSE 0.0011)."""
+    `train`'s (see ccwnet.TrainConfig.logit_scale): the attention head's tanh saturates under
+    unscaled logits (docs/definitions.md)."""
     donor_seed: int = 0
     """Seed of the cross-fitting folds and the donor draws that every run shares (stage
     `donors`); a run's own seed sets its initialisation, shuffling and draws from the pool."""
