@@ -8,12 +8,14 @@ was made.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import re
 import shlex
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +23,7 @@ from aircraft.lead import PlanConfig
 from aircraft.planner import COACHES, PlannerConfig
 from aircraft.trail_env import HELD_OUT_SEED, SAFETY_NAMES, TrailConfig
 from ccwnet import TrainConfig
+from pipeline.bounds import check_fields, check_value
 from pipeline.concepts import LEAD_RULES
 
 __all__ = [
@@ -50,8 +53,15 @@ REGIMES = ("baseline", "causal")
 """The training regimes of CCW-Net runs: alignment weight zero, or the profile's."""
 
 
+class _Checked:
+    """Settings whose every field is checked against pipeline.bounds when they are made."""
+
+    def __post_init__(self) -> None:
+        check_fields(self, f"{type(self).__name__}.")
+
+
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(_Checked):
     """PPO fine-tuning of the warm-started expert (stable-baselines3 names)."""
 
     timesteps: int = 100_000
@@ -97,13 +107,10 @@ class PPOConfig:
     """Every multiplier's value before the first update (the env's w_safety)."""
 
     def __post_init__(self) -> None:
-        if self.timesteps < 0 or self.n_steps < 1 or self.batch_size < 2:
-            raise ValueError("PPO needs timesteps >= 0, n_steps >= 1 and batch_size >= 2")
-        if len(self.cost_limits) != len(SAFETY_NAMES) or min(self.cost_limits) < 0:
-            raise ValueError(f"PPOConfig.cost_limits must be {len(SAFETY_NAMES)} values >= 0 "
-                             f"({', '.join(SAFETY_NAMES)}), got {self.cost_limits!r}")  # fmt: skip
-        if self.multiplier_lr < 0 or self.multiplier_init < 0:
-            raise ValueError("PPOConfig.multiplier_lr and multiplier_init must be >= 0")
+        super().__post_init__()
+        if len(self.cost_limits) != len(SAFETY_NAMES):
+            raise ValueError(f"PPOConfig.cost_limits = {self.cost_limits!r}: must be "
+                             f"{len(SAFETY_NAMES)} values ({', '.join(SAFETY_NAMES)})")  # fmt: skip
 
 
 WIDE_TRAINING_PLANS = PlanConfig(segment_s=(8.0, 60.0), bank_deg=(20.0, 75.0), gamma_deg=(3.0, 15.0))
@@ -113,7 +120,7 @@ than the task draws (the hand-written plans' exact sequences are never trained o
 
 
 @dataclass(frozen=True)
-class ExpertConfig:
+class ExpertConfig(_Checked):
     """The expert: network shape, the teacher warm start (BC + DAgger) and PPO fine-tuning."""
 
     seed: int = 0
@@ -170,20 +177,9 @@ class ExpertConfig:
     """The held-out flights start here; no training or validation flight reaches it."""
 
     def __post_init__(self) -> None:
-        if self.n_envs < 1 or self.latent_dim < 1 or self.eval_episodes < 1:
-            raise ValueError("n_envs, latent_dim and eval_episodes must be positive")
-        if not 0.0 <= self.dagger_beta <= 1.0:
-            raise ValueError(f"dagger_beta must be in [0, 1], got {self.dagger_beta}")
-        if not 0.0 <= self.dagger_beta_decay <= 1.0:
-            raise ValueError(
-                f"ExpertConfig.dagger_beta_decay must be in [0, 1], got {self.dagger_beta_decay}"
-            )
+        super().__post_init__()
         if self.coach not in COACHES:
-            raise ValueError(f"ExpertConfig.coach must be one of {COACHES}, got {self.coach!r}")
-        if self.hand_plan_seeds < 0:
-            raise ValueError(
-                f"ExpertConfig.hand_plan_seeds must be >= 0, got {self.hand_plan_seeds}"
-            )
+            raise ValueError(f"ExpertConfig.coach = {self.coach!r}: must be one of {', '.join(COACHES)}")
 
 
 def latent_layer_indices(latent_layers: tuple[int, ...], depth: int) -> tuple[int, ...]:
@@ -200,7 +196,7 @@ def latent_layer_indices(latent_layers: tuple[int, ...], depth: int) -> tuple[in
 
 
 @dataclass(frozen=True)
-class RolloutConfig:
+class RolloutConfig(_Checked):
     """Logging the frozen expert's flights."""
 
     samples: int = 100_000
@@ -220,13 +216,9 @@ class RolloutConfig:
     paper's cut; the first layer carries the concept labels that the last drops, the last keeps
     the wrapper's fidelity (docs/definitions.md, "The latent CCW-Net reads")."""
 
-    def __post_init__(self) -> None:
-        if self.samples < 1 or self.n_workers < 1 or self.action_noise < 0.0:
-            raise ValueError("samples and n_workers must be positive, action_noise >= 0")
-
 
 @dataclass(frozen=True)
-class LabelConfig:
+class LabelConfig(_Checked):
     """Concept labels from geometry, and the train/validation/test split."""
 
     val_fraction: float = 0.15
@@ -249,19 +241,17 @@ class LabelConfig:
     the paper's rule, Climb iff the angle is > 0 at every step."""
 
     def __post_init__(self) -> None:
-        if not self.climb_deadband_deg >= 0.0:
-            raise ValueError(f"climb_deadband_deg must be >= 0, got {self.climb_deadband_deg!r}")
+        super().__post_init__()
         if self.lead_rule not in LEAD_RULES:
-            raise ValueError(f"lead_rule must be one of {LEAD_RULES}, got {self.lead_rule!r}")
-        if self.split_by not in ("episode", "sample"):
-            raise ValueError(f"split_by must be 'episode' or 'sample', got {self.split_by!r}")
-        fractions = (self.val_fraction, self.test_fraction)
-        if min(fractions) <= 0.0 or sum(fractions) >= 1.0:
-            raise ValueError("val_fraction and test_fraction must be positive, summing below 1")
+            raise ValueError(f"LabelConfig.lead_rule = {self.lead_rule!r}: must be one of "
+                             f"{', '.join(LEAD_RULES)}")  # fmt: skip
+        if self.val_fraction + self.test_fraction >= 1.0:
+            raise ValueError(f"LabelConfig.val_fraction + test_fraction = "
+                             f"{self.val_fraction + self.test_fraction:g}: must be below 1")  # fmt: skip
 
 
 @dataclass(frozen=True)
-class CCWNetConfig:
+class CCWNetConfig(_Checked):
     """Stage `ccwnet`: every head x regime x seed trained on the frozen latent."""
 
     heads: tuple[str, ...] = ("cbm", "capsule", "attention")
@@ -294,16 +284,19 @@ class CCWNetConfig:
     run that failed without it: docs/definitions.md and docs/results.md, stage ccwnet)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for head, cost in self.head_costs:
             if head not in self.heads:
-                raise ValueError(f"head_costs names {head!r}, not one of the heads {self.heads}")
+                raise ValueError(f"CCWNetConfig.head_costs names {head!r}: must name heads of "
+                                 f"{', '.join(self.heads)}")  # fmt: skip
             if not cost > 0.0:
-                raise ValueError(f"head_costs: the cost of {head} must be > 0, got {cost!r}")
+                raise ValueError(f"CCWNetConfig.head_costs of {head} = {cost!r}: must be > 0")
         for head, scale in self.head_logit_scales:
             if head not in self.heads:
-                raise ValueError(f"head_logit_scales names {head!r}, not one of the heads {self.heads}")
+                raise ValueError(f"CCWNetConfig.head_logit_scales names {head!r}: must name heads of "
+                                 f"{', '.join(self.heads)}")  # fmt: skip
             if not scale > 0.0:
-                raise ValueError(f"head_logit_scales: the scale of {head} must be > 0, got {scale!r}")
+                raise ValueError(f"CCWNetConfig.head_logit_scales of {head} = {scale!r}: must be > 0")
 
     @property
     def regimes(self) -> dict[str, float]:
@@ -334,7 +327,7 @@ class MatchingConfig:
 
 
 @dataclass(frozen=True)
-class EvaluateConfig:
+class EvaluateConfig(_Checked):
     """Stage `evaluate`: test metrics, closed-loop flights and their per-step explanations."""
 
     explain_seeds: tuple[int, ...] = (0,)
@@ -350,17 +343,9 @@ class EvaluateConfig:
     intervention_seed: int = 0
     """H5: seed of the cases' draw."""
 
-    def __post_init__(self) -> None:
-        if self.workers < 1:
-            raise ValueError("workers must be positive")
-        if self.interventions < 0:
-            raise ValueError("interventions must be >= 0")
-        if not self.intervention_window_s > 0.0:
-            raise ValueError("intervention_window_s must be positive")
-
 
 @dataclass(frozen=True)
-class DebriefConfig:
+class DebriefConfig(_Checked):
     """`make debrief`: one explained flight as a Tacview replay and a debrief, with what-ifs."""
 
     run: str = "cbm-causal-s0"
@@ -374,7 +359,7 @@ class DebriefConfig:
 
 
 @dataclass(frozen=True)
-class ReportConfig:
+class ReportConfig(_Checked):
     """Stage `report`: the tests behind the tables and the verdicts on H1-H4."""
 
     alpha: float = 0.05
@@ -390,10 +375,6 @@ class ReportConfig:
     """Held-out flight seed drawn in the track and timeline figures; -1 = a typical flight
     with violations: the median, by the causal wrappers' steps outside the cone, of the
     explained flights that have any."""
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.alpha < 1.0:
-            raise ValueError("alpha must be in (0, 1)")
 
 
 @dataclass(frozen=True)
@@ -424,6 +405,7 @@ class Profile:
     own (see `resolve_profile`)."""
 
     def __post_init__(self) -> None:
+        check_fields(self)
         try:
             latent_layer_indices(self.rollouts.latent_layers, len(self.expert.hidden) + 1)
         except ValueError as err:
@@ -457,55 +439,91 @@ class Profile:
         return MatchingConfig(train.caliper, train.tau, train.pool_size, self.ccwnet.donor_seed)
 
 
-_SMOKE = Profile(
-    name="smoke",
-    env=TrailConfig(episode_s=20.0),
-    expert=ExpertConfig(
-        n_envs=2,
-        hidden=(32,),
-        latent_dim=16,
-        value_hidden=(32,),
-        bc_episodes=2,
-        dagger_rounds=1,
-        dagger_episodes=2,
-        bc_epochs=3,
-        eval_episodes=2,
-        planner=PlannerConfig(horizon_s=3.0, samples=32),
-        hand_plan_seeds=1,
-        ppo=PPOConfig(
-            timesteps=1_024, n_steps=256, batch_size=128, n_epochs=2, value_warmup_updates=1
+def _smoke() -> Profile:
+    return Profile(
+        name="smoke",
+        env=TrailConfig(episode_s=20.0),
+        expert=ExpertConfig(
+            n_envs=2,
+            hidden=(32,),
+            latent_dim=16,
+            value_hidden=(32,),
+            bc_episodes=2,
+            dagger_rounds=1,
+            dagger_episodes=2,
+            bc_epochs=3,
+            eval_episodes=2,
+            planner=PlannerConfig(horizon_s=3.0, samples=32),
+            hand_plan_seeds=1,
+            ppo=PPOConfig(
+                timesteps=1_024, n_steps=256, batch_size=128, n_epochs=2, value_warmup_updates=1
+            ),
         ),
-    ),
-    rollouts=RolloutConfig(samples=1_000, episodes_per_batch=2),
-    # The smoke rollouts climb for a few dozen steps only: a narrow deadband keeps every
-    # treatment group in both folds while still leaving some steps unlabelled.
-    labels=LabelConfig(climb_deadband_deg=0.05),
-    evaluate=EvaluateConfig(interventions=8, intervention_window_s=2.0),
-    ccwnet=CCWNetConfig(
-        seeds=(0,),
-        train=TrainConfig(concept_dim=4, hidden=(16,), epochs=3, warmup_epochs=1, batch_size=128,
-                          samples=32, grad_clip=5.0, keep="best"),
-    ),
-)
-_DEFAULT = Profile(name="default")
-# The paper profile flies the default expert: appendix D's 1M PPO steps after 12 DAgger rounds
-# add ~25 minutes and nothing measurable (PPO's validation score peaks by step 65,536 and only
-# holds or falls after it; see docs/results.md, "The expert").
-_PAPER = Profile(
-    name="paper",
-    rollouts=RolloutConfig(samples=500_000),
-    ccwnet=CCWNetConfig(
-        seeds=(0, 1, 2, 3, 4),
-        head_costs=(("cbm", 1.0), ("capsule", 1.8), ("attention", 1.4)),
-        # Per-epoch validation alignment on 20k of the ~76k validation rows (MSE and accuracy on
-        # all): the estimate's cost scales with the rows, its standard error is ~0.002 at 20k.
-        # Compiled steps: 100 epochs of 1,364 steps repay the minutes of compiling many times.
-        train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4,
-                          samples=32, grad_clip=5.0, keep="best", val_rows=20_000, compile=True,
-                          baseline_alignment_every=5),
-    ),
-)
-PROFILES: dict[str, Profile] = {p.name: p for p in (_SMOKE, _DEFAULT, _PAPER)}
+        rollouts=RolloutConfig(samples=1_000, episodes_per_batch=2),
+        # The smoke rollouts climb for a few dozen steps only: a narrow deadband keeps every
+        # treatment group in both folds while still leaving some steps unlabelled.
+        labels=LabelConfig(climb_deadband_deg=0.05),
+        evaluate=EvaluateConfig(interventions=8, intervention_window_s=2.0),
+        ccwnet=CCWNetConfig(
+            seeds=(0,),
+            train=TrainConfig(concept_dim=4, hidden=(16,), epochs=3, warmup_epochs=1, batch_size=128,
+                              samples=32, grad_clip=5.0, keep="best"),
+        ),
+    )
+
+
+def _default() -> Profile:
+    return Profile(name="default")
+
+
+def _paper() -> Profile:
+    # The paper profile flies the default expert: appendix D's 1M PPO steps after 12 DAgger
+    # rounds add ~25 minutes and nothing measurable (PPO's validation score peaks by step
+    # 65,536 and only holds or falls after it; see docs/results.md, "The expert").
+    return Profile(
+        name="paper",
+        rollouts=RolloutConfig(samples=500_000),
+        ccwnet=CCWNetConfig(
+            seeds=(0, 1, 2, 3, 4),
+            head_costs=(("cbm", 1.0), ("capsule", 1.8), ("attention", 1.4)),
+            # Per-epoch validation alignment on 20k of the ~76k validation rows (MSE and accuracy on
+            # all): the estimate's cost scales with the rows, its standard error is ~0.002 at 20k.
+            # Compiled steps: 100 epochs of 1,364 steps repay the minutes of compiling many times.
+            train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4,
+                              samples=32, grad_clip=5.0, keep="best", val_rows=20_000, compile=True,
+                              baseline_alignment_every=5),
+        ),
+    )
+
+
+_BUILDERS: dict[str, typing.Callable[[], Profile]] = {"smoke": _smoke, "default": _default, "paper": _paper}
+
+
+@functools.cache
+def _built(name: str) -> Profile:
+    try:
+        return _BUILDERS[name]()
+    except (ValueError, TypeError) as err:  # TypeError: a lower package's check met a wrong type
+        raise ValueError(f"profile {name!r} (pipeline/config.py): {err}") from None
+
+
+class _Profiles(Mapping[str, Profile]):
+    """The named profiles, each built and checked when first asked for: a bad value in this
+    file is then get_profile's one-line ValueError, not a traceback at import."""
+
+    def __getitem__(self, name: str) -> Profile:
+        if name not in _BUILDERS:
+            raise KeyError(name)
+        return _built(name)
+
+    def __iter__(self) -> typing.Iterator[str]:
+        return iter(_BUILDERS)
+
+    def __len__(self) -> int:
+        return len(_BUILDERS)
+
+
+PROFILES: Mapping[str, Profile] = _Profiles()
 
 
 OVERRIDE_MARK = "+"
@@ -517,10 +535,9 @@ command line, which a value could break out of)."""
 
 def get_profile(name: str) -> Profile:
     """The named profile; a ValueError lists the known names."""
-    try:
-        return PROFILES[name]
-    except KeyError:
-        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}") from None
+    if name not in _BUILDERS:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(PROFILES)}")
+    return PROFILES[name]
 
 
 def to_json(config: Any) -> str:
@@ -528,25 +545,31 @@ def to_json(config: Any) -> str:
     return json.dumps(dataclasses.asdict(config), indent=2, sort_keys=True) + "\n"
 
 
-def from_dict(cls: type, data: dict[str, Any]) -> Any:
-    """The dataclass cls (nested ones included) from its to_json form; ValueError if it does
-    not fit."""
+def from_dict(cls: type, data: dict[str, Any], path: str = "") -> Any:
+    """The dataclass cls (nested ones included) from its to_json form; ValueError, one line
+    naming the setting (`path` its prefix, e.g. "env."), if it does not fit."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{path.rstrip('.') or cls.__name__} = {data!r}: must be a section of settings")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
-        raise ValueError(f"{cls.__name__} has no setting {sorted(unknown)[0]!r}")
-    return cls(**{k: _typed(hints[k], v) for k, v in data.items()})
+        raise ValueError(f"{path}{sorted(unknown)[0]}: {cls.__name__} has no such setting")
+    values = {}
+    for k, v in data.items():
+        check_value(cls, k, v, f"{path}{k}")
+        values[k] = _typed(hints[k], v, f"{path}{k}.")
+    return cls(**values)
 
 
-def _typed(tp: Any, value: Any) -> Any:
+def _typed(tp: Any, value: Any, path: str = "") -> Any:
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value)
+        return from_dict(tp, value, path)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (types.UnionType, typing.Union):
         if value is None:
             return None
-        return _typed(next(a for a in args if a is not type(None)), value)
+        return _typed(next(a for a in args if a is not type(None)), value, path)
     if origin is tuple:
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_typed(args[0], v) for v in value)
@@ -579,16 +602,16 @@ def _parse(tp: Any, text: str, key: str) -> Any:
     if tp is bool:
         value = text.strip().lower()
         if value not in ("true", "false", "1", "0", "yes", "no"):
-            raise ValueError(f"{key}={text!r}: must be true or false")
+            raise ValueError(f"{key} = {text!r}: must be true or false")
         return value in ("true", "1", "yes")
     if tp in (int, float):
         try:
             number = float(text)
         except ValueError:
-            raise ValueError(f"{key}={text!r}: must be a number") from None
+            raise ValueError(f"{key} = {text!r}: must be a number") from None
         if tp is int:
             if not number.is_integer():
-                raise ValueError(f"{key}={text!r}: must be a whole number")
+                raise ValueError(f"{key} = {text!r}: must be a whole number")
             return int(number)
         return number
     if tp is str:
@@ -598,7 +621,7 @@ def _parse(tp: Any, text: str, key: str) -> Any:
             try:
                 return _typed(tp, json.loads(text))
             except (json.JSONDecodeError, TypeError, ValueError) as err:
-                raise ValueError(f"{key}={text!r}: not a list of the field's values ({err})") from None
+                raise ValueError(f"{key} = {text!r}: not a list of the field's values ({err})") from None
         items = [t.strip() for t in text.split(",") if t.strip()]
         return _typed_items(tp, items, key)
     raise ValueError(f"{key}: settings of type {tp} cannot be set from the command line")
@@ -646,6 +669,7 @@ def _apply(config: Any, changes: dict[str, str], prefix: str) -> Any:
                 values[f.name] = _apply(getattr(config, f.name), mine, key + ".")
         elif key in changes:
             values[f.name] = _parse(hints[f.name], changes[key], key)
+            check_value(type(config), f.name, values[f.name], key)
     if not values:
         return config
     try:

@@ -78,7 +78,7 @@ def test_a_run_takes_its_heads_logit_scale_and_a_bad_scale_is_refused():
     assert (run.logit_scale, run.head, run.seed, run.lambda_align) == (1.0, "cbm", 2, 0.05)
     with pytest.raises(ValueError, match="names 'transformer'"):
         CCWNetConfig(head_logit_scales=(("transformer", 2.0),))
-    with pytest.raises(ValueError, match="attention must be > 0"):
+    with pytest.raises(ValueError, match=re.escape("head_logit_scales of attention = -1.0: must be > 0")):
         CCWNetConfig(head_logit_scales=(("attention", -1.0),))
 
 
@@ -109,9 +109,10 @@ def test_a_setting_changes_by_key_typed_from_its_field_and_bad_ones_are_one_line
     for item, message in [
         ("ccwnet.train.epoch=3", "unknown setting 'ccwnet.train.epoch'; did you mean ccwnet.train.epochs"),
         ("epochs=3", "did you mean ccwnet.train.epochs?"),
-        ("ccwnet.train.epochs=2.5", "ccwnet.train.epochs='2.5': must be a whole number"),
-        ("env.episode_s=twenty", "env.episode_s='twenty': must be a number"),
-        ("labels.climb_deadband_deg=-1", "labels.climb_deadband_deg: climb_deadband_deg must be >= 0"),
+        ("ccwnet.train.epochs=2.5", "ccwnet.train.epochs = '2.5': must be a whole number"),
+        ("env.episode_s=twenty", "env.episode_s = 'twenty': must be a number"),
+        ("env.episode_s=-5", "env.episode_s = -5.0: must be > 0 s"),
+        ("labels.climb_deadband_deg=-1", "labels.climb_deadband_deg = -1.0: must be in [0, 90] deg"),
         ("ccwnet.train.compile=maybe", "must be true or false"),
         ("expert", "write a setting as key=value"),
         ("name=other", "unknown setting 'name'"),

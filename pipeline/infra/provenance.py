@@ -453,9 +453,13 @@ def read_profile(path: Path, target: str, base: Profile | None = None,
             return from_dict(Profile, recorded)
         assert base is not None, "read_profile: sections need a base profile"
         hints = typing.get_type_hints(Profile)
-        return dataclasses.replace(base, **{s: from_dict(hints[s], recorded[s]) for s in sections})
-    except (ValueError, TypeError, KeyError, AttributeError) as err:
-        raise ArtifactError(path, f"not a readable profile ({err})", target) from None
+        return dataclasses.replace(base, **{s: from_dict(hints[s], recorded[s], f"{s}.") for s in sections})
+    except json.JSONDecodeError as err:
+        raise ArtifactError(path, f"not valid JSON ({err})", target) from None
+    except ValueError as err:  # a setting that is not what it must be, named by from_dict
+        raise ArtifactError(path, f"recorded settings: {err}", target) from None
+    except (TypeError, KeyError, AttributeError) as err:
+        raise ArtifactError(path, f"not a readable profile ({type(err).__name__}: {err})", target) from None
 
 
 if __name__ == "__main__":
