@@ -51,7 +51,7 @@ def test_each_make_target_is_a_stage_module_and_no_stage_imports_another():
     assert not {m for m in shared if m.startswith("pipeline.stages")}, "a shared module imports a stage"
 
 
-ROOMS = ("concepts", "config", "infra", "tables", "flying", "learning", "reporting", "stages")
+ROOMS = ("concepts", "bounds", "config", "infra", "tables", "flying", "learning", "reporting", "stages")
 """pipeline's rooms, lowest first: a module imports only from its own room or lower ones."""
 
 
