@@ -206,15 +206,27 @@ def test_evaluate_checks_each_model_file(project, tmp_path, how):
     assert _files(data) == before and not marker.exists()
 
 
-def test_inputs_made_under_another_profile_are_refused(project, tmp_path):
+def _times(data: Path) -> dict[str, tuple[int, bytes]]:
+    return {str(p.relative_to(data)): (p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(data.rglob("*")) if p.is_file()}  # fmt: skip
+
+
+def test_another_profiles_folder_is_refused_without_a_remake_hint_and_left_current(project, tmp_path):
     copy = _copy(project, tmp_path)
     shutil.copytree(copy / "data" / "smoke", copy / "data" / "default")
-    done = subprocess.run([sys.executable, "-m", "pipeline.stages", "labels", "--profile", "default"],
-                          cwd=copy, capture_output=True, text=True)  # fmt: skip
-    assert done.returncode == 1
-    line = _error_line(done)
-    assert "data/default/rollouts.json: made under profile 'smoke', not 'default'" in line
-    assert "(remake it: make rollouts PROFILE=default)" in line
+    smoke = copy / "data" / "smoke"
+    before = _times(smoke)
+    cases = (("labels", ()), ("labels", ("--data", "data/smoke")), ("expert", ("--data", "data/smoke")))
+    for stage, extra in cases:
+        done = subprocess.run([sys.executable, "-m", "pipeline.stages", stage, "--profile", "default", *extra],
+                              cwd=copy, capture_output=True, text=True)  # fmt: skip
+        assert done.returncode == 1
+        line = _error_line(done)
+        assert "holds the data of profile 'smoke', not 'default'" in line, line
+        assert "remake it" not in line and "--profile default --data" not in line, line
+    assert _times(smoke) == before, "a refused run changes nothing, file times included"
+    done = subprocess.run(["make", "-n", "report", "PROFILE=smoke"], cwd=copy, capture_output=True, text=True)
+    assert done.returncode == 0 and "pipeline.stages" not in done.stdout, "smoke stays current: " + done.stdout
 
 
 def test_bad_data_folders_and_disks_get_one_line(project, tmp_path):

@@ -91,9 +91,13 @@ def test_records_refuse_another_profiles_inputs_and_changed_files(smoke, tmp_pat
     shutil.copytree(smoke, data)
     check_upstream(SMOKE, data, "report")  # as made: accepted
     default = get_profile("default")
-    with pytest.raises(ArtifactError, match="made under profile 'smoke', not 'default'") as exc:
+    with pytest.raises(ArtifactError, match="holds the data of profile 'smoke', not 'default'") as exc:
         check_upstream(default, data, "labels")
-    assert exc.value.target == "rollouts"
+    assert exc.value.target == "" and "provenance" in str(exc.value.path)  # no remake: nothing is wrong
+    shutil.rmtree(data / "provenance")  # no stamps: the upstream record still says whose it is
+    with pytest.raises(ArtifactError, match="holds the data of profile 'smoke', not 'default'") as exc:
+        check_upstream(default, data, "labels")
+    assert exc.value.target == "" and exc.value.path.name == "rollouts.json"
     labels = data / "labels.parquet"
     labels.write_bytes(labels.read_bytes()[:-1] + b"\0")
     with pytest.raises(ArtifactError, match="is not the file labels wrote") as exc:

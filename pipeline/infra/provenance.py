@@ -36,6 +36,7 @@ from pipeline.infra.artifacts import ArtifactError, atomic_path, reading, requir
 __all__ = [
     "STAGES",
     "Stage",
+    "check_folder",
     "check_upstream",
     "code_hashes",
     "digest",
@@ -379,16 +380,37 @@ def read_record(data: Path, stage: str) -> dict[str, Any]:
     return record
 
 
+def _other_profile(profile: Profile, data: Path, made: str, where: Path) -> ArtifactError:
+    """A folder of another profile's data: named without a remake command (nothing in it is
+    wrong, and remaking it under this profile would mix two profiles in one folder)."""
+    return ArtifactError(where, f"holds the data of profile '{made}', not '{profile.name}': run "
+                                f"profile '{made}' on {data}, or give profile '{profile.name}' a "
+                                f"folder of its own (data/{profile.name} by default)")  # fmt: skip
+
+
+def check_folder(profile: Profile, data: Path) -> None:
+    """Refuse a data folder whose stamps another profile wrote (ArtifactError without a remake
+    command), before anything in it is written."""
+    for path in sorted((data / "provenance").glob("*.json")):
+        try:
+            made = json.loads(path.read_text()).get("profile")
+        except (OSError, ValueError, AttributeError):
+            continue  # an unreadable stamp is rewritten by refresh
+        if made is not None and made != profile.name:
+            raise _other_profile(profile, data, made, path)
+
+
 def check_upstream(profile: Profile, data: Path, stage: str) -> None:
-    """Refuse inputs made under another profile or changed since the stage that made them
-    recorded them: ArtifactError naming the stage that remakes them."""
+    """Refuse inputs made under another profile (changing nothing) or changed since the stage
+    that made them recorded them: ArtifactError naming the stage that remakes them."""
+    check_folder(profile, data)
     for up in STAGES[stage].upstream:
         require(data / STAGES[up].target, up)
         record = read_record(data, up)
         made = record["stamp"].get("profile")
         path = data / STAGES[up].record
         if made != profile.name:
-            raise ArtifactError(path, f"made under profile '{made}', not '{profile.name}'", up)
+            raise _other_profile(profile, data, made, path)
         for source, made_from in record.get("inputs", {}).items():
             if read_record(data, source)["stamp"]["id"] != made_from:
                 raise ArtifactError(path, f"was made from other {source} outputs than those in "
@@ -433,8 +455,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.folder:
         print(Path("data") / profile.name)
         return
+    data = args.data or Path("data") / profile.name
     try:
-        refresh(profile, args.data or Path("data") / profile.name, args.stage or list(STAGES))
+        check_folder(profile, data)
+        refresh(profile, data, args.stage or list(STAGES))
+    except ArtifactError as err:
+        sys.exit(f"provenance: error: {err.line()}")
     except OSError as err:
         sys.exit(f"provenance: error: {err.filename}: {err.strerror}")
 
