@@ -19,10 +19,13 @@ RUN ?=
 FLIGHT ?=
 WHATIF ?=
 PARALLEL ?= local
-export PARALLEL
 SET ?=
-# SET reaches Python through the environment only, and $(shell) gets it single-quoted: no value
-# can break out into the shell.
+# What a user types reaches the shell as text only: each variable is taken unexpanded (a
+# `$(shell ...)` in a value stays text), the shell gets it single-quoted (quote below) and SET
+# reaches Python through the environment, so that no value can break out of its quotes.
+USER_VARIABLES := PROFILE TORCH_SPEC RUN FLIGHT WHATIF PARALLEL SET
+$(foreach v,$(USER_VARIABLES),$(eval override $(v) := $$(value $(v))))
+export PARALLEL
 export CCW_SET := $(SET)
 quote = '$(subst ','\'',$(1))'
 VENV := .venv
@@ -34,6 +37,10 @@ $(error PROFILE='$(PROFILE)' is not a profile; use one of: $(PROFILES))
 endif
 ifeq ($(PROFILE),)
 $(error PROFILE is empty; use one of: $(PROFILES))
+endif
+BACKENDS := local ray
+ifneq ("$(PARALLEL)","$(firstword $(filter $(BACKENDS),$(PARALLEL)))")
+$(error PARALLEL='$(PARALLEL)' is not a backend; use one of: $(BACKENDS))
 endif
 ifeq ($(strip $(SET)),)
 DATA := data/$(PROFILE)
@@ -82,7 +89,7 @@ $(VENV)/.installed: pyproject.toml
 	  { echo "make venv: needs Python 3.11 (set PYTHON_BOOT=/path/to/python3.11); '$(PYTHON_BOOT)' is $$($(PYTHON_BOOT) --version 2>&1 || echo 'not a Python')" >&2; exit 1; }
 	$(PYTHON_BOOT) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --upgrade pip
-	$(VENV)/bin/pip install --quiet "$(TORCH_SPEC)"
+	$(VENV)/bin/pip install --quiet $(call quote,$(TORCH_SPEC))
 	$(VENV)/bin/pip install --quiet -e ".[dev]"
 	touch $@
 
@@ -122,7 +129,7 @@ $(REPORT): $(EXPERT) $(CCWNET) $(EVALUATE) $(call STAMP,report) | $(VENV)/.insta
 	$(call STAGE,report)
 
 debrief: $(EVALUATE) | $(VENV)/.installed ## One explained flight as a Tacview replay (flight.acmi) and a debrief, with what-if flights
-	$(call STAGE,debrief) $(if $(RUN),--run '$(RUN)') $(if $(FLIGHT),--flight '$(FLIGHT)') $(if $(WHATIF),--whatif '$(WHATIF)')
+	$(call STAGE,debrief) $(if $(RUN),--run $(call quote,$(RUN))) $(if $(FLIGHT),--flight $(call quote,$(FLIGHT))) $(if $(WHATIF),--whatif $(call quote,$(WHATIF)))
 
 test: $(VENV)/.installed ## Run the whole test suite
 	$(PY) -m pytest -q

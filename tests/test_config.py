@@ -147,7 +147,6 @@ def test_a_profile_with_changed_settings_has_a_folder_of_its_own_and_says_how_to
 
 def test_make_hands_set_to_python_without_a_shell_in_between():
     """A value that would end a shell quote and run a command stays a value."""
-    folder = f"data/smoke+debrief.run-x_touch_{'INJECTED'}_"
     try:
         done = subprocess.run(["make", "-n", "-C", str(ROOT), "report", "PROFILE=smoke",
                                "SET=debrief.run=x' ; touch INJECTED ; '"],
@@ -161,4 +160,36 @@ def test_make_hands_set_to_python_without_a_shell_in_between():
     finally:
         for path in ROOT.glob("data/smoke+debrief.run-x*"):
             shutil.rmtree(path)
-    assert not (ROOT / folder).exists()
+
+
+def test_make_variables_reach_the_stage_as_typed_and_no_value_breaks_out(tmp_path):
+    """RUN, FLIGHT, WHATIF and PARALLEL, with a quote that would end the shell's and a `$(shell)`
+    that Make would run: the stage gets each as typed, and no command runs."""
+    from pipeline.infra.cluster import BACKENDS
+
+    shutil.copy(ROOT / "Makefile", tmp_path)
+    (tmp_path / ".venv" / "bin").mkdir(parents=True)
+    (tmp_path / "pyproject.toml").touch()
+    (tmp_path / ".venv" / ".installed").touch()  # newer: no venv is built
+    log = tmp_path / "argv.log"
+    fake = tmp_path / ".venv" / "bin" / "python"  # records its arguments, one per line
+    fake.write_text(f"#!/bin/sh\nfor a in \"$@\"; do printf '%s\\n' \"$a\" >> {log}; done\n"
+                    f"printf 'PARALLEL=%s\\n' \"$PARALLEL\" >> {log}\n")  # fmt: skip
+    fake.chmod(0o755)
+    values = {"RUN": "cbm-causal-s0' ; touch INJECTED ; '", "FLIGHT": "$(shell touch INJECTED2)",
+              "WHATIF": 'Lag@40:10" ; touch INJECTED3 ; "', "PARALLEL": "local"}  # fmt: skip
+    done = subprocess.run(["make", "-C", str(tmp_path), "debrief", "PROFILE=smoke"]
+                          + [f"{k}={v}" for k, v in values.items()],
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert not list(tmp_path.glob("INJECTED*")) and not list(ROOT.glob("INJECTED*"))
+    argv = log.read_text().splitlines()
+    debrief = argv[len(argv) - 1 - argv[::-1].index("debrief") :]
+    for flag, key in (("--run", "RUN"), ("--flight", "FLIGHT"), ("--whatif", "WHATIF")):
+        assert debrief[debrief.index(flag) + 1] == values[key]
+    bad = subprocess.run(["make", "-C", str(tmp_path), "debrief", "PARALLEL=$(shell touch INJECTED4)"],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert bad.returncode != 0 and "is not a backend; use one of: local ray" in bad.stderr
+    assert not list(tmp_path.glob("INJECTED*"))
+    makefile = (ROOT / "Makefile").read_text()
+    assert f"BACKENDS := {' '.join(BACKENDS)}\n" in makefile, "Make's backends are cluster.BACKENDS"

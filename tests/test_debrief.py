@@ -2,6 +2,7 @@
 pilot's words, and H5's cases scored on hand-built flights with known answers."""
 
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -89,6 +90,13 @@ def test_what_ifs_parse_and_refuse_bad_input():
     for bad in ("Lag", "Lag@40", "Lag@x:1", "Lag@-1:2", "Lag@3:0"):
         with pytest.raises(ValueError):
             WhatIf.parse(bad)
+    for text, message in [("Lead@5:inf", "what-if Lead@5:inf: the duration must be a finite time > 0 s"),
+                          ("Lead@nan:5", "the start must be a time >= 0 s"),
+                          ("Lag@40:10,,Dive@5:5", "an empty one between commas"),
+                          (",", "an empty one between commas"),
+                          ("Lag@40:10, Lag@40.0:10", "what-if Lag@40:10 is given twice")]:  # fmt: skip
+        with pytest.raises(ValueError, match=re.escape(message)):
+            parse_whatifs(text)
     assert WhatIf("Dive", 110, 20).clipped(120.0) == WhatIf("Dive", 110, 10)
     assert w.clipped(120.0) is w
     with pytest.raises(ValueError, match="starts after the flight's end"):
@@ -371,3 +379,17 @@ def test_h5_cases_are_the_same_for_every_run_and_agree_with_the_explained_flight
     end = k + round(profile.evaluate.intervention_window_s * hz)
     assert cf.trace["range_ft"][end] - factual.trace["range_ft"][end] == \
         pytest.approx(row["d_range_ft"], abs=1e-6)
+
+
+@pytest.mark.parametrize(("flight", "message"), [
+    ("abc", "debrief: error: FLIGHT = 'abc': must be a whole number, a held-out flight seed or -1"),
+    ("-2", "debrief: error: FLIGHT = -2: must be a held-out flight seed, or -1"),
+    ("2.5", "must be a whole number"),
+])  # fmt: skip
+def test_a_bad_flight_is_one_line_before_anything_runs(tmp_path, flight, message):
+    from pipeline.stages import debrief
+
+    with pytest.raises(SystemExit) as done:
+        debrief.main(["--profile", "smoke", "--data", str(tmp_path / "none"), "--flight", flight])
+    assert message in str(done.value.code) and "\n" not in str(done.value.code)
+    assert not (tmp_path / "none").exists()

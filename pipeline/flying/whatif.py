@@ -45,9 +45,11 @@ class WhatIf:
             raise ValueError(f"no concept {self.concept!r}; the concepts are "
                              f"{', '.join(SPEC.names)}")  # fmt: skip
         if not (np.isfinite(self.start_s) and self.start_s >= 0.0):
-            raise ValueError(f"what-if {self.concept}: start {self.start_s} s is not a time >= 0")
+            raise ValueError(f"what-if {self.concept}@{self.start_s:g}: the start must be a time "
+                             f">= 0 s since the flight began")  # fmt: skip
         if not (np.isfinite(self.duration_s) and self.duration_s > 0.0):
-            raise ValueError(f"what-if {self.concept}: duration {self.duration_s} s is not > 0")
+            raise ValueError(f"what-if {self.concept}@{self.start_s:g}:{self.duration_s:g}: the "
+                             f"duration must be a finite time > 0 s")  # fmt: skip
 
     @classmethod
     def parse(cls, text: str) -> WhatIf:
@@ -95,10 +97,19 @@ class WhatIf:
 
 
 def parse_whatifs(text: str | tuple[str, ...]) -> tuple[WhatIf, ...]:
-    """Comma-separated what-ifs (or a tuple of them); empty or `none` for none."""
-    items = text.split(",") if isinstance(text, str) else list(text)
-    items = [t for t in (i.strip() for i in items) if t and t.lower() != "none"]
-    return tuple(WhatIf.parse(t) for t in items)
+    """Comma-separated what-ifs (or a tuple of them); empty or `none` for none. ValueError for
+    an empty item between commas or a what-if given twice."""
+    items = [i.strip() for i in (text.split(",") if isinstance(text, str) else list(text))]
+    if items in ([""], ["none"], []):
+        return ()
+    if "" in items:
+        raise ValueError(f"what-ifs {','.join(items)!r}: an empty one between commas")
+    whatifs = tuple(WhatIf.parse(t) for t in items)
+    labels = [w.label for w in whatifs]
+    twice = sorted({x for x in labels if labels.count(x) > 1})
+    if twice:
+        raise ValueError(f"what-if {twice[0]} is given twice")
+    return whatifs
 
 
 class InterveningPilot:

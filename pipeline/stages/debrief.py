@@ -20,6 +20,7 @@ eval/flights.parquet's own.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +29,9 @@ import pandas as pd
 from aircraft.teacher import Teacher
 from aircraft.trail_env import TrailEnv
 from ccwnet.explain import final_references
+from pipeline.bounds import check_value
 from pipeline.concepts import SPEC
-from pipeline.config import LabelConfig, Profile
+from pipeline.config import DebriefConfig, LabelConfig, Profile
 from pipeline.flying.backbone import Backbone
 from pipeline.flying.explained import explain_frame, flight_frame, track_flight
 from pipeline.flying.flights import Flight, Sortie, fly
@@ -150,16 +152,28 @@ def run(
 
 def _arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", default=None, help="<head>-<regime>-s<seed> (an explained run)")
-    parser.add_argument("--flight", type=int, default=None, help="held-out flight seed")
+    parser.add_argument("--flight", default=None, help="held-out flight seed; -1: the report's track flight")
     parser.add_argument("--whatif", default=None,
                         help="comma-separated Concept@start_s:duration_s, e.g. Lag@40:10")  # fmt: skip
+
+
+def _flight(text: str) -> int:
+    """--flight (Make's FLIGHT) as a seed; one line and exit 2 when it is not one."""
+    try:
+        value = int(text.strip())
+        check_value(DebriefConfig, "flight", value, "FLIGHT")
+    except ValueError as err:
+        if "must be" not in str(err):
+            err = f"FLIGHT = {text!r}: must be a whole number, a held-out flight seed or -1"
+        sys.exit(f"debrief: error: {err}")
+    return value
 
 
 def main(argv: list[str] | None = None) -> None:
     profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, _arguments)
     cfg = profile.debrief
     name = args.run if args.run is not None else cfg.run
-    flight = args.flight if args.flight is not None else cfg.flight
+    flight = _flight(args.flight) if args.flight is not None else cfg.flight
     whatif = args.whatif if args.whatif is not None else cfg.whatif
     run_stage("debrief", lambda: run(profile, data, name, flight, whatif), profile, data,
               writes=False)  # fmt: skip
