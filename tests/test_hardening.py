@@ -137,6 +137,27 @@ def test_the_command_a_corrupt_input_names_repairs_it(project, tmp_path, file, r
         np.testing.assert_array_equal(mine.head_weight, theirs.head_weight)
 
 
+def test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_repairs_it(project, tmp_path):
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    path = data / "eval" / "flights.parquet"
+    times = path.stat()
+    path.write_bytes(path.read_bytes()[: times.st_size // 2])  # truncated, its time kept
+    os.utime(path, ns=(times.st_atime_ns, times.st_mtime_ns))
+    done = make(copy, "all")
+    assert done.returncode != 0 and "pipeline.stages" not in done.stdout, "nothing reran"
+    line = _error_line(done)
+    assert line == ("verify: error: data/smoke/eval/flights.parquet: is not the file evaluate wrote "
+                    "(its SHA-256 differs from data/smoke/eval/config.json) "
+                    "(remake it: make evaluate PROFILE=smoke)"), line  # fmt: skip
+    listed = make(copy, "verify")
+    assert listed.returncode != 0 and "verify: expert: 3 files as recorded" in listed.stdout
+    assert "verify: evaluate: 3 files as recorded, 1 not" in listed.stdout
+    repaired = make(copy, "evaluate")
+    assert repaired.returncode == 0 and "pipeline.stages evaluate " in repaired.stdout
+    assert make(copy, "verify").returncode == 0
+
+
 def _stage(copy: Path, stage: str, *extra: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "pipeline.stages", stage, "--profile", "smoke", *extra]
     return subprocess.run(cmd, cwd=copy, capture_output=True, text=True, timeout=600)
