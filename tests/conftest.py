@@ -68,6 +68,7 @@ def project(tmp_path_factory) -> Path:
     done = make(copy, "all")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     (copy / "make_all.log").write_text(done.stdout)
+    (copy / "make_all.err").write_text(done.stderr)
     return copy
 
 

@@ -1,6 +1,7 @@
 """The report's statistics, tables and verdicts on hand-made metrics with known answers."""
 
 import math
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -27,6 +28,10 @@ def test_no_test_below_three_pairs_and_no_interval_for_one():
     one = mean_ci([0.7])
     assert one.mean == 0.7 and math.isnan(one.low) and one.n == 1
     assert not paired([1.0, 2.0, 3.0], [0.0, 1.0, 2.0]).tested  # identical differences
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "mean of empty slice": no values, no estimate
+        none = mean_ci([])
+    assert math.isnan(none.mean) and math.isnan(none.low) and none.n == 0
 
 
 def _metrics(seeds=(0, 1, 2), align_gain=(0.5, 0.3, -0.2), mse_gain=0.001):

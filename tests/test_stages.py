@@ -56,6 +56,8 @@ def test_make_all_ends_with_the_report_path_and_headline(project, smoke):
         assert f"({name}.png)" in text
     timings = sorted(p.stem for p in (smoke / "timings").glob("*.parquet"))
     assert timings == ["ccwnet", "donors", "evaluate", "expert", "labels", "report", "rollouts"]
+    err = (project / "make_all.err").read_text()
+    assert "Warning" not in err, "a warning in the smoke chain: " + err[-2000:]
 
 
 def _touch(data: Path, *groups) -> None:

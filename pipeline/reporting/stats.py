@@ -34,8 +34,11 @@ class Estimate(NamedTuple):
 
 
 def mean_ci(values, alpha: float = 0.05) -> Estimate:
-    """Mean and the t interval of confidence 1 - alpha (NaN bounds when n < 2)."""
+    """Mean and the t interval of confidence 1 - alpha (NaN bounds when n < 2; all NaN when
+    there are no values: a run with no estimate of a concept, e.g. no climbs in its test rows)."""
     x = np.asarray(values, np.float64)
+    if len(x) == 0:
+        return Estimate(math.nan, math.nan, math.nan, 0)
     n, mean = len(x), float(np.mean(x))
     if n < 2:
         return Estimate(mean, math.nan, math.nan, n)
