@@ -76,7 +76,7 @@ EVALUATE := $(DATA)/eval/metrics.parquet
 REPORT := $(DATA)/report/REPORT.md
 STAGE = $(PY) -m pipeline.stages $(1) --profile $(PROFILE) --data $(DATA)
 
-.PHONY: help all verify test test-unit lint bench teacher-eval clean venv expert rollouts labels donors ccwnet evaluate report debrief
+.PHONY: help all list verify test test-unit lint bench teacher-eval clean venv expert rollouts labels donors ccwnet evaluate report debrief
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -96,6 +96,9 @@ $(VENV)/.installed: pyproject.toml
 all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels -> donors -> ccwnet -> evaluate -> report
 	@$(PY) -m pipeline.infra.verify --profile $(PROFILE) --data $(DATA) --quiet
 	@$(call STAGE,report) --show
+
+list: | $(VENV)/.installed ## The stages, and per data folder: its stages' state, runs, held-out flights and debriefs
+	@$(PY) -m pipeline.reporting.listing
 
 verify: | $(VENV)/.installed ## Check every artifact of PROFILE against the SHA-256 its stage's record holds
 	@$(PY) -m pipeline.infra.verify --profile $(PROFILE) --data $(DATA)

@@ -275,6 +275,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "flight": Rule(lambda v: v >= 0 or v == -1, "a held-out flight seed, or -1"),
         "whatif": each(ANY, nonempty=False),
         "reference_time": ANY,
+        "hold_s": ge(0, "s"),
     },
 }
 

@@ -356,6 +356,9 @@ class DebriefConfig(_Checked):
     """What-if flights, each Concept@start_s:duration_s (e.g. Lag@40:10)."""
     reference_time: str = "2026-01-01T12:00:00Z"
     """The replay's clock at t = 0 (the simulation has no date of its own), ISO 8601 UTC."""
+    hold_s: float = 4.0
+    """Label changes that do not hold this long are told as one flicker in the debrief's events
+    (the replay marks every change)."""
 
 
 @dataclass(frozen=True)

@@ -14,14 +14,17 @@ import pytest
 from conftest import make
 from pyacmi import Acmi
 
-from aircraft.trail_env import STATE_NAMES
+from aircraft.lead import Segment
+from aircraft.trail_env import STATE_NAMES, TrailConfig
 from pipeline.concepts import SPEC, joint_name
+from pipeline.config import get_profile
 from pipeline.flying.flights import Flight
 from pipeline.flying.interventions import Case, draw_cases, score_cases
 from pipeline.flying.whatif import WhatIf, parse_whatifs
 from pipeline.infra.artifacts import read_table
 from pipeline.reporting.acmi import Event, Recording, escape
-from pipeline.reporting.debrief import moments, narrate, stick_words
+from pipeline.reporting.debrief import debrief_markdown, label_events, moments
+from pipeline.reporting.pilot import Stick, end_line
 from pipeline.tables.debrief import WHATIF_SCHEMA
 from pipeline.tables.evaluate import FLIGHTS_SCHEMA
 from pipeline.tables.shared import RunKey
@@ -104,17 +107,19 @@ def test_what_ifs_parse_and_refuse_bad_input():
     assert w.seed(10000) == WhatIf.parse("Lag@40:10").seed(10000) != w.seed(10001)
 
 
-def test_stick_words_say_what_the_local_effect_asks():
-    assert stick_words(np.array([0.2, -0.01])) == "pull harder"
-    assert stick_words(np.array([-0.1, 0.3])) == "roll right, ease off the pull"
-    assert stick_words(np.array([0.0, -0.05])) == "roll left"
-    assert stick_words(np.array([1e-5, -1e-5])) == ""
+def test_a_concepts_push_is_told_in_g_and_degrees_per_second():
+    stick = Stick.of(TrailConfig())  # 0.4 g and 0.25 rad/s (14.3 deg/s) per unit, per step
+    assert stick.push(np.array([0.5, -0.2])) == "pull 0.20 g, roll left 2.9°/s"
+    assert stick.push(np.array([-0.1, 0.3])) == "ease off 0.04 g, roll right 4.3°/s"
+    assert stick.push(np.array([0.0, -0.05])) == "roll left 0.7°/s"
+    assert stick.push(np.array([1e-5, -1e-5])) == ""
 
 
 def _steps(lead, climb, cone) -> pd.DataFrame:
     n = len(lead)
     frame = {"t_s": np.arange(n) / 10, "range_ft": np.full(n, 1000.0), "aspect_deg": np.full(n, 38.0),
              "concept_lead": np.array(lead, bool), "concept_climb": np.array(climb, bool),
+             "labelled_lead": np.ones(n, bool), "labelled_climb": np.ones(n, bool),
              "in_cone": np.array(cone, bool), "score_Lead_Lag": np.full(n, 2.0),
              "score_Climb_Dive": np.full(n, -1.0)}  # fmt: skip
     for name in SPEC.names:
@@ -123,17 +128,75 @@ def _steps(lead, climb, cone) -> pd.DataFrame:
     return pd.DataFrame(frame)
 
 
-def test_moments_are_the_label_changes_and_the_cone_exits_and_returns():
+def test_the_replays_moments_are_every_label_change_and_cone_exit():
     steps = _steps([1, 1, 0, 0, 0, 1], [0, 0, 0, 1, 1, 1], [1, 1, 1, 0, 0, 1])
     said = moments(steps)
     assert [i for i, _ in said] == [0, 2, 3, 3, 5, 5]
     assert said[1][1] == f"{joint_name(True, False)} → {joint_name(False, False)}"
     assert said[3][1] == "cone violation: leaves the cone" and said[5][1] == "back inside the cone"
-    text = "\n".join(narrate(steps))
-    assert "**t = 0.2 s**, Lead-Dive → Lag-Dive: range 1000 ft, aspect 38.0°" in text
-    assert "**Lag** (the wrapper reads Lead, score +2.0): pushes the stick to roll left, pull " \
-           "harder" in text
-    assert "agrees (cos +0.90)" in text
+
+
+def _lost_lead_flight():
+    """10 s at 10 Hz: Lead-Dive 3 s, Lead/Lag flicker every 0.2 s for 2 s, then Lag-Dive; in
+    the cone until 7 s, then falling behind; ends by lost_lead 4,400 ft down, banked 130° left."""
+    n = 100
+    lead = [True] * 30 + [(k // 2) % 2 == 1 for k in range(20)] + [False] * 50
+    steps = _steps(lead, [False] * n, [True] * 70 + [False] * 30)
+    steps["range_ft"] = np.r_[np.full(70, 1000.0), np.linspace(1600.0, 6000.0, 30)]
+    steps["labelled_climb"] = np.r_[np.ones(80, bool), np.zeros(20, bool)]  # level at the end
+    steps.loc[steps.index >= 80, "cos_Dive"] = np.nan
+    steps.loc[steps.index >= 80, "cos_Lag"] = np.nan
+    steps["score_Climb_Dive"] = 0.01
+    steps["da_Lead_pitch"], steps["da_Lead_roll"] = 0.5, -0.2
+    steps["da_Dive_pitch"], steps["da_Dive_roll"] = 0.01, 0.0
+    states = pd.DataFrame({"bank_deg": np.linspace(0.0, -130.0, n), "pitch_deg": np.linspace(2.0, -36.0, n),
+                           "nz_g": np.full(n, 1.0), "alt_ft": np.linspace(15_000.0, 10_600.0, n),
+                           "speed_kt": np.full(n, 400.0), "closure_fps": np.zeros(n)})  # fmt: skip
+    plan = (Segment("straight", 5.0), Segment("turn", 20.0, bank_deg=45.0, direction="left"))
+    return steps, states, plan
+
+
+def test_the_debrief_tells_a_hand_built_flight_summary_first_flicker_merged_and_its_end():
+    steps, states, plan = _lost_lead_flight()
+    env = TrailConfig()
+    end = end_line("lost_lead", steps, states, env.episode_s)
+    assert end.startswith("The flight ended at 9.9 s of its 120 s by `lost_lead`: the chase 130° "
+                          "left bank, 36° nose-down, 1.0 g, 400 kt, 4,400 ft below its start")  # fmt: skip
+    text = debrief_markdown(RunKey("cbm", "causal", 0), 10001, steps, states, plan, env, 1.0, end, [], [])
+    summary, flight = text.split("## The flight")
+    assert "- **The lead** flew: 0 to 5 s: straight and level; 5 to 10 s: a left turn at 45° bank." in summary
+    assert "held the cone 70.0% of the 10.0 s flown (7.0 s inside); it left it 1 time, 3.0 s outside" in summary
+    assert ("at 7.0 s and never came back: it fell behind (range 1,600 ft > 1,500), at worst it fell "
+            "behind (range 6,000 ft > 1,500), while the lead flew a left turn at 45° bank"
+            ) in summary  # fmt: skip
+    assert "- **The end.** " + end in summary
+    # Lead pushes 0.54 action units on 40 steps, Lag 0.22 on 60, Dive 0.01 on 100: Lead leads.
+    assert ("The wrapper leaned most on **Lead** (active 40% of the steps): on average it asks 0.20 g "
+            "of pitch and 2.9°/s of roll per step; the data agree (cos ≥ 0.5) on 100% of its 40 "
+            "steps with an estimate (mean cos +0.90).") in summary  # fmt: skip
+    # 20 flicker changes are one event at the held label's start, with the span they took.
+    events = [x for x in flight.splitlines() if x.startswith("- **t = ")]
+    assert [x for x in events if "→" in x] == [
+        "- **t = 5.0 s**, Lead-Dive → Lag-Dive, after 10 brief changes through Lag-Dive, Lead-Dive "
+        "from 3.0 to 5.0 s: 66° left bank, 1.0 g, range 1,000 ft, aspect 38°, range steady."]  # fmt: skip
+    assert any(x.startswith("- **t = 7.0 s**, leaves the cone: fell behind (range 1,600 ft > 1,500): ")
+               for x in events)  # fmt: skip
+    assert events[-1] == "- **t = 9.9 s**, the end: " + end
+    lead = "**Lead** (the wrapper holds it too, score +2.0): asks pull 0.20 g, roll left 2.9°/s per step"
+    assert lead in flight
+    assert "(the wrapper is undecided between Climb and Dive, score +0.01)" in flight
+    assert "no interventional estimate: Climb/Dive is unlabelled here" in flight
+
+
+def test_flicker_away_and_back_is_one_event_and_held_changes_are_each_told():
+    hz = 10
+    labels = ["A"] * 50 + ["B", "A"] * 5 + ["A"] * 40 + ["C"] * 30
+    said = label_events(labels, hz, hold_s=2.0)
+    assert said == [(50, "A flickers: 9 brief changes through A, B from 5.0 to 5.9 s, then A again"),
+                    (100, "A → C")]  # fmt: skip
+    assert label_events(["A"] * 30 + ["B", "C"] * 3, hz, 2.0) == [
+        (30, "A flickers to the end: 6 brief changes through B, C from 3.0 to 3.6 s")]
+    assert label_events(["A"] * 10, hz, 2.0) == []
 
 
 # ------------------------------------------------------------------ H5
@@ -194,8 +257,8 @@ def debriefed(smoke, tmp_path_factory):
            str(data), "--whatif", "Lag@5:3,Dive@12:20"]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    folders = sorted((data / "debrief").glob("*/*"))
-    assert len(folders) == 1
+    folders = sorted((data / "debrief").glob("*/*/*"))
+    assert [f.name for f in folders] == ["whatif-Lag-5-3+Dive-12-20"]
     return folders[0], done.stdout
 
 
@@ -217,8 +280,8 @@ def test_the_replay_is_jsbsims_flight(debriefed):
     from pipeline.infra.provenance import read_profile
 
     folder, _ = debriefed
-    smoke = folder.parents[2]
-    run, seed = folder.parent.name, int(folder.name)
+    smoke = folder.parents[3]
+    run, seed = folder.parents[1].name, int(folder.parent.name)
     acmi = Acmi()
     acmi.load_acmi(str(folder / "flight.acmi"))
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
@@ -256,8 +319,8 @@ def test_the_replay_is_jsbsims_flight(debriefed):
 @pytest.mark.slow
 def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed):
     folder, _ = debriefed
-    smoke = folder.parents[2]
-    run, seed = folder.parent.name, int(folder.name)
+    smoke = folder.parents[3]
+    run, seed = folder.parents[1].name, int(folder.parent.name)
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
     mine = flights[(flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str)
                     == run) & (flights["flight_seed"] == seed)].sort_values("step")  # fmt: skip
@@ -277,15 +340,17 @@ def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed):
     np.testing.assert_allclose(said, t_s[changes], atol=1e-9)
     np.testing.assert_allclose(marked, t_s[exits], atol=1e-9)
     text = (folder / "debrief.md").read_text()
-    assert text.count("→") == len(changes) and "![track](track.png)" in text
-    assert "## What if" in text and "Dive@12:20 (to Dive@12:8)" in text
+    held = label_events(list(joint), 10, get_profile("smoke").debrief.hold_s)
+    assert text.count("→") == sum("→" in what for _, what in held) and "![track](track.png)" in text
+    assert text.index("## Summary") < text.index("## The flight") < text.index("## What if")
+    assert "- **The end.** The flight " in text and "Dive@12:20 (to Dive@12:8)" in text
 
 
 @pytest.mark.slow
 def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed):
     folder, out = debriefed
-    smoke = folder.parents[2]
-    run, seed = folder.parent.name, int(folder.name)
+    smoke = folder.parents[3]
+    run, seed = folder.parents[1].name, int(folder.parent.name)
     assert "clipped" in out
     whatifs = read_table(folder / "whatif.parquet", WHATIF_SCHEMA)
     assert list(dict.fromkeys(whatifs["whatif"])) == ["Lag@5:3", "Dive@12:8"]

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -584,3 +585,33 @@ def test_set_runs_the_chain_in_a_folder_of_its_own_and_the_report_says_so(projec
                              capture_output=True, text=True, timeout=120)  # fmt: skip
     assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
     assert "never into the smoke profile's data/smoke" in refused.stderr
+
+
+def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smoke, tmp_path):
+    from pipeline.reporting.listing import listing
+
+    root = tmp_path / "data"
+    shutil.copytree(smoke, root / "smoke")
+    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001").mkdir(parents=True)
+    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "debrief.md").write_text("# x\n")
+    (root / "stray").mkdir()  # no stamps: not a data folder
+    text = listing(root)
+    for stage in ("expert", "rollouts", "labels", "donors", "ccwnet", "evaluate", "report", "debrief"):
+        assert re.search(rf"^  {stage} +\w", text, re.M), stage
+    assert f"{root / 'smoke'}/ (make ... PROFILE=smoke)" in text and "stray" not in text
+    assert all(f"  {s:<9} current" in text for s in ("expert", "ccwnet", "report")), text
+    runs = pd.read_parquet(smoke / "ccwnet" / "runs.parquet")
+    assert f"runs: {len(runs)}, <head>-<regime>-s<seed> for head cbm, capsule, attention" in text
+    flights = pd.read_parquet(smoke / "eval" / "flights.parquet")
+    seeds = ", ".join(str(s) for s in sorted(flights["flight_seed"].unique()))
+    assert f"held-out flights {seeds}" in text and "debriefs: cbm-causal-s0 flight 10001" in text
+    assert "No data yet" in listing(tmp_path / "empty")
+    listed = make(project, "list")
+    assert listed.returncode == 0 and "data/smoke/ (make ... PROFILE=smoke)" in listed.stdout
+    helped = subprocess.run([sys.executable, "-m", "pipeline.stages", "--help"], cwd=project,
+                            capture_output=True, text=True)  # fmt: skip
+    assert helped.returncode == 0 and "usage: python -m pipeline.stages <stage>" in helped.stdout
+    assert "data/smoke/" in helped.stdout
+    wrong = subprocess.run([sys.executable, "-m", "pipeline.stages", "--hepl"], cwd=project,
+                           capture_output=True, text=True)  # fmt: skip
+    assert wrong.returncode == 2 and "no stage '--hepl'; the stages:" in wrong.stderr

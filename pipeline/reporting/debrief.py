@@ -1,42 +1,47 @@
-"""The debrief's words: the flight told at each concept change and violation, and what each
-what-if changed, in markdown.
+"""The debrief's words: a summary a pilot reads first, then the flight's events (label flicker
+merged, the end told) with the chase's state and each concept's push in g and deg/s, and what
+each what-if changed, in markdown.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import pandas as pd
 
-from aircraft.trail_env import ACTION_NAMES
-from pipeline.concepts import SPEC, TREATMENT_COLUMNS, joint_name
-from pipeline.flying.flights import Flight
+from aircraft.geometry import Cone
+from aircraft.trail_env import ACTION_NAMES, TrailConfig
+from pipeline.concepts import LABELLED_COLUMNS, SPEC, TREATMENT_COLUMNS, joint_name
 from pipeline.flying.whatif import WhatIf
+from pipeline.reporting.pilot import Stick, excursions, plan_lines, state_words
 from pipeline.tables.shared import RunKey
 
-__all__ = ["active_names", "debrief_markdown", "joint_names", "moments", "narrate", "stick_words",
-           "whatif_changes"]  # fmt: skip
+__all__ = ["active_names", "debrief_markdown", "events", "joint_names", "label_events", "moments",
+           "narrate", "summary_lines", "whatif_changes"]  # fmt: skip
+
+_UNDECIDED = 0.05
+"""|score| below which the wrapper is told as undecided between a pair's concepts."""
+_LISTED = 5
+"""Excursions listed one by one in the summary."""
 
 
-
-def stick_words(da: np.ndarray, floor: float = 1e-3) -> str:
-    """What a local effect (pitch, roll) asks of the stick, in a pilot's words."""
-    words = []
-    order = np.argsort(-np.abs(da))
-    for k in order:
-        if abs(da[k]) < max(floor, 0.25 * float(np.abs(da).max())):
-            continue
-        if ACTION_NAMES[k] == "pitch":
-            words.append("pull harder" if da[k] > 0 else "ease off the pull")
-        else:
-            words.append("roll right" if da[k] > 0 else "roll left")
-    return ", ".join(words)
+def _reason_without_estimate(row: pd.Series) -> str:
+    """Why a step's active concept has no interventional estimate."""
+    unlabelled = [SPEC.pair_names[p].replace("_", "/") for p, c in enumerate(LABELLED_COLUMNS)
+                  if c in row.index and not row[c]]  # fmt: skip
+    if unlabelled:
+        return (f"no interventional estimate: {' and '.join(unlabelled)} is unlabelled here, "
+                f"level flight inside the deadband, and the data's effects are estimated on "
+                f"fully labelled steps only")  # fmt: skip
+    return "no interventional estimate: no matched donors within the caliper at this state"
 
 
-def _agreement(cos: float) -> str:
+def _agreement(row: pd.Series, name: str) -> str:
+    cos = row[f"cos_{name}"]
     if math.isnan(cos):
-        return "no interventional estimate"
+        return _reason_without_estimate(row)
     word = "agrees" if cos >= 0.5 else "partly agrees" if cos > 0.0 else "disagrees"
     return f"the data's interventional effect {word} (cos {cos:+.2f})"
 
@@ -46,16 +51,19 @@ def active_names(row: pd.Series) -> list[str]:
     return [SPEC.names[2 * p + (0 if row[c] else 1)] for p, c in enumerate(TREATMENT_COLUMNS)]
 
 
-def _concept_line(row: pd.Series, name: str) -> str:
+def _concept_line(row: pd.Series, name: str, stick: Stick) -> str:
     pair = SPEC.pair_names[SPEC.names.index(name) // 2]
     score = row[f"score_{pair}"]
-    believes = pair.split("_")[0 if score > 0 else 1]
+    first, second = pair.split("_")
+    if abs(score) < _UNDECIDED:
+        held = f"the wrapper is undecided between {first} and {second}, score {score:+.2f}"
+    else:
+        believes = first if score > 0 else second
+        held = f"the wrapper {'holds it too' if believes == name else 'reads ' + believes}, score {score:+.1f}"
     da = np.array([row[f"da_{name}_{a}"] for a in ACTION_NAMES])
-    held = "holds it too" if believes == name else f"reads {believes}"
-    words = stick_words(da)
-    does = f"pushes the stick to {words}" if words else "barely moves the stick"
-    return (f"**{name}** (the wrapper {held}, score {score:+.1f}): {does} (Δâ pitch "
-            f"{da[0]:+.3f}, roll {da[1]:+.3f}); {_agreement(row[f'cos_{name}'])}")  # fmt: skip
+    push = stick.push(da)
+    does = f"asks {push} per step" if push else "barely moves the stick"
+    return f"**{name}** ({held}): {does}; {_agreement(row, name)}"
 
 
 def joint_names(steps: pd.DataFrame) -> list[str]:
@@ -66,7 +74,8 @@ def joint_names(steps: pd.DataFrame) -> list[str]:
 
 def moments(steps: pd.DataFrame) -> list[tuple[int, str]]:
     """(row index, what happened) at each change of the active concepts and each exit from or
-    return to the cone, in time order; the first step opens the flight."""
+    return to the cone, in time order; the first step opens the flight. Every change: the
+    replay's messages (the debrief's events merge flicker, see `events`)."""
     joint = joint_names(steps)
     cone = steps["in_cone"].to_numpy()
     out = [(0, f"Start: {joint[0]}, {'inside' if cone[0] else 'outside'} the cone")]
@@ -78,18 +87,139 @@ def moments(steps: pd.DataFrame) -> list[tuple[int, str]]:
     return out
 
 
-def narrate(steps: pd.DataFrame) -> list[str]:
-    """The flight in a pilot's words, one Markdown item per moment (see `moments`)."""
-    lines, last = [], -1
-    for i, what in moments(steps):
+def _runs(labels: list[str]) -> list[tuple[int, int, str]]:
+    """(first, end, label) of each run of one label; end exclusive."""
+    out, i = [], 0
+    for j in range(1, len(labels) + 1):
+        if j == len(labels) or labels[j] != labels[i]:
+            out.append((i, j, labels[i]))
+            i = j
+    return out
+
+
+def label_events(labels: list[str], hz: int, hold_s: float) -> list[tuple[int, str]]:
+    """(row index, what) at each change between labels held at least hold_s; the shorter runs
+    between two held ones are told as one flicker, not one event each."""
+    runs = _runs(labels)
+    held = [r for k, r in enumerate(runs) if k == 0 or (r[1] - r[0]) / hz >= hold_s]
+    out: list[tuple[int, str]] = []
+
+    def brief(between: list[tuple[int, int, str]]) -> str:
+        names = sorted({r[2] for r in between})
+        return (f"{len(between)} brief change{'s' * (len(between) != 1)} through "
+                f"{', '.join(names)} from {between[0][0] / hz:.1f} to {between[-1][1] / hz:.1f} s")  # fmt: skip
+
+    for prev, run in itertools.pairwise(held):
+        between = [r for r in runs if prev[1] <= r[0] < run[0]]
+        if run[2] == prev[2]:
+            out.append((between[0][0], f"{prev[2]} flickers: {brief(between)}, then {run[2]} again"))
+        elif between:
+            out.append((run[0], f"{prev[2]} → {run[2]}, after {brief(between)}"))
+        else:
+            out.append((run[0], f"{prev[2]} → {run[2]}"))
+    tail = [r for r in runs if r[0] >= held[-1][1]]
+    if tail:
+        out.append((tail[0][0], f"{held[-1][2]} flickers to the end: {brief(tail)}"))
+    return out
+
+
+def events(steps: pd.DataFrame, cone: Cone, hz: int, hold_s: float) -> list[tuple[int, str]]:
+    """The debrief's events in time order: the start, the held label changes (flicker
+    merged), each exit from the cone (with its side) and each return."""
+    joint = joint_names(steps)
+    first = f"Start: {joint[0]}, {'inside' if steps['in_cone'].iloc[0] else 'outside'} the cone"
+    out = [(0, first), *label_events(joint, hz, hold_s)]
+    for ex in excursions(steps, cone):
+        if ex.first > 0:
+            out.append((ex.first, f"leaves the cone: {ex.why}"))
+        if ex.back:
+            out.append((ex.last + 1, f"back inside the cone after {(ex.last + 1 - ex.first) / hz:.1f} s"))
+    return sorted(out, key=lambda e: e[0])
+
+
+def narrate(steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, hold_s: float,
+            end: str) -> list[str]:  # fmt: skip
+    """The flight in a pilot's words, one Markdown item per event (see `events`), the end last."""
+    stick, lines, last = Stick.of(env), [], -1
+    for i, what in events(steps, env.cone, env.agent_hz, hold_s):
         row = steps.iloc[i]
-        head = f"- **t = {row['t_s']:.1f} s**, {what}: range {row['range_ft']:.0f} ft, aspect " \
-               f"{row['aspect_deg']:.1f}°"
-        lines.append(head + ".")
-        if i != last:  # a second moment at the same step: its concepts are already told
-            lines += [f"  - {_concept_line(row, n)}" for n in active_names(row)]
+        lines.append(f"- **t = {row['t_s']:.1f} s**, {what}: {state_words(states.iloc[i], row)}.")
+        if i != last:  # a second event at the same step: its concepts are already told
+            lines += [f"  - {_concept_line(row, n, stick)}" for n in active_names(row)]
         last = i
+    lines.append(f"- **t = {steps['t_s'].iloc[-1]:.1f} s**, the end: {end}")
+    lines += [f"  - {_concept_line(steps.iloc[-1], n, stick)}" for n in active_names(steps.iloc[-1])]
     return lines
+
+
+def _leaning(steps: pd.DataFrame, stick: Stick) -> str:
+    """The concept the wrapper pushed hardest with while active, and whether the data agree."""
+    best, best_push = None, -1.0
+    for p, col in enumerate(TREATMENT_COLUMNS):
+        for k, name in enumerate(SPEC.names[2 * p : 2 * p + 2]):
+            mine = steps[steps[col] == (k == 0)]
+            if mine.empty:
+                continue
+            da = mine[[f"da_{name}_{a}" for a in ACTION_NAMES]].to_numpy(np.float64)
+            push = float(np.linalg.norm(da, axis=1).sum())  # its push over the whole flight
+            if push > best_push:
+                best, best_push = (name, mine, da), push
+    if best is None:
+        return "The wrapper's concepts: no step to read them on."
+    name, mine, da = best
+    mean = np.abs(da).mean(axis=0)
+    cos = mine[f"cos_{name}"].to_numpy(np.float64)
+    known = cos[~np.isnan(cos)]
+    share = f"{len(mine) / len(steps):.0%} of the steps"
+    if len(known) == 0:
+        data = _reason_without_estimate(mine.iloc[0]) + " on every one of its steps"
+    else:
+        data = (f"the data agree (cos ≥ 0.5) on {np.mean(known >= 0.5):.0%} of its {len(known)} "
+                f"steps with an estimate (mean cos {known.mean():+.2f})")  # fmt: skip
+        if len(known) < len(mine):
+            why = _reason_without_estimate(mine[np.isnan(cos)].iloc[0]).split(": ", 1)[1]
+            data += f"; {len(mine) - len(known)} steps have none ({why})"
+    return (f"The wrapper leaned most on **{name}** (active {share}): on average it asks "
+            f"{mean[0] * stick.g_per_unit:.2f} g of pitch and {mean[1] * stick.deg_s_per_unit:.1f}°/s "
+            f"of roll per step; {data}.")  # fmt: skip
+
+
+def summary_lines(steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, plan, end: str) -> list[str]:
+    """The debrief's summary: the lead's maneuvers, how well the chase held the cone, where and
+    why it left it, how the flight ended, and the concept the wrapper leaned on."""
+    hz, inside = env.agent_hz, steps["in_cone"].to_numpy(bool)
+    flown_s = len(steps) / hz
+    out = ["- **The lead** flew: " + "; ".join(plan_lines(plan, flown_s)) + "." if plan else
+           "- **The lead**: its plan is not recorded."]  # fmt: skip
+    found = excursions(steps, env.cone)
+    held = (f"- **The chase** held the cone {inside.mean():.1%} of the {flown_s:.1f} s flown "
+            f"({inside.sum() / hz:.1f} s inside)")  # fmt: skip
+    if not found:
+        out.append(held + ", never leaving it.")
+    else:
+        out.append(held + f"; it left it {len(found)} time{'s' * (len(found) != 1)}, "
+                   f"{(~inside).sum() / hz:.1f} s outside in all:")  # fmt: skip
+        for ex in found[:_LISTED]:
+            t0, dur = ex.first / hz, (ex.last + 1 - ex.first) / hz
+            lead = _maneuver_at(plan, t0)
+            stay = f"for {dur:.1f} s" if ex.back else "and never came back"
+            worst = "" if ex.worst == ex.why else f", at worst it {ex.worst}"
+            out.append(f"  - at {t0:.1f} s {stay}: it {ex.why}{worst}"
+                       + (f", while the lead flew {lead}" if lead else "")
+                       + f" ({joint_names(steps.iloc[[ex.first]])[0]} at the exit).")  # fmt: skip
+        if len(found) > _LISTED:
+            out.append(f"  - and {len(found) - _LISTED} more (see the events).")
+    out += [f"- **The end.** {end}", "- " + _leaning(steps, Stick.of(env))]
+    return out
+
+
+def _maneuver_at(plan, t_s: float) -> str:
+    t = 0.0
+    for seg in plan or ():
+        if t <= t_s < t + seg.duration_s:
+            return plan_lines([seg], seg.duration_s)[0].split(": ", 1)[1]
+        t += seg.duration_s
+    return ""
 
 
 def whatif_changes(factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapped: tuple[int, int],
@@ -98,7 +228,7 @@ def whatif_changes(factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapp
     win = slice(k0, k1)
 
     def cells(g: pd.DataFrame) -> list[str]:
-        return [f"{g['in_cone'].mean():.3f}", f"{g['in_cone'].iloc[win].mean():.3f}",
+        return [f"{g['in_cone'].mean():.1%}", f"{g['in_cone'].iloc[win].mean():.1%}",
                 f"{g['range_ft'].iloc[k1]:.0f}", f"{g['aspect_deg'].iloc[k1]:.1f}",
                 f"{-(g['chase_pos_d'].iloc[k1] - g['chase_pos_d'].iloc[k0]):+.0f}"]  # fmt: skip
 
@@ -109,18 +239,16 @@ def whatif_changes(factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapp
             f"| {whatif.label} | what-if | " + " | ".join(cells(f)) + f" | {note} |"]
 
 
-def debrief_markdown(key: RunKey, seed: int, steps: pd.DataFrame, flight: Flight, table: list[str],
-              clipped: list[str]) -> str:  # fmt: skip
-    s = flight.summary
+def debrief_markdown(key: RunKey, seed: int, steps: pd.DataFrame, states: pd.DataFrame, plan,
+                     env: TrailConfig, hold_s: float, end: str, table: list[str],
+                     clipped: list[str]) -> str:  # fmt: skip
+    """The whole debrief of one flight: summary, events, what-ifs."""
     parts = [
         f"# Debrief: {key.name}, held-out flight {seed}",
         "",
-        f"{s['steps']} steps, in the cone {s['in_cone']:.1%} of the flight, "
-        f"{s['time_outside_s']:.1f} s outside; ended by `{s['termination']}`. The replay is "
-        f"`flight.acmi` (Tacview). Active concepts are the geometry's labels; the wrapper's "
-        f"score is > 0 for a pair's first concept. Δâ is what the concept does to the stick "
-        f"(pitch > 0 pulls, roll > 0 rolls right); the interventional effect is what the data "
-        f"say it does.",
+        "## Summary",
+        "",
+        *summary_lines(steps, states, env, plan, end),
         "",
         "![track](track.png)",
         "",
@@ -128,7 +256,14 @@ def debrief_markdown(key: RunKey, seed: int, steps: pd.DataFrame, flight: Flight
         "",
         "## The flight",
         "",
-        *narrate(steps),
+        f"Active concepts are the geometry's labels; label changes that do not hold {hold_s:g} s "
+        f"are told as one flicker. The wrapper's score is > 0 for a pair's first concept. A "
+        f"concept's push is its local effect on the stick: the change it asks, per "
+        f"{1 / env.agent_hz:g} s step, of the load-factor command (g; pull > 0) and the roll-rate "
+        f"command (°/s); the interventional effect is what the data say the concept does. The "
+        f"replay is `flight.acmi` (Tacview), with every label change marked.",
+        "",
+        *narrate(steps, states, env, hold_s, end),
         "",
     ]
     if table:
@@ -141,7 +276,7 @@ def debrief_markdown(key: RunKey, seed: int, steps: pd.DataFrame, flight: Flight
             "the window's end.",
             "",
             "| what-if | flight | in-cone, whole flight | in-cone, window | range at end, ft | "
-            "aspect at end, deg | height change, ft | |",
+            "aspect at end, deg | height change, ft | note |",
             "|---|---|---|---|---|---|---|---|",
             *table,
             "",

@@ -154,7 +154,7 @@ def track(flights: dict[str, pd.DataFrame], suptitle: str) -> plt.Figure:
         ax.set_xlabel("east, ft")
         ax.set_ylabel("north, ft")
         ax.set_zlabel("height, ft")
-        ax.set_title(f"{title}: in cone {f['in_cone'].mean():.0%} of flown steps", fontsize=10)
+        ax.set_title(f"{title}: in cone {f['in_cone'].mean():.1%} of flown steps", fontsize=10)
     ax.legend(fontsize=7, loc="upper left", markerscale=2)
     fig.suptitle(suptitle)
     return fig

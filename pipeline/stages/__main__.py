@@ -8,13 +8,24 @@ import importlib.util
 import signal
 import sys
 
+USAGE = "usage: python -m pipeline.stages <stage> [--profile P] [--data FOLDER] [--set KEY=VALUE] [--help]"
+
 
 def main() -> None:
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     name = sys.argv[1] if len(sys.argv) > 1 else ""
+    if name in ("-h", "--help", "help"):
+        from pipeline.reporting.listing import listing
+
+        print(USAGE + "\n")
+        sys.stdout.write(listing())
+        return
     known = name.isidentifier() and not name.startswith("_")
     if not known or importlib.util.find_spec(f"pipeline.stages.{name}") is None:
-        sys.exit(f"usage: python -m pipeline.stages <stage> [options]; no stage {name!r}")
+        from pipeline.reporting.listing import stage_lines
+
+        print("\n".join([USAGE, f"no stage {name!r}; the stages:", *stage_lines()]), file=sys.stderr)
+        sys.exit(2)
     try:
         stage = importlib.import_module(f"pipeline.stages.{name}")
     except KeyboardInterrupt:

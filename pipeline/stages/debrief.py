@@ -2,24 +2,29 @@
 
 `make debrief RUN=<head>-<regime>-s<seed> FLIGHT=<seed> WHATIF="Lag@40:10,Dive@70:5"`
 (defaults in `DebriefConfig`: the causal CBM seed-0 run and the report's track flight) writes
-data/<profile>/debrief/<run>/<flight>/:
+data/<profile>/debrief/<run>/<flight>/<set>/, where <set> is `as-flown` or the what-ifs
+(`whatif-Lag-40-10+Dive-70-5`), so that a request never replaces another's:
 
 - `flight.acmi`: Tacview ACMI 2.2, the lead and the chase from JSBSim's own geodetic position
   and attitude, the chase carrying per step the concept scores, the active concepts, Da_j and
   IE_j and the in-cone flag; messages where the active concepts change or the chase leaves or
   re-enters the cone, a bookmark at each violation; each what-if's chase as an extra object;
-- `debrief.md`: the flight told at each concept change and each violation, with `flight.png`;
+- `debrief.md`: a summary (the lead's maneuvers, the time in the cone, each exit and its side,
+  the end, the concept the wrapper leaned on and whether the data agree), then the events
+  (flicker merged) with the chase's state and each concept's push in g and deg/s;
+  `track.png` and `timeline.png`;
 - with what-ifs: `whatif.parquet` (eval/flights.parquet's columns per what-if flight),
   `whatif.png` (both flights' tracks, range and aspect) and a table of what changed.
 
 The flight is flown again with the run's wrapper (it must land on eval/flights.parquet's
-positions: the same code and settings) for the geodetic positions; its explanations are
-eval/flights.parquet's own.
+positions: the same code and settings) for the geodetic positions and the chase's state; its
+explanations are eval/flights.parquet's own.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -42,6 +47,7 @@ from pipeline.infra.cli import StageError, parse_stage_args, run_stage
 from pipeline.infra.provenance import check_upstream, read_profile
 from pipeline.reporting import figures
 from pipeline.reporting.debrief import debrief_markdown, whatif_changes
+from pipeline.reporting.pilot import chase_states, end_line
 from pipeline.reporting.replay import recording
 from pipeline.tables.ccwnet import RUNS_SCHEMA
 from pipeline.tables.debrief import WHATIF_SCHEMA
@@ -56,6 +62,15 @@ _POSITION_TOLERANCE_FT = 1e-6
 
 
 
+
+
+def whatif_set(labels: list[str]) -> str:
+    """The folder of one debrief request under <run>/<flight>/: `as-flown`, or its what-ifs
+    (Lag@40:10 and Dive@70:5: `whatif-Lag-40-10+Dive-70-5`), so that no request replaces
+    another's."""
+    if not labels:
+        return "as-flown"
+    return "whatif-" + "+".join(re.sub(r"[^A-Za-z0-9.]+", "-", x) for x in labels)
 
 
 def _whatif_frame(flight: Flight, whatif: WhatIf, policy: WrappedPolicy, references,
@@ -110,6 +125,7 @@ def run(
     policy = WrappedPolicy(backbone, *load_run(data, key, path, backbone))
     env, coach = TrailEnv(flown.env), Teacher(flown.env)
     flight = fly(env, coach, Sortie(seed=seed, backbone=policy))
+    plan = env.plan  # the lead's maneuvers of this seed (a what-if flies the same)
     again = flight_frame(flight, flown.labels)
     if len(again) != len(steps) or not np.allclose(again[list(POSITION_COLUMNS)],
                                                     steps[list(POSITION_COLUMNS)], rtol=0,
@@ -130,7 +146,9 @@ def run(
             table += whatif_changes(steps, w, frames[w.label], (pilot.swapped, pilot.already),
                               flown.env.agent_hz)  # fmt: skip
 
-    folder = data / "debrief" / key.name / str(seed)
+    states = chase_states(flight.trace, steps, flown.env.agent_hz)
+    end = end_line(flight.summary["termination"], steps, states, flown.env.episode_s)
+    folder = data / "debrief" / key.name / str(seed) / whatif_set([w.label for w in whatifs])
     with staged_folder(folder) as out:
         recording(profile.debrief.reference_time, flight, steps, key.name, flown_whatifs,
                    flown.env.agent_hz).write(out / "flight.acmi")  # fmt: skip
@@ -142,7 +160,8 @@ def run(
                         WHATIF_SCHEMA)  # fmt: skip
             windows = {w.label: (w.start_s, w.end_s) for w in whatifs}
             figures.save(figures.whatif(steps, frames, windows, flown.env.cone), out / "whatif.png")
-        text = debrief_markdown(key, seed, steps, flight, table, clipped)
+        text = debrief_markdown(key, seed, steps, states, plan, flown.env, profile.debrief.hold_s,
+                                end, table, clipped)  # fmt: skip
         (out / "debrief.md").write_text(text)
     print(f"debrief: {folder}/ (flight.acmi, debrief.md{', whatif.parquet' if frames else ''})")
     for label in clipped:
