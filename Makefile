@@ -8,7 +8,8 @@ MAKEFLAGS += --warn-undefined-variables --no-builtin-rules
 # A Python 3.11 to build the venv with: python3.11 if on PATH, else python3 (checked below).
 PYTHON_BOOT ?= $(shell command -v python3.11 2>/dev/null || echo python3)
 ## Variables: PROFILE (smoke|default|paper), TORCH_SPEC (the CPU torch wheel installed first)
-## make debrief: RUN=<head>-<regime>-s<seed>, FLIGHT=<held-out seed>, WHATIF="Lag@40:10,Dive@70:5"
+## make debrief: RUN=<head>-<regime>-s<seed>, FLIGHT=<held-out seed>, WHATIF="Lag@40:10,Dive@70:5" (default
+##   profile; on smoke: make debrief PROFILE=smoke FLIGHT=10001 WHATIF="Lag@5:3"); make list shows them all
 ## PARALLEL=local|ray: where ccwnet's and evaluate's runs go (ray: the cluster RAY_ADDRESS names, else a local Ray)
 ## SET="key=value ...": change settings of PROFILE for this run, e.g. make ccwnet SET="ccwnet.train.epochs=40";
 ##   its data go to their own folder, data/<profile>+<what changed> (every stage runs there once)
@@ -76,7 +77,7 @@ EVALUATE := $(DATA)/eval/metrics.parquet
 REPORT := $(DATA)/report/REPORT.md
 STAGE = $(PY) -m pipeline.stages $(1) --profile $(PROFILE) --data $(DATA)
 
-.PHONY: help all list verify test test-unit lint bench teacher-eval clean venv expert rollouts labels donors ccwnet evaluate report debrief
+.PHONY: help all list verify check-reproduction test test-unit lint bench teacher-eval clean venv expert rollouts labels donors ccwnet evaluate report debrief
 
 help: ## Show this help
 	@grep -hE '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-12s %s\n", $$1, $$2}'
@@ -99,6 +100,9 @@ all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels ->
 
 list: | $(VENV)/.installed ## The stages, and per data folder: its stages' state, runs, held-out flights and debriefs
 	@$(PY) -m pipeline.reporting.listing
+
+check-reproduction: | $(VENV)/.installed ## Which artifacts of PROFILE equal the digests recorded in reproduction/<profile>.json
+	@$(PY) -m pipeline.reporting.reproduction --profile $(PROFILE) --data $(DATA)
 
 verify: | $(VENV)/.installed ## Check every artifact of PROFILE against the SHA-256 its stage's record holds
 	@$(PY) -m pipeline.infra.verify --profile $(PROFILE) --data $(DATA)

@@ -114,3 +114,21 @@ def test_dagger_rounds_hand_over_to_the_student_by_beta_decay():
     betas = [s.beta for s in pool.sorties]
     assert betas == pytest.approx([0.4, 0.4, 0.4, 0.2, 0.2, 0.1, 0.1])
     assert pool.sorties[0].backbone is None and all(s.backbone for s in pool.sorties[1:])
+
+
+def test_ppo_learns_without_leaving_a_logger_folder_in_the_temp_dir(tmp_path, monkeypatch):
+    import tempfile
+
+    from pipeline.config import get_profile
+    from pipeline.learning.ppo import build_model, make_vec_env
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr(tempfile, "tempdir", None)  # re-read TMPDIR
+    smoke = get_profile("smoke")
+    vec_env = make_vec_env(smoke, 1, seed=0)
+    try:
+        model = build_model(smoke, vec_env)
+        model.learn(total_timesteps=smoke.expert.ppo.n_steps)
+    finally:
+        vec_env.close()
+    assert not list(tmp_path.glob("SB3-*")), "SB3's logger made a folder"

@@ -615,3 +615,45 @@ def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smo
     wrong = subprocess.run([sys.executable, "-m", "pipeline.stages", "--hepl"], cwd=project,
                            capture_output=True, text=True)  # fmt: skip
     assert wrong.returncode == 2 and "no stage '--hepl'; the stages:" in wrong.stderr
+
+
+def test_check_reproduction_names_the_first_artifact_and_round_that_differ(smoke, tmp_path, capsys):
+    from pipeline.reporting import reproduction
+
+    ref = tmp_path / "ref.json"
+    reproduction.main(["--profile", "smoke", "--data", str(smoke), "--reference", str(ref), "--write"])
+    recorded = json.loads(ref.read_text())["digests"]
+    assert "expert/policy.zip" in recorded and "expert/training.parquet[bc 0]" in recorded
+    assert any(k.startswith("ccwnet/") and k.endswith("model.pt") for k in recorded)
+    reproduction.main(["--profile", "smoke", "--data", str(smoke), "--reference", str(ref)])
+    assert f"{len(recorded)} of {len(recorded)} artifacts as recorded" in capsys.readouterr().out
+    recorded["expert/training.parquet[bc 0]"] = "0" * 64  # another machine's first round
+    recorded["labels.parquet"] = "0" * 64
+    ref.write_text(json.dumps({"digests": recorded}))
+    with pytest.raises(SystemExit) as done:
+        reproduction.main(["--profile", "smoke", "--data", str(smoke), "--reference", str(ref)])
+    out = capsys.readouterr().out
+    assert done.value.code == 1
+    assert "first to differ (stage order): expert/training.parquet[bc 0]; 2 differ" in out
+    # A content digest: wall-clock seconds aside, any other value counts.
+    table = tmp_path / "t.parquet"
+    frame = pd.DataFrame({"x": [1.0, 2.0], "seconds": [3.0, 4.0]})
+    frame.to_parquet(table)
+    before = reproduction.content_digest(table)
+    frame.assign(seconds=[9.0, 9.0]).to_parquet(table)
+    assert reproduction.content_digest(table) == before
+    frame.assign(x=[1.0, 2.0 + 1e-12]).to_parquet(table)
+    assert reproduction.content_digest(table) != before
+
+
+def test_the_recorded_smoke_digests_name_every_artifact_of_the_smoke_chain(smoke):
+    """The repository's reference lists what the chain makes (whether this machine's bytes equal
+    it is `make check-reproduction`'s answer, printed, not a pass or fail of the suite)."""
+    from pipeline.reporting.reproduction import ROOT as REPO
+    from pipeline.reporting.reproduction import digests
+
+    recorded = json.loads((REPO / "reproduction" / "smoke.json").read_text())["digests"]
+    mine = digests(smoke)
+    assert set(recorded) == set(mine)
+    same = sum(mine[k] == recorded[k] for k in recorded)
+    print(f"smoke chain: {same} of {len(recorded)} artifacts as recorded in reproduction/smoke.json")

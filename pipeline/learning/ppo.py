@@ -53,6 +53,7 @@ def make_vec_env(profile: Profile, n_envs: int, seed: int):
 def build_model(profile: Profile, vec_env):
     """A PPO whose policy is hidden -> latent (tanh) -> linear action mean; separate critic."""
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     cfg, ppo = profile.expert, profile.expert.ppo
     policy_kwargs = {
@@ -60,13 +61,16 @@ def build_model(profile: Profile, vec_env):
         "activation_fn": nn.Tanh,
         "log_std_init": ppo.log_std_init,
     }
-    return PPO(
+    model = PPO(
         "MlpPolicy", vec_env, learning_rate=ppo.learning_rate, n_steps=ppo.n_steps,
         batch_size=ppo.batch_size, n_epochs=ppo.n_epochs, gamma=ppo.gamma,
         gae_lambda=ppo.gae_lambda, clip_range=ppo.clip_range, ent_coef=ppo.ent_coef,
         vf_coef=ppo.vf_coef, max_grad_norm=ppo.max_grad_norm, target_kl=ppo.target_kl,
         policy_kwargs=policy_kwargs, seed=cfg.seed, device="cpu", verbose=0,
     )  # fmt: skip
+    # SB3's own logger makes a folder /tmp/SB3-<time> at every learn(): one that writes nowhere.
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
 
 
 def validation_score(pool: FlightPool, backbone: Backbone, cfg: ExpertConfig) -> float:

@@ -1,0 +1,131 @@
+"""`make check-reproduction`: which artifacts of a run equal the ones recorded in the repository.
+
+`reproduction/<profile>.json` holds content digests of the artifacts a chain made on the machine
+named in it: tables without their wall-clock columns (`seconds`, `seconds_<part>`), the
+expert's weights (`policy.pth` inside policy.zip) and every CCW-Net model's tensors. Two
+machines that give the same digests trained the same networks from the same seed; the first
+artifact that differs, in stage order, is where they part. `--write` records this run's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.infra.artifacts import ArtifactError, atomic_path
+from pipeline.infra.provenance import STAGES, read_record
+
+__all__ = ["content_digest", "digests", "main"]
+
+ROOT = Path(__file__).resolve().parents[2]
+_KINDS = (".parquet", ".zip", ".pt")
+
+
+def _table_digest(path: Path) -> str:
+    frame = pd.read_parquet(path)
+    h = hashlib.sha256()
+    for col in sorted(c for c in frame.columns if c != "seconds" and not c.startswith("seconds_")):
+        values = frame[col].to_numpy()
+        h.update(col.encode() + b"\0")
+        h.update(values.tobytes() if values.dtype.kind in "biuf" else "\0".join(map(str, values)).encode())
+    return h.hexdigest()
+
+
+def _tensors_digest(path: Path) -> str:
+    import torch
+
+    h = hashlib.sha256()
+
+    def visit(obj, key: str) -> None:
+        if isinstance(obj, torch.Tensor):
+            h.update(key.encode() + b"\0" + np.ascontiguousarray(obj.detach().cpu().numpy()).tobytes())
+        elif isinstance(obj, dict):
+            for k in sorted(obj, key=str):
+                visit(obj[k], f"{key}/{k}")
+        elif isinstance(obj, list | tuple):
+            for i, v in enumerate(obj):
+                visit(v, f"{key}/{i}")
+
+    visit(torch.load(path, map_location="cpu", weights_only=True), "")
+    return h.hexdigest()
+
+
+def content_digest(path: Path) -> str:
+    """SHA-256 of what an artifact holds, not of its bytes (write times, wall-clock columns)."""
+    if path.suffix == ".parquet":
+        return _table_digest(path)
+    if path.suffix == ".zip":
+        with zipfile.ZipFile(path) as z:
+            return hashlib.sha256(z.read("policy.pth")).hexdigest()
+    return _tensors_digest(path)
+
+
+def digests(data: Path) -> dict[str, str]:
+    """Content digests of every table and model the stages' records list, in stage order."""
+    out = {}
+    for stage in STAGES:
+        try:
+            outputs = read_record(data, stage)["outputs"]
+        except ArtifactError:
+            continue
+        for rel in sorted(outputs):
+            if rel.endswith(_KINDS) and not rel.startswith("timings/"):
+                out[rel] = content_digest(data / rel)
+            if rel == "expert/training.parquet":  # one digest per round: where training parts
+                out.update(_round_digests(data / rel, rel))
+    return out
+
+
+def _round_digests(path: Path, rel: str) -> dict[str, str]:
+    """A digest per row of the expert's training log (the BC fit, each DAgger round, each PPO
+    update), so that two machines' first differing round is named."""
+    frame = pd.read_parquet(path)
+    frame = frame.drop(columns=[c for c in frame.columns if c == "seconds" or c.startswith("seconds_")])
+    return {f"{rel}[{row.phase} {row.update}]":  # repr: a float's exact shortest form
+            hashlib.sha256("\0".join(map(repr, row[1:])).encode()).hexdigest()
+            for row in frame.itertuples()}  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="make check-reproduction", description=__doc__.splitlines()[0])
+    parser.add_argument("--profile", default="smoke")
+    parser.add_argument("--data", type=Path, default=None)
+    parser.add_argument("--reference", type=Path, default=None, help="reproduction/<profile>.json")
+    parser.add_argument("--write", action="store_true", help="record this run's digests as the reference")
+    args = parser.parse_args(argv)
+    data = args.data or Path("data") / args.profile
+    reference = args.reference or ROOT / "reproduction" / f"{args.profile}.json"
+    mine = digests(data)
+    if not mine:
+        sys.exit(f"check-reproduction: error: {data}: no stage records (make all PROFILE={args.profile})")
+    if args.write:
+        with atomic_path(reference) as tmp:
+            tmp.write_text(json.dumps({"profile": args.profile, "digests": mine}, indent=1) + "\n")
+        print(f"check-reproduction: {len(mine)} digests written to {reference}")
+        return
+    try:
+        recorded = json.loads(reference.read_text())["digests"]
+    except (OSError, ValueError, KeyError) as err:
+        sys.exit(f"check-reproduction: error: {reference}: no recorded digests ({err})")
+    same = [r for r in recorded if mine.get(r) == recorded[r]]
+    differ = [r for r in recorded if r in mine and mine[r] != recorded[r]]
+    missing = [r for r in recorded if r not in mine]
+    print(f"check-reproduction: {data} against {reference.name}: {len(same)} of {len(recorded)} "
+          f"artifacts as recorded")  # fmt: skip
+    if differ:
+        print(f"check-reproduction: first to differ (stage order): {differ[0]}; {len(differ)} differ")
+    if missing:
+        print(f"check-reproduction: not made here: {', '.join(missing)}")
+    if differ or missing:
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
