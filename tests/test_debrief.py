@@ -111,8 +111,9 @@ def test_a_concepts_push_is_told_in_g_and_degrees_per_second():
     stick = Stick.of(TrailConfig())  # 0.4 g and 0.25 rad/s (14.3 deg/s) per unit, per step
     assert stick.push(np.array([0.5, -0.2])) == "pull 0.20 g, roll left 2.9°/s"
     assert stick.push(np.array([-0.1, 0.3])) == "ease off 0.04 g, roll right 4.3°/s"
-    assert stick.push(np.array([0.0, -0.05])) == "roll left 0.7°/s"
+    assert stick.push(np.array([0.0, -0.05])) == "roll left 0.72°/s"  # two figures kept
     assert stick.push(np.array([1e-5, -1e-5])) == ""
+    assert stick.push(np.array([0.0108, 0.0])) == "pull 0.0043 g"  # small pushes keep two figures
 
 
 def _steps(lead, climb, cone) -> pd.DataFrame:
@@ -458,3 +459,21 @@ def test_a_bad_flight_is_one_line_before_anything_runs(tmp_path, flight, message
         debrief.main(["--profile", "smoke", "--data", str(tmp_path / "none"), "--flight", flight])
     assert message in str(done.value.code) and "\n" not in str(done.value.code)
     assert not (tmp_path / "none").exists()
+
+
+@pytest.mark.slow
+def test_the_docs_smoke_example_runs_and_a_second_request_keeps_the_firsts_what_ifs(project):
+    import shlex
+
+    line = next(x for x in (ROOT / "docs" / "debrief.md").read_text().splitlines()
+                if x.startswith("make debrief PROFILE=smoke"))  # fmt: skip
+    done = make(project, *shlex.split(line)[1:])
+    assert done.returncode == 0, done.stderr[-2000:]
+    flight = project / "data" / "smoke" / "debrief" / "cbm-causal-s0" / "10001"
+    assert (flight / "whatif-Lag-5-3" / "whatif.parquet").is_file()
+    again = make(project, "debrief", "FLIGHT=10001")  # the same flight, no what-ifs
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (flight / "as-flown" / "debrief.md").is_file()
+    assert (flight / "whatif-Lag-5-3" / "whatif.parquet").is_file(), "the first request's what-ifs stay"
+    listed = make(project, "list").stdout
+    assert "cbm-causal-s0 flight 10001 (as-flown)" in listed and "(whatif-Lag-5-3)" in listed

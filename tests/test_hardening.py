@@ -169,6 +169,28 @@ def _frame_edit(path: Path, edit) -> None:
     (df if edited is None else edited).to_parquet(path)
 
 
+@pytest.mark.parametrize(("value", "words"), [
+    ("twenty", "env.episode_s = 'twenty': must be a finite number"),
+    (-5.0, "env.episode_s = -5.0: must be > 0 s"),
+])  # fmt: skip
+def test_a_bad_setting_in_a_stages_record_is_one_line_and_changes_nothing(project, tmp_path, value, words):
+    import json
+
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    record = data / "expert" / "config.json"
+    content = json.loads(record.read_text())
+    content["profile"]["env"]["episode_s"] = value
+    record.write_text(json.dumps(content))
+    before = _files(data)
+    done = _stage(copy, "rollouts")
+    assert done.returncode == 1
+    line = _error_line(done)
+    assert line == f"rollouts: error: data/smoke/expert/config.json: recorded settings: {words} " \
+                   "(remake it: make expert PROFILE=smoke)", line
+    assert _files(data) == before
+
+
 @pytest.mark.parametrize(
     ("file", "stage", "edit", "words"),
     [

@@ -15,7 +15,7 @@ from aircraft.geometry import Cone
 from aircraft.trail_env import ACTION_NAMES, TrailConfig
 from pipeline.concepts import LABELLED_COLUMNS, SPEC, TREATMENT_COLUMNS, joint_name
 from pipeline.flying.whatif import WhatIf
-from pipeline.reporting.pilot import Stick, excursions, plan_lines, state_words
+from pipeline.reporting.pilot import Stick, excursions, figure, plan_lines, state_words
 from pipeline.tables.shared import RunKey
 
 __all__ = ["active_names", "debrief_markdown", "events", "joint_names", "label_events", "moments",
@@ -179,9 +179,9 @@ def _leaning(steps: pd.DataFrame, stick: Stick) -> str:
         if len(known) < len(mine):
             why = _reason_without_estimate(mine[np.isnan(cos)].iloc[0]).split(": ", 1)[1]
             data += f"; {len(mine) - len(known)} steps have none ({why})"
-    return (f"The wrapper leaned most on **{name}** (active {share}): on average it asks "
-            f"{mean[0] * stick.g_per_unit:.2f} g of pitch and {mean[1] * stick.deg_s_per_unit:.1f}°/s "
-            f"of roll per step; {data}.")  # fmt: skip
+    g, rate = figure(mean[0] * stick.g_per_unit), figure(mean[1] * stick.deg_s_per_unit, 1)
+    return (f"The wrapper leaned most on **{name}** (active {share}): on average it asks {g} g of "
+            f"pitch and {rate}°/s of roll per step; {data}.")  # fmt: skip
 
 
 def summary_lines(steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, plan, end: str) -> list[str]:

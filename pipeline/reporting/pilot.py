@@ -16,7 +16,8 @@ from aircraft.geometry import Cone, aspect_overshoot_deg, range_overshoot_ft
 from aircraft.lead import Segment
 from aircraft.trail_env import STATE_NAMES, TIME_LIMIT, TrailConfig
 
-__all__ = ["Excursion", "Stick", "chase_states", "end_line", "excursions", "plan_lines", "state_words"]
+__all__ = ["Excursion", "Stick", "chase_states", "end_line", "excursions", "figure", "plan_lines",
+           "state_words"]
 
 _FPS_PER_KT = 1.6878098571
 
@@ -43,11 +44,16 @@ class Stick:
         words = []
         if abs(pitch) >= max(floor, 0.25 * big):
             g = pitch * self.g_per_unit
-            words.append(f"{'pull' if g > 0 else 'ease off'} {abs(g):.2f} g")
+            words.append(f"{'pull' if g > 0 else 'ease off'} {figure(abs(g))} g")
         if abs(roll) >= max(floor, 0.25 * big):
             rate = roll * self.deg_s_per_unit
-            words.append(f"roll {'right' if rate > 0 else 'left'} {abs(rate):.1f}°/s")
+            words.append(f"roll {'right' if rate > 0 else 'left'} {figure(abs(rate), 1)}°/s")
         return ", ".join(words)
+
+
+def figure(x: float, decimals: int = 2) -> str:
+    """A small physical figure with its two significant digits kept (0.0043, not 0.00)."""
+    return f"{x:.{decimals}f}" if abs(x) >= 10.0**-decimals * 10 or x == 0 else f"{x:.2g}"
 
 
 def chase_states(flight_trace: dict[str, np.ndarray], steps: pd.DataFrame, hz: int) -> pd.DataFrame:

@@ -148,7 +148,8 @@ def run(
 
     states = chase_states(flight.trace, steps, flown.env.agent_hz)
     end = end_line(flight.summary["termination"], steps, states, flown.env.episode_s)
-    folder = data / "debrief" / key.name / str(seed) / whatif_set([w.label for w in whatifs])
+    asked = [w.label for w in parse_whatifs(whatif_text)]  # the folder is named as asked, not clipped
+    folder = data / "debrief" / key.name / str(seed) / whatif_set(asked)
     with staged_folder(folder) as out:
         recording(profile.debrief.reference_time, flight, steps, key.name, flown_whatifs,
                    flown.env.agent_hz).write(out / "flight.acmi")  # fmt: skip

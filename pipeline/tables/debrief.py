@@ -8,7 +8,7 @@ from pipeline.tables.evaluate import FLIGHTS_SCHEMA
 __all__ = ["WHATIF_SCHEMA"]
 
 WHATIF_SCHEMA = Schema(
-    "debrief/<run>/<flight>/whatif",
+    "debrief/<run>/<flight>/<set>/whatif",
     (
         Column("whatif", "string", "the what-if, Concept@start_s:duration_s"),
         *FLIGHTS_SCHEMA.columns,
