@@ -138,3 +138,14 @@ def test_latent_layers_without_the_last_or_out_of_range_are_refused(saved, layer
     _, path = saved
     with pytest.raises(ValueError, match="latent_layers must name"):
         Backbone.load(path, EXPERT, latent_layers=layers)
+
+
+def test_random_bytes_as_policy_pth_are_named_as_such_not_as_code(saved, tmp_path):
+    _, path = saved
+    planted = tmp_path / "random.zip"
+    with zipfile.ZipFile(path) as src, zipfile.ZipFile(planted, "w") as dst:
+        for name in src.namelist():
+            dst.writestr(name, os.urandom(2000) if name == "policy.pth" else src.read(name))
+    words = r"policy\.pth: not a model file: its bytes are not a torch archive"
+    with pytest.raises(ArtifactError, match=words):
+        Backbone.load(planted, EXPERT)

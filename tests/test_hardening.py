@@ -220,7 +220,7 @@ def test_values_that_used_to_pass_are_refused(project, tmp_path, file, stage, ed
     assert _files(data) == before  # outputs untouched
 
 
-@pytest.mark.parametrize("how", ["copied", "truncated", "pickle"])
+@pytest.mark.parametrize("how", ["copied", "truncated", "pickle", "random"])
 def test_evaluate_checks_each_model_file(project, tmp_path, how):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
@@ -232,6 +232,9 @@ def test_evaluate_checks_each_model_file(project, tmp_path, how):
     elif how == "truncated":
         target.write_bytes(target.read_bytes()[:1000])
         words = "not a complete model file"
+    elif how == "random":  # and its record forged to match: the diagnosis is the bytes, not code
+        target.write_bytes(np.random.default_rng(1).bytes(target.stat().st_size))
+        words = "not a model file: its bytes are not a torch archive"
     else:
         subprocess.run([sys.executable, "-c", (
             "import os, torch\n"

@@ -592,8 +592,8 @@ def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smo
 
     root = tmp_path / "data"
     shutil.copytree(smoke, root / "smoke")
-    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001").mkdir(parents=True)
-    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "debrief.md").write_text("# x\n")
+    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown").mkdir(parents=True)
+    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown" / "debrief.md").write_text("# x\n")
     (root / "stray").mkdir()  # no stamps: not a data folder
     text = listing(root)
     for stage in ("expert", "rollouts", "labels", "donors", "ccwnet", "evaluate", "report", "debrief"):
@@ -604,7 +604,7 @@ def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smo
     assert f"runs: {len(runs)}, <head>-<regime>-s<seed> for head cbm, capsule, attention" in text
     flights = pd.read_parquet(smoke / "eval" / "flights.parquet")
     seeds = ", ".join(str(s) for s in sorted(flights["flight_seed"].unique()))
-    assert f"held-out flights {seeds}" in text and "debriefs: cbm-causal-s0 flight 10001" in text
+    assert f"held-out flights {seeds}" in text and "debriefs: cbm-causal-s0 flight 10001 (as-flown)" in text
     assert "No data yet" in listing(tmp_path / "empty")
     listed = make(project, "list")
     assert listed.returncode == 0 and "data/smoke/ (make ... PROFILE=smoke)" in listed.stdout

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from aircraft.trail_env import ACTION_BOUNDS, ACTION_NAMES
+from ccwnet.files import load_refusal
 from pipeline.config import ExpertConfig, latent_layer_indices
 from pipeline.infra.artifacts import ArtifactError, reading
 
@@ -115,12 +116,11 @@ class Backbone:
         """
         widths = (*expert.hidden, expert.latent_dim)
         with reading(path, "expert", "expert policy") as path, zipfile.ZipFile(path) as archive:
+            pth = io.BytesIO(archive.read("policy.pth"))
             try:
-                state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu",
-                                   weights_only=True)  # fmt: skip
-            except pickle.UnpicklingError:
-                raise ArtifactError(path, "holds objects other than tensors in policy.pth; "
-                                          "refused, since loading them could run code") from None  # fmt: skip
+                state = torch.load(pth, map_location="cpu", weights_only=True)
+            except pickle.UnpicklingError as err:
+                raise ArtifactError(path, f"policy.pth: {load_refusal(err, pth)}") from None
         as_np = lambda key: state[key].numpy().astype(np.float32)  # noqa: E731
         try:
             net = "mlp_extractor.policy_net"
