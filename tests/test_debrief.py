@@ -462,9 +462,13 @@ def test_a_bad_flight_is_one_line_before_anything_runs(tmp_path, flight, message
 
 
 @pytest.mark.slow
-def test_the_docs_smoke_example_runs_and_a_second_request_keeps_the_firsts_what_ifs(project):
+def test_the_docs_smoke_example_runs_and_a_second_request_keeps_the_firsts_what_ifs(smoke, tmp_path):
     import shlex
 
+    from conftest import copy_project
+
+    project = copy_project(tmp_path / "ccw")  # its own copy: the shared smoke data stay as made
+    shutil.copytree(smoke, project / "data" / "smoke")
     line = next(x for x in (ROOT / "docs" / "debrief.md").read_text().splitlines()
                 if x.startswith("make debrief PROFILE=smoke"))  # fmt: skip
     done = make(project, *shlex.split(line)[1:])

@@ -87,8 +87,8 @@ def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path
     assert planned() == ["rollouts", "labels", "donors", "ccwnet", "evaluate", "report"]
     config.write_text(original)  # undone: nothing to redo
     assert planned() == []
-    smoke = 'Profile(\n    name="smoke",'
-    config.write_text(original.replace(smoke, smoke + "\n    report=ReportConfig(alpha=0.1),", 1))
+    smoke = 'Profile(\n        name="smoke",'
+    config.write_text(original.replace(smoke, smoke + "\n        report=ReportConfig(alpha=0.1),", 1))
     assert planned() == ["report"]
     config.write_text(original)
     assert planned() == []

@@ -592,7 +592,7 @@ def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smo
 
     root = tmp_path / "data"
     shutil.copytree(smoke, root / "smoke")
-    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown").mkdir(parents=True)
+    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown").mkdir(parents=True, exist_ok=True)
     (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown" / "debrief.md").write_text("# x\n")
     (root / "stray").mkdir()  # no stamps: not a data folder
     text = listing(root)

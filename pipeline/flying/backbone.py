@@ -22,7 +22,6 @@ import numpy as np
 import torch
 
 from aircraft.trail_env import ACTION_BOUNDS, ACTION_NAMES
-from ccwnet.files import load_refusal
 from pipeline.config import ExpertConfig, latent_layer_indices
 from pipeline.infra.artifacts import ArtifactError, reading
 
@@ -119,8 +118,11 @@ class Backbone:
             pth = io.BytesIO(archive.read("policy.pth"))
             try:
                 state = torch.load(pth, map_location="cpu", weights_only=True)
-            except pickle.UnpicklingError as err:
-                raise ArtifactError(path, f"policy.pth: {load_refusal(err, pth)}") from None
+            except pickle.UnpicklingError as err:  # no torch archive, or one that could run code
+                code = zipfile.is_zipfile(pth) and "GLOBAL" in str(err)
+                why = ("holds objects other than tensors; refused, since loading them could run "
+                       "code") if code else "not a model file: its bytes are not a torch archive"  # fmt: skip
+                raise ArtifactError(path, f"policy.pth: {why}") from None
         as_np = lambda key: state[key].numpy().astype(np.float32)  # noqa: E731
         try:
             net = "mlp_extractor.policy_net"
