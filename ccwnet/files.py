@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import pickle
-import zipfile
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -16,7 +15,7 @@ from ccwnet.config import TrainConfig
 from ccwnet.model import CCWNet
 from ccwnet.spec import ConceptSpec
 
-__all__ = ["load_model", "load_refusal", "read_identity", "save_model"]
+__all__ = ["load_model", "read_identity", "save_model"]
 
 
 def save_model(
@@ -44,24 +43,23 @@ def save_model(
     tmp.replace(path)
 
 
-def load_refusal(err: pickle.UnpicklingError, source) -> str:
-    """Why torch.load(weights_only=True) refused `source` (a path or a file object): bytes that
-    are no torch archive at all, or an archive holding objects whose loading could run code."""
-    if hasattr(source, "seek"):
-        source.seek(0)
-    if not zipfile.is_zipfile(source):
-        return "not a model file: its bytes are not a torch archive"
-    if "GLOBAL" in str(err):
-        return "holds objects other than tensors and plain data; refused, since loading them could run code"
-    return "not a complete model file (its archive does not unpickle)"
+_ARCHIVE_MAGIC = b"PK\x03\x04"
+"""How every file torch.save writes begins (a zip archive)."""
 
 
 def _load(path: Path | str, device: str = "cpu") -> dict[str, Any]:
-    """A file saved by save_model: tensors and plain data only (weights_only), or ValueError."""
+    """A file saved by save_model: tensors and plain data only (weights_only), or ValueError
+    saying which: no torch archive at all, an archive that could run code, a damaged one."""
+    with open(path, "rb") as f:
+        if f.read(len(_ARCHIVE_MAGIC)) != _ARCHIVE_MAGIC:
+            raise ValueError(f"{path}: not a model file: its bytes are not a torch archive")
     try:
         saved = torch.load(path, map_location=device, weights_only=True)
     except pickle.UnpicklingError as err:
-        raise ValueError(f"{path}: {load_refusal(err, path)}") from None
+        if "GLOBAL" in str(err):  # weights_only met a class or function to import
+            raise ValueError(f"{path}: holds objects other than tensors and plain data; refused, "
+                             f"since loading them could run code") from None  # fmt: skip
+        raise ValueError(f"{path}: not a complete model file (its archive does not unpickle)") from None
     except Exception as err:  # a damaged file fails in torch's own way
         raise ValueError(f"{path}: not a complete model file ({type(err).__name__})") from None
     if not isinstance(saved, dict):

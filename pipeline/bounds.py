@@ -10,12 +10,18 @@ class a Profile reaches (tests/test_bounds.py checks that none is missing); the 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+
+from aircraft.planner import COACHES, GUIDES
+from ccwnet.config import KEEP
+from ccwnet.model import HEADS
+from pipeline.concepts import LEAD_RULES
 
 __all__ = ["RULES", "Rule", "check_fields", "check_value"]
 
@@ -133,7 +139,7 @@ RULES: dict[str, dict[str, Rule]] = {
     },
     "ExpertConfig": {
         "seed": SEED,
-        "coach": ANY,  # its class checks it against aircraft.planner.COACHES
+        "coach": one_of(*COACHES),
         "train_plan": ANY,
         "hand_plan_seeds": ge(0),
         "n_envs": COUNT,
@@ -157,7 +163,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "knot_s": DURATION,
         "samples": ge(2),
         "teacher_share": SHARE,
-        "guide": ANY,  # its class checks it against aircraft.planner.GUIDES
+        "guide": one_of(*GUIDES),
         "teacher_refresh_s": DURATION,
         "nz_sigma": ge(0, "g"),
         "bank_sigma_deg": ge(0, "deg"),
@@ -216,11 +222,11 @@ RULES: dict[str, dict[str, Rule]] = {
         "test_fraction": between(0, 1, open_low=True, open_high=True),
         "split_by": one_of("episode", "sample"),
         "seed": SEED,
-        "lead_rule": ANY,  # its class checks it against pipeline.concepts.LEAD_RULES
+        "lead_rule": one_of(*LEAD_RULES),
         "climb_deadband_deg": between(0, 90, "deg"),
     },
     "CCWNetConfig": {
-        "heads": distinct(ANY),
+        "heads": distinct(one_of(*HEADS)),
         "seeds": distinct(SEED),
         "lambda_align": WEIGHT,
         "workers": COUNT,
@@ -229,7 +235,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "donor_seed": SEED,
     },
     "TrainConfig": {
-        "head": ANY,  # its class checks it against ccwnet's heads
+        "head": one_of(*HEADS),
         "concept_dim": COUNT,
         "hidden": each(COUNT),
         "capsules": COUNT,
@@ -249,7 +255,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "grad_clip": WEIGHT,
         "val_rows": ge(0),
         "baseline_alignment_every": COUNT,
-        "keep": ANY,  # its class checks it against ccwnet.config.KEEP
+        "keep": one_of(*KEEP),
         "checkpoint_every": COUNT,
         "seed": SEED,
         "device": ANY,
@@ -314,10 +320,15 @@ def _type_error(tp: Any, value: Any) -> str | None:
     return None
 
 
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
 def check_value(cls: type, name: str, value: Any, path: str) -> None:
     """ValueError, one line, unless `value` may be field `name` of settings class `cls`:
     `<path> = <value>: must be <what>`."""
-    tp = typing.get_type_hints(cls)[name]
+    tp = _hints(cls)[name]
     why = _type_error(tp, value)
     if why is None and not dataclasses.is_dataclass(tp) and value is not None:
         rule = RULES[cls.__name__][name]
@@ -328,7 +339,7 @@ def check_value(cls: type, name: str, value: Any, path: str) -> None:
 
 def check_fields(config: Any, path: str = "") -> None:
     """check_value for every field of a settings dataclass, nested ones included."""
-    hints = typing.get_type_hints(type(config))
+    hints = _hints(type(config))
     for f in dataclasses.fields(config):
         value, key = getattr(config, f.name), f"{path}{f.name}"
         if dataclasses.is_dataclass(hints[f.name]) or dataclasses.is_dataclass(value):

@@ -20,11 +20,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from aircraft.lead import PlanConfig
-from aircraft.planner import COACHES, PlannerConfig
+from aircraft.planner import PlannerConfig
 from aircraft.trail_env import HELD_OUT_SEED, SAFETY_NAMES, TrailConfig
 from ccwnet import TrainConfig
 from pipeline.bounds import check_fields, check_value
-from pipeline.concepts import LEAD_RULES
 
 __all__ = [
     "PROFILES",
@@ -176,11 +175,6 @@ class ExpertConfig(_Checked):
     held_out_seed: int = HELD_OUT_SEED
     """The held-out flights start here; no training or validation flight reaches it."""
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.coach not in COACHES:
-            raise ValueError(f"ExpertConfig.coach = {self.coach!r}: must be one of {', '.join(COACHES)}")
-
 
 def latent_layer_indices(latent_layers: tuple[int, ...], depth: int) -> tuple[int, ...]:
     """RolloutConfig.latent_layers as ascending indices from 0 for a policy of `depth` hidden
@@ -242,9 +236,6 @@ class LabelConfig(_Checked):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.lead_rule not in LEAD_RULES:
-            raise ValueError(f"LabelConfig.lead_rule = {self.lead_rule!r}: must be one of "
-                             f"{', '.join(LEAD_RULES)}")  # fmt: skip
         if self.val_fraction + self.test_fraction >= 1.0:
             raise ValueError(f"LabelConfig.val_fraction + test_fraction = "
                              f"{self.val_fraction + self.test_fraction:g}: must be below 1")  # fmt: skip

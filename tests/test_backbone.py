@@ -142,10 +142,12 @@ def test_latent_layers_without_the_last_or_out_of_range_are_refused(saved, layer
 
 def test_random_bytes_as_policy_pth_are_named_as_such_not_as_code(saved, tmp_path):
     _, path = saved
-    planted = tmp_path / "random.zip"
-    with zipfile.ZipFile(path) as src, zipfile.ZipFile(planted, "w") as dst:
-        for name in src.namelist():
-            dst.writestr(name, os.urandom(2000) if name == "policy.pth" else src.read(name))
     words = r"policy\.pth: not a model file: its bytes are not a torch archive"
-    with pytest.raises(ArtifactError, match=words):
-        Backbone.load(planted, EXPERT)
+    for seed in range(8):  # whatever the bytes (torch itself fails on them in several ways)
+        planted = tmp_path / f"random{seed}.zip"
+        noise = np.random.default_rng(seed).bytes(2000)
+        with zipfile.ZipFile(path) as src, zipfile.ZipFile(planted, "w") as dst:
+            for name in src.namelist():
+                dst.writestr(name, noise if name == "policy.pth" else src.read(name))
+        with pytest.raises(ArtifactError, match=words):
+            Backbone.load(planted, EXPERT)

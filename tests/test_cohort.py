@@ -5,6 +5,7 @@ import math
 import typing
 from dataclasses import replace
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -117,6 +118,14 @@ def test_every_constructor_setting_round_trips_through_config_and_file(tmp_path)
     torch.save({"state_dict": {}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a CCW-Net model"):
         load_model(tmp_path / "other.pt")
+    for seed in range(8):  # random bytes: named as no archive, whichever way torch would fail
+        (tmp_path / "noise.pt").write_bytes(np.random.default_rng(seed).bytes(3000))
+        with pytest.raises(ValueError, match="not a model file: its bytes are not a torch archive"):
+            load_model(tmp_path / "noise.pt")
+    whole = (tmp_path / "model.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(whole[:1000])  # an archive cut short: damaged, not foreign
+    with pytest.raises(ValueError, match="not a complete model file"):
+        load_model(tmp_path / "cut.pt")
 
 
 def _unlabelled(data: Dataset, every: int = 3) -> Dataset:

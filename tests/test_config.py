@@ -187,6 +187,7 @@ def test_make_variables_reach_the_stage_as_typed_and_no_value_breaks_out(tmp_pat
     debrief = argv[len(argv) - 1 - argv[::-1].index("debrief") :]
     for flag, key in (("--run", "RUN"), ("--flight", "FLIGHT"), ("--whatif", "WHATIF")):
         assert debrief[debrief.index(flag) + 1] == values[key]
+    assert argv[-1] == "PARALLEL=local", "PARALLEL reaches the stage's environment"
     bad = subprocess.run(["make", "-C", str(tmp_path), "debrief", "PARALLEL=$(shell touch INJECTED4)"],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert bad.returncode != 0 and "is not a backend; use one of: local ray" in bad.stderr

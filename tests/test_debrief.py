@@ -197,7 +197,7 @@ def test_flicker_away_and_back_is_one_event_and_held_changes_are_each_told():
                     (100, "A → C")]  # fmt: skip
     assert label_events(["A"] * 30 + ["B", "C"] * 3, hz, 2.0) == [
         (30, "A flickers to the end: 6 brief changes through B, C from 3.0 to 3.6 s")]
-    assert label_events(["A"] * 10, hz, 2.0) == []
+    assert label_events(["A"] * 10, hz, 2.0) == [] and label_events([], hz, 2.0) == []
 
 
 # ------------------------------------------------------------------ H5

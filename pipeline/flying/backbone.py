@@ -115,14 +115,14 @@ class Backbone:
         """
         widths = (*expert.hidden, expert.latent_dim)
         with reading(path, "expert", "expert policy") as path, zipfile.ZipFile(path) as archive:
-            pth = io.BytesIO(archive.read("policy.pth"))
+            pth = archive.read("policy.pth")
+            if not pth.startswith(b"PK\x03\x04"):  # every torch.save file is a zip archive
+                raise ArtifactError(path, "policy.pth: not a model file: its bytes are not a torch archive")
             try:
-                state = torch.load(pth, map_location="cpu", weights_only=True)
-            except pickle.UnpicklingError as err:  # no torch archive, or one that could run code
-                code = zipfile.is_zipfile(pth) and "GLOBAL" in str(err)
-                why = ("holds objects other than tensors; refused, since loading them could run "
-                       "code") if code else "not a model file: its bytes are not a torch archive"  # fmt: skip
-                raise ArtifactError(path, f"policy.pth: {why}") from None
+                state = torch.load(io.BytesIO(pth), map_location="cpu", weights_only=True)
+            except pickle.UnpicklingError:
+                raise ArtifactError(path, "policy.pth: holds objects other than tensors; refused, "
+                                          "since loading them could run code") from None  # fmt: skip
         as_np = lambda key: state[key].numpy().astype(np.float32)  # noqa: E731
         try:
             net = "mlp_extractor.policy_net"

@@ -41,6 +41,7 @@ __all__ = [
     "code_hashes",
     "digest",
     "invalidate",
+    "output_problems",
     "read_profile",
     "read_record",
     "refresh",
@@ -415,13 +416,22 @@ def check_upstream(profile: Profile, data: Path, stage: str) -> None:
             if read_record(data, source)["stamp"]["id"] != made_from:
                 raise ArtifactError(path, f"was made from other {source} outputs than those in "
                                           f"{data / STAGES[source].record}", up)  # fmt: skip
-        for rel, sha in record["outputs"].items():
-            file = data / rel
-            if not file.is_file():
-                raise ArtifactError(file, f"not found, though {path.name} lists it", up)
-            if digest(file) != sha:
-                raise ArtifactError(file, f"is not the file {up} wrote (its SHA-256 differs "
-                                          f"from {path})", up)  # fmt: skip
+        for problem in output_problems(data, up, record):
+            raise problem
+
+
+def output_problems(data: Path, stage: str, record: dict[str, Any]) -> list[ArtifactError]:
+    """Each output the stage's record lists that is missing or no longer hashes as recorded
+    (an ArtifactError naming the stage that remakes it), in the record's order."""
+    path, found = data / STAGES[stage].record, []
+    for rel, sha in record["outputs"].items():
+        file = data / rel
+        if not file.is_file():
+            found.append(ArtifactError(file, f"not found, though {path.name} lists it", stage))
+        elif digest(file) != sha:
+            found.append(ArtifactError(file, f"is not the file {stage} wrote (its SHA-256 differs "
+                                             f"from {path})", stage))  # fmt: skip
+    return found
 
 
 def status(profile: Profile, data: Path, stage: str) -> str:

@@ -17,7 +17,7 @@ from pathlib import Path
 from pipeline.config import Profile, profile_from
 from pipeline.infra.artifacts import ArtifactError
 from pipeline.infra.cli import remake_command
-from pipeline.infra.provenance import STAGES, check_folder, digest, invalidate, read_record
+from pipeline.infra.provenance import STAGES, check_folder, invalidate, output_problems, read_record
 
 __all__ = ["Finding", "main", "verify"]
 
@@ -44,17 +44,9 @@ def _check_stage(profile: Profile, data: Path, stage: str) -> Finding:
         record = read_record(data, stage)
     except ArtifactError as err:
         return Finding(stage, True, 0, (err.line(remake),))
-    problems, matched = [], 0
-    for rel, sha in sorted(record["outputs"].items()):
-        file = data / rel
-        if not file.is_file():
-            problems.append(f"{file}: not found, though {spec.record} lists it (remake it: {remake})")
-        elif digest(file) != sha:
-            problems.append(f"{file}: is not the file {stage} wrote (its SHA-256 differs from "
-                            f"{data / spec.record}) (remake it: {remake})")  # fmt: skip
-        else:
-            matched += 1
-    return Finding(stage, True, matched, tuple(problems))
+    problems = output_problems(data, stage, record)
+    return Finding(stage, True, len(record["outputs"]) - len(problems),
+                   tuple(p.line(remake) for p in problems))  # fmt: skip
 
 
 def verify(profile: Profile, data: Path) -> list[Finding]:

@@ -15,7 +15,7 @@ from aircraft.geometry import Cone
 from aircraft.trail_env import ACTION_NAMES, TrailConfig
 from pipeline.concepts import LABELLED_COLUMNS, SPEC, TREATMENT_COLUMNS, joint_name
 from pipeline.flying.whatif import WhatIf
-from pipeline.reporting.pilot import Stick, excursions, figure, plan_lines, state_words
+from pipeline.reporting.pilot import Stick, excursions, figure, plan_lines, runs, state_words
 from pipeline.tables.shared import RunKey
 
 __all__ = ["active_names", "debrief_markdown", "events", "joint_names", "label_events", "moments",
@@ -27,21 +27,20 @@ _LISTED = 5
 """Excursions listed one by one in the summary."""
 
 
-def _reason_without_estimate(row: pd.Series) -> str:
+def _why_no_estimate(row: pd.Series) -> str:
     """Why a step's active concept has no interventional estimate."""
     unlabelled = [SPEC.pair_names[p].replace("_", "/") for p, c in enumerate(LABELLED_COLUMNS)
                   if c in row.index and not row[c]]  # fmt: skip
     if unlabelled:
-        return (f"no interventional estimate: {' and '.join(unlabelled)} is unlabelled here, "
-                f"level flight inside the deadband, and the data's effects are estimated on "
-                f"fully labelled steps only")  # fmt: skip
-    return "no interventional estimate: no matched donors within the caliper at this state"
+        return (f"{' and '.join(unlabelled)} is unlabelled here, level flight inside the deadband, "
+                f"and the data's effects are estimated on fully labelled steps only")  # fmt: skip
+    return "no matched donors within the caliper at this state"
 
 
 def _agreement(row: pd.Series, name: str) -> str:
     cos = row[f"cos_{name}"]
     if math.isnan(cos):
-        return _reason_without_estimate(row)
+        return f"no interventional estimate: {_why_no_estimate(row)}"
     word = "agrees" if cos >= 0.5 else "partly agrees" if cos > 0.0 else "disagrees"
     return f"the data's interventional effect {word} (cos {cos:+.2f})"
 
@@ -87,21 +86,13 @@ def moments(steps: pd.DataFrame) -> list[tuple[int, str]]:
     return out
 
 
-def _runs(labels: list[str]) -> list[tuple[int, int, str]]:
-    """(first, end, label) of each run of one label; end exclusive."""
-    out, i = [], 0
-    for j in range(1, len(labels) + 1):
-        if j == len(labels) or labels[j] != labels[i]:
-            out.append((i, j, labels[i]))
-            i = j
-    return out
-
-
 def label_events(labels: list[str], hz: int, hold_s: float) -> list[tuple[int, str]]:
     """(row index, what) at each change between labels held at least hold_s; the shorter runs
     between two held ones are told as one flicker, not one event each."""
-    runs = _runs(labels)
-    held = [r for k, r in enumerate(runs) if k == 0 or (r[1] - r[0]) / hz >= hold_s]
+    spans = [(first, end, labels[first]) for first, end in runs(labels)]
+    if not spans:
+        return []
+    held = [k for k, (first, end, _) in enumerate(spans) if k == 0 or (end - first) / hz >= hold_s]
     out: list[tuple[int, str]] = []
 
     def brief(between: list[tuple[int, int, str]]) -> str:
@@ -109,17 +100,16 @@ def label_events(labels: list[str], hz: int, hold_s: float) -> list[tuple[int, s
         return (f"{len(between)} brief change{'s' * (len(between) != 1)} through "
                 f"{', '.join(names)} from {between[0][0] / hz:.1f} to {between[-1][1] / hz:.1f} s")  # fmt: skip
 
-    for prev, run in itertools.pairwise(held):
-        between = [r for r in runs if prev[1] <= r[0] < run[0]]
-        if run[2] == prev[2]:
-            out.append((between[0][0], f"{prev[2]} flickers: {brief(between)}, then {run[2]} again"))
+    for i, j in itertools.pairwise(held):
+        (_, _, before), between, (start, _, now) = spans[i], spans[i + 1 : j], spans[j]
+        if now == before:
+            out.append((between[0][0], f"{before} flickers: {brief(between)}, then {now} again"))
         elif between:
-            out.append((run[0], f"{prev[2]} → {run[2]}, after {brief(between)}"))
+            out.append((start, f"{before} → {now}, after {brief(between)}"))
         else:
-            out.append((run[0], f"{prev[2]} → {run[2]}"))
-    tail = [r for r in runs if r[0] >= held[-1][1]]
-    if tail:
-        out.append((tail[0][0], f"{held[-1][2]} flickers to the end: {brief(tail)}"))
+            out.append((start, f"{before} → {now}"))
+    if tail := spans[held[-1] + 1 :]:
+        out.append((tail[0][0], f"{spans[held[-1]][2]} flickers to the end: {brief(tail)}"))
     return out
 
 
@@ -172,12 +162,12 @@ def _leaning(steps: pd.DataFrame, stick: Stick) -> str:
     known = cos[~np.isnan(cos)]
     share = f"{len(mine) / len(steps):.0%} of the steps"
     if len(known) == 0:
-        data = _reason_without_estimate(mine.iloc[0]) + " on every one of its steps"
+        data = f"no interventional estimate on any of its steps: {_why_no_estimate(mine.iloc[0])}"
     else:
         data = (f"the data agree (cos ≥ 0.5) on {np.mean(known >= 0.5):.0%} of its {len(known)} "
                 f"steps with an estimate (mean cos {known.mean():+.2f})")  # fmt: skip
         if len(known) < len(mine):
-            why = _reason_without_estimate(mine[np.isnan(cos)].iloc[0]).split(": ", 1)[1]
+            why = _why_no_estimate(mine[np.isnan(cos)].iloc[0])
             data += f"; {len(mine) - len(known)} steps have none ({why})"
     g, rate = figure(mean[0] * stick.g_per_unit), figure(mean[1] * stick.deg_s_per_unit, 1)
     return (f"The wrapper leaned most on **{name}** (active {share}): on average it asks {g} g of "

@@ -5,6 +5,7 @@ and how the flight ended.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -16,7 +17,7 @@ from aircraft.geometry import Cone, aspect_overshoot_deg, range_overshoot_ft
 from aircraft.lead import Segment
 from aircraft.trail_env import STATE_NAMES, TIME_LIMIT, TrailConfig
 
-__all__ = ["Excursion", "Stick", "chase_states", "end_line", "excursions", "figure", "plan_lines",
+__all__ = ["Excursion", "Stick", "chase_states", "end_line", "excursions", "figure", "plan_lines", "runs",
            "state_words"]
 
 _FPS_PER_KT = 1.6878098571
@@ -52,8 +53,16 @@ class Stick:
 
 
 def figure(x: float, decimals: int = 2) -> str:
-    """A small physical figure with its two significant digits kept (0.0043, not 0.00)."""
-    return f"{x:.{decimals}f}" if abs(x) >= 10.0**-decimals * 10 or x == 0 else f"{x:.2g}"
+    """`x` to `decimals` places, or to two significant digits where that would hide it
+    (0.0043, not 0.00)."""
+    return f"{x:.{decimals}f}" if x == 0 or abs(x) >= 10.0 ** (1 - decimals) else f"{x:.2g}"
+
+
+def runs(values: Sequence) -> list[tuple[int, int]]:
+    """(first, end) of each run of equal values, end exclusive, in order."""
+    values = np.asarray(values)
+    cuts = [0, *(np.flatnonzero(values[1:] != values[:-1]) + 1).tolist(), len(values)]
+    return list(itertools.pairwise(cuts)) if len(values) else []
 
 
 def chase_states(flight_trace: dict[str, np.ndarray], steps: pd.DataFrame, hz: int) -> pd.DataFrame:
@@ -139,17 +148,12 @@ def excursions(steps: pd.DataFrame, cone: Cone) -> list[Excursion]:
     rng, asp = steps["range_ft"].to_numpy(np.float64), steps["aspect_deg"].to_numpy(np.float64)
     over = (range_overshoot_ft(rng, cone).clip(0) / cone.max_range_ft
             + aspect_overshoot_deg(asp, cone).clip(0) / cone.max_aspect_deg)  # fmt: skip
-    found, i, n = [], 0, len(out)
-    while i < n:
-        if not out[i]:
-            i += 1
-            continue
-        j = i
-        while j + 1 < n and out[j + 1]:
-            j += 1
-        k = i + int(np.argmax(over[i : j + 1]))
-        found.append(Excursion(i, j, j + 1 < n, _side(rng[i], asp[i], cone), _side(rng[k], asp[k], cone)))
-        i = j + 1
+    found = []
+    for i, end in runs(out):
+        if out[i]:
+            k = i + int(np.argmax(over[i:end]))
+            found.append(Excursion(i, end - 1, end < len(out), _side(rng[i], asp[i], cone),
+                                   _side(rng[k], asp[k], cone)))  # fmt: skip
     return found
 
 

@@ -28,10 +28,14 @@ ROOT = Path(__file__).resolve().parents[2]
 _KINDS = (".parquet", ".zip", ".pt")
 
 
+def _wall_clock_aside(frame: pd.DataFrame) -> pd.DataFrame:
+    return frame.drop(columns=[c for c in frame.columns if c == "seconds" or c.startswith("seconds_")])
+
+
 def _table_digest(path: Path) -> str:
-    frame = pd.read_parquet(path)
+    frame = _wall_clock_aside(pd.read_parquet(path))
     h = hashlib.sha256()
-    for col in sorted(c for c in frame.columns if c != "seconds" and not c.startswith("seconds_")):
+    for col in sorted(frame.columns):
         values = frame[col].to_numpy()
         h.update(col.encode() + b"\0")
         h.update(values.tobytes() if values.dtype.kind in "biuf" else "\0".join(map(str, values)).encode())
@@ -86,8 +90,7 @@ def digests(data: Path) -> dict[str, str]:
 def _round_digests(path: Path, rel: str) -> dict[str, str]:
     """A digest per row of the expert's training log (the BC fit, each DAgger round, each PPO
     update), so that two machines' first differing round is named."""
-    frame = pd.read_parquet(path)
-    frame = frame.drop(columns=[c for c in frame.columns if c == "seconds" or c.startswith("seconds_")])
+    frame = _wall_clock_aside(pd.read_parquet(path))
     return {f"{rel}[{row.phase} {row.update}]":  # repr: a float's exact shortest form
             hashlib.sha256("\0".join(map(repr, row[1:])).encode()).hexdigest()
             for row in frame.itertuples()}  # fmt: skip

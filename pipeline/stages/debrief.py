@@ -114,9 +114,9 @@ def run(
     seed = _resolve_flight(mine, flights, flight_seed, profile.report.track_flight)
     steps = mine[mine["flight_seed"] == seed].sort_values("step").reset_index(drop=True)
     try:
-        whatifs = [w.clipped(flown.env.episode_s) for w in parse_whatifs(whatif_text)]
-        clipped = [f"{asked.label} (to {w.label})" for w, asked in
-                   zip(whatifs, parse_whatifs(whatif_text), strict=True) if w != asked]  # fmt: skip
+        asked = parse_whatifs(whatif_text)
+        whatifs = [w.clipped(flown.env.episode_s) for w in asked]
+        clipped = [f"{a.label} (to {w.label})" for w, a in zip(whatifs, asked, strict=True) if w != a]
     except ValueError as err:
         raise StageError(str(err)) from None
 
@@ -148,8 +148,8 @@ def run(
 
     states = chase_states(flight.trace, steps, flown.env.agent_hz)
     end = end_line(flight.summary["termination"], steps, states, flown.env.episode_s)
-    asked = [w.label for w in parse_whatifs(whatif_text)]  # the folder is named as asked, not clipped
-    folder = data / "debrief" / key.name / str(seed) / whatif_set(asked)
+    # named as asked, not as clipped
+    folder = data / "debrief" / key.name / str(seed) / whatif_set([w.label for w in asked])
     with staged_folder(folder) as out:
         recording(profile.debrief.reference_time, flight, steps, key.name, flown_whatifs,
                    flown.env.agent_hz).write(out / "flight.acmi")  # fmt: skip
