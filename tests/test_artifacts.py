@@ -164,3 +164,22 @@ def test_staged_folder_replaces_whole_or_not_at_all(tmp_path):
     with staged_folder(folder) as stage:
         (stage / "again.txt").write_text("again")
     assert [p.name for p in leftovers(folder)] == [".out.xyz.tmp"]  # files: the stage runner's
+
+
+def test_peak_memory_counts_a_child_process_beside_the_parent():
+    """A worker holding 300 MiB while the stage waits on it: the stage's own high-water mark
+    misses it, the process tree's sum does not."""
+    import subprocess
+    import sys
+
+    from pipeline.infra.memory import PeakMemory, tree_bytes
+
+    hold = "b = bytearray(300 * 2**20); b[::4096] = b'x' * len(b[::4096]); import time; time.sleep(1.5)"
+    alone = tree_bytes()
+    with PeakMemory(interval_s=0.1) as memory:
+        subprocess.run([sys.executable, "-c", hold], check=True)
+    assert memory.peak_bytes - alone > 290 * 2**20
+    assert memory.peak_gib == memory.peak_bytes / 2**30
+    with PeakMemory(interval_s=0.1) as quiet:
+        pass
+    assert quiet.peak_bytes < alone + 100 * 2**20

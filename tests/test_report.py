@@ -153,7 +153,9 @@ def test_explained_accuracy_skips_the_level_steps_and_alignment_their_nan_cos():
 def test_the_stage_times_list_every_stage_but_the_report_and_add_up():
     stages = ["expert", "rollouts", "labels", "donors", "ccwnet", "evaluate", "report"]
     timings = pd.DataFrame({"stage": stages, "seconds": [60.0 * (i + 1) for i in range(7)],
+                            "peak_gib": [0.5, 1.0, 0.25, 3.0, 2.0, 1.5, 0.75],
                             "finished_utc": ["t"] * 7})  # fmt: skip
     lines = _md_timings(timings).splitlines()
     assert [line.split(" | ")[0].lstrip("| ") for line in lines[2:]] == [*stages[:-1], "total"]
-    assert lines[-1].startswith("| total | 21.0 |")  # 1 + 2 + ... + 6 minutes
+    assert lines[-1].startswith("| total | 21.0 | 3.00 (largest) |")  # 1 + 2 + ... + 6 minutes
+    assert "| ccwnet | 5.0 | 2.00 |" in lines[6]

@@ -23,6 +23,7 @@ from pipeline.config import get_profile, to_json
 from pipeline.flying.backbone import Backbone
 from pipeline.flying.flights import episode_frame
 from pipeline.infra.artifacts import read_table
+from pipeline.infra.cli import TIMING_SCHEMA
 from pipeline.stages import rollouts
 from pipeline.tables.expert import EVAL_SCHEMA, TRAINING_SCHEMA
 from pipeline.tables.rollouts import read_rollouts, rollout_schema
@@ -57,6 +58,11 @@ def test_make_all_ends_with_the_report_path_and_headline(project, smoke):
         assert f"({name}.png)" in text
     timings = sorted(p.stem for p in (smoke / "timings").glob("*.parquet"))
     assert timings == ["ccwnet", "donors", "evaluate", "expert", "labels", "report", "rollouts"]
+    peaks = {p.stem: read_table(p, TIMING_SCHEMA)["peak_gib"].item()
+             for p in (smoke / "timings").glob("*.parquet")}  # fmt: skip
+    # At least a python with torch loaded (~0.2 GiB), far below the machine's memory.
+    assert all(0.1 < gib < 8.0 for gib in peaks.values()), peaks
+    assert "| stage | minutes | peak memory (GiB) |" in text
     err = (project / "make_all.err").read_text()
     assert "Warning" not in err, "a warning in the smoke chain: " + err[-2000:]
 

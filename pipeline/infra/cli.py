@@ -19,6 +19,7 @@ import pandas as pd
 
 from pipeline.config import Profile, profile_from
 from pipeline.infra.artifacts import ArtifactError, Column, Schema, leftovers, replaced, write_table
+from pipeline.infra.memory import PeakMemory
 from pipeline.infra.provenance import STAGES, check_upstream, invalidate, refresh
 
 __all__ = [
@@ -111,16 +112,17 @@ def run_stage(
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # a kill is an interrupt
     start, since = time.perf_counter(), len(replaced())
     try:
-        if writes:
-            check_upstream(profile, data, name)
-            refresh(profile, data, [name])
-            since = len(replaced())  # a refreshed stamp is not an output
-        body()
+        with PeakMemory() as memory:
+            if writes:
+                check_upstream(profile, data, name)
+                refresh(profile, data, [name])
+                since = len(replaced())  # a refreshed stamp is not an output
+            body()
         if writes:
             for out in STAGES[name].outputs:
                 for left in leftovers(data / out):
                     left.unlink() if left.is_file() else shutil.rmtree(left, True)
-            row = {"stage": name, "seconds": time.perf_counter() - start,
+            row = {"stage": name, "seconds": time.perf_counter() - start, "peak_gib": memory.peak_gib,
                    "finished_utc": datetime.now(UTC).isoformat(timespec="seconds")}  # fmt: skip
             write_table(pd.DataFrame([row]), data / "timings" / f"{name}.parquet", TIMING_SCHEMA)
     except ArtifactError as err:
@@ -177,6 +179,8 @@ TIMING_SCHEMA = Schema(
     (
         Column("stage", "string", "the stage (its Make target)", values=tuple(STAGES)),
         Column("seconds", "float64", "wall-clock seconds of the stage's last successful run"),
+        Column("peak_gib", "float64", "its peak memory, GiB: the proportional set sizes of the stage's "
+               "process and its workers summed, sampled every 0.5 s"),
         Column("finished_utc", "string", "when it finished, ISO 8601 UTC"),
     ),
     target="all",

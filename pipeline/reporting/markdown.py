@@ -191,9 +191,9 @@ def _md_timings(timings: pd.DataFrame) -> str:
         return "No stage timings recorded (timings/*.parquet are written by each stage's run)."
     order = [s for s in STAGES if s != "report"]  # the report times itself
     t = timings.set_index("stage").reindex([s for s in order if s in set(timings["stage"])])
-    rows = [[s, f"{r['seconds'] / 60:.1f}", r["finished_utc"]] for s, r in t.iterrows()]
-    rows.append(["total", f"{t['seconds'].sum() / 60:.1f}", ""])
-    return _table(["stage", "minutes", "finished (UTC)"], rows)
+    rows = [[s, f"{r['seconds'] / 60:.1f}", f"{r['peak_gib']:.2f}", r["finished_utc"]] for s, r in t.iterrows()]
+    rows.append(["total", f"{t['seconds'].sum() / 60:.1f}", f"{t['peak_gib'].max():.2f} (largest)", ""])
+    return _table(["stage", "minutes", "peak memory (GiB)", "finished (UTC)"], rows)
 
 
 def provenance_lines(profile: Profile, data: Path) -> list[str]:
