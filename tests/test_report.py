@@ -159,3 +159,16 @@ def test_the_stage_times_list_every_stage_but_the_report_and_add_up():
     assert [line.split(" | ")[0].lstrip("| ") for line in lines[2:]] == [*stages[:-1], "total"]
     assert lines[-1].startswith("| total | 21.0 | 3.00 (largest) |")  # 1 + 2 + ... + 6 minutes
     assert "| ccwnet | 5.0 | 2.00 |" in lines[6]
+
+
+def test_mkl_branch_is_read_from_mkls_verbose_banner():
+    from pipeline.reporting.reproduction import mkl_branch
+
+    head = "MKL_VERBOSE oneMKL 2024.0 Update 2 Product build 20240605 for Intel(R) 64 architecture "
+    avx2 = head + "Intel(R) Advanced Vector Extensions 2 (Intel(R) AVX2) enabled processors, Lnx 2.60GHz lp64"
+    avx512 = (head + "Intel(R) Advanced Vector Extensions 512 (Intel(R) AVX-512) with support for INT8, BF16, "
+              "FP16 (limited) instructions, and Intel(R) Advanced Matrix Extensions (Intel(R) AMX) enabled "
+              "processors, Lnx 2.60GHz lp64 gnu_thread")  # fmt: skip
+    assert mkl_branch(avx2) == "AVX2"
+    assert mkl_branch(avx512) == "AVX-512"
+    assert mkl_branch("MKL_VERBOSE something else") == "unknown"

@@ -628,8 +628,10 @@ def test_check_reproduction_names_the_first_artifact_and_round_that_differ(smoke
 
     ref = tmp_path / "ref.json"
     reproduction.main(["--profile", "smoke", "--data", str(smoke), "--reference", str(ref), "--write"])
-    recorded = json.loads(ref.read_text())["digests"]
+    written = json.loads(ref.read_text())
+    recorded = written["digests"]
     assert "expert/policy.zip" in recorded and "expert/training.parquet[bc 0]" in recorded
+    assert written["machine"]["mkl_branch"] != "unknown" and written["machine"]["cpu"]
     assert any(k.startswith("ccwnet/") and k.endswith("model.pt") for k in recorded)
     reproduction.main(["--profile", "smoke", "--data", str(smoke), "--reference", str(ref)])
     assert f"{len(recorded)} of {len(recorded)} artifacts as recorded" in capsys.readouterr().out
@@ -641,6 +643,7 @@ def test_check_reproduction_names_the_first_artifact_and_round_that_differ(smoke
     out = capsys.readouterr().out
     assert done.value.code == 1
     assert "first to differ (stage order): expert/training.parquet[bc 0]; 2 differ" in out
+    assert "the reference's machine: not recorded; this machine: " in out and "MKL's" in out
     # A content digest: wall-clock seconds aside, any other value counts.
     table = tmp_path / "t.parquet"
     frame = pd.DataFrame({"x": [1.0, 2.0], "seconds": [3.0, 4.0]})

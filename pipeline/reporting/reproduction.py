@@ -12,6 +12,10 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
+import platform
+import re
+import subprocess
 import sys
 import zipfile
 from pathlib import Path
@@ -96,6 +100,45 @@ def _round_digests(path: Path, rel: str) -> dict[str, str]:
             for row in frame.itertuples()}  # fmt: skip
 
 
+_MKL_PROBE = "import torch; torch.ones(64, 64) @ torch.ones(64, 64)"
+
+
+def mkl_branch(verbose_line: str) -> str:
+    """The instruction set MKL reports in its MKL_VERBOSE banner ("... for Intel(R) 64
+    architecture Intel(R) Advanced Vector Extensions 2 (Intel(R) AVX2) enabled processors, ..."):
+    the last parenthesised name before "enabled processors" or "with support", e.g. "AVX2"."""
+    head = re.split(r" enabled processors| with support", verbose_line, maxsplit=1)[0]
+    names = re.findall(r"\(Intel\(R\) ([^()]+)\)", head)
+    return names[-1] if names else "unknown"
+
+
+def machine() -> dict[str, str]:
+    """What decides a run's bytes beyond seed and code: the CPU model and the branch MKL takes
+    on it (its banner, from a product run with MKL_VERBOSE=1 in a child process)."""
+    cpu = platform.processor() or "unknown"
+    try:
+        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                 if ln.startswith("model name")]  # fmt: skip
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    env = {**os.environ, "MKL_VERBOSE": "1"}
+    try:
+        out = subprocess.run([sys.executable, "-c", _MKL_PROBE], env=env, capture_output=True, text=True,
+                             timeout=120).stdout  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        out = ""
+    banner = next((ln for ln in out.splitlines() if ln.startswith("MKL_VERBOSE") and "architecture" in ln), "")
+    mkl = mkl_branch(banner) if banner else "unknown"
+    if os.environ.get("MKL_CBWR"):
+        mkl += f" (MKL_CBWR={os.environ['MKL_CBWR']})"
+    return {"cpu": cpu, "mkl_branch": mkl}
+
+
+def _describe(m: dict[str, str] | None) -> str:
+    return "not recorded" if not m else f"{m.get('cpu', 'unknown')}, MKL's {m.get('mkl_branch', 'unknown')} branch"
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="make check-reproduction", description=__doc__.splitlines()[0])
     parser.add_argument("--profile", default="smoke")
@@ -110,12 +153,14 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"check-reproduction: error: {data}: no stage records (make all PROFILE={args.profile})")
     if args.write:
         with atomic_path(reference) as tmp:
-            tmp.write_text(json.dumps({"profile": args.profile, "digests": mine}, indent=1) + "\n")
+            tmp.write_text(json.dumps({"profile": args.profile, "machine": machine(), "digests": mine},
+                                      indent=1) + "\n")  # fmt: skip
         print(f"check-reproduction: {len(mine)} digests written to {reference}")
         return
     try:
-        recorded = json.loads(reference.read_text())["digests"]
-    except (OSError, ValueError, KeyError) as err:
+        record = json.loads(reference.read_text())
+        recorded = record["digests"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
         sys.exit(f"check-reproduction: error: {reference}: no recorded digests ({err})")
     same = [r for r in recorded if mine.get(r) == recorded[r]]
     differ = [r for r in recorded if r in mine and mine[r] != recorded[r]]
@@ -124,6 +169,9 @@ def main(argv: list[str] | None = None) -> None:
           f"artifacts as recorded")  # fmt: skip
     if differ:
         print(f"check-reproduction: first to differ (stage order): {differ[0]}; {len(differ)} differ")
+        # MKL's branch is the one numerical path the project does not pin (docs/reproducibility.md).
+        print(f"check-reproduction: the reference's machine: {_describe(record.get('machine'))}; "
+              f"this machine: {_describe(machine())}")  # fmt: skip
     if missing:
         print(f"check-reproduction: not made here: {', '.join(missing)}")
     if differ or missing:
