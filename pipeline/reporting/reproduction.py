@@ -136,7 +136,9 @@ def machine() -> dict[str, str]:
 
 
 def _describe(m: dict[str, str] | None) -> str:
-    return "not recorded" if not m else f"{m.get('cpu', 'unknown')}, MKL's {m.get('mkl_branch', 'unknown')} branch"
+    if not m:
+        return "not recorded"
+    return f"{m.get('cpu', 'unknown')}, MKL's {m.get('mkl_branch', 'unknown')} branch"
 
 
 def main(argv: list[str] | None = None) -> None:
