@@ -21,7 +21,7 @@ from pathlib import Path
 __all__ = ["PeakMemory", "tree_bytes"]
 
 _PROC = Path("/proc")
-_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+_PAGE = os.sysconf("SC_PAGE_SIZE")  # POSIX, as `resource` above
 
 
 def _parents() -> dict[int, list[int]]:

@@ -129,7 +129,7 @@ def machine() -> dict[str, str]:
     except (OSError, subprocess.TimeoutExpired):
         out = ""
     banner = next((ln for ln in out.splitlines() if ln.startswith("MKL_VERBOSE") and "architecture" in ln), "")
-    mkl = mkl_branch(banner) if banner else "unknown"
+    mkl = mkl_branch(banner)  # "unknown" without a banner (no MKL, or the probe failed)
     if os.environ.get("MKL_CBWR"):
         mkl += f" (MKL_CBWR={os.environ['MKL_CBWR']})"
     return {"cpu": cpu, "mkl_branch": mkl}
