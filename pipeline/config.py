@@ -483,9 +483,12 @@ def _paper() -> Profile:
             # Per-epoch validation alignment on 20k of the ~76k validation rows (MSE and accuracy on
             # all): the estimate's cost scales with the rows, its standard error is ~0.002 at 20k.
             # Compiled steps: 100 epochs of 1,364 steps repay the minutes of compiling many times.
+            # The reference model moves half way to its run each epoch, not a tenth: at p = 0.1
+            # the attention runs were still catching up with their targets at epoch 100 (see
+            # docs/definitions.md, "Reference model").
             train=TrainConfig(epochs=100, warmup_epochs=50, batch_size=256, learning_rate=1e-4,
                               samples=32, grad_clip=5.0, keep="best", val_rows=20_000, compile=True,
-                              baseline_alignment_every=5),
+                              baseline_alignment_every=5, refresh_fraction=0.5),
         ),
     )
 
