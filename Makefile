@@ -54,7 +54,7 @@ $(error SET: $(filter-out FAILED,$(DATA)))
 endif
 endif
 
-# Provenance stamps (pipeline/provenance.py): each stage's settings, code and library versions.
+# Provenance stamps (pipeline/infra/provenance.py): each stage's settings, code and library versions.
 # They are refreshed (rewritten only when their content changes) before Make plans, so that a
 # stage whose settings or code changed is out of date; `make -n` plans with them too.
 STAMP = $(DATA)/provenance/$(1).json
@@ -148,8 +148,9 @@ test: $(VENV)/.installed ## Run the whole test suite
 test-unit: $(VENV)/.installed ## Run the fast tests only (no slow flights)
 	$(PY) -m pytest -q -m "not slow"
 
-lint: $(VENV)/.installed ## ruff
+lint: $(VENV)/.installed ## ruff: the lint rules, and the formatter's check (ruff format . fixes it)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 bench: $(VENV)/.installed ## Env vs bare JSBSim; rollout samples/s, parallel efficiency; CCW-Net step costs; planner decisions/s
 	$(PY) -m bench.env_speed

@@ -17,7 +17,14 @@ import numpy as np
 
 from aircraft.frames import LocalFrame, dcm_to_euler, euler_to_dcm, ned_from_ecef
 
-__all__ = ["F16", "GEODETIC_NAMES", "AircraftState", "ControlGains", "InitialCondition", "TrimError"]
+__all__ = [
+    "F16",
+    "GEODETIC_NAMES",
+    "AircraftState",
+    "ControlGains",
+    "InitialCondition",
+    "TrimError",
+]
 
 _AUTOPILOT_XML = Path(__file__).with_name("models") / "ccw_autopilot.xml"
 _MODEL = "f16ccw"
@@ -31,13 +38,24 @@ GEODETIC_NAMES = ("lon_deg", "lat_deg", "alt_m", "roll_deg", "pitch_deg", "yaw_d
 
 # What `state` reads, in the order it unpacks them.
 _STATE_PROPERTIES = (
-    "position/ecef-x-ft", "position/ecef-y-ft", "position/ecef-z-ft",
-    "velocities/ecef-x-fps", "velocities/ecef-y-fps", "velocities/ecef-z-fps",
-    "position/lat-geod-rad", "position/long-gc-rad",
-    "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
-    "position/h-sl-ft", "velocities/vt-fps", "accelerations/Nz", "velocities/p-rad_sec",
-    "aero/alpha-rad", "propulsion/total-fuel-lbs",
-)  # fmt: skip
+    "position/ecef-x-ft",
+    "position/ecef-y-ft",
+    "position/ecef-z-ft",
+    "velocities/ecef-x-fps",
+    "velocities/ecef-y-fps",
+    "velocities/ecef-z-fps",
+    "position/lat-geod-rad",
+    "position/long-gc-rad",
+    "attitude/phi-rad",
+    "attitude/theta-rad",
+    "attitude/psi-rad",
+    "position/h-sl-ft",
+    "velocities/vt-fps",
+    "accelerations/Nz",
+    "velocities/p-rad_sec",
+    "aero/alpha-rad",
+    "propulsion/total-fuel-lbs",
+)
 
 
 class TrimError(RuntimeError):
@@ -180,10 +198,18 @@ class F16:
         self._node = {}
         for name in (
             *_STATE_PROPERTIES,
-            "position/terrain-elevation-asl-ft", "ap/mode", "ap/nz-target-set",
-            "ap/p-target-set-rps", "ap/phi-target-rad", "ap/gamma-target-rad", "ap/vt-target-fps",
-            "ap/autothrottle", "ap/throttle-base", "ap/engaged", "fcs/throttle-cmd-norm",
-        ):  # fmt: skip
+            "position/terrain-elevation-asl-ft",
+            "ap/mode",
+            "ap/nz-target-set",
+            "ap/p-target-set-rps",
+            "ap/phi-target-rad",
+            "ap/gamma-target-rad",
+            "ap/vt-target-fps",
+            "ap/autothrottle",
+            "ap/throttle-base",
+            "ap/engaged",
+            "fcs/throttle-cmd-norm",
+        ):
             node = pm.get_node(name, False)
             if node is None:
                 raise RuntimeError(f"JSBSim property {name} is missing from the {_MODEL} model")
@@ -333,11 +359,16 @@ class F16:
         longitude and latitude in degrees, altitude above sea level in metres, roll, pitch and
         yaw (true heading, 0-360) of the body relative to the local horizon, degrees."""
         g = self.value
-        return np.array((
-            math.degrees(g("position/long-gc-rad")), math.degrees(g("position/lat-geod-rad")),
-            g("position/h-sl-ft") * _M_PER_FT, math.degrees(g("attitude/phi-rad")),
-            math.degrees(g("attitude/theta-rad")), math.degrees(g("attitude/psi-rad")) % 360.0,
-        ))  # fmt: skip
+        return np.array(
+            (
+                math.degrees(g("position/long-gc-rad")),
+                math.degrees(g("position/lat-geod-rad")),
+                g("position/h-sl-ft") * _M_PER_FT,
+                math.degrees(g("attitude/phi-rad")),
+                math.degrees(g("attitude/theta-rad")),
+                math.degrees(g("attitude/psi-rad")) % 360.0,
+            )
+        )
 
     def state(self, frame: LocalFrame) -> AircraftState:
         """The state with vectors and Euler angles expressed in `frame`."""
@@ -352,5 +383,11 @@ class F16:
             rot @ (np.array((x, y, z)) - frame.origin),
             rot @ np.array((vx, vy, vz)),
             dcm_to_euler(body_to_frame),
-            alt, vt, nz, p, alpha, fuel, body_to_frame,
-        )  # fmt: skip
+            alt,
+            vt,
+            nz,
+            p,
+            alpha,
+            fuel,
+            body_to_frame,
+        )

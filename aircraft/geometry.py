@@ -6,9 +6,12 @@ positions in ft, velocities in ft/s. Leading dimensions broadcast.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from annotated_types import Ge, Gt, Interval, Unit
+
+from fieldrules import settings
 
 __all__ = [
     "Cone",
@@ -28,26 +31,30 @@ __all__ = [
 _TINY = 1e-9
 
 
-@dataclass(frozen=True)
+@settings
 class Cone:
     """The extended-trail cone (paper appendix C.1.1): a band of aspect and range off the tail."""
 
-    min_aspect_deg: float = 30.0
+    min_aspect_deg: Annotated[float, Interval(ge=0, le=180), Unit("deg")] = 30.0
     """Smallest aspect off the lead's tail, deg."""
-    max_aspect_deg: float = 45.0
+    max_aspect_deg: Annotated[float, Interval(ge=0, le=180), Unit("deg")] = 45.0
     """Largest aspect off the lead's tail, deg."""
-    min_range_ft: float = 500.0
+    min_range_ft: Annotated[float, Ge(0), Unit("ft")] = 500.0
     """Smallest range, ft."""
-    max_range_ft: float = 1500.0
+    max_range_ft: Annotated[float, Gt(0), Unit("ft")] = 1500.0
     """Largest range, ft."""
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.min_aspect_deg < self.max_aspect_deg <= 180.0:
-            raise ValueError(f"Cone.min_aspect_deg ({self.min_aspect_deg}) must be below "
-                             f"max_aspect_deg ({self.max_aspect_deg}), both in [0, 180]")  # fmt: skip
-        if not 0.0 <= self.min_range_ft < self.max_range_ft:
-            raise ValueError(f"Cone.min_range_ft ({self.min_range_ft}) must be below "
-                             f"max_range_ft ({self.max_range_ft}), both >= 0")  # fmt: skip
+        if not self.min_aspect_deg < self.max_aspect_deg:
+            raise ValueError(
+                f"Cone.min_aspect_deg ({self.min_aspect_deg}) must be below "
+                f"max_aspect_deg ({self.max_aspect_deg})"
+            )
+        if not self.min_range_ft < self.max_range_ft:
+            raise ValueError(
+                f"Cone.min_range_ft ({self.min_range_ft}) must be below "
+                f"max_range_ft ({self.max_range_ft})"
+            )
 
     @property
     def center_aspect_deg(self) -> float:

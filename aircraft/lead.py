@@ -7,8 +7,12 @@ import itertools
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
+from typing import Annotated
 
 import numpy as np
+from annotated_types import Ge, Gt, Interval, Unit
+
+from fieldrules import NonEmpty, Span, StrictSpan, settings
 
 __all__ = ["KINDS", "LeadAutopilot", "PlanConfig", "Segment", "parse_plan", "random_plan"]
 
@@ -79,18 +83,36 @@ def parse_plan(plan: Iterable[Segment | Mapping]) -> tuple[Segment, ...]:
             raise ValueError(
                 f"lead_plan[{i}]: expected a Segment or a dict, got {type(item).__name__}"
             )
-        _check(isinstance(seg.kind, str) and seg.kind in KINDS, i,
-               f"unknown maneuver {seg.kind!r}; known: {', '.join(KINDS)}")  # fmt: skip
-        _check(_number(seg.duration_s) and seg.duration_s > 0, i,
-               f"duration_s must be a positive number, got {seg.duration_s!r}")  # fmt: skip
-        _check(_number(seg.bank_deg) and 0.0 <= seg.bank_deg <= MAX_BANK_DEG, i,
-               f"bank_deg must be a number in [0, {MAX_BANK_DEG}], got {seg.bank_deg!r}")  # fmt: skip
-        _check(_number(seg.gamma_deg) and 0.0 <= seg.gamma_deg <= MAX_GAMMA_DEG, i,
-               f"gamma_deg must be a number in [0, {MAX_GAMMA_DEG}], got {seg.gamma_deg!r}")  # fmt: skip
-        _check(isinstance(seg.direction, str) and seg.direction in ("left", "right"), i,
-               f"direction must be 'left' or 'right', got {seg.direction!r}")  # fmt: skip
-        _check(seg.alt_change_ft is None or (_number(seg.alt_change_ft) and seg.alt_change_ft > 0),
-               i, f"alt_change_ft must be a number > 0 or None, got {seg.alt_change_ft!r}")  # fmt: skip
+        _check(
+            isinstance(seg.kind, str) and seg.kind in KINDS,
+            i,
+            f"unknown maneuver {seg.kind!r}; known: {', '.join(KINDS)}",
+        )
+        _check(
+            _number(seg.duration_s) and seg.duration_s > 0,
+            i,
+            f"duration_s must be a positive number, got {seg.duration_s!r}",
+        )
+        _check(
+            _number(seg.bank_deg) and 0.0 <= seg.bank_deg <= MAX_BANK_DEG,
+            i,
+            f"bank_deg must be a number in [0, {MAX_BANK_DEG}], got {seg.bank_deg!r}",
+        )
+        _check(
+            _number(seg.gamma_deg) and 0.0 <= seg.gamma_deg <= MAX_GAMMA_DEG,
+            i,
+            f"gamma_deg must be a number in [0, {MAX_GAMMA_DEG}], got {seg.gamma_deg!r}",
+        )
+        _check(
+            isinstance(seg.direction, str) and seg.direction in ("left", "right"),
+            i,
+            f"direction must be 'left' or 'right', got {seg.direction!r}",
+        )
+        _check(
+            seg.alt_change_ft is None or (_number(seg.alt_change_ft) and seg.alt_change_ft > 0),
+            i,
+            f"alt_change_ft must be a number > 0 or None, got {seg.alt_change_ft!r}",
+        )
         if seg.kind == "reversal":
             previous = next((s for s in reversed(segments) if s.kind in _TURNING), None)
             _check(previous is not None, i, "a reversal needs an earlier turn to reverse")
@@ -103,23 +125,23 @@ def parse_plan(plan: Iterable[Segment | Mapping]) -> tuple[Segment, ...]:
     return tuple(segments)
 
 
-@dataclass(frozen=True)
+@settings
 class PlanConfig:
     """Ranges of the random plan generator."""
 
-    duration_s: float = 130.0
+    duration_s: Annotated[float, Gt(0), Unit("s")] = 130.0
     """Total plan length, s (a little over an episode)."""
-    lead_in_s: tuple[float, float] = (3.0, 8.0)
+    lead_in_s: Span[Annotated[float, Ge(0), Unit("s")]] = (3.0, 8.0)
     """Straight flight before the first maneuver, s."""
-    segment_s: tuple[float, float] = (8.0, 25.0)
+    segment_s: Span[Annotated[float, Gt(0), Unit("s")]] = (8.0, 25.0)
     """Duration of each later maneuver, s."""
-    bank_deg: tuple[float, float] = (20.0, 60.0)
+    bank_deg: Span[Annotated[float, Interval(ge=0, le=90), Unit("deg")]] = (20.0, 60.0)
     """Turn bank magnitudes, deg."""
-    gamma_deg: tuple[float, float] = (3.0, 8.0)
+    gamma_deg: Span[Annotated[float, Interval(ge=0, le=45), Unit("deg")]] = (3.0, 8.0)
     """Climb and descent flight-path magnitudes, deg."""
-    alt_band_ft: tuple[float, float] = (9_000.0, 22_000.0)
+    alt_band_ft: StrictSpan[Annotated[float, Gt(0), Unit("ft")]] = (9_000.0, 22_000.0)
     """Altitudes a generated plan stays between, ft."""
-    weights: tuple[float, ...] = (0.15, 0.25, 0.1, 0.1, 0.15, 0.15, 0.1)
+    weights: NonEmpty[Annotated[float, Ge(0)]] = (0.15, 0.25, 0.1, 0.1, 0.15, 0.15, 0.1)
     """Probability of each of KINDS, in order."""
 
 
@@ -151,9 +173,12 @@ def random_plan(
             # The plan's own altitude change, capped to the room left in the band.
             change = min(room, duration * 600.0 * math.sin(math.radians(gamma)))
             if change < 300.0:  # no room this way: fly the other way
-                kind = {"climb": "descent", "descent": "climb",
-                        "climbing_turn": "descending_turn",
-                        "descending_turn": "climbing_turn"}[kind]  # fmt: skip
+                kind = {
+                    "climb": "descent",
+                    "descent": "climb",
+                    "climbing_turn": "descending_turn",
+                    "descending_turn": "climbing_turn",
+                }[kind]
                 sign = -sign
                 room = (hi - alt) if sign > 0 else (alt - lo)
                 change = min(room, duration * 600.0 * math.sin(math.radians(gamma)))

@@ -15,10 +15,11 @@ else. It is a teacher only: the student learns from the env's observations.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
-from typing import Any
+from dataclasses import field, replace
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from annotated_types import Ge, Gt, Interval, Lt, Unit
 
 from aircraft import point_mass
 from aircraft.f16 import F16, InitialCondition
@@ -26,6 +27,7 @@ from aircraft.geometry import Cone
 from aircraft.lead import LeadAutopilot, Segment
 from aircraft.teacher import Teacher
 from aircraft.trail_env import G_FPS2, LEAD_GAINS, STATE_NAMES, TrailConfig, state_index
+from fieldrules import Free, StrictSpan, settings
 
 __all__ = ["COACHES", "GUIDES", "ChaseModel", "LeadForecast", "Planner", "PlannerConfig"]
 
@@ -41,114 +43,92 @@ _NZ = int(state_index("nz")[0])
 _ALT = int(state_index("alt_ft")[0])
 
 
-@dataclass(frozen=True)
+@settings
 class ChaseModel:
     """A point mass flying the env's commands: nz a second-order lag, roll rate a first-order
     lag, speed from a fitted thrust-minus-drag law at the fixed throttle (or, with the env's
     chase autothrottle, a throttle that chases the autothrottle's speed within its authority)."""
 
-    nz_wn: float = 6.0
+    nz_wn: Annotated[float, Gt(0), Unit("rad/s")] = 6.0
     """Natural frequency of the load factor's response to its target, rad/s."""
-    nz_zeta: float = 0.6
+    nz_zeta: Annotated[float, Gt(0)] = 0.6
     """Damping ratio of that response."""
-    roll_lag: float = 0.6
+    roll_lag: Annotated[float, Gt(0), Unit("s")] = 0.6
     """Share of the roll-rate error closed per agent step (0.1 s)."""
-    thrust: float = 2.27
+    thrust: Annotated[float, Free()] = 2.27
     """Along-track acceleration at nz = 0 (thrust minus zero-lift drag), ft/s^2."""
-    induced: float = 1.23
+    induced: Annotated[float, Free()] = 1.23
     """Induced-drag coefficient: deceleration per g^2 of load factor, ft/s^2."""
-    throttle_gain: float = 1.5
+    throttle_gain: Annotated[float, Gt(0)] = 1.5
     """With the chase autothrottle: along-track acceleration per ft/s of speed error, 1/s (the
     autothrottle's throttle gain times the thrust per unit throttle)."""
-    throttle_accel: tuple[float, float] = (-15.0, 10.0)
+    throttle_accel: tuple[
+        Annotated[float, Lt(0), Unit("ft/s^2")], Annotated[float, Gt(0), Unit("ft/s^2")]
+    ] = (
+        -15.0,
+        10.0,
+    )
     """With the chase autothrottle: the throttle's authority, ft/s^2 of along-track
     acceleration at idle and at military power (thrust minus zero-lift drag)."""
-    substeps: int = 2
+    substeps: Annotated[int, Ge(1)] = 2
     """Integration steps per agent step."""
 
-    def __post_init__(self) -> None:
-        if not self.throttle_accel[0] < 0 < self.throttle_accel[1]:
-            raise ValueError(
-                f"ChaseModel.throttle_accel must be (< 0, > 0), got {self.throttle_accel!r}"
-            )
-        for name in ("nz_wn", "nz_zeta", "roll_lag", "substeps", "throttle_gain"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"ChaseModel.{name} must be > 0, got {getattr(self, name)!r}")
 
-
-@dataclass(frozen=True)
+@settings
 class PlannerConfig:
     """The planner's search and its cost."""
 
-    horizon_s: float = 10.0
+    horizon_s: Annotated[float, Gt(0), Unit("s")] = 10.0
     """How far ahead each candidate is flown, s."""
-    knot_s: float = 1.0
+    knot_s: Annotated[float, Gt(0), Unit("s")] = 1.0
     """Spacing of the control knots (nz and bank targets held between them), s."""
-    samples: int = 256
+    samples: Annotated[int, Ge(2)] = 256
     """Candidate sequences per decision."""
-    teacher_share: float = 0.5
+    teacher_share: Annotated[float, Interval(ge=0, le=1)] = 0.5
     """Share of the samples drawn around the reactive teacher's plan (the rest around the
     previous decision's)."""
-    guide: str = "fixed_throttle"
+    guide: Literal[GUIDES] = "fixed_throttle"
     """The reactive law whose plan centres teacher_share of the samples: `fixed_throttle`, the
     teacher's law for the paper's fixed throttle (it also trades height for range, a yo-yo)
     whatever the task's throttle, or `task`, the teacher of the task as it is. With the chase
     autothrottle, measured on the held-out seeds and the hand-written plans: 0.996 and 0.960
     with `fixed_throttle`, 0.996 and 0.847 with `task` (0.645 and 0.509 with no guide)."""
-    teacher_refresh_s: float = 1.0
+    teacher_refresh_s: Annotated[float, Gt(0), Unit("s")] = 1.0
     """How often the teacher's plan is flown afresh on the model, s (reused, shifted, between)."""
-    nz_sigma: float = 1.0
+    nz_sigma: Annotated[float, Ge(0), Unit("g")] = 1.0
     """Sampling spread of the nz targets, g."""
-    bank_sigma_deg: float = 25.0
+    bank_sigma_deg: Annotated[float, Ge(0), Unit("deg")] = 25.0
     """Sampling spread of the bank targets, deg."""
-    temperature: float = 0.05
+    temperature: Annotated[float, Gt(0)] = 0.05
     """MPPI temperature, as a share of the spread of the candidates' costs."""
-    nz_range: tuple[float, float] = (0.0, 6.5)
+    nz_range: StrictSpan[float] = (0.0, 6.5)
     """Load-factor targets the planner may ask for, g (negative g is outside the model)."""
-    k_bank: float = 2.0
+    k_bank: Annotated[float, Ge(0)] = 2.0
     """Roll-rate target per radian of bank error, 1/s (the low-level law, as the teacher's)."""
-    shrink: float = 0.15
+    shrink: Annotated[float, Interval(ge=0, lt=1)] = 0.15
     """Share of each band's half-width the planner keeps clear of the cone's edges."""
-    w_outside: float = 1.0
+    w_outside: Annotated[float, Ge(0)] = 1.0
     """Cost per step outside the (shrunk) cone."""
-    w_excursion: float = 4.0
+    w_excursion: Annotated[float, Ge(0)] = 4.0
     """Cost per step per squared excursion (in half band widths)."""
-    w_center: float = 0.05
+    w_center: Annotated[float, Ge(0)] = 0.05
     """Cost per step per squared distance from the cone's centre (half band widths)."""
-    w_action: float = 0.01
+    w_action: Annotated[float, Ge(0)] = 0.01
     """Cost per step per squared action."""
-    w_energy: float = 0.002
+    w_energy: Annotated[float, Ge(0)] = 0.002
     """Terminal cost per ft of specific-energy deficit to the lead."""
-    w_floor: float = 1.0
+    w_floor: Annotated[float, Ge(0)] = 1.0
     """Cost per step per 100 ft below the altitude floor."""
-    seed: int = 0
+    seed: Annotated[int, Ge(0)] = 0
     """Seed of the sampling noise (one stream per episode: seed + episode seed)."""
     model: ChaseModel = field(default_factory=ChaseModel)
     """The chase model the candidates are flown on."""
 
     def __post_init__(self) -> None:
-        if not self.horizon_s > 0:
-            raise ValueError(f"PlannerConfig.horizon_s must be > 0, got {self.horizon_s!r}")
-        if not 0 < self.knot_s <= self.horizon_s:
-            raise ValueError(f"PlannerConfig.knot_s must be in (0, horizon_s], got {self.knot_s!r}")
-        if not self.teacher_refresh_s > 0:
+        if not self.knot_s <= self.horizon_s:
             raise ValueError(
-                f"PlannerConfig.teacher_refresh_s must be > 0, got {self.teacher_refresh_s!r}"
+                f"PlannerConfig.knot_s = {self.knot_s!r}: must be <= horizon_s ({self.horizon_s!r})"
             )
-        if self.samples < 2:
-            raise ValueError(f"PlannerConfig.samples must be >= 2, got {self.samples!r}")
-        if self.guide not in GUIDES:
-            raise ValueError(f"PlannerConfig.guide must be one of {GUIDES}, got {self.guide!r}")
-        if not 0.0 <= self.teacher_share <= 1.0:
-            raise ValueError(
-                f"PlannerConfig.teacher_share must be in [0, 1], got {self.teacher_share!r}"
-            )
-        if not self.temperature > 0:
-            raise ValueError(f"PlannerConfig.temperature must be > 0, got {self.temperature!r}")
-        if not self.nz_range[0] < self.nz_range[1]:
-            raise ValueError(f"PlannerConfig.nz_range must be (low, high), got {self.nz_range!r}")
-        if not 0.0 <= self.shrink < 1.0:
-            raise ValueError(f"PlannerConfig.shrink must be in [0, 1), got {self.shrink!r}")
 
     def steps(self, agent_hz: int) -> int:
         """Agent steps in the horizon."""
@@ -185,8 +165,9 @@ class LeadForecast:
         pos, vel, energy = [], [], []
 
         def targets(t_s: float) -> None:
-            phi, gamma = autopilot.targets(t_s, twin.value("position/h-sl-ft"),
-                                           twin.value("velocities/vt-fps"), dt)  # fmt: skip
+            phi, gamma = autopilot.targets(
+                t_s, twin.value("position/h-sl-ft"), twin.value("velocities/vt-fps"), dt
+            )
             twin.set_attitude_targets(phi, gamma)
 
         targets(0.0)  # as TrailEnv.reset
@@ -269,8 +250,11 @@ class Planner:
     def _first_action(self, chase: np.ndarray, nz_cmd: float, p_cmd: float, knot: np.ndarray):
         cfg = self.env_config
         nz_t, bank_t = float(knot[0]), float(knot[1])
-        p_want = np.clip(self.config.k_bank * _wrap(bank_t - chase[_EULER][0]),
-                         -cfg.p_cmd_max_rps, cfg.p_cmd_max_rps)  # fmt: skip
+        p_want = np.clip(
+            self.config.k_bank * _wrap(bank_t - chase[_EULER][0]),
+            -cfg.p_cmd_max_rps,
+            cfg.p_cmd_max_rps,
+        )
         action = ((nz_t - nz_cmd) / cfg.max_delta_nz, (p_want - p_cmd) / cfg.max_delta_p_rps)
         return np.clip(np.array(action, dtype=np.float32), -1.0, 1.0)
 
@@ -318,15 +302,25 @@ class Planner:
             lead[_POS], lead[_VEL] = lead_pos[k], lead_vel[k]
             lead[_EULER] = _euler_of(lead_vel[k], lead_phi)
             lead[_NZ] = lead_nz
-            action = self.guide.act({"lead": lead, "chase": _env_state(s, alt_ref),
-                                       "cmd": (float(s[_S_NZC]), float(s[_S_PC]))})  # fmt: skip
+            action = self.guide.act(
+                {
+                    "lead": lead,
+                    "chase": _env_state(s, alt_ref),
+                    "cmd": (float(s[_S_NZC]), float(s[_S_PC])),
+                }
+            )
             if k % per_knot == 0:
                 nz_t = float(np.clip(s[_S_NZC] + action[0] * cfg.max_delta_nz, *pc.nz_range))
                 out[k // per_knot] = (nz_t, float(s[_S_PHI]))
             rng = float(np.linalg.norm(s[:3] - lead_pos[k]))
-            v_t = point_mass.speed_target(s, float(np.linalg.norm(lead_vel[k])),
-                                          float(lead_energy[k]), rng, alt_ref - s[2],
-                                          self._dynamics)  # fmt: skip
+            v_t = point_mass.speed_target(
+                s,
+                float(np.linalg.norm(lead_vel[k])),
+                float(lead_energy[k]),
+                rng,
+                alt_ref - s[2],
+                self._dynamics,
+            )
             point_mass.step(s, float(action[0]), float(action[1]), self._dynamics, v_t)
         return out
 
@@ -340,34 +334,63 @@ class Planner:
         weights = self._weights.copy()
         weights[point_mass.COST.index("alt_ref")] = alt_ref
         return point_mass.horizon_costs(
-            s, np.ascontiguousarray(knots), pc.knot_steps(cfg.agent_hz), lead_pos, lead_vel,
-            lead_energy, self._dynamics, weights,
-        )  # fmt: skip
+            s,
+            np.ascontiguousarray(knots),
+            pc.knot_steps(cfg.agent_hz),
+            lead_pos,
+            lead_vel,
+            lead_energy,
+            self._dynamics,
+            weights,
+        )
 
 
 def _dynamics(cfg: TrailConfig, pc: PlannerConfig) -> np.ndarray:
     """The point-mass dynamics vector (point_mass.DYNAMICS) of these configs."""
     m = pc.model
-    values = {"max_delta_nz": cfg.max_delta_nz, "nz_cmd_low": cfg.nz_cmd_range[0],
-              "nz_cmd_high": cfg.nz_cmd_range[1], "max_delta_p": cfg.max_delta_p_rps,
-              "p_cmd_max": cfg.p_cmd_max_rps, "roll_lag": m.roll_lag, "nz_wn": m.nz_wn,
-              "nz_zeta": m.nz_zeta, "thrust": m.thrust, "induced": m.induced,
-              "substeps": m.substeps, "agent_hz": cfg.agent_hz, "g": G_FPS2, "k_bank": pc.k_bank,
-              "autothrottle": float(cfg.chase_autothrottle), "throttle_gain": m.throttle_gain,
-              "throttle_accel_low": m.throttle_accel[0], "throttle_accel_high": m.throttle_accel[1],
-              "at_k_range": cfg.autothrottle_k_range, "at_max_offset": cfg.autothrottle_max_offset_fps,
-              "center_range": cfg.cone.center_range_ft}  # fmt: skip
+    values = {
+        "max_delta_nz": cfg.max_delta_nz,
+        "nz_cmd_low": cfg.nz_cmd_range[0],
+        "nz_cmd_high": cfg.nz_cmd_range[1],
+        "max_delta_p": cfg.max_delta_p_rps,
+        "p_cmd_max": cfg.p_cmd_max_rps,
+        "roll_lag": m.roll_lag,
+        "nz_wn": m.nz_wn,
+        "nz_zeta": m.nz_zeta,
+        "thrust": m.thrust,
+        "induced": m.induced,
+        "substeps": m.substeps,
+        "agent_hz": cfg.agent_hz,
+        "g": G_FPS2,
+        "k_bank": pc.k_bank,
+        "autothrottle": float(cfg.chase_autothrottle),
+        "throttle_gain": m.throttle_gain,
+        "throttle_accel_low": m.throttle_accel[0],
+        "throttle_accel_high": m.throttle_accel[1],
+        "at_k_range": cfg.autothrottle_k_range,
+        "at_max_offset": cfg.autothrottle_max_offset_fps,
+        "center_range": cfg.cone.center_range_ft,
+    }
     return np.array([float(values[name]) for name in point_mass.DYNAMICS])
 
 
 def _weights(cfg: TrailConfig, pc: PlannerConfig) -> np.ndarray:
     """The cost vector (point_mass.COST) of these configs; alt_ref is set per decision."""
     cone = _shrunk(cfg, pc.shrink)
-    values = {"min_aspect": cone.min_aspect_deg, "max_aspect": cone.max_aspect_deg,
-              "min_range": cone.min_range_ft, "max_range": cone.max_range_ft,
-              "w_outside": pc.w_outside, "w_excursion": pc.w_excursion, "w_center": pc.w_center,
-              "w_action": pc.w_action, "w_floor": pc.w_floor, "w_energy": pc.w_energy,
-              "floor_ft": cfg.altitude_floor_ft, "alt_ref": 0.0}  # fmt: skip
+    values = {
+        "min_aspect": cone.min_aspect_deg,
+        "max_aspect": cone.max_aspect_deg,
+        "min_range": cone.min_range_ft,
+        "max_range": cone.max_range_ft,
+        "w_outside": pc.w_outside,
+        "w_excursion": pc.w_excursion,
+        "w_center": pc.w_center,
+        "w_action": pc.w_action,
+        "w_floor": pc.w_floor,
+        "w_energy": pc.w_energy,
+        "floor_ft": cfg.altitude_floor_ft,
+        "alt_ref": 0.0,
+    }
     return np.array([float(values[name]) for name in point_mass.COST])
 
 
@@ -376,9 +399,13 @@ def _shrunk(cfg: TrailConfig, share: float) -> Cone:
     cone = cfg.cone
     da = share * 0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
     dr = share * 0.5 * (cone.max_range_ft - cone.min_range_ft)
-    return replace(cone, min_aspect_deg=cone.min_aspect_deg + da,
-                   max_aspect_deg=cone.max_aspect_deg - da,
-                   min_range_ft=cone.min_range_ft + dr, max_range_ft=cone.max_range_ft - dr)  # fmt: skip
+    return replace(
+        cone,
+        min_aspect_deg=cone.min_aspect_deg + da,
+        max_aspect_deg=cone.max_aspect_deg - da,
+        min_range_ft=cone.min_range_ft + dr,
+        max_range_ft=cone.max_range_ft - dr,
+    )
 
 
 def _wrap(angle):
@@ -401,8 +428,18 @@ def _model_state(chase: np.ndarray, nz_cmd: float, p_cmd: float) -> tuple[np.nda
     speed = float(np.linalg.norm(vel))
     alt = float(chase[_ALT])
     # The env state holds no roll rate; it follows its target within ~0.2 s.
-    values = (*pos, speed, math.asin(-vel[2] / max(speed, 1e-6)), math.atan2(vel[1], vel[0]),
-              chase[_EULER][0], chase[_NZ], 0.0, p_cmd, nz_cmd, p_cmd)  # fmt: skip
+    values = (
+        *pos,
+        speed,
+        math.asin(-vel[2] / max(speed, 1e-6)),
+        math.atan2(vel[1], vel[0]),
+        chase[_EULER][0],
+        chase[_NZ],
+        0.0,
+        p_cmd,
+        nz_cmd,
+        p_cmd,
+    )
     return np.array(values, dtype=np.float64), alt + float(pos[2])
 
 

@@ -18,18 +18,61 @@ from numba import njit
 
 __all__ = ["COST", "DYNAMICS", "STATE", "horizon_costs", "step"]
 
-STATE = ("pos_n", "pos_e", "pos_d", "speed", "gamma", "psi", "phi", "nz", "nz_rate", "p",
-         "nz_cmd", "p_cmd")  # fmt: skip
+STATE = (
+    "pos_n",
+    "pos_e",
+    "pos_d",
+    "speed",
+    "gamma",
+    "psi",
+    "phi",
+    "nz",
+    "nz_rate",
+    "p",
+    "nz_cmd",
+    "p_cmd",
+)
 """Layout of a model state: NED position ft, speed ft/s, flight-path, heading and bank rad,
 load factor g and its rate g/s, roll rate rad/s, and the env's two command integrators."""
-DYNAMICS = ("max_delta_nz", "nz_cmd_low", "nz_cmd_high", "max_delta_p", "p_cmd_max",
-            "roll_lag", "nz_wn", "nz_zeta", "thrust", "induced", "substeps", "agent_hz",
-            "g", "k_bank", "autothrottle", "throttle_gain", "throttle_accel_low",
-            "throttle_accel_high", "at_k_range", "at_max_offset", "center_range")  # fmt: skip
+DYNAMICS = (
+    "max_delta_nz",
+    "nz_cmd_low",
+    "nz_cmd_high",
+    "max_delta_p",
+    "p_cmd_max",
+    "roll_lag",
+    "nz_wn",
+    "nz_zeta",
+    "thrust",
+    "induced",
+    "substeps",
+    "agent_hz",
+    "g",
+    "k_bank",
+    "autothrottle",
+    "throttle_gain",
+    "throttle_accel_low",
+    "throttle_accel_high",
+    "at_k_range",
+    "at_max_offset",
+    "center_range",
+)
 """Layout of the dynamics vector (TrailConfig's command limits and chase autothrottle,
 ChaseModel, the bank law)."""
-COST = ("min_aspect", "max_aspect", "min_range", "max_range", "w_outside", "w_excursion",
-        "w_center", "w_action", "w_floor", "w_energy", "floor_ft", "alt_ref")  # fmt: skip
+COST = (
+    "min_aspect",
+    "max_aspect",
+    "min_range",
+    "max_range",
+    "w_outside",
+    "w_excursion",
+    "w_center",
+    "w_action",
+    "w_floor",
+    "w_energy",
+    "floor_ft",
+    "alt_ref",
+)
 """Layout of the cost vector: the (shrunk) cone, PlannerConfig's weights, the altitude floor
 and the frame's origin height (altitude = alt_ref - pos_d)."""
 
@@ -50,13 +93,16 @@ def _clip(x: float, lo: float, hi: float) -> float:
 def knot_action(s: np.ndarray, nz_target: float, bank_target: float, dyn: np.ndarray):
     """The env action that steers the commands towards a knot's (nz, bank) targets."""
     p_want = _clip(dyn[13] * _wrap(bank_target - s[_PHI]), -dyn[4], dyn[4])
-    return (_clip((nz_target - s[_NZC]) / dyn[0], -1.0, 1.0),
-            _clip((p_want - s[_PC]) / dyn[3], -1.0, 1.0))  # fmt: skip
+    return (
+        _clip((nz_target - s[_NZC]) / dyn[0], -1.0, 1.0),
+        _clip((p_want - s[_PC]) / dyn[3], -1.0, 1.0),
+    )
 
 
 @njit(cache=True)
-def speed_target(s: np.ndarray, lead_speed: float, lead_energy: float, rng: float, alt: float,
-                 dyn: np.ndarray) -> float:  # fmt: skip
+def speed_target(
+    s: np.ndarray, lead_speed: float, lead_energy: float, rng: float, alt: float, dyn: np.ndarray
+) -> float:
     """The env's chase autothrottle speed (TrailEnv._chase_speed_target) for this state."""
     v = math.sqrt(max(2 * dyn[12] * (lead_energy - alt), 0.0)) + dyn[18] * (rng - dyn[20])
     return _clip(v, lead_speed - dyn[19], lead_speed + dyn[19])
@@ -117,13 +163,19 @@ def horizon_costs(
     for i in range(n):
         s[:] = state0
         cost = 0.0
-        rng = math.sqrt((s[_N] - lead_pos[0, 0]) ** 2 + (s[_E] - lead_pos[0, 1]) ** 2
-                        + (s[_D] - lead_pos[0, 2]) ** 2)  # fmt: skip
+        rng = math.sqrt(
+            (s[_N] - lead_pos[0, 0]) ** 2
+            + (s[_E] - lead_pos[0, 1]) ** 2
+            + (s[_D] - lead_pos[0, 2]) ** 2
+        )
         for k in range(steps):
             kk = min(k // per_knot, n_knots - 1)
             a0, a1 = knot_action(s, knots[i, kk, 0], knots[i, kk, 1], dyn)
-            v_t = (speed_target(s, lead_speed[k], lead_energy[k], rng, w[11] - s[_D], dyn)
-                   if dyn[14] > 0.0 else 0.0)  # fmt: skip
+            v_t = (
+                speed_target(s, lead_speed[k], lead_energy[k], rng, w[11] - s[_D], dyn)
+                if dyn[14] > 0.0
+                else 0.0
+            )
             step(s, a0, a1, dyn, v_t)
             rn, re, rd = s[_N] - lead_pos[k, 0], s[_E] - lead_pos[k, 1], s[_D] - lead_pos[k, 2]
             rng = math.sqrt(rn * rn + re * re + rd * rd)
@@ -131,13 +183,22 @@ def horizon_costs(
                 k
             ]
             asp = math.degrees(math.acos(_clip(-along / max(rng, 1e-6), -1.0, 1.0)))
-            excursion = max(0.0, (min_a - asp) / width_a, (asp - max_a) / width_a,
-                            (min_r - rng) / width_r, (rng - max_r) / width_r)  # fmt: skip
+            excursion = max(
+                0.0,
+                (min_a - asp) / width_a,
+                (asp - max_a) / width_a,
+                (min_r - rng) / width_r,
+                (rng - max_r) / width_r,
+            )
             d_asp, d_rng = (asp - mid_a) / (0.5 * width_a), (rng - mid_r) / (0.5 * width_r)
             floor = max(w[10] - (w[11] - s[_D]), 0.0) / 100.0
-            cost += (w[4] * (excursion > 0.0) + w[5] * excursion * excursion
-                     + w[6] * (d_asp * d_asp + d_rng * d_rng) + w[7] * (a0 * a0 + a1 * a1)
-                     + w[8] * floor)  # fmt: skip
+            cost += (
+                w[4] * (excursion > 0.0)
+                + w[5] * excursion * excursion
+                + w[6] * (d_asp * d_asp + d_rng * d_rng)
+                + w[7] * (a0 * a0 + a1 * a1)
+                + w[8] * floor
+            )
         energy = w[11] - s[_D] + s[_V] ** 2 / (2 * dyn[12])
         out[i] = cost + w[9] * max(lead_energy[steps - 1] - energy, 0.0)
     return out

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from dataclasses import field
+from typing import Annotated, Any, Literal, NamedTuple
 
 import gymnasium as gym
 import numpy as np
+from annotated_types import Ge, Gt, Interval, Unit
 
 from aircraft.f16 import F16, GEODETIC_NAMES, AircraftState, ControlGains, InitialCondition
 from aircraft.geometry import Cone, aspect_deg, band_excursion, flight_path_rad, range_ft
 from aircraft.lead import LeadAutopilot, PlanConfig, Segment, parse_plan, random_plan
+from fieldrules import Span, StrictSpan, settings
 
 __all__ = [
     "ACTION_BOUNDS",
@@ -88,9 +90,19 @@ _ALTITUDE_REF_FT = 15_000.0
 
 SAFETY_NAMES = ("altitude_floor", "separation", "load_factor", "alpha")
 STATE_NAMES = (
-    "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "phi", "theta", "psi",
-    "alt_ft", "vt_fps", "nz",
-)  # fmt: skip
+    "pos_n",
+    "pos_e",
+    "pos_d",
+    "vel_n",
+    "vel_e",
+    "vel_d",
+    "phi",
+    "theta",
+    "psi",
+    "alt_ft",
+    "vt_fps",
+    "nz",
+)
 
 TIME_LIMIT = "time_limit"
 """The end of a flight that ran its full length."""
@@ -108,37 +120,37 @@ def state_index(*names: str) -> np.ndarray:
     return np.array([STATE_NAMES.index(n) for n in names])
 
 
-@dataclass(frozen=True)
+@settings
 class TrailConfig:
     """Everything that defines the extended-trail task."""
 
-    sim_hz: int = 120
+    sim_hz: Literal[60, 120] = 120
     """JSBSim frame rate, Hz (60 or 120)."""
-    agent_hz: int = 10
+    agent_hz: Annotated[int, Gt(0), Unit("Hz")] = 10
     """Agent decision rate, Hz; must divide sim_hz."""
-    episode_s: float = 120.0
+    episode_s: Annotated[float, Gt(0), Unit("s")] = 120.0
     """Episode length before truncation, s."""
     cone: Cone = field(default_factory=Cone)
     """The extended-trail cone."""
     # Initial conditions, drawn uniformly from these ranges at reset.
-    lead_alt_ft: tuple[float, float] = (12_000.0, 18_000.0)
+    lead_alt_ft: Span[Annotated[float, Gt(0), Unit("ft")]] = (12_000.0, 18_000.0)
     """Lead altitude at reset, ft."""
-    lead_speed_fps: tuple[float, float] = (560.0, 640.0)
+    lead_speed_fps: Span[Annotated[float, Gt(0), Unit("ft/s")]] = (560.0, 640.0)
     """Lead true airspeed at reset, ft/s."""
-    range_ft: tuple[float, float] = (800.0, 1200.0)
+    range_ft: Span[Annotated[float, Gt(0), Unit("ft")]] = (800.0, 1200.0)
     """Initial range, ft."""
-    aspect_deg: tuple[float, float] = (33.0, 42.0)
+    aspect_deg: Span[Annotated[float, Interval(ge=0, le=180), Unit("deg")]] = (33.0, 42.0)
     """Initial aspect off the lead's tail, deg."""
-    azimuth_deg: tuple[float, float] = (0.0, 360.0)
+    azimuth_deg: Span[Annotated[float, Interval(ge=-360, le=360), Unit("deg")]] = (0.0, 360.0)
     """Initial position around the tail, deg: 0 right of the lead, 90 below."""
-    speed_offset_fps: tuple[float, float] = (-20.0, 20.0)
+    speed_offset_fps: Span[float] = (-20.0, 20.0)
     """Chase speed minus lead speed at reset, ft/s."""
     plan: PlanConfig = field(default_factory=PlanConfig)
     """Random lead plans."""
     # Chase controls.
-    chase_throttle_margin: float = 0.03
+    chase_throttle_margin: Annotated[float, Interval(ge=0, le=0.5)] = 0.03
     """Chase throttle (fixed) above its trim value."""
-    lead_throttle_margin: float = 0.03
+    lead_throttle_margin: Annotated[float, Interval(ge=0, le=0.5)] = 0.03
     """Lead throttle above its trim value, when it has no autothrottle. Equal margins give both
     aircraft the same excess power, so neither out-runs the other by energy alone."""
     chase_autothrottle: bool = True
@@ -147,55 +159,55 @@ class TrailConfig:
     plus autothrottle_k_range per ft of range past the cone's centre. The actions are unchanged.
     On by default: with a fixed throttle not even the lookahead planner holds the cone on every
     flight (docs/results.md, the expert's ceiling)."""
-    autothrottle_k_range: float = 0.5
+    autothrottle_k_range: Annotated[float, Ge(0), Unit("(ft/s)/ft")] = 0.5
     """Chase autothrottle: speed-target increase per ft of range past the cone's centre, 1/s."""
-    autothrottle_max_offset_fps: float = 100.0
+    autothrottle_max_offset_fps: Annotated[float, Ge(0), Unit("ft/s")] = 100.0
     """Chase autothrottle: largest speed-target difference to the lead's airspeed, ft/s."""
     lead_autothrottle: bool = False
     """Whether the lead holds its initial airspeed (then the margin is only its starting point)."""
-    max_delta_nz: float = 0.4
+    max_delta_nz: Annotated[float, Gt(0), Unit("g per step")] = 0.4
     """Load-factor target change at action +-1, g per agent step."""
-    max_delta_p_rps: float = 0.25
+    max_delta_p_rps: Annotated[float, Gt(0), Unit("rad/s per step")] = 0.25
     """Roll-rate target change at action +-1, rad/s per agent step."""
-    nz_cmd_range: tuple[float, float] = (-1.0, 7.0)
+    nz_cmd_range: StrictSpan[float] = (-1.0, 7.0)
     """Limits of the load-factor target, g."""
-    p_cmd_max_rps: float = 1.5
+    p_cmd_max_rps: Annotated[float, Gt(0), Unit("rad/s")] = 1.5
     """Limit of the roll-rate target magnitude, rad/s."""
     # Safety: soft limits enter the constraint vector, hard limits end the episode.
-    altitude_floor_ft: float = 5_000.0
+    altitude_floor_ft: Annotated[float, Ge(0), Unit("ft")] = 5_000.0
     """Soft altitude floor, ft."""
-    ground_ft: float = 200.0
+    ground_ft: Annotated[float, Ge(0), Unit("ft")] = 200.0
     """Height above ground that counts as ground impact, ft."""
-    min_separation_ft: float = 300.0
+    min_separation_ft: Annotated[float, Ge(0), Unit("ft")] = 300.0
     """Soft minimum range, ft."""
-    collision_ft: float = 100.0
+    collision_ft: Annotated[float, Ge(0), Unit("ft")] = 100.0
     """Range that counts as a collision, ft."""
-    lost_lead_ft: float = 6_000.0
+    lost_lead_ft: Annotated[float, Gt(0), Unit("ft")] = 6_000.0
     """Range at which the lead counts as lost, ft."""
-    nz_soft: tuple[float, float] = (-2.0, 8.0)
+    nz_soft: StrictSpan[float] = (-2.0, 8.0)
     """Soft load-factor limits, g."""
-    nz_hard: tuple[float, float] = (-4.0, 10.0)
+    nz_hard: StrictSpan[float] = (-4.0, 10.0)
     """Hard load-factor limits, g."""
-    alpha_soft_deg: float = 25.0
+    alpha_soft_deg: Annotated[float, Gt(0), Unit("deg")] = 25.0
     """Soft angle-of-attack limit, deg."""
-    alpha_hard_deg: float = 40.0
+    alpha_hard_deg: Annotated[float, Gt(0), Unit("deg")] = 40.0
     """Hard angle-of-attack limit, deg."""
     # Reward.
-    w_in_cone: float = 1.0
+    w_in_cone: Annotated[float, Ge(0)] = 1.0
     """Reward per step inside the cone."""
-    w_center: float = 0.5
+    w_center: Annotated[float, Ge(0)] = 0.5
     """Reward per step at the cone's centre, falling off as a Gaussian."""
-    w_action: float = 0.02
+    w_action: Annotated[float, Ge(0)] = 0.02
     """Penalty per unit squared action."""
-    w_safety: float = 1.0
+    w_safety: Annotated[float, Ge(0)] = 1.0
     """Penalty per unit of soft-constraint violation."""
-    termination_penalty: float = 20.0
+    termination_penalty: Annotated[float, Ge(0)] = 20.0
     """Penalty on a hard-limit termination."""
 
     def __post_init__(self) -> None:
-        if self.sim_hz not in (60, 120) or self.sim_hz % self.agent_hz:
+        if self.sim_hz % self.agent_hz:
             raise ValueError(
-                f"sim_hz must be 60 or 120 and a multiple of agent_hz ({self.agent_hz})"
+                f"TrailConfig.agent_hz = {self.agent_hz!r}: must divide sim_hz ({self.sim_hz})"
             )
 
     @property
@@ -335,9 +347,12 @@ class TrailEnv(gym.Env):
         cfg, rng = self.config, self.np_random
         u = lambda bounds: float(rng.uniform(*bounds))  # noqa: E731
         lead_ic = InitialCondition(
-            lat_deg=37.0, lon_deg=-117.0, alt_ft=u(cfg.lead_alt_ft),
-            psi_deg=u((0.0, 360.0)), vt_fps=u(cfg.lead_speed_fps),
-        )  # fmt: skip
+            lat_deg=37.0,
+            lon_deg=-117.0,
+            alt_ft=u(cfg.lead_alt_ft),
+            psi_deg=u((0.0, 360.0)),
+            vt_fps=u(cfg.lead_speed_fps),
+        )
         rng_ft, asp, az = (
             u(cfg.range_ft),
             math.radians(u(cfg.aspect_deg)),
@@ -431,8 +446,11 @@ class TrailEnv(gym.Env):
         e_lead = L.alt_ft + L.vt_fps**2 / (2 * G_FPS2)
         v_energy = math.sqrt(max(2 * G_FPS2 * (e_lead - C.alt_ft), 0.0))
         v = v_energy + cfg.autothrottle_k_range * (self._range - cfg.cone.center_range_ft)
-        return _clip(v, L.vt_fps - cfg.autothrottle_max_offset_fps,
-                     L.vt_fps + cfg.autothrottle_max_offset_fps)  # fmt: skip
+        return _clip(
+            v,
+            L.vt_fps - cfg.autothrottle_max_offset_fps,
+            L.vt_fps + cfg.autothrottle_max_offset_fps,
+        )
 
     @property
     def t_s(self) -> float:
@@ -442,9 +460,11 @@ class TrailEnv(gym.Env):
     def _set_lead_targets(self) -> None:
         assert self.autopilot is not None
         phi, gamma = self.autopilot.targets(
-            self.t_s, self.lead.value("position/h-sl-ft"), self.lead.value("velocities/vt-fps"),
+            self.t_s,
+            self.lead.value("position/h-sl-ft"),
+            self.lead.value("velocities/vt-fps"),
             1.0 / self.agent_hz,
-        )  # fmt: skip
+        )
         self.lead.set_attitude_targets(phi, gamma)
 
     def _read(self) -> None:
@@ -469,25 +489,45 @@ class TrailEnv(gym.Env):
         gamma = float(flight_path_rad(C.vel, max(C.vt_fps, 1e-6)))
         cone = self.config.cone
         quantities = (  # in OBSERVATIONS order and units
-            rel_pos[0], rel_pos[1], rel_pos[2], rel_vel[0], rel_vel[1], rel_vel[2],
-            rng - cone.center_range_ft, self._aspect - cone.center_aspect_deg,
-            range_rate, aspect_rate,
-            math.sin(C.euler[0]), math.cos(C.euler[0]), C.nz - 1.0, C.p_rps,
-            C.alpha_rad, C.vt_fps - _SPEED_REF_FPS, gamma,
-            C.alt_ft - _ALTITUDE_REF_FT, e_lead - e_chase, L.vt_fps - C.vt_fps,
-            L.euler[0], L.nz - 1.0, L.p_rps, self.nz_cmd - 1.0, self.p_cmd,
-        )  # fmt: skip
+            rel_pos[0],
+            rel_pos[1],
+            rel_pos[2],
+            rel_vel[0],
+            rel_vel[1],
+            rel_vel[2],
+            rng - cone.center_range_ft,
+            self._aspect - cone.center_aspect_deg,
+            range_rate,
+            aspect_rate,
+            math.sin(C.euler[0]),
+            math.cos(C.euler[0]),
+            C.nz - 1.0,
+            C.p_rps,
+            C.alpha_rad,
+            C.vt_fps - _SPEED_REF_FPS,
+            gamma,
+            C.alt_ft - _ALTITUDE_REF_FT,
+            e_lead - e_chase,
+            L.vt_fps - C.vt_fps,
+            L.euler[0],
+            L.nz - 1.0,
+            L.p_rps,
+            self.nz_cmd - 1.0,
+            self.p_cmd,
+        )
         return (np.array(quantities, dtype=np.float64) / _OBS_SCALES).astype(np.float32)
 
     def _safety(self) -> np.ndarray:
         cfg, C = self.config, self.chase_state
         alpha_deg = math.degrees(C.alpha_rad)
-        return np.array((
-            (cfg.altitude_floor_ft - C.alt_ft) / 1000.0,
-            (cfg.min_separation_ft - self._range) / cfg.min_separation_ft,
-            max(C.nz - cfg.nz_soft[1], cfg.nz_soft[0] - C.nz),
-            (alpha_deg - cfg.alpha_soft_deg) / 10.0,
-        ))  # fmt: skip
+        return np.array(
+            (
+                (cfg.altitude_floor_ft - C.alt_ft) / 1000.0,
+                (cfg.min_separation_ft - self._range) / cfg.min_separation_ft,
+                max(C.nz - cfg.nz_soft[1], cfg.nz_soft[0] - C.nz),
+                (alpha_deg - cfg.alpha_soft_deg) / 10.0,
+            )
+        )
 
     def _termination(self) -> str | None:
         cfg, L, C = self.config, self.lead_state, self.chase_state
@@ -495,8 +535,13 @@ class TrailEnv(gym.Env):
         total = L.pos.sum() + L.vel.sum() + C.pos.sum() + C.vel.sum() + C.nz + C.alpha_rad + L.nz
         if not math.isfinite(float(total)):
             return "nonfinite"
-        if min(C.alt_ft - self.chase.value("position/terrain-elevation-asl-ft"),
-               L.alt_ft - self.lead.value("position/terrain-elevation-asl-ft")) < cfg.ground_ft:  # fmt: skip
+        if (
+            min(
+                C.alt_ft - self.chase.value("position/terrain-elevation-asl-ft"),
+                L.alt_ft - self.lead.value("position/terrain-elevation-asl-ft"),
+            )
+            < cfg.ground_ft
+        ):
             return "ground"
         if self._range < cfg.collision_ft:
             return "collision"

@@ -27,7 +27,7 @@ import torch
 from bench.ccwnet_speed import SPEC, _random_donors, reverse_mode_effects
 from ccwnet import Cohort, Dataset
 from ccwnet.model import Stack
-from pipeline.config import get_profile
+from pipeline.profiles import get_profile
 from pipeline.tables.splits import load_split
 
 
@@ -44,14 +44,21 @@ def _seconds(fn) -> float:
     return time.perf_counter() - start
 
 
-def epoch_parts(profile_name: str, splits: dict[str, Dataset], head: str, rows: int) -> dict[str, float]:
+def epoch_parts(
+    profile_name: str, splits: dict[str, Dataset], head: str, rows: int
+) -> dict[str, float]:
     """Seconds of each part of one epoch of `head`'s cohort on `rows` of the training split (see
     the module docstring)."""
     cfg = get_profile(profile_name).ccwnet
     train, val = _subset(splits["train"], rows), splits["val"]
     seeds = list(cfg.seeds)
-    warm = Cohort(SPEC, [cfg.run_config(head, s, 0.0) for s in seeds], train, val,
-                  donors=_random_donors(train, val, cfg.train.pool_size))  # fmt: skip
+    warm = Cohort(
+        SPEC,
+        [cfg.run_config(head, s, 0.0) for s in seeds],
+        train,
+        val,
+        donors=_random_donors(train, val, cfg.train.pool_size),
+    )
     # Every kind of epoch twice: the first also pays for one-time allocations and, with
     # TrainConfig.compile, for compiling its steps (the difference is reported as such).
     first = _seconds(lambda: warm._epoch(False))
@@ -64,7 +71,9 @@ def epoch_parts(profile_name: str, splits: dict[str, Dataset], head: str, rows: 
     out["references"] = _seconds(lambda: folds.extend(cohort._fold_features()))
     out["targets"] = _seconds(lambda: setattr(cohort, "targets", cohort._compute_targets(folds)))
     first = _seconds(lambda: cohort._epoch(True))
-    if not cfg.train.compile:  # the formulation before forward mode (a compiled step has no double backward)
+    if (
+        not cfg.train.compile
+    ):  # the formulation before forward mode (a compiled step has no double backward)
         forward_mode = Stack.decode_with_effects
         Stack.decode_with_effects = reverse_mode_effects
         try:
@@ -90,7 +99,9 @@ def main(argv: list[str] | None = None) -> None:
     data = args.data or Path("data") / args.profile
     train = profile.ccwnet.train
     warmup, aligning = train.warmup_epochs, train.epochs - train.warmup_epochs
-    print(f"ccwnet epoch ({args.profile}, {data}): {len(profile.ccwnet.seeds)} seeds, one thread; seconds")
+    print(
+        f"ccwnet epoch ({args.profile}, {data}): {len(profile.ccwnet.seeds)} seeds, one thread; seconds"
+    )
     splits = load_split(data)
     for head in args.heads or profile.ccwnet.heads:
         parts = epoch_parts(args.profile, splits, head, args.rows)
@@ -100,8 +111,11 @@ def main(argv: list[str] | None = None) -> None:
         # Validation is on the whole validation split whatever --rows is: it does not scale.
         scaled = full * (per_aligning - parts["validation"]) + parts["validation"]
         total = warmup * full * parts["warm-up epoch"] + aligning * scaled + parts["compiling"]
-        print(f"  {head:9s} " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
-              + f" | on {int(rows)} rows; {warmup} + {aligning} epochs on all rows: {total / 3600:.2f} h")
+        print(
+            f"  {head:9s} "
+            + ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
+            + f" | on {int(rows)} rows; {warmup} + {aligning} epochs on all rows: {total / 3600:.2f} h"
+        )
 
 
 if __name__ == "__main__":

@@ -23,11 +23,12 @@ from dataclasses import replace
 import torch
 
 from ccwnet import HEADS, Cohort, ConceptSpec, Dataset, TrainConfig
-from ccwnet.cohort import _adam_, _alignment, clip_per_member
 from ccwnet.donors import Donors
 from ccwnet.mediation import DonorPool
 from ccwnet.model import EPS, Stack
-from pipeline.config import get_profile
+from ccwnet.optim import clip_per_member
+from ccwnet.step import alignment_loss
+from pipeline.profiles import get_profile
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -77,8 +78,12 @@ def _random_donors(train: Dataset, val: Dataset, pool: int) -> Donors:
         d = lambda: torch.randint(refs, (queries, pool), generator=g)  # noqa: E731
         return DonorPool((d(), d()), (d(), d()), {"dist_min": 0.0})
 
-    return Donors(folds, (draws(len(folds[0]), len(folds[1])), draws(len(folds[1]), len(folds[0]))),
-                  draws(len(val), len(folds[0])), None)  # fmt: skip
+    return Donors(
+        folds,
+        (draws(len(folds[0]), len(folds[1])), draws(len(folds[1]), len(folds[0]))),
+        draws(len(val), len(folds[0])),
+        None,
+    )
 
 
 def cohort_for(head: str, members: int, causal: bool, rows: int, cfg: TrainConfig, latent: int):
@@ -121,27 +126,32 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
         c = stack.normalize(s)
         y_hat, effects = stack.decode_with_effects(s, c, t)
         loss = (y_hat - y).square().mean((1, 2)) + stack.concept_loss(s, c, t)
-        return loss + _alignment(effects, *cohort._align_rows(idx, t))
+        return loss + alignment_loss(effects, *cohort._align_rows(idx, t))
 
     grads = torch.autograd.grad(with_effects().sum(), params)
-    state = (cohort.adam.exp_avg, cohort.adam.exp_avg_sq)
 
     def update():
-        clip_per_member([g.clone() for g in grads], cfg.grad_clip)
-        with torch.no_grad():
-            _adam_(cohort.params, dict(zip(cohort.params, grads, strict=True)), state,
-                   *cohort.adam.next_step(cfg.learning_rate))  # fmt: skip
+        clipped = [g.clone() for g in grads]
+        clip_per_member(clipped, cfg.grad_clip)
+        for p, g in zip(params, clipped, strict=True):
+            p.grad = g
+        cohort.optimizer.step()
 
     out = {name: _timed(fn, repeats) for name, fn in rows.items()}
     out["forward"] = _timed(forward, repeats)
     out["local effects + alignment loss"] = _timed(with_effects, repeats) - out["forward"]
-    out["backward"] = (_timed(lambda: torch.autograd.grad(with_effects().sum(), params), repeats)
-                       - out["forward"] - out["local effects + alignment loss"])  # fmt: skip
+    out["backward"] = (
+        _timed(lambda: torch.autograd.grad(with_effects().sum(), params), repeats)
+        - out["forward"]
+        - out["local effects + alignment loss"]
+    )
     out["clipping + Adam"] = _timed(update, repeats)
     return out
 
 
-def reverse_mode_effects(stack: Stack, s: torch.Tensor, c: torch.Tensor | None = None, treatment=None):
+def reverse_mode_effects(
+    stack: Stack, s: torch.Tensor, c: torch.Tensor | None = None, treatment=None
+):
     """The action and local effects as A vector-Jacobian products through autograd with
     create_graph (so that training takes a double backward): the formulation before forward
     mode, kept here as the baseline of the same step. Every concept's effects, whatever the
@@ -149,7 +159,9 @@ def reverse_mode_effects(stack: Stack, s: torch.Tensor, c: torch.Tensor | None =
     c = stack.normalize(s) if c is None else c
     y = stack.decode(c)
     u = s / (s.norm(dim=-1, keepdim=True) + EPS)
-    grads = [torch.autograd.grad(y[..., a].sum(), s, create_graph=True)[0] for a in range(y.shape[-1])]
+    grads = [
+        torch.autograd.grad(y[..., a].sum(), s, create_graph=True)[0] for a in range(y.shape[-1])
+    ]
     return y, torch.stack([(g * u).sum(-1) for g in grads], dim=-1)
 
 
@@ -170,7 +182,7 @@ def forward_mode_gain(cohort: Cohort, repeats: int) -> float:
 def estimate_seconds(cohort: Cohort) -> tuple[float, float]:
     """Seconds per 1,000 training rows of the targets, and per 1,000 validation rows of the
     validation estimate (its fit metrics included)."""
-    feats = [cohort._features(cohort.lagged, cohort.train.z, r) for r in cohort.donors.folds]
+    feats = [cohort._features(cohort.reference, cohort.train.z, r) for r in cohort.donors.folds]
     targets = _timed(lambda: cohort._compute_targets(feats), 1, warmup=1)
     validation = _timed(lambda: cohort._validate(feats), 1, warmup=1)
     return 1000 * targets / len(cohort.train), 1000 * validation / len(cohort.val)
@@ -190,29 +202,46 @@ def main(argv: list[str] | None = None) -> None:
     flops = member_step_flops(cfg.batch_size, latent, hidden, out)
     rate = gemm_rate(M, cfg.batch_size, latent, hidden)
     floor = flops / rate
-    print(f"ccwnet bench ({args.profile} settings): batch {cfg.batch_size}, latent {latent}, "
-          f"{M} members, one thread")  # fmt: skip
-    print(f"  floor: GEMM {rate / 1e9:.1f} GFLOP/s at ({M * cfg.batch_size} x {latent}) @ "
-          f"({latent} x {hidden}); {flops / 1e6:.1f} MFLOP per member-step -> "
-          f"{floor * 1e3:.3f} ms")  # fmt: skip
+    print(
+        f"ccwnet bench ({args.profile} settings): batch {cfg.batch_size}, latent {latent}, "
+        f"{M} members, one thread"
+    )
+    print(
+        f"  floor: GEMM {rate / 1e9:.1f} GFLOP/s at ({M * cfg.batch_size} x {latent}) @ "
+        f"({latent} x {hidden}); {flops / 1e6:.1f} MFLOP per member-step -> "
+        f"{floor * 1e3:.3f} ms"
+    )
     eager = replace(cfg, compile=False)
     kinds = [("eager", eager)] + ([("compiled", cfg)] if cfg.compile else [])
-    print(f"  {'head':9s} {'steps':9s} {'plain ms':>9s} {'x floor':>8s} {'causal ms':>10s} {'x floor':>8s}   "
-          f"targets s/1k rows  validation s/1k rows")  # fmt: skip
+    print(
+        f"  {'head':9s} {'steps':9s} {'plain ms':>9s} {'x floor':>8s} {'causal ms':>10s} {'x floor':>8s}   "
+        f"targets s/1k rows  validation s/1k rows"
+    )
     for head in HEADS:
         for kind, kcfg in kinds:
-            plain = step_seconds(cohort_for(head, M, False, args.rows, kcfg, latent), False, args.repeats) / M
+            plain = (
+                step_seconds(
+                    cohort_for(head, M, False, args.rows, kcfg, latent), False, args.repeats
+                )
+                / M
+            )
             causal_cohort = cohort_for(head, M, True, args.rows, kcfg, latent)
             causal = step_seconds(causal_cohort, True, args.repeats) / M
             estimates = ""
             if kind == "eager":  # the estimates never train: the same either way
                 targets, validation = estimate_seconds(causal_cohort)
                 estimates = f"{targets:17.3f}  {validation:20.3f}"
-            print(f"  {head:9s} {kind:9s} {plain * 1e3:9.3f} {plain / floor:8.1f} {causal * 1e3:10.3f} "
-                  f"{causal / floor:8.1f}   {estimates}")  # fmt: skip
-    print("  eager causal step with reverse-mode effects (double backward) / with forward mode, same run:")
+            print(
+                f"  {head:9s} {kind:9s} {plain * 1e3:9.3f} {plain / floor:8.1f} {causal * 1e3:10.3f} "
+                f"{causal / floor:8.1f}   {estimates}"
+            )
+    print(
+        "  eager causal step with reverse-mode effects (double backward) / with forward mode, same run:"
+    )
     for head in HEADS:
-        gain = forward_mode_gain(cohort_for(head, M, True, args.rows, eager, latent), args.repeats + 1)
+        gain = forward_mode_gain(
+            cohort_for(head, M, True, args.rows, eager, latent), args.repeats + 1
+        )
         print(f"  {head:9s} x{gain:.2f}")
     print("  eager causal step by part, ms per member-step:")
     for head in HEADS:

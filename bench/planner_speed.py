@@ -46,16 +46,21 @@ def main(argv: list[str] | None = None) -> None:
     print(f"planner bench ({len(states)} states of held-out flight 10000, one core):")
     print(f"  teacher: {teacher:.0f} decisions/s (baseline)")
     base = PlannerConfig()
-    for horizon, samples in ((base.horizon_s, base.samples), (base.horizon_s, 2 * base.samples),
-                             (base.horizon_s / 2, base.samples)):  # fmt: skip
+    for horizon, samples in (
+        (base.horizon_s, base.samples),
+        (base.horizon_s, 2 * base.samples),
+        (base.horizon_s / 2, base.samples),
+    ):
         planner = Planner(config, replace(base, horizon_s=horizon, samples=samples))
         planner.reset(env.plan, env.lead_ic, 10_000)
         planner.act(states[0])  # load the compiled kernels (numba's cache) outside the timing
         planner.reset(env.plan, env.lead_ic, 10_000)
         rate = _rate(planner.act, states)
-        print(f"  planner, {horizon:g} s horizon, {samples} samples: {rate:.1f} decisions/s "
-              f"({teacher / rate:.0f}x the teacher's time; a 2-minute flight "
-              f"{config.max_steps / rate:.0f} s of one core)")  # fmt: skip
+        print(
+            f"  planner, {horizon:g} s horizon, {samples} samples: {rate:.1f} decisions/s "
+            f"({teacher / rate:.0f}x the teacher's time; a 2-minute flight "
+            f"{config.max_steps / rate:.0f} s of one core)"
+        )
 
 
 if __name__ == "__main__":

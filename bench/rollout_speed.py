@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import get_profile
 from pipeline.flying.backbone import Backbone
 from pipeline.infra.provenance import read_profile
+from pipeline.profiles import get_profile
 from pipeline.stages.rollouts import collect
 
 

@@ -1,7 +1,6 @@
 """Training CCW-Net: imitation + concept supervision, then causal alignment (appendix D, E.6),
 for a cohort of members of one architecture at once.
 
-Loss = MSE(y_hat, y) + lambda_cls * L_cls + lambda_align * mean_b sum_j m_j (1 - cos(Da_j, IE_j)).
 Alignment is off for the warm-up epochs. When it starts, each member takes a lagged copy of
 itself (its reference model); the complete training rows are split into two folds (shared
 donors, see ccwnet.donors), and a fold's queries are matched only against the other fold
@@ -14,19 +13,15 @@ trained model's, for either regime (baseline members, lambda_align = 0, read no 
 A cohort is one stacked model (`ccwnet.Stack`): every step is one batched pass and one Adam step
 for all members, while each member keeps its own minibatch order (shared by the members of one
 seed), gradient clipping by its own norm, reference model, targets, validation, best epoch,
-checkpoints and history. With TrainConfig.compile a whole step (loss, gradients by torch.func,
-clipping and Adam's update in place) is one compiled graph (`_compiled_step`): at the paper
-profile a step took 0.66-0.82x the time of a compiled loss with autograd's backward, clipping
-and torch.optim.Adam apart (measured). Members never mix, so a member's result does not depend
-on which others share its cohort (up to the rounding of batched matrix products): a single run
-is a cohort of one.
+checkpoints and history. A step is ccwnet.step's (eager, or with TrainConfig.compile one
+compiled graph of loss, gradients, clipping and Adam's update); its optimiser and clipping are
+ccwnet.optim's. Members never mix, so a member's result does not depend on which others share
+its cohort (up to the rounding of batched matrix products): a single run is a cohort of one.
 """
 
 from __future__ import annotations
 
 import copy
-import functools
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -34,6 +29,8 @@ from typing import Any, NamedTuple
 
 import torch
 
+from ccwnet import optim
+from ccwnet.clock import Clock
 from ccwnet.config import TrainConfig
 from ccwnet.dataset import Dataset
 from ccwnet.donors import Donors, build_donors
@@ -42,9 +39,10 @@ from ccwnet.files import save_model
 from ccwnet.mediation import effects_from_features, indirect_from_features
 from ccwnet.model import CCWNet, Stack
 from ccwnet.spec import ConceptSpec
+from ccwnet.step import Batch, compile_step, gather, groups, train_step
 from ccwnet.wrapper import Wrapper
 
-__all__ = ["Cohort", "clip_per_member"]
+__all__ = ["Best", "Cohort"]
 
 _PER_MEMBER = ("seed", "lambda_align")
 """The settings members of one cohort may differ in; every other one they share."""
@@ -53,88 +51,19 @@ _DRAW_STREAM = 0x5EED
 _VAL_SUBSET_SEED = 0
 """Seed of the validation subset (TrainConfig.val_rows), the same for every member."""
 _HYBRID_BYTES = 2 << 20
-"""Bytes of hybrid features per pass of the estimates (see Cohort._hybrid_chunk): ~L2-sized
-passes ran the capsule head's routing ~3x faster than 64 MB ones (measured)."""
+"""Bytes of hybrid features per pass of the estimates (see Cohort._hybrid_chunk): passes of
+about an L2 cache's size keep the capsule head's routing in cache (docs/results.md)."""
 
 
-_BETAS = (0.9, 0.999)
-"""Adam's moment decays (torch.optim.Adam's defaults)."""
-_ADAM_EPS = 1e-8
-"""Adam's denominator guard (torch.optim.Adam's default)."""
+class Best(NamedTuple):
+    """A member's best aligning epoch so far."""
 
-
-def clip_per_member(grads: Sequence[torch.Tensor], max_norm: float) -> torch.Tensor:
-    """Scale each member's gradients (axis 0 of every tensor) to norm <= max_norm, in place, as
-    torch.nn.utils.clip_grad_norm_ would for that member alone; returns the norms before, (M,)."""
-    norms = torch.stack([g.flatten(1).square().sum(1) for g in grads]).sum(0).sqrt()
-    coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for g in grads:
-        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
-    return norms
-
-
-class Batch(NamedTuple):
-    """One training step's rows, per member (axis 0), and what the causal members align to."""
-
-    z: torch.Tensor
-    """Latent rows, (M, B, latent)."""
-    t: torch.Tensor
-    """Treatments, (M, B, P)."""
-    y: torch.Tensor
-    """The expert's actions, (M, B, A)."""
-    labelled: torch.Tensor | None
-    """Which pairs each row labels, (M, B, P); None: all."""
-    ie: torch.Tensor | None
-    """The causal members' targets IE_j, (C, B, J, A); None when no member aligns."""
-    on: torch.Tensor | None
-    """Where the alignment loss reads them, (C, B, J) (see Cohort._align_rows)."""
-
-
-class AdamState:
-    """Adam's moments per weight (members on axis 0, as the weights) and the steps taken: the
-    update is torch.optim.Adam's (no weight decay), written out (_adam_) so that a compiled
-    step can take it into its graph (_compiled_step)."""
-
-    def __init__(self, params: dict[str, torch.Tensor], steps: int = 0) -> None:
-        self.exp_avg = {k: torch.zeros_like(v) for k, v in params.items()}
-        self.exp_avg_sq = {k: torch.zeros_like(v) for k, v in params.items()}
-        self.steps = steps
-
-    def select(self, members: torch.Tensor) -> AdamState:
-        """The moments of some members (copies), at the same step count."""
-        new = AdamState({}, self.steps)
-        new.exp_avg = {k: v[members].clone() for k, v in self.exp_avg.items()}
-        new.exp_avg_sq = {k: v[members].clone() for k, v in self.exp_avg_sq.items()}
-        return new
-
-    def next_step(self, lr: float) -> tuple[float, float]:
-        """Count a step; its step size lr / (1 - beta1^t) and bias correction sqrt(1 - beta2^t)."""
-        self.steps += 1
-        beta1, beta2 = _BETAS
-        return lr / (1.0 - beta1**self.steps), (1.0 - beta2**self.steps) ** 0.5
-
-
-def _adam_(
-    params: dict[str, torch.Tensor],
-    grads: dict[str, torch.Tensor],
-    state: tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]],
-    step_size: float | torch.Tensor,
-    bias2_sqrt: float | torch.Tensor,
-) -> None:
-    """torch.optim.Adam's update of every weight, in place (its single-tensor arithmetic); a
-    compiled step gives step size and bias correction as 0-d tensors, which it reads as inputs
-    instead of compiling each step's values in."""
-    beta1, beta2 = _BETAS
-    exp_avg, exp_avg_sq = state
-    for k, p in params.items():
-        g = grads[k]
-        exp_avg[k].lerp_(g, 1.0 - beta1)
-        exp_avg_sq[k].mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-        denom = (exp_avg_sq[k].sqrt() / bias2_sqrt).add_(_ADAM_EPS)
-        if isinstance(step_size, torch.Tensor):
-            p.sub_(step_size * exp_avg[k] / denom)
-        else:
-            p.addcdiv_(exp_avg[k], denom, value=-step_size)
+    objective: float
+    """Its validation objective (imitation MSE + lambda_align x alignment loss)."""
+    epoch: int
+    """The epoch."""
+    weights: dict[str, torch.Tensor]
+    """The member's weights after it."""
 
 
 def _shared(configs: Sequence[TrainConfig]) -> TrainConfig:
@@ -147,8 +76,10 @@ def _shared(configs: Sequence[TrainConfig]) -> TrainConfig:
         if other != base:
             field = next(k for k, v in asdict(base).items() if asdict(other)[k] != v)
             mine, theirs = asdict(base)[field], asdict(other)[field]
-            raise ValueError(f"members of one cohort may differ only in {_PER_MEMBER}; "
-                             f"{field} differs ({mine!r} vs {theirs!r})")  # fmt: skip
+            raise ValueError(
+                f"members of one cohort may differ only in {_PER_MEMBER}; "
+                f"{field} differs ({mine!r} vs {theirs!r})"
+            )
     return configs[0]
 
 
@@ -187,14 +118,27 @@ class Cohort:
         cfg, device = self.cfg, self.cfg.device
         self.spec = spec
         self.train, self.val = train.to(device), val.to(device)
-        models = [CCWNet(train.z.shape[1], spec, cfg.head, cfg.concept_dim, train.y.shape[1],
-                         cfg.hidden, cfg.capsules, cfg.routing_iters,
-                         generator=torch.Generator().manual_seed(c.seed), logit_scale=cfg.logit_scale)
-                  for c in configs]  # fmt: skip
+        models = [
+            CCWNet(
+                train.z.shape[1],
+                spec,
+                cfg.head,
+                cfg.concept_dim,
+                train.y.shape[1],
+                cfg.hidden,
+                cfg.capsules,
+                cfg.routing_iters,
+                generator=torch.Generator().manual_seed(c.seed),
+                logit_scale=cfg.logit_scale,
+            )
+            for c in configs
+        ]
         self.settings = models[0].settings
         states = [m.state_dict() for m in models]
         # The weights take the latent's dtype: float64 data train a float64 cohort.
-        params = {k: torch.stack([s[k] for s in states]).to(device, train.z.dtype) for k in states[0]}
+        params = {
+            k: torch.stack([s[k] for s in states]).to(device, train.z.dtype) for k in states[0]
+        }
         self._set_params(params)
         seeds = sorted({c.seed for c in configs})
         self.streams = [_generator(device, s) for s in seeds]
@@ -208,12 +152,12 @@ class Cohort:
             raise ValueError("checkpoint_dirs must name one folder (or None) per member")
         self.progress = progress
         self.histories: list[list[dict[str, Any]]] = [[] for _ in configs]
-        self.best: list[tuple[float, int, dict[str, torch.Tensor]] | None] = [None] * len(configs)
-        """Per member, (validation objective, epoch, weights) of its best aligning epoch so far."""
+        self.best: list[Best | None] = [None] * len(configs)
+        """Per member, its best aligning epoch so far."""
         self.selected_epochs: list[int | None] = [None] * len(configs)
         """Per member, the epoch whose weights it holds once training is done."""
-        self.lagged: Stack | None = None
-        """The members' reference models, once alignment has started."""
+        self.reference: Stack | None = None
+        """The members' reference models (lagged copies), once alignment has started."""
         self.targets: torch.Tensor | None = None
         """(C, N, J, A) IE_j of every training row for the C causal members (in member order)."""
         self.overlap: dict[str, float] = {}
@@ -221,10 +165,20 @@ class Cohort:
         self._compiled: dict[tuple[int, ...], Callable[..., tuple[torch.Tensor, ...]]] = {}
         """The compiled step losses (TrainConfig.compile), by aligning members."""
 
-    def _set_params(self, params: dict[str, torch.Tensor], adam: AdamState | None = None) -> None:
-        """The members' weights (copies, leaves of autograd) and their Adam state (None: fresh)."""
+    def _set_params(
+        self,
+        params: dict[str, torch.Tensor],
+        members: torch.Tensor | None = None,
+        source: torch.optim.Adam | None = None,
+    ) -> None:
+        """The members' weights (copies, leaves of autograd) and their Adam: fresh, or the
+        moments of `members` of the optimizer `source`."""
         self.params = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
-        self.adam = AdamState(self.params) if adam is None else adam
+        lr = self.cfg.learning_rate
+        fresh = source is None
+        self.optimizer = (
+            optim.adam(self.params, lr) if fresh else optim.select(source, self.params, members)
+        )
 
     def __len__(self) -> int:
         return len(self.configs)
@@ -255,13 +209,17 @@ class Cohort:
         return Wrapper.of(self.model(m), self.configs[m], self.train)
 
     # -------------------------------------------------------------- forking
-    def fork(self, configs: Sequence[TrainConfig], sources: Sequence[int],
-             checkpoint_dirs: Sequence[Path | None] | None = None) -> Cohort:  # fmt: skip
+    def fork(
+        self,
+        configs: Sequence[TrainConfig],
+        sources: Sequence[int],
+        checkpoint_dirs: Sequence[Path | None] | None = None,
+    ) -> Cohort:
         """A cohort whose member i goes on from member sources[i] of this one (weights, Adam
         moments, minibatch order, draws, history) with configs[i] (its lambda_align may
         differ). Before alignment, training never reads lambda_align, so one warm-up serves
         both regimes: what each member would have given from scratch, at its warm-up's cost."""
-        if self.lagged is not None:
+        if self.reference is not None:
             raise ValueError("alignment has started: the state is no longer a warm-up's")
         if len(configs) != len(sources):
             raise ValueError("fork needs one source member per config")
@@ -270,11 +228,16 @@ class Cohort:
                 raise ValueError(f"member {m} has seed {self.configs[m].seed}, not {cfg.seed}")
         new = copy.copy(self)
         new.cfg, new.configs = _shared(configs), list(configs)
-        if replace(new.cfg, seed=0, lambda_align=0.0) != replace(self.cfg, seed=0, lambda_align=0.0):
+        if replace(new.cfg, seed=0, lambda_align=0.0) != replace(
+            self.cfg, seed=0, lambda_align=0.0
+        ):
             raise ValueError("a fork changes only seed and lambda_align")
         idx = torch.as_tensor(list(sources), device=self.cfg.device)
-        new._set_params({k: v[idx] for k, v in self.params.items()}, self.adam.select(idx))
-        copies = {s: _copy_generator(self.streams[s]) for s in sorted({self.stream_of[m] for m in sources})}
+        new._set_params({k: v[idx] for k, v in self.params.items()}, idx, self.optimizer)
+        copies = {
+            s: _copy_generator(self.streams[s])
+            for s in sorted({self.stream_of[m] for m in sources})
+        }
         order = sorted(copies)
         new.streams = [copies[s] for s in order]
         new.stream_of = [order.index(self.stream_of[m]) for m in sources]
@@ -288,15 +251,19 @@ class Cohort:
     def _start_alignment(self) -> None:
         cfg = self.cfg
         if self.donors is None:
-            self.donors = build_donors(self.train, self.val, None, cfg.caliper, cfg.tau,
-                                       cfg.pool_size, seed=0)  # fmt: skip
+            self.donors = build_donors(
+                self.train, self.val, None, cfg.caliper, cfg.tau, cfg.pool_size, seed=0
+            )
         if len(self.donors.val.single[0]) != len(self.val):
-            raise ValueError(f"donors were matched for {len(self.donors.val.single[0])} "
-                             f"validation rows, not {len(self.val)}")  # fmt: skip
-        self.lagged = self.stack.detached()
+            raise ValueError(
+                f"donors were matched for {len(self.donors.val.single[0])} "
+                f"validation rows, not {len(self.val)}"
+            )
+        self.reference = self.stack.detached()
         folds = self.donors.folds
-        self.overlap = _pooled([(len(r), p.diagnostics) for r, p in zip(folds, self.donors.train,
-                                                                         strict=True)])  # fmt: skip
+        self.overlap = _pooled(
+            [(len(r), p.diagnostics) for r, p in zip(folds, self.donors.train, strict=True)]
+        )
         n_val = len(self.val)
         if 0 < cfg.val_rows < n_val:
             gen = _generator(cfg.device, _VAL_SUBSET_SEED)
@@ -307,35 +274,37 @@ class Cohort:
 
     def _refresh(self) -> None:
         """Polyak: each reference model moves refresh_fraction of the way to its member."""
-        assert self.lagged is not None
+        assert self.reference is not None
         with torch.no_grad():
-            for k, lag in self.lagged.w.items():
+            for k, lag in self.reference.w.items():
                 lag.lerp_(self.params[k], self.cfg.refresh_fraction)
 
-    def _features(self, stack: Stack, z: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    def _features(
+        self, stack: Stack, z: torch.Tensor, rows: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The block features of rows z (N, latent), or of z[rows], through every member of
         stack, (M, N, J, F); rows are gathered a chunk at a time (no copy of z)."""
         step, n = self.cfg.chunk_rows, len(z) if rows is None else len(rows)
         parts = []
         with torch.no_grad():
             for i in range(0, n, step):
-                chunk = z[i : i + step] if rows is None else _gather(z, rows[i : i + step])
+                chunk = z[i : i + step] if rows is None else gather(z, rows[i : i + step])
                 parts.append(stack.features(stack.normalize(stack.preactivations(chunk))))
         return torch.cat(parts, dim=1)
 
     def _fold_features(self) -> list[torch.Tensor]:
         """The causal members' reference models' block features of each fold's rows (what
         their targets read), in `causal` order."""
-        assert self.lagged is not None and self.donors is not None
-        lagged = self.lagged.select(torch.as_tensor(self.causal, device=self.cfg.device))
-        return [self._features(lagged, self.train.z, rows) for rows in self.donors.folds]
+        assert self.reference is not None and self.donors is not None
+        reference = self.reference.select(torch.as_tensor(self.causal, device=self.cfg.device))
+        return [self._features(reference, self.train.z, rows) for rows in self.donors.folds]
 
     def _compute_targets(self, fold_features: list[torch.Tensor]) -> torch.Tensor:
         """IE of every training row for the causal members, each fold's rows matched against
         the other fold, through each member's reference model."""
-        assert self.lagged is not None and self.donors is not None
+        assert self.reference is not None and self.donors is not None
         causal = self.causal
-        lagged = self.lagged.select(torch.as_tensor(causal, device=self.cfg.device))
+        reference = self.reference.select(torch.as_tensor(causal, device=self.cfg.device))
         J, A = self.spec.num_concepts, self.train.y.shape[1]
         ie = self.train.z.new_zeros(len(causal), len(self.train), J, A)
         draws = [self.draws[m] for m in causal]
@@ -345,8 +314,15 @@ class Cohort:
             for i in range(0, len(rows), step):
                 sl = slice(i, i + step)
                 ie[:, rows[sl]] = indirect_from_features(
-                    self.spec, lagged.combine, other, self.train.treatment[rows[sl]], feats[:, sl],
-                    pool.take(sl), self.cfg.samples, draws)  # fmt: skip
+                    self.spec,
+                    reference.combine,
+                    other,
+                    self.train.treatment[rows[sl]],
+                    feats[:, sl],
+                    pool.take(sl),
+                    self.cfg.samples,
+                    draws,
+                )
         return ie
 
     def _hybrid_chunk(self, members: int, features: torch.Tensor) -> int:
@@ -364,10 +340,10 @@ class Cohort:
         every member's history (one dict per epoch)."""
         cfg = self.cfg
         for epoch in range(self.epochs_done, cfg.epochs if until is None else until):
-            clock = _Clock()
+            clock = Clock()
             aligning = epoch >= cfg.warmup_epochs
             if aligning:
-                if self.lagged is None:
+                if self.reference is None:
                     self._start_alignment()
                 else:
                     self._refresh()
@@ -382,8 +358,14 @@ class Cohort:
             rows = self._validate(aligning, self._estimating(epoch) if aligning else None)
             clock.lap("validation")
             for m, row in enumerate(rows):
-                row = {"epoch": epoch, "aligning": aligning, "train_mse": float(train_mse[m]),
-                       "train_align_loss": float(train_align[m]), **row, **clock.seconds()}  # fmt: skip
+                row = {
+                    "epoch": epoch,
+                    "aligning": aligning,
+                    "train_mse": float(train_mse[m]),
+                    "train_align_loss": float(train_align[m]),
+                    **row,
+                    **clock.seconds(),
+                }
                 self.histories[m].append(row)
                 if aligning:
                     self._track_best(m, row)
@@ -400,15 +382,17 @@ class Cohort:
 
     def _track_best(self, m: int, row: dict[str, Any]) -> None:
         best = self.best[m]
-        if best is None or row["val_objective"] < best[0]:
+        if best is None or row["val_objective"] < best.objective:
             weights = {k: v[m].detach().clone() for k, v in self.params.items()}
-            self.best[m] = (row["val_objective"], row["epoch"], weights)
+            self.best[m] = Best(row["val_objective"], row["epoch"], weights)
 
     def _estimating(self, epoch: int) -> list[int]:
         """The members whose validation alignment an aligning epoch estimates: the causal ones,
         and the others every cfg.baseline_alignment_every epochs and on the last."""
         cfg = self.cfg
-        due = (epoch + 1 - cfg.warmup_epochs) % cfg.baseline_alignment_every == 0 or epoch + 1 == cfg.epochs
+        due = (
+            epoch + 1 - cfg.warmup_epochs
+        ) % cfg.baseline_alignment_every == 0 or epoch + 1 == cfg.epochs
         return [m for m, c in enumerate(self.configs) if due or c.lambda_align > 0.0]
 
     def _select(self) -> None:
@@ -419,12 +403,14 @@ class Cohort:
             if self.cfg.keep == "best" and best is not None:
                 with torch.no_grad():
                     for k, v in self.params.items():
-                        v[m] = best[2][k]
-                self.selected_epochs[m] = best[1]
+                        v[m] = best.weights[k]
+                self.selected_epochs[m] = best.epoch
             else:
                 self.selected_epochs[m] = self.epochs_done - 1
         kept = [self.histories[m][self.selected_epochs[m]] for m in range(len(self))]
-        missing = [m for m, row in enumerate(kept) if row["aligning"] and "val_alignment" not in row]
+        missing = [
+            m for m, row in enumerate(kept) if row["aligning"] and "val_alignment" not in row
+        ]
         if missing:
             rows = self._validate(True, missing)
             for m in missing:
@@ -435,12 +421,14 @@ class Cohort:
         alignment loss (NaN where not in the loss)."""
         cfg, data, M = self.cfg, self.train, len(self)
         n = len(data)
-        orders = torch.stack([torch.randperm(n, generator=g, device=cfg.device) for g in self.streams])
+        orders = torch.stack(
+            [torch.randperm(n, generator=g, device=cfg.device) for g in self.streams]
+        )
         stream_of = torch.as_tensor(self.stream_of, device=cfg.device)
         own = self.stream_of == list(range(M))  # every member a seed of its own: no copies
 
         def per_member(table: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-            gathered = _gather(table, rows)
+            gathered = gather(table, rows)
             return gathered if own else gathered.index_select(0, stream_of)
 
         causal = self.causal if aligning else []
@@ -448,9 +436,14 @@ class Cohort:
         lam = data.z.new_tensor([c.lambda_align for c in self.configs])
         mse_sum, align_sum = data.z.new_zeros(M), data.z.new_zeros(M)
         compiled = self._compiled_fn(causal)
-        settings = {"spec": self.spec, "settings": self.settings, "groups": _groups(M, causal, cfg.device),
-                    "lambda_cls": cfg.lambda_cls, "max_norm": cfg.grad_clip}  # fmt: skip
-        state = (self.adam.exp_avg, self.adam.exp_avg_sq)
+        settings = {
+            "spec": self.spec,
+            "settings": self.settings,
+            "groups": groups(M, causal, cfg.device),
+            "lambda_cls": cfg.lambda_cls,
+            "max_norm": cfg.grad_clip,
+        }
+        state = optim.moments(self.optimizer)
         for i in range(0, n, cfg.batch_size):
             # A seed's members read the same rows: each stream's are gathered from the (large)
             # tables once, then copied per member from the (cached) gathered ones.
@@ -464,11 +457,12 @@ class Cohort:
             batch = Batch(z, t, y, labelled, ie, on)
             # The compiled step has the full batch's shapes; the epoch's last, shorter, runs eagerly.
             if compiled is not None and width == cfg.batch_size:
-                step_size, bias2_sqrt = map(data.z.new_tensor, self.adam.next_step(cfg.learning_rate))
-                imitation, align = compiled(self.params, state, batch, lam, step_size, bias2_sqrt, **settings)
+                step_size, bias2_sqrt = map(data.z.new_tensor, optim.count_step(self.optimizer))
+                imitation, align = compiled(
+                    self.params, state, batch, lam, step_size, bias2_sqrt, **settings
+                )
             else:
-                imitation, align = _train_step(self.params, self.adam, batch, lam, lr=cfg.learning_rate,
-                                               **settings)  # fmt: skip
+                imitation, align = train_step(self.params, self.optimizer, batch, lam, **settings)
             if causal:
                 align_sum += align * width
             mse_sum += imitation * width
@@ -477,42 +471,47 @@ class Cohort:
             align[causal] = align_sum[causal] / n
         return mse_sum / n, align
 
-    def _align_rows(self, rows: torch.Tensor, treatment: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _align_rows(
+        self, rows: torch.Tensor, treatment: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The causal members' targets IE (C, B, J, A) at their rows (C, B), and where the
         alignment loss reads them (C, B, J): each pair's active concept (of treatment, the
         rows' (C, B, P)), on complete rows."""
         assert self.targets is not None  # its rows are the causal members, in member order
         C, N = self.targets.shape[:2]
         offsets = torch.arange(C, device=rows.device)[:, None] * N
-        ie = _gather(self.targets.view(C * N, *self.targets.shape[2:]), rows + offsets)
-        complete = _gather(self.train.complete, rows)
-        mask = self.spec.active_mask(treatment.reshape(-1, treatment.shape[-1])).view(*rows.shape, -1)
+        ie = gather(self.targets.view(C * N, *self.targets.shape[2:]), rows + offsets)
+        complete = gather(self.train.complete, rows)
+        mask = self.spec.active_mask(treatment.reshape(-1, treatment.shape[-1])).view(
+            *rows.shape, -1
+        )
         return ie, (mask & complete[..., None]).to(ie.dtype)
 
-    def _compiled_fn(self, causal: list[int]) -> Callable[..., tuple[torch.Tensor, torch.Tensor]] | None:
-        """_compiled_step, compiled once per set of aligning members (which fixes the grouping),
-        when TrainConfig.compile asks; else None (every step is _train_step)."""
+    def _compiled_fn(
+        self, causal: list[int]
+    ) -> Callable[..., tuple[torch.Tensor, torch.Tensor]] | None:
+        """The compiled step, once per set of aligning members (which fixes the grouping), when
+        TrainConfig.compile asks; else None (every step is ccwnet.step.train_step)."""
         if not self.cfg.compile:
             return None
         key = tuple(causal)
         if key not in self._compiled:
-            import torch._inductor.config
-
-            # In this process: the stage's workers are pool processes, which may not start the
-            # compiler's own worker processes.
-            torch._inductor.config.compile_threads = 1
-            self._compiled[key] = _without_outer_loop_fusion(torch.compile(_compiled_step, dynamic=False))
+            self._compiled[key] = compile_step()
         return self._compiled[key]
 
     # ----------------------------------------------------------- validation
-    def _validate(self, aligning: bool, estimating: list[int] | None = None) -> list[dict[str, Any]]:
+    def _validate(
+        self, aligning: bool, estimating: list[int] | None = None
+    ) -> list[dict[str, Any]]:
         """Each member's validation row: fit metrics and concept loss on every row; when aligning,
         alignment on the validation subset against fold 0, through the member's own current
         weights (see _validate_alignment), of the members `estimating` names (None: all)."""
         cfg, val, M = self.cfg, self.val, len(self)
         stack = self.stack
         with torch.no_grad():
-            outs = [stack(val.z[i : i + cfg.chunk_rows]) for i in range(0, len(val), cfg.chunk_rows)]
+            outs = [
+                stack(val.z[i : i + cfg.chunk_rows]) for i in range(0, len(val), cfg.chunk_rows)
+            ]
             s, c, y_hat = (torch.cat(parts, dim=1) for parts in zip(*outs, strict=True))
             t = val.treatment.expand(M, *val.treatment.shape)
             labelled = None if val.labelled is None else val.labelled.expand(M, *val.labelled.shape)
@@ -534,7 +533,9 @@ class Cohort:
             out.append(row)
         return out
 
-    def _validate_alignment(self, s: torch.Tensor, c: torch.Tensor, members: list[int]) -> list[dict[str, Any]]:
+    def _validate_alignment(
+        self, s: torch.Tensor, c: torch.Tensor, members: list[int]
+    ) -> list[dict[str, Any]]:
         """For each of `members`: mean active cos(Da_j, IE_j) of the validation subset, the
         alignment loss, cos per concept, phi_mu and the validation pool's overlap diagnostics;
         s and c are every member's concept scores and vectors of the validation rows.
@@ -565,9 +566,16 @@ class Cohort:
             with torch.no_grad():
                 effects = stack.local_effects(s[:, rows], val.treatment[rows].expand(M, -1, -1))
                 queries = stack.features(c[:, rows])
-                eff = effects_from_features(spec, stack.combine, donor_features, val.treatment[rows],
-                                            queries, pool.take(slice(i, i + step)), cfg.samples,
-                                            draws)  # fmt: skip
+                eff = effects_from_features(
+                    spec,
+                    stack.combine,
+                    donor_features,
+                    val.treatment[rows],
+                    queries,
+                    pool.take(slice(i, i + step)),
+                    cfg.samples,
+                    draws,
+                )
             cos = cosine(effects, eff.ie).double()  # (M, n, J)
             on = active[i : i + step].double()
             cos_sum += (cos * on).sum(1)
@@ -576,10 +584,14 @@ class Cohort:
         counts = active.sum(0).double()  # (J,)
         out = []
         for m in range(M):
-            row = {"alignment": float(cos_sum[m].sum() / counts.sum()),
-                   "align_loss": float(loss_sum[m] / len(subset))}  # fmt: skip
+            row = {
+                "alignment": float(cos_sum[m].sum() / counts.sum()),
+                "align_loss": float(loss_sum[m] / len(subset)),
+            }
             for j, name in enumerate(spec.names):
-                row[f"cos_{name}"] = float(cos_sum[m, j] / counts[j]) if counts[j] > 0 else float("nan")
+                row[f"cos_{name}"] = (
+                    float(cos_sum[m, j] / counts[j]) if counts[j] > 0 else float("nan")
+                )
             row["phi_mu"] = float(phi_sum[m] / len(subset))
             row.update(pool.diagnostics)
             out.append(row)
@@ -589,177 +601,14 @@ class Cohort:
     def save(self, m: int, path: Path, identity: dict[str, Any] | None = None) -> None:
         """Member m's current weights with its config, spec, history and selected epoch (None
         while training), and `identity`, written atomically (see ccwnet.files)."""
-        save_model(path, self.model(m), self.configs[m], self.histories[m], self.selected_epochs[m],
-                   identity)  # fmt: skip
-
-
-class _Clock:
-    """Seconds of an epoch's parts, lap by lap, for its history row."""
-
-    def __init__(self) -> None:
-        self.start = self.last = time.perf_counter()
-        self.laps: dict[str, float] = {}
-
-    def lap(self, name: str) -> None:
-        now = time.perf_counter()
-        self.laps[name] = now - self.last
-        self.last = now
-
-    def seconds(self) -> dict[str, float]:
-        """seconds (the whole epoch) and seconds_<part> (NaN for a part the epoch skipped)."""
-        parts = {f"seconds_{k}": self.laps.get(k, float("nan")) for k in _PARTS}
-        return {"seconds": self.last - self.start, **parts}
-
-
-_PARTS = ("references", "targets", "steps", "validation")
-"""An epoch's timed parts: Polyak refresh and the reference models' features, the causal
-members' targets, the training steps, the validation."""
-
-
-def _alignment(effects: torch.Tensor, ie: torch.Tensor, on: torch.Tensor) -> torch.Tensor:
-    """(C,) mean over the batch of sum_j on_j (1 - cos(Da_j, IE_j))."""
-    return (on * (1.0 - cosine(effects, ie))).sum(-1).mean(-1)
-
-
-def _step_loss(
-    params: dict[str, torch.Tensor],
-    batch: Batch,
-    lam: torch.Tensor,
-    *,
-    spec: ConceptSpec,
-    settings: dict,
-    groups: Groups,
-    lambda_cls: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One step's loss of a cohort over its members' rows, a sum in which each member's loss
-    reaches its own weights alone; and per member, detached, the imitation MSE and the
-    alignment loss (0 where not aligning). A plain function of tensors, so that torch.compile
-    can take it whole."""
-    z, t, y, labelled, ie, on = batch
-    stack = Stack(spec, settings, params)
-    s_all = stack.preactivations(z)
-    M = s_all.shape[0]
-    loss = s_all.new_zeros(())
-    imitation, alignment = s_all.new_zeros(M), s_all.new_zeros(M)
-    for members, where, is_causal in groups:
-        sub, s, tm = stack.select(members), s_all[members], t[members]
-        c = sub.normalize(s)
-        if is_causal:
-            y_hat, effects = sub.decode_with_effects(s, c, tm)  # the active concepts alone
-        else:
-            y_hat = sub.decode(c)
-        imit = (y_hat - y[members]).square().mean(dim=(1, 2))
-        part = imit + lambda_cls * sub.concept_loss(s, c, tm, None if labelled is None else labelled[members])
-        if is_causal:
-            align = _alignment(effects, ie, on)
-            part = part + lam[where] * align
-            alignment = alignment.index_add(0, where, align.detach())
-        loss = loss + part.sum()
-        imitation = imitation.index_add(0, where, imit.detach())
-    return loss, imitation, alignment
-
-
-def _train_step(
-    params: dict[str, torch.Tensor],
-    adam: AdamState,
-    batch: Batch,
-    lam: torch.Tensor,
-    *,
-    lr: float,
-    max_norm: float,
-    **loss_settings: Any,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """One training step of a cohort, in place: the gradients of _step_loss, each member's
-    clipped to norm max_norm by its own norm (0: no clipping), and Adam's update of the weights
-    and of its moments; returns, per member, the imitation MSE and the
-    alignment loss. The eager step; _compiled_step is the same step as one graph."""
-    loss, imitation, alignment = _step_loss(params, batch, lam, **loss_settings)
-    grads = torch.autograd.grad(loss, list(params.values()))
-    if max_norm > 0.0:
-        clip_per_member(grads, max_norm)
-    step_size, bias2_sqrt = adam.next_step(lr)
-    with torch.no_grad():
-        _adam_(params, dict(zip(params, grads, strict=True)), (adam.exp_avg, adam.exp_avg_sq), step_size,
-               bias2_sqrt)  # fmt: skip
-    return imitation.detach(), alignment.detach()
-
-
-def _compiled_step(
-    params: dict[str, torch.Tensor],
-    state: tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]],
-    batch: Batch,
-    lam: torch.Tensor,
-    step_size: torch.Tensor,
-    bias2_sqrt: torch.Tensor,
-    *,
-    max_norm: float,
-    **loss_settings: Any,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """_train_step as a function of tensors that torch.compile takes whole (forward, backward,
-    clipping and Adam's update as one graph): gradients by torch.func, Adam's arithmetic
-    written out (_adam_) on the moments `state`, its step size and bias correction given."""
-
-    def loss(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        total, imitation, alignment = _step_loss(p, batch, lam, **loss_settings)
-        return total, (imitation, alignment)
-
-    grads, (imitation, alignment) = torch.func.grad(loss, has_aux=True)(params)
-    if max_norm > 0.0:
-        clip_per_member(list(grads.values()), max_norm)
-    with torch.no_grad():
-        _adam_(params, grads, state, step_size, bias2_sqrt)
-    return imitation, alignment
-
-
-def _without_outer_loop_fusion(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """fn (a torch.compile'd function), compiling with the C++ backend's outer-loop fusion off.
-
-    Torch 2.13's inductor fails (KeyError in CppScheduling's outer-loop fusion with a local
-    buffer) on the attention head's step, whose clipped Adam update fuses over the member
-    axis; without that fusion every head compiles, and the steps ran as fast (measured)."""
-    from torch._inductor.codegen.cpp import CppScheduling
-
-    @functools.wraps(fn)
-    def call(*args: Any, **kwargs: Any) -> Any:
-        saved = CppScheduling.can_fuse_vertical_outer_loop
-        CppScheduling.can_fuse_vertical_outer_loop = lambda self, node1, node2: False
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            CppScheduling.can_fuse_vertical_outer_loop = saved
-
-    return call
-
-
-def _gather(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """table[idx] for an index of any shape, as one index_select of whole rows (~5x faster
-    than advanced indexing for a (members, batch) index into the latent, measured)."""
-    return table.index_select(0, idx.reshape(-1)).view(*idx.shape, *table.shape[1:])
-
-
-Groups = list[tuple[slice | torch.Tensor, torch.Tensor, bool]]
-"""Members whose head runs apart in a step (a slice or indices), their indices, whether they
-align."""
-
-
-def _groups(M: int, causal: list[int], device: str) -> Groups:
-    """The members whose head runs apart in a step, their indices, and whether they align:
-    everyone alike when no member or every member aligns, else the baseline members and the
-    causal ones. Members are a slice where contiguous (views of the weights; the stage lists
-    baselines first), else indices (copies)."""
-    everyone = torch.arange(M, device=device)
-    if not causal or len(causal) == M:
-        return [(slice(0, M), everyone, bool(causal))]
-    baseline = [m for m in range(M) if m not in causal]
-    return [(_members(ms, device), everyone[ms], is_causal)
-            for ms, is_causal in ((baseline, False), (causal, True))]  # fmt: skip
-
-
-def _members(ms: list[int], device: str) -> slice | torch.Tensor:
-    """Members ms (ascending) as a slice when contiguous, else as an index tensor."""
-    if ms == list(range(ms[0], ms[-1] + 1)):
-        return slice(ms[0], ms[-1] + 1)
-    return torch.as_tensor(ms, device=device)
+        save_model(
+            path,
+            self.model(m),
+            self.configs[m],
+            self.histories[m],
+            self.selected_epochs[m],
+            identity,
+        )
 
 
 def _pooled(diagnostics: list[tuple[int, dict[str, float]]]) -> dict[str, float]:

@@ -2,77 +2,83 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated, Literal
 
-__all__ = ["KEEP", "TrainConfig"]
+from annotated_types import Ge, Gt, Interval
 
+from fieldrules import Free, NonEmpty, settings
+
+__all__ = ["HEADS", "KEEP", "TrainConfig"]
+
+HEADS = ("cbm", "capsule", "attention")
+"""The policy heads CCW-Net wraps a latent with (appendix F)."""
 KEEP = ("last", "best")
 """The values of TrainConfig.keep."""
 
 
-@dataclass(frozen=True)
+@settings
 class TrainConfig:
     """One CCW-Net run."""
 
-    head: str = "cbm"
+    head: Literal[HEADS] = "cbm"
     """cbm, capsule or attention."""
-    concept_dim: int = 8
+    concept_dim: Annotated[int, Ge(1)] = 8
     """Width d of each concept vector."""
-    hidden: tuple[int, ...] = (64,)
+    hidden: NonEmpty[Annotated[int, Ge(1)]] = (64,)
     """Hidden widths of the concept module h."""
-    capsules: int = 2
+    capsules: Annotated[int, Ge(1)] = 2
     """Action capsules K of the capsule head."""
-    routing_iters: int = 3
+    routing_iters: Annotated[int, Ge(1)] = 3
     """Dynamic-routing iterations of the capsule head."""
-    logit_scale: float = 1.0
+    logit_scale: Annotated[float, Gt(0)] = 1.0
     """Factor from a pair's block means of s to its concept logits (cbm and attention heads):
     see CCWNet.concept_loss."""
-    epochs: int = 20
+    epochs: Annotated[int, Ge(1)] = 20
     """Training epochs."""
-    warmup_epochs: int = 10
+    warmup_epochs: Annotated[int, Ge(0)] = 10
     """Epochs with lambda_align = 0 before alignment starts."""
-    batch_size: int = 256
+    batch_size: Annotated[int, Ge(1)] = 256
     """Minibatch size."""
-    learning_rate: float = 1e-3
+    learning_rate: Annotated[float, Gt(0)] = 1e-3
     """Adam step size."""
-    lambda_cls: float = 1.0
+    lambda_cls: Annotated[float, Ge(0)] = 1.0
     """Weight of the concept loss."""
-    lambda_align: float = 0.05
+    lambda_align: Annotated[float, Ge(0)] = 0.05
     """Weight of the alignment loss after warm-up (0 = the baseline regime)."""
-    samples: int = 8
+    samples: Annotated[int, Ge(1)] = 8
     """Monte Carlo draws S per interventional estimate."""
-    pool_size: int = 32
+    pool_size: Annotated[int, Ge(1)] = 32
     """Donors matched once per query and pair, from which each refresh takes its S draws."""
-    caliper: float = 1.5
+    caliper: Annotated[float, Gt(0)] = 1.5
     """Caliper delta on the standardised distance."""
-    tau: float = 0.25
+    tau: Annotated[float, Gt(0)] = 0.25
     """Kernel bandwidth."""
-    refresh_fraction: float = 0.1
+    refresh_fraction: Annotated[float, Interval(gt=0, le=1)] = 0.1
     """Partial replacement p per epoch: the reference model, a lagged copy whose concept vectors
     (of every reference and query row) and decoder give every target, moves a share p of the
     way to the current weights (Polyak averaging), so that targets stay consistent and move
     slowly."""
-    grad_clip: float = 0.0
+    grad_clip: Annotated[float, Ge(0)] = 0.0
     """Largest gradient norm of a step, each member's own (clipped above it); 0 = no clipping."""
-    val_rows: int = 0
+    val_rows: Annotated[int, Ge(0)] = 0
     """Validation rows the per-epoch alignment is estimated on: a random subset, the same for
     every member whatever its seed (MSE and accuracy always use every row); 0 = all."""
-    baseline_alignment_every: int = 1
+    baseline_alignment_every: Annotated[int, Ge(1)] = 1
     """Aligning epochs between validation alignment estimates of the members with lambda_align
     = 0 (the causal members estimate theirs every epoch): a baseline selects by MSE alone, so
     its alignment only draws its curve, and is always estimated on its last and its kept
     epoch."""
-    keep: str = "last"
+    keep: Literal[KEEP] = "last"
     """Which epoch's weights the run ends with: `last`, the final epoch's, or `best`, those of
     the aligning epoch with the lowest validation imitation MSE + lambda_align x alignment loss
     (the concept loss left out: why, in docs/definitions.md)."""
-    checkpoint_every: int = 5
+    checkpoint_every: Annotated[int, Ge(1)] = 5
     """Save a checkpoint every this many epochs (and at the end)."""
-    seed: int = 0
+    seed: Annotated[int, Ge(0)] = 0
     """Seed of initialisation, minibatch order and Monte Carlo draws (the trainer's own
     generators: torch's global one is never touched). Members of one seed share their
     minibatch order, so that a seed's baseline and causal runs stay paired."""
-    device: str = "cpu"
+    device: Annotated[str, Free()] = "cpu"
     """torch device of the model, the data and every tensor the trainer makes."""
     compile: bool = False
     """Compile each whole training step (loss, gradients, per-member clipping, Adam's update)
@@ -82,24 +88,12 @@ class TrainConfig:
     compiled, and the whole step 1.15-1.5x faster again, for ~40-110 s of compiling per head
     with a cold cache (cached on disk across runs). Rounding differs from the eager step's
     (~1e-7 per step)."""
-    chunk_rows: int = 8192
+    chunk_rows: Annotated[int, Ge(1)] = 8192
     """Rows per pass of the per-epoch estimates (targets, validation); each pass holds about
     members x chunk_rows x samples x the head's block features, so this bounds their memory."""
 
     def __post_init__(self) -> None:
-        if not 0 <= self.warmup_epochs < self.epochs:
+        if not self.warmup_epochs < self.epochs:
             raise ValueError("need 0 <= warmup_epochs < epochs (alignment must start)")
         if self.pool_size < self.samples:
             raise ValueError("pool_size must be at least samples")
-        if not self.grad_clip >= 0.0:
-            raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip!r}")
-        if not 0.0 < self.refresh_fraction <= 1.0:
-            raise ValueError("refresh_fraction must be in (0, 1]")
-        if self.val_rows < 0:
-            raise ValueError(f"val_rows must be >= 0, got {self.val_rows!r}")
-        if self.baseline_alignment_every < 1:
-            raise ValueError(f"baseline_alignment_every must be >= 1, got {self.baseline_alignment_every!r}")
-        if self.chunk_rows < 1:
-            raise ValueError(f"chunk_rows must be >= 1, got {self.chunk_rows!r}")
-        if self.keep not in KEEP:
-            raise ValueError(f"TrainConfig.keep must be one of {KEEP}, got {self.keep!r}")

@@ -34,8 +34,9 @@ class Donors(NamedTuple):
     their order: the rows `final_references` is built from). None: not matched."""
 
 
-def matching_set(covariates: torch.Tensor, treatment: torch.Tensor, caliper: float,
-                 tau: float) -> ReferenceSet:  # fmt: skip
+def matching_set(
+    covariates: torch.Tensor, treatment: torch.Tensor, caliper: float, tau: float
+) -> ReferenceSet:
     """A reference set for matching alone (no concept vectors: matching never reads them)."""
     empty = covariates.new_zeros(len(covariates), 0, 0)
     return ReferenceSet.build(covariates, treatment, empty, caliper, tau)
@@ -59,8 +60,9 @@ def build_donors(
     order = complete[torch.randperm(len(complete), generator=gen, device=x.device)]
     folds = (order[: len(order) // 2], order[len(order) // 2 :])
     refs = [matching_set(x[r], t[r], caliper, tau) for r in folds]
-    pools = tuple(draw_pool(refs[1 - k], x[rows], t[rows], pool_size, gen)
-                  for k, rows in enumerate(folds))  # fmt: skip
+    pools = tuple(
+        draw_pool(refs[1 - k], x[rows], t[rows], pool_size, gen) for k, rows in enumerate(folds)
+    )
     val_pool = draw_pool(refs[0], val.x, val.treatment, pool_size, gen)
     test_pool = None
     if test is not None:

@@ -89,17 +89,33 @@ def explain(
     ies, phis = [], []
     for i in range(0, len(data), chunk):
         sl = slice(i, i + chunk)
-        eff = effects_from_features(model.spec, combine, donor_features, data.treatment[sl],
-                                    features(c[sl]), pool.take(sl), cfg.samples, generator)  # fmt: skip
+        eff = effects_from_features(
+            model.spec,
+            combine,
+            donor_features,
+            data.treatment[sl],
+            features(c[sl]),
+            pool.take(sl),
+            cfg.samples,
+            generator,
+        )
         ies.append(eff.ie)
         phis.append(eff.phi_mu)
     ie, phi = torch.cat(ies), torch.cat(phis)
-    effects = torch.cat([model.local_effects(s[i : i + chunk]).detach()
-                         for i in range(0, len(s), chunk)])  # fmt: skip
-    return Explanation(y_hat, model.concept_scores(s, c), c.norm(dim=-1), effects, ie, phi,
-                       cosine(effects, ie),
-                       model.spec.active_mask(data.treatment) & data.complete[:, None],
-                       pool.diagnostics)  # fmt: skip
+    effects = torch.cat(
+        [model.local_effects(s[i : i + chunk]).detach() for i in range(0, len(s), chunk)]
+    )
+    return Explanation(
+        y_hat,
+        model.concept_scores(s, c),
+        c.norm(dim=-1),
+        effects,
+        ie,
+        phi,
+        cosine(effects, ie),
+        model.spec.active_mask(data.treatment) & data.complete[:, None],
+        pool.diagnostics,
+    )
 
 
 def evaluate(
@@ -127,11 +143,14 @@ def evaluate(
     return out
 
 
-def alignment_metrics(spec: ConceptSpec, cos: torch.Tensor, active: torch.Tensor,
-                      phi_mu: torch.Tensor) -> dict[str, float]:  # fmt: skip
+def alignment_metrics(
+    spec: ConceptSpec, cos: torch.Tensor, active: torch.Tensor, phi_mu: torch.Tensor
+) -> dict[str, float]:
     """Mean active cos, the alignment loss, cos per concept and mean phi_mu of rows (N, J)."""
-    out = {"alignment": float(cos[active].mean()),
-           "align_loss": float(torch.where(active, 1.0 - cos, 0.0).sum(-1).mean())}  # fmt: skip
+    out = {
+        "alignment": float(cos[active].mean()),
+        "align_loss": float(torch.where(active, 1.0 - cos, 0.0).sum(-1).mean()),
+    }
     for j, name in enumerate(spec.names):
         mine = active[:, j]
         out[f"cos_{name}"] = float(cos[mine, j].mean()) if mine.any() else float("nan")
@@ -179,6 +198,11 @@ def held_out_metrics(
     with the run's seed; pool: the test rows' donors (e.g. `Donors.test`), else drawn now."""
     references = references or final_references(model, cfg, train)
     device = _device(model)
-    return evaluate(model, test.to(device), cfg, references=references,
-                    generator=torch.Generator(device=device).manual_seed(cfg.seed),
-                    pool=pool)  # fmt: skip
+    return evaluate(
+        model,
+        test.to(device),
+        cfg,
+        references=references,
+        generator=torch.Generator(device=device).manual_seed(cfg.seed),
+        pool=pool,
+    )

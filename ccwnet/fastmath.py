@@ -17,6 +17,7 @@ from numba.extending import intrinsic, overload
 
 __all__ = ["exp_nonpositive", "tanh"]
 
+
 @intrinsic
 def _float32_from_bits(typingctx, bits):
     """The float32 whose bits are the int32 `bits` (a bitcast, which vector loops keep: a
@@ -79,8 +80,14 @@ def _exp64(x):
     fn = np.float64(n)
     r = x + fn * 6.93145751953125e-1 + fn * 1.42860682030941723212e-6
     rr = r * r
-    px = r * ((1.26177193074810590878e-4 * rr + 3.02994407707441961300e-2) * rr + 9.99999999999999999910e-1)
-    qx = ((3.00198505138664455042e-6 * rr + 2.52448340349684104192e-3) * rr + 2.27265548208155028766e-1) * rr
+    px = r * (
+        (1.26177193074810590878e-4 * rr + 3.02994407707441961300e-2) * rr
+        + 9.99999999999999999910e-1
+    )
+    qx = (
+        (3.00198505138664455042e-6 * rr + 2.52448340349684104192e-3) * rr
+        + 2.27265548208155028766e-1
+    ) * rr
     e = 1.0 + 2.0 * px / (qx + 2.0 - px)
     return e * _float64_from_bits(np.int64(np.int32(1023) - n) << 52)  # 2^-n
 

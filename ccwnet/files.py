@@ -35,10 +35,19 @@ def save_model(
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    plain = json.loads(json.dumps({"config": asdict(config), "spec": model.spec.pairs,
-                                   "model": model.settings, "history": history,
-                                   "selected_epoch": selected_epoch,
-                                   "identity": identity or {}}, default=float))  # fmt: skip
+    plain = json.loads(
+        json.dumps(
+            {
+                "config": asdict(config),
+                "spec": model.spec.pairs,
+                "model": model.settings,
+                "history": history,
+                "selected_epoch": selected_epoch,
+                "identity": identity or {},
+            },
+            default=float,
+        )
+    )
     torch.save({**plain, "state_dict": model.state_dict()}, tmp)
     tmp.replace(path)
 
@@ -57,9 +66,13 @@ def _load(path: Path | str, device: str = "cpu") -> dict[str, Any]:
         saved = torch.load(path, map_location=device, weights_only=True)
     except pickle.UnpicklingError as err:
         if "GLOBAL" in str(err):  # weights_only met a class or function to import
-            raise ValueError(f"{path}: holds objects other than tensors and plain data; refused, "
-                             f"since loading them could run code") from None  # fmt: skip
-        raise ValueError(f"{path}: not a complete model file (its archive does not unpickle)") from None
+            raise ValueError(
+                f"{path}: holds objects other than tensors and plain data; refused, "
+                f"since loading them could run code"
+            ) from None
+        raise ValueError(
+            f"{path}: not a complete model file (its archive does not unpickle)"
+        ) from None
     except Exception as err:  # a damaged file fails in torch's own way
         raise ValueError(f"{path}: not a complete model file ({type(err).__name__})") from None
     if not isinstance(saved, dict):
@@ -78,11 +91,14 @@ def load_model(path: Path | str, device: str = "cpu") -> tuple[CCWNet, TrainConf
     file is damaged, not a model, or holds anything that loading could execute)."""
     saved = _load(path, device)
     try:
-        cfg = TrainConfig(**{k: tuple(v) if k == "hidden" else v for k, v in saved["config"].items()})
+        cfg = TrainConfig(
+            **{k: tuple(v) if k == "hidden" else v for k, v in saved["config"].items()}
+        )
         settings = {**saved["model"], "hidden": tuple(saved["model"]["hidden"])}
         model = CCWNet(spec=ConceptSpec(pairs=saved["spec"]), **settings)
         model.load_state_dict(saved["state_dict"])
     except (KeyError, TypeError, RuntimeError, ValueError) as err:
-        raise ValueError(f"{path}: not a CCW-Net model saved by save_model "
-                         f"({type(err).__name__})") from None  # fmt: skip
+        raise ValueError(
+            f"{path}: not a CCW-Net model saved by save_model ({type(err).__name__})"
+        ) from None
     return model.to(device).eval(), cfg

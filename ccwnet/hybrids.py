@@ -127,5 +127,7 @@ def mean_over_hybrids(
     donor = donor_features.detach().contiguous().numpy()
     b = bias.detach().contiguous().numpy()
     out = np.empty((f.shape[0], f.shape[1], b.shape[1]), dtype=f.dtype)
-    _KERNELS[head](f, donor, donor_rows.contiguous().numpy(), block_pair.contiguous().numpy(), b, out)
+    _KERNELS[head](
+        f, donor, donor_rows.contiguous().numpy(), block_pair.contiguous().numpy(), b, out
+    )
     return torch.from_numpy(out)

@@ -44,8 +44,9 @@ _FAR = 1e300
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _match(ref_t, queries, uniforms, delta_sq, inv_two_tau_sq, stride,
-           draws, accepts, ess, closest, kept):  # fmt: skip  # pragma: no cover - compiled
+def _match(
+    ref_t, queries, uniforms, delta_sq, inv_two_tau_sq, stride, draws, accepts, ess, closest, kept
+):  # pragma: no cover - compiled
     p, n = ref_t.shape
     B, S = uniforms.shape
     blocks = (B + 63) // 64
@@ -124,8 +125,19 @@ def match_rows(
     previous = numba.get_num_threads()
     numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     try:
-        _match(ref_t, q, np.ascontiguousarray(uniforms, dtype=np.float64), caliper**2,
-               1.0 / (2.0 * tau**2), stride, draws, accepts, ess, closest, kept)  # fmt: skip
+        _match(
+            ref_t,
+            q,
+            np.ascontiguousarray(uniforms, dtype=np.float64),
+            caliper**2,
+            1.0 / (2.0 * tau**2),
+            stride,
+            draws,
+            accepts,
+            ess,
+            closest,
+            kept,
+        )
     finally:
         numba.set_num_threads(previous)
     kept = kept.ravel()

@@ -37,7 +37,6 @@ __all__ = [
     "effects_from_features",
     "effects_from_pool",
     "indirect_from_features",
-    "indirect_from_pool",
     "intervene",
     "interventional_effects",
     "split_decoder",
@@ -47,8 +46,16 @@ __all__ = [
 Decoder = Callable[[torch.Tensor], torch.Tensor]
 """Concept vectors (n, J, d) -> actions (n, A); a `ccwnet.Stack` is one too, whose block
 features let a hybrid swap features instead of running the whole head (see split_decoder)."""
-DIAGNOSTICS = ("coverage", "accepts_per_sample", "accepts_fraction", "ess", "fallback_rate",
-               "dist_min", "dist_median", "dist_p90")  # fmt: skip
+DIAGNOSTICS = (
+    "coverage",
+    "accepts_per_sample",
+    "accepts_fraction",
+    "ess",
+    "fallback_rate",
+    "dist_min",
+    "dist_median",
+    "dist_p90",
+)
 """The overlap diagnostics `summarize` reports (appendix D.3.3), in its order: accepts_per_sample
 is the mean count of eligible donors per query, accepts_fraction that count over the target
 group's size (the paper's "accepts per sample", a fraction)."""
@@ -118,19 +125,31 @@ class ReferenceSet:
         for g in range(n_groups):
             idx = torch.nonzero(codes == g).flatten()
             if len(idx) == 0:
-                raise NoOverlapError(f"treatment group {g} has no reference rows: no overlap to match on")
+                raise NoOverlapError(
+                    f"treatment group {g} has no reference rows: no overlap to match on"
+                )
             x = covariates[idx]
             mu = x.mean(0)
             sigma = x.std(0, unbiased=False).clamp_min(1e-6)
             rows[g], mean[g], std[g] = idx, mu, sigma
             standardized[g] = ((x - mu) / sigma).double()
-        return cls(covariates, treatment.bool(), mediators, caliper, tau, rows, standardized,
-                   mean, std)  # fmt: skip
+        return cls(
+            covariates, treatment.bool(), mediators, caliper, tau, rows, standardized, mean, std
+        )
 
     def with_mediators(self, mediators: torch.Tensor) -> ReferenceSet:
         """The same rows and matching, with mediators re-read from a model."""
-        return ReferenceSet(self.covariates, self.treatment, mediators, self.caliper, self.tau,
-                            self.rows, self.standardized, self.mean, self.std)  # fmt: skip
+        return ReferenceSet(
+            self.covariates,
+            self.treatment,
+            mediators,
+            self.caliper,
+            self.tau,
+            self.rows,
+            self.standardized,
+            self.mean,
+            self.std,
+        )
 
     def match(
         self,
@@ -150,13 +169,21 @@ class ReferenceSet:
         ref = self.standardized[group].cpu().numpy()
         q = ((covariates - self.mean[group]) / self.std[group]).double().cpu().numpy()
         device = generator.device if generator is not None else torch.device("cpu")
-        uniforms = torch.rand(len(q), samples, generator=generator, dtype=torch.float64, device=device)
-        draws, accepts, ess, closest, kept = match_rows(ref, q, uniforms.cpu().numpy(), self.caliper,
-                                                        self.tau, torch.get_num_threads())  # fmt: skip
+        uniforms = torch.rand(
+            len(q), samples, generator=generator, dtype=torch.float64, device=device
+        )
+        draws, accepts, ess, closest, kept = match_rows(
+            ref, q, uniforms.cpu().numpy(), self.caliper, self.tau, torch.get_num_threads()
+        )
         home, dtype = covariates.device, covariates.dtype
-        return Matches(self.rows[group][torch.from_numpy(draws).to(home)], torch.from_numpy(accepts).to(home),
-                       len(ref), torch.from_numpy(ess).to(home, dtype), torch.from_numpy(kept).to(home, dtype),
-                       torch.from_numpy(closest).to(home, dtype))  # fmt: skip
+        return Matches(
+            self.rows[group][torch.from_numpy(draws).to(home)],
+            torch.from_numpy(accepts).to(home),
+            len(ref),
+            torch.from_numpy(ess).to(home, dtype),
+            torch.from_numpy(kept).to(home, dtype),
+            torch.from_numpy(closest).to(home, dtype),
+        )
 
 
 class References(NamedTuple):
@@ -219,8 +246,10 @@ def split_decoder(decoder: Decoder, mediators: torch.Tensor) -> tuple[Callable, 
     if not hasattr(decoder, "features"):
         return (lambda c: c), decoder
     if mediators.dim() == 3:
-        return (lambda c: decoder.features(c.unsqueeze(0))[0],
-                lambda f: decoder.combine(f.unsqueeze(0))[0])  # fmt: skip
+        return (
+            lambda c: decoder.features(c.unsqueeze(0))[0],
+            lambda f: decoder.combine(f.unsqueeze(0))[0],
+        )
     return decoder.features, decoder.combine
 
 
@@ -288,7 +317,9 @@ def summarize(matches: list[Matches]) -> dict[str, float]:
     # torch.quantile takes at most ~16M values; an even stride over the pool keeps it faithful.
     dist_q = dist[:: max(1, -(-len(dist) // 1_000_000))]
     quantiles = (
-        torch.quantile(dist_q, torch.tensor([0.5, 0.9], dtype=dist.dtype, device=dist.device)).tolist()
+        torch.quantile(
+            dist_q, torch.tensor([0.5, 0.9], dtype=dist.dtype, device=dist.device)
+        ).tolist()
         if len(dist)
         else [float("nan")] * 2
     )
@@ -315,8 +346,9 @@ class DonorPool(NamedTuple):
 
     def take(self, idx: torch.Tensor | slice) -> DonorPool:
         """The pool of a subset of the queries (diagnostics kept whole)."""
-        return DonorPool(tuple(d[idx] for d in self.single), tuple(d[idx] for d in self.both),
-                         self.diagnostics)  # fmt: skip
+        return DonorPool(
+            tuple(d[idx] for d in self.single), tuple(d[idx] for d in self.both), self.diagnostics
+        )
 
 
 @torch.no_grad()
@@ -342,7 +374,9 @@ Generators = torch.Generator | None | list[torch.Generator]
 """One generator, or one per member of a stack (draws that never depend on the other members)."""
 
 
-def _pick(donors: torch.Tensor, samples: int, generator: Generators, members: int = 0) -> torch.Tensor:
+def _pick(
+    donors: torch.Tensor, samples: int, generator: Generators, members: int = 0
+) -> torch.Tensor:
     """`samples` distinct pool entries per query (i.i.d. draws stay i.i.d. draws), (B, S); with
     a generator per member, each member's own, (M, B, S)."""
     if samples == donors.shape[1]:
@@ -358,8 +392,13 @@ def _pick(donors: torch.Tensor, samples: int, generator: Generators, members: in
 def _swap_deltas(spec, combine, donor_features, features, y_obs, pool, samples, generator):
     """(.., B, P, A) per pair, Y_obs - Y_{p<-p'}: pair p's blocks from `samples` pool donors."""
     single = [_pick(d, samples, generator) for d in pool.single]
-    return torch.stack([y_obs - _hybrid_mean(spec, combine, features, donor_features, {p: d})
-                        for p, d in enumerate(single)], dim=-2)  # fmt: skip
+    return torch.stack(
+        [
+            y_obs - _hybrid_mean(spec, combine, features, donor_features, {p: d})
+            for p, d in enumerate(single)
+        ],
+        dim=-2,
+    )
 
 
 def _to_active(spec: ConceptSpec, deltas: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
@@ -382,10 +421,34 @@ def indirect_from_features(
     generator: Generators = None,
 ) -> torch.Tensor:
     """IE_j alone, (.., B, J, A), from the decoder's block features (see split_decoder) of the
-    queries and of the reference rows: all that alignment targets need."""
-    deltas = _swap_deltas(spec, combine, donor_features, features, combine(features), pool,
-                          samples, generator)  # fmt: skip
-    return _to_active(spec, deltas, treatment)
+    queries and of the donor rows: all that alignment targets need, without the joint swap
+    behind TE (two thirds of the decoder calls with two pairs)."""
+    return _indirect(
+        spec,
+        combine,
+        donor_features,
+        treatment,
+        features,
+        combine(features),
+        pool,
+        samples,
+        generator,
+    )
+
+
+def _indirect(
+    spec: ConceptSpec,
+    combine: Callable[[torch.Tensor], torch.Tensor],
+    donor_features: torch.Tensor,
+    treatment: torch.Tensor,
+    features: torch.Tensor,
+    y_obs: torch.Tensor,
+    pool: DonorPool,
+    samples: int,
+    generator: Generators,
+) -> torch.Tensor:
+    deltas = _swap_deltas(spec, combine, donor_features, features, y_obs, pool, samples, generator)
+    return _to_active(spec, deltas, treatment)  # a pair's swap effect belongs to its active concept
 
 
 @torch.no_grad()
@@ -401,32 +464,14 @@ def effects_from_features(
 ) -> Effects:
     """TE, IE_j, IE_mu and phi_mu, (.., B, ...), from block features, donors from a pool."""
     y_obs = combine(features)
-    deltas = _swap_deltas(spec, combine, donor_features, features, y_obs, pool, samples,
-                          generator)  # fmt: skip
+    ie = _indirect(
+        spec, combine, donor_features, treatment, features, y_obs, pool, samples, generator
+    )
     both = {p: _pick(d, samples, generator) for p, d in enumerate(pool.both)}
     te = y_obs - _hybrid_mean(spec, combine, features, donor_features, both)
-    ie = _to_active(spec, deltas, treatment)  # a pair's swap effect belongs to its active concept
     ie_mu = te - ie.sum(dim=-2)
     phi_mu = (ie_mu * te).sum(-1) / ((te * te).sum(-1) + _TINY)
     return Effects(te, ie, ie_mu, phi_mu, pool.diagnostics)
-
-
-@torch.no_grad()
-def indirect_from_pool(
-    spec: ConceptSpec,
-    decoder: Decoder,
-    donor_mediators: torch.Tensor,
-    treatment: torch.Tensor,
-    mediators: torch.Tensor,
-    pool: DonorPool,
-    samples: int = 8,
-    generator: Generators = None,
-) -> torch.Tensor:
-    """IE_j alone, (B, J, A), as in effects_from_pool but without the joint swap behind TE:
-    all that alignment targets need, at two thirds of the decoder calls with two pairs."""
-    features, combine = split_decoder(decoder, mediators)
-    return indirect_from_features(spec, combine, features(donor_mediators), treatment,
-                                  features(mediators), pool, samples, generator)  # fmt: skip
 
 
 @torch.no_grad()
@@ -440,11 +485,19 @@ def effects_from_pool(
     samples: int = 8,
     generator: Generators = None,
 ) -> Effects:
-    """Effects with donors taken from a pool; donor_mediators are the reference rows' current
+    """Effects with donors taken from a pool; donor_mediators are the reference set's current
     concept vectors (indexed as the pool's donors)."""
     features, combine = split_decoder(decoder, mediators)
-    return effects_from_features(spec, combine, features(donor_mediators), treatment,
-                                 features(mediators), pool, samples, generator)  # fmt: skip
+    return effects_from_features(
+        spec,
+        combine,
+        features(donor_mediators),
+        treatment,
+        features(mediators),
+        pool,
+        samples,
+        generator,
+    )
 
 
 @torch.no_grad()
@@ -472,8 +525,9 @@ def intervene(
     # the whole reference set made each closed-loop step cost ~0.1 s on the paper profile.
     drawn, rows = torch.unique(donors, return_inverse=True)
     features, combine = split_decoder(decoder, mediators)
-    return _hybrid_mean(spec, combine, features(mediators), features(reference.mediators[drawn]),
-                        {pair: rows})  # fmt: skip
+    return _hybrid_mean(
+        spec, combine, features(mediators), features(reference.mediators[drawn]), {pair: rows}
+    )
 
 
 @torch.no_grad()
@@ -495,5 +549,6 @@ def interventional_effects(
     path that reuses matches across refreshes).
     """
     pool = draw_pool(reference, covariates, treatment, samples, generator)
-    return effects_from_pool(spec, decoder, reference.mediators, treatment, mediators, pool,
-                             samples, generator)  # fmt: skip
+    return effects_from_pool(
+        spec, decoder, reference.mediators, treatment, mediators, pool, samples, generator
+    )

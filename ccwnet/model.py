@@ -33,13 +33,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ccwnet.config import HEADS
 from ccwnet.hybrids import mean_over_hybrids
 from ccwnet.routing import route_hybrid_mean, route_rows
 from ccwnet.spec import ConceptSpec
 
 __all__ = ["HEADS", "CCWNet", "Forward", "Stack", "squash"]
 
-HEADS = ("cbm", "capsule", "attention")
 EPS = 1e-8
 
 Weights = dict[str, torch.Tensor]
@@ -78,7 +78,9 @@ def squash(s: torch.Tensor, dim: int = -1) -> torch.Tensor:
     return s * (sq / (1.0 + sq)) / torch.sqrt(sq + EPS)
 
 
-def squash_jvp(s: torch.Tensor, ds: torch.Tensor, dim: int = -1) -> tuple[torch.Tensor, torch.Tensor]:
+def squash_jvp(
+    s: torch.Tensor, ds: torch.Tensor, dim: int = -1
+) -> tuple[torch.Tensor, torch.Tensor]:
     """squash(s) and its derivative along ds (which may carry extra leading axes; dim < 0).
 
     squash(s) = g(q) s with q = |s|^2 and g(q) = q / ((1 + q) sqrt(q + eps)), so the tangent is
@@ -152,8 +154,9 @@ class Stack:
             votes = torch.einsum("mjkod,mbjd->mbjko", w["W"], c)
             return votes.flatten(-2)
         # q_a . K c_j / sqrt(d) and w_a . V c_j, as c_j against (K^T q_a) and (V^T w_a)
-        scored = torch.cat((w["q"] @ w["K.weight"] / self.concept_dim**0.5, w["w_out"] @ w["V.weight"]),
-                           dim=1)  # fmt: skip
+        scored = torch.cat(
+            (w["q"] @ w["K.weight"] / self.concept_dim**0.5, w["w_out"] @ w["V.weight"]), dim=1
+        )
         return torch.einsum("mbjd,mfd->mbjf", c, scored)
 
     def combine(self, f: torch.Tensor) -> torch.Tensor:
@@ -161,7 +164,11 @@ class Stack:
         return self._combine(f)[0]
 
     def hybrid_mean(
-        self, f: torch.Tensor, donor_f: torch.Tensor, donor_rows: torch.Tensor, block_pair: torch.Tensor
+        self,
+        f: torch.Tensor,
+        donor_f: torch.Tensor,
+        donor_rows: torch.Tensor,
+        block_pair: torch.Tensor,
     ) -> torch.Tensor | None:
         """The action averaged over hybrids of the queries' features f (M, B, J, F): hybrid
         (b, s)'s block j from donor_f's row donor_rows[m, b, s, block_pair[j]] (-1: the query's
@@ -170,10 +177,18 @@ class Stack:
         if not self.compiled_hybrids(f.device) or torch.is_grad_enabled():
             return None
         if self.head_kind != "capsule":
-            return mean_over_hybrids(self.head_kind, f, donor_f, donor_rows, block_pair, self.w["b"])
+            return mean_over_hybrids(
+                self.head_kind, f, donor_f, donor_rows, block_pair, self.w["b"]
+            )
         shape = (self.settings["capsules"], self.concept_dim)
-        return route_hybrid_mean(f.unflatten(-1, shape), donor_f.unflatten(-1, shape), donor_rows,
-                                 block_pair, self.w["P"], self.settings["routing_iters"])  # fmt: skip
+        return route_hybrid_mean(
+            f.unflatten(-1, shape),
+            donor_f.unflatten(-1, shape),
+            donor_rows,
+            block_pair,
+            self.w["P"],
+            self.settings["routing_iters"],
+        )
 
     @staticmethod
     def compiled_hybrids(device: torch.device | str) -> bool:
@@ -226,7 +241,9 @@ class Stack:
             index = owner.unsqueeze(-1).expand(*owner.shape, A)
             if effects.shape[2] != owner.shape[2]:
                 effects = effects.gather(2, index)
-            effects = effects.new_zeros(*effects.shape[:2], x.shape[0], A).scatter(2, index, effects)
+            effects = effects.new_zeros(*effects.shape[:2], x.shape[0], A).scatter(
+                2, index, effects
+            )
         return y.permute(1, 2, 0), effects
 
     def _route(
@@ -255,7 +272,9 @@ class Stack:
                 s = (coupling.unsqueeze(2) * votes).sum(dim=0)
                 if tangents:
                     dcoupling = coupling * (dlogits - (coupling * dlogits).sum(dim=2, keepdim=True))
-                    mine = coupling if at_owner is None else coupling.gather(0, at_owner)  # (T, K, M, B)
+                    mine = (
+                        coupling if at_owner is None else coupling.gather(0, at_owner)
+                    )  # (T, K, M, B)
                     ds = (dcoupling.unsqueeze(3) * votes).sum(dim=1) + mine.unsqueeze(2) * dvotes
             if tangents:
                 v, dv = squash_jvp(s, ds, dim=-3)  # v (K, d, M, B), dv (T, K, d, M, B)
@@ -266,7 +285,9 @@ class Stack:
                 logits = agreement if logits is None else logits + agreement
                 if tangents:  # u_jk . dv_k for every j, and du_tk . v_k for the tangent's own block
                     own = (dvotes * v.unsqueeze(0)).sum(dim=2)  # (T, K, M, B)
-                    dagreement = (votes.unsqueeze(0) * dv.unsqueeze(1)).sum(dim=3) + owns * own.unsqueeze(1)
+                    dagreement = (votes.unsqueeze(0) * dv.unsqueeze(1)).sum(
+                        dim=3
+                    ) + owns * own.unsqueeze(1)
                     dlogits = dagreement if dlogits is None else dlogits + dagreement
         M, B = v.shape[2:]
         P = self.w["P"].reshape(M, -1, self.action_dim)
@@ -356,9 +377,13 @@ class Stack:
                 per_concept = per_concept * labelled[..., self.spec.block_pairs].to(s.dtype)
             return per_concept.sum(-1).mean(-1)
         means = s.mean(dim=-1) * self.logit_scale
-        logits = torch.stack((means[..., self.spec.first_blocks], means[..., self.spec.second_blocks]), -1)
+        logits = torch.stack(
+            (means[..., self.spec.first_blocks], means[..., self.spec.second_blocks]), -1
+        )
         labels = (~treatment.bool()).long()  # class 0 = the pair's first concept
-        ce = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1), reduction="none").view(M, -1)
+        ce = F.cross_entropy(logits.reshape(-1, 2), labels.reshape(-1), reduction="none").view(
+            M, -1
+        )
         if labelled is None:
             return ce.mean(-1)
         weight = labelled.reshape(M, -1).to(s.dtype)
@@ -415,10 +440,16 @@ class CCWNet(nn.Module):
     @property
     def settings(self) -> dict:
         """The constructor's arguments (but the spec and generator): enough to rebuild it."""
-        return {"latent_dim": self.latent_dim, "head": self.head_kind,
-                "concept_dim": self.concept_dim, "action_dim": self.action_dim,
-                "hidden": self.hidden, "capsules": self.capsules,
-                "routing_iters": self.routing_iters, "logit_scale": self.logit_scale}  # fmt: skip
+        return {
+            "latent_dim": self.latent_dim,
+            "head": self.head_kind,
+            "concept_dim": self.concept_dim,
+            "action_dim": self.action_dim,
+            "hidden": self.hidden,
+            "capsules": self.capsules,
+            "routing_iters": self.routing_iters,
+            "logit_scale": self.logit_scale,
+        }
 
     @torch.no_grad()
     def reset_parameters(self, generator: torch.Generator | None = None) -> None:
@@ -444,7 +475,9 @@ class CCWNet(nn.Module):
 
     def stack(self) -> Stack:
         """This model as a stack of one (its parameters themselves, with a member axis)."""
-        return Stack(self.spec, self.settings, {k: v.unsqueeze(0) for k, v in self.named_parameters()})
+        return Stack(
+            self.spec, self.settings, {k: v.unsqueeze(0) for k, v in self.named_parameters()}
+        )
 
     def frozen_decoder(self) -> Stack:
         """A frozen copy of the head, for references: what later training cannot move."""
@@ -493,4 +526,6 @@ class CCWNet(nn.Module):
         entries sit above 0.99 (measured), flattening the head and its local effects. A larger
         scale reaches the same confidence at smaller means. CBM's softmax ignores the means."""
         lab = None if labelled is None else labelled.unsqueeze(0)
-        return self.stack().concept_loss(s.unsqueeze(0), c.unsqueeze(0), treatment.unsqueeze(0), lab)[0]
+        return self.stack().concept_loss(
+            s.unsqueeze(0), c.unsqueeze(0), treatment.unsqueeze(0), lab
+        )[0]

@@ -33,7 +33,9 @@ ones ~1.1x slower (measured)."""
 
 
 @njit(cache=True, error_model="numpy")
-def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc, top):  # pragma: no cover - compiled
+def _route_tile(
+    u, readout, iters, y, s, v, logits, coupling, acc, top
+):  # pragma: no cover - compiled
     """Route a tile's votes u (J, K, d, L) and read out y (A, L) = tanh(P^T v / K)."""
     J, K, d, L = u.shape
     A = readout.shape[2]
@@ -95,7 +97,9 @@ def _route_tile(u, readout, iters, y, s, v, logits, coupling, acc, top):  # prag
                         for lane in range(L):
                             acc[lane] += u[j, k, e, lane] * v[k, e, lane]
                     for lane in range(L):
-                        logits[j, k, lane] = acc[lane] if it == 0 else logits[j, k, lane] + acc[lane]
+                        logits[j, k, lane] = (
+                            acc[lane] if it == 0 else logits[j, k, lane] + acc[lane]
+                        )
     for a in range(A):
         for lane in range(L):
             acc[lane] = dt(0.0)
@@ -113,9 +117,16 @@ def _scratch(like, J, K, d, A, L):  # pragma: no cover - compiled
     """_route_tile's scratch for tiles of L lanes, in like's dtype: the votes u (zeros), s, v,
     logits, coupling, acc, top and the read-out y."""
     dt = like.dtype
-    return (np.zeros((J, K, d, L), dtype=dt), np.empty((K, d, L), dtype=dt), np.empty((K, d, L), dtype=dt),
-            np.empty((J, K, L), dtype=dt), np.empty((J, K, L), dtype=dt), np.empty(L, dtype=dt),
-            np.empty(L, dtype=dt), np.empty((A, L), dtype=dt))  # fmt: skip
+    return (
+        np.zeros((J, K, d, L), dtype=dt),
+        np.empty((K, d, L), dtype=dt),
+        np.empty((K, d, L), dtype=dt),
+        np.empty((J, K, L), dtype=dt),
+        np.empty((J, K, L), dtype=dt),
+        np.empty(L, dtype=dt),
+        np.empty(L, dtype=dt),
+        np.empty((A, L), dtype=dt),
+    )
 
 
 @njit(cache=True, error_model="numpy")

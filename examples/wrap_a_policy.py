@@ -55,25 +55,39 @@ def main(argv: list[str] | None = None) -> None:
     gen = torch.Generator().manual_seed(0)
     body, head = frozen_policy(gen)
     train, val, test = (dataset(n, body, head, gen) for n in (args.samples, 1000, 1000))
-    base = TrainConfig(head="cbm", concept_dim=4, hidden=(32,), epochs=args.epochs,
-                       warmup_epochs=args.epochs // 2, learning_rate=3e-3)  # fmt: skip
+    base = TrainConfig(
+        head="cbm",
+        concept_dim=4,
+        hidden=(32,),
+        epochs=args.epochs,
+        warmup_epochs=args.epochs // 2,
+        learning_rate=3e-3,
+    )
     print(f"{'regime':9s} {'test MSE':>9s} {'Acc-AB':>7s} {'Acc-LR':>7s} {'alignment':>9s}")
-    regimes = {"baseline": replace(base, lambda_align=0.0), "causal": replace(base, lambda_align=0.2)}
+    regimes = {
+        "baseline": replace(base, lambda_align=0.0),
+        "causal": replace(base, lambda_align=0.2),
+    }
     cohort = Cohort(SPEC, list(regimes.values()), train, val)  # both runs as one stacked model
     cohort.fit()
     wrappers = {regime: cohort.wrapper(m) for m, regime in enumerate(regimes)}
     for regime, wrapper in wrappers.items():
         m = wrapper.metrics(test)
-        print(f"{regime:9s} {m['mse']:9.4f} {m['acc_Ahead_Behind']:7.3f} {m['acc_Left_Right']:7.3f} "
-              f"{m['alignment']:9.3f}")  # fmt: skip
+        print(
+            f"{regime:9s} {m['mse']:9.4f} {m['acc_Ahead_Behind']:7.3f} {m['acc_Left_Right']:7.3f} "
+            f"{m['alignment']:9.3f}"
+        )
     # Explaining new rows needs only the rows: the fitted wrapper holds its references.
     row = wrappers["causal"].explain(test.take(torch.arange(1)))
     active = [2 * p + (0 if on else 1) for p, on in enumerate(test.treatment[0].tolist())]
-    print("\nfirst test row: what each active concept does to the action, the wrapper's local "
-          "effect against the data's interventional effect:")  # fmt: skip
+    print(
+        "\nfirst test row: what each active concept does to the action, the wrapper's local "
+        "effect against the data's interventional effect:"
+    )
     for j in active:
         local, data = (f"{v[0, j, 0]:+.3f}, {v[0, j, 1]:+.3f}" for v in (row.effects, row.ie))
         print(f"  {SPEC.names[j]:7s} ({local}) against ({data})")
+
 
 if __name__ == "__main__":
     main()

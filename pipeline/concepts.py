@@ -48,11 +48,25 @@ JOINT_LABELS = ((True, True), (True, False), (False, True), (False, False))
 LEAD_RULES = ("track", "line_of_sight")
 """The Lead/Lag rules `label` knows (see the module docstring)."""
 GEOMETRY_COLUMNS = (
-    "episode", "step",
-    "lead_pos_n", "lead_pos_e", "lead_pos_d", "lead_vel_n", "lead_vel_e", "lead_vel_d",
-    "chase_pos_n", "chase_pos_e", "chase_pos_d", "chase_vel_n", "chase_vel_e", "chase_vel_d",
-    "chase_phi", "chase_theta", "chase_psi", "aspect_deg",
-)  # fmt: skip
+    "episode",
+    "step",
+    "lead_pos_n",
+    "lead_pos_e",
+    "lead_pos_d",
+    "lead_vel_n",
+    "lead_vel_e",
+    "lead_vel_d",
+    "chase_pos_n",
+    "chase_pos_e",
+    "chase_pos_d",
+    "chase_vel_n",
+    "chase_vel_e",
+    "chase_vel_d",
+    "chase_phi",
+    "chase_theta",
+    "chase_psi",
+    "aspect_deg",
+)
 """The rollout columns `label` reads."""
 
 
@@ -75,7 +89,10 @@ def lead(pursuit_deg: np.ndarray, aspect: np.ndarray, rule: str = "track") -> np
 
 
 def _angles(
-    lead_pos: np.ndarray, lead_vel: np.ndarray, chase_pos: np.ndarray, chase_vel: np.ndarray,
+    lead_pos: np.ndarray,
+    lead_vel: np.ndarray,
+    chase_pos: np.ndarray,
+    chase_vel: np.ndarray,
     chase_euler: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pursuit angle and flight-path angle, deg, of (N, 3) vectors and (N, 3) Euler angles.
@@ -92,21 +109,30 @@ def climb_labelled(gamma_deg: np.ndarray, deadband_deg: float = 0.0) -> np.ndarr
     return np.abs(gamma_deg) > deadband_deg if deadband_deg > 0.0 else np.ones(len(gamma_deg), bool)
 
 
-def label(steps: pd.DataFrame, lead_rule: str = "track", climb_deadband_deg: float = 0.0) -> pd.DataFrame:
+def label(
+    steps: pd.DataFrame, lead_rule: str = "track", climb_deadband_deg: float = 0.0
+) -> pd.DataFrame:
     """The angles, boolean concepts and labelled pairs of every step (rows with GEOMETRY_COLUMNS)."""
     euler = steps[[f"chase_{a}" for a in ("phi", "theta", "psi")]].to_numpy(np.float64)
-    pursuit, gamma = _angles(_xyz(steps, "lead_pos"), _xyz(steps, "lead_vel"),
-                             _xyz(steps, "chase_pos"), _xyz(steps, "chase_vel"), euler)  # fmt: skip
-    return pd.DataFrame({
-        "episode": steps["episode"].to_numpy(np.int64),
-        "step": steps["step"].to_numpy(np.int64),
-        "pursuit_angle_deg": pursuit,
-        "flight_path_deg": gamma,
-        "concept_lead": lead(pursuit, steps["aspect_deg"].to_numpy(), lead_rule),
-        "concept_climb": gamma > 0.0,
-        "labelled_lead": np.ones(len(steps), bool),
-        "labelled_climb": climb_labelled(gamma, climb_deadband_deg),
-    })  # fmt: skip
+    pursuit, gamma = _angles(
+        _xyz(steps, "lead_pos"),
+        _xyz(steps, "lead_vel"),
+        _xyz(steps, "chase_pos"),
+        _xyz(steps, "chase_vel"),
+        euler,
+    )
+    return pd.DataFrame(
+        {
+            "episode": steps["episode"].to_numpy(np.int64),
+            "step": steps["step"].to_numpy(np.int64),
+            "pursuit_angle_deg": pursuit,
+            "flight_path_deg": gamma,
+            "concept_lead": lead(pursuit, steps["aspect_deg"].to_numpy(), lead_rule),
+            "concept_climb": gamma > 0.0,
+            "labelled_lead": np.ones(len(steps), bool),
+            "labelled_climb": climb_labelled(gamma, climb_deadband_deg),
+        }
+    )
 
 
 def treatment_of(
@@ -115,8 +141,16 @@ def treatment_of(
     """(N, P) treatment (TREATMENT_COLUMNS) of (N, STATE_NAMES) states and their aspect, deg:
     the same labels `label` gives, for states read straight from a flight."""
     lead_state, chase_state = np.atleast_2d(lead_state), np.atleast_2d(chase_state)
-    pos, vel, euler = state_index("pos_n", "pos_e", "pos_d"), state_index(
-        "vel_n", "vel_e", "vel_d"), state_index("phi", "theta", "psi")  # fmt: skip
-    pursuit, gamma = _angles(lead_state[:, pos], lead_state[:, vel], chase_state[:, pos],
-                             chase_state[:, vel], chase_state[:, euler])  # fmt: skip
+    pos, vel, euler = (
+        state_index("pos_n", "pos_e", "pos_d"),
+        state_index("vel_n", "vel_e", "vel_d"),
+        state_index("phi", "theta", "psi"),
+    )
+    pursuit, gamma = _angles(
+        lead_state[:, pos],
+        lead_state[:, vel],
+        chase_state[:, pos],
+        chase_state[:, vel],
+        chase_state[:, euler],
+    )
     return np.stack([lead(pursuit, np.atleast_1d(aspect), lead_rule), gamma > 0.0], axis=1)

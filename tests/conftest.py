@@ -20,7 +20,9 @@ _SKIP = {".git", ".venv", "__pycache__", ".pytest_cache", ".ruff_cache"}
 def wall_clock_aside(frame):
     """A table without its wall-clock columns (`seconds`, `seconds_<part>`): what two runs of
     the same work may differ in."""
-    return frame.drop(columns=[c for c in frame.columns if c == "seconds" or c.startswith("seconds_")])
+    return frame.drop(
+        columns=[c for c in frame.columns if c == "seconds" or c.startswith("seconds_")]
+    )
 
 
 def copy_project(dest: Path) -> Path:
@@ -38,8 +40,16 @@ def copy_project(dest: Path) -> Path:
 
 def make(project: Path, *args: str) -> subprocess.CompletedProcess:
     """make in the copy, with this interpreter's venv taken as built (never reinstalled)."""
-    cmd = ["make", "-C", str(project), f"VENV={VENV}", "-o", f"{VENV}/.installed",
-           "PROFILE=smoke", *args]  # fmt: skip
+    cmd = [
+        "make",
+        "-C",
+        str(project),
+        f"VENV={VENV}",
+        "-o",
+        f"{VENV}/.installed",
+        "PROFILE=smoke",
+        *args,
+    ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900)
 
 
@@ -48,7 +58,8 @@ def rerecord(data: Path, file: Path) -> None:
     absence): a corruption that gets past the record's hash check to the reader's own."""
     import json
 
-    from pipeline.infra.provenance import STAGES, digest
+    from pipeline.infra.graph import STAGES
+    from pipeline.infra.provenance import digest
 
     rel = str(file.relative_to(data))
     stage = next(s for s in STAGES.values() if rel in s.outputs or rel.split("/")[0] in s.outputs)

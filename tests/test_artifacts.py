@@ -27,13 +27,15 @@ SCHEMA = Schema(
 
 
 def _frame(n=5, start=0):
-    return pd.DataFrame({
-        "episode": np.arange(start, start + n, dtype=np.int64),
-        "x": np.linspace(0, 1, n, dtype=np.float32),
-        "maybe": [np.nan] + [1.0] * (n - 1),
-        "ok": np.arange(n) % 2 == 0,
-        "why": ["a"] * n,
-    })  # fmt: skip
+    return pd.DataFrame(
+        {
+            "episode": np.arange(start, start + n, dtype=np.int64),
+            "x": np.linspace(0, 1, n, dtype=np.float32),
+            "maybe": [np.nan] + [1.0] * (n - 1),
+            "ok": np.arange(n) % 2 == 0,
+            "why": ["a"] * n,
+        }
+    )
 
 
 def test_round_trip_keeps_values_and_dtypes(tmp_path):
@@ -112,10 +114,16 @@ CATEGORICAL = Schema(
     [
         (pd.DataFrame({"split": ["train"], "v": [np.inf]}), "column 'v' holds inf"),
         (pd.DataFrame({"split": ["train"], "v": [-np.inf]}), "column 'v' holds inf"),
-        (pd.DataFrame({"split": ["tarin"], "v": [1.0]}), "holds 'tarin', not one of train, val, test"),
-        (pd.DataFrame({"split": pd.Series([], dtype=str), "v": pd.Series([], dtype=float)}), "has no rows"),
+        (
+            pd.DataFrame({"split": ["tarin"], "v": [1.0]}),
+            "holds 'tarin', not one of train, val, test",
+        ),
+        (
+            pd.DataFrame({"split": pd.Series([], dtype=str), "v": pd.Series([], dtype=float)}),
+            "has no rows",
+        ),
     ],
-)  # fmt: skip
+)
 def test_inf_unknown_categories_and_empty_tables_are_refused(tmp_path, frame, words):
     path = tmp_path / "c.parquet"
     frame.to_parquet(path)

@@ -77,7 +77,9 @@ def test_load_reads_the_tensors_alone_and_acts_as_sb3(saved):
 
 def test_load_checks_the_recorded_architecture(saved):
     _, path = saved
-    with pytest.raises(ArtifactError, match=r"has layers \(16, 8\), but the expert stage recorded \(32, 8\)"):
+    with pytest.raises(
+        ArtifactError, match=r"has layers \(16, 8\), but the expert stage recorded \(32, 8\)"
+    ):
         Backbone.load(path, ExpertConfig(hidden=(32,), latent_dim=8))
 
 
@@ -106,7 +108,9 @@ def test_load_refuses_a_pickle_payload_and_never_runs_it(saved, tmp_path):
 def test_load_of_a_truncated_zip_is_one_line(saved):
     _, path = saved
     path.write_bytes(path.read_bytes()[:300])
-    with pytest.raises(ArtifactError, match=r"not a complete expert policy .*remake it: make expert"):
+    with pytest.raises(
+        ArtifactError, match=r"not a complete expert policy .*remake it: make expert"
+    ):
         Backbone.load(path, EXPERT)
 
 

@@ -15,9 +15,18 @@ def test_one_epoch_of_a_head_is_timed_part_by_part_on_the_smoke_data(smoke):
     from pipeline.tables.splits import load_split
 
     parts = epoch_parts("smoke", load_split(smoke), "capsule", rows=0)
-    timed = ("warm-up epoch", "references", "targets", "steps", "steps, double backward", "validation")
+    timed = (
+        "warm-up epoch",
+        "references",
+        "targets",
+        "steps",
+        "steps, double backward",
+        "validation",
+    )
     assert set(parts) == {*timed, "compiling", "train rows"}  # smoke: eager steps
-    assert all(parts[k] > 0 for k in timed) and parts["train rows"] > 100 and parts["compiling"] >= 0
+    assert (
+        all(parts[k] > 0 for k in timed) and parts["train rows"] > 100 and parts["compiling"] >= 0
+    )
     assert Stack.decode_with_effects is not reverse_mode_effects  # the baseline's patch undone
 
 

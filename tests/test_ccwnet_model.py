@@ -68,7 +68,9 @@ def test_alignment_gradient_matches_finite_differences(head):
             param[idx] -= 2 * h
             down = loss().item()
             param[idx] += h
-        assert abs(grad[idx].item() - (up - down) / (2 * h)) < 1e-5 * max(1.0, abs(grad[idx].item()))
+        assert abs(grad[idx].item() - (up - down) / (2 * h)) < 1e-5 * max(
+            1.0, abs(grad[idx].item())
+        )
 
 
 def test_squash_is_safe_at_zero_and_below_one():
@@ -102,8 +104,10 @@ def _reverse_mode_effects(net, s, create_graph=False):
         s = s.detach().requires_grad_(True)
     y = net.decode(net.normalize(s))
     u = s / (s.norm(dim=-1, keepdim=True) + 1e-8)
-    grads = [torch.autograd.grad(y[:, a].sum(), s, create_graph=create_graph, retain_graph=True)[0]
-             for a in range(y.shape[1])]  # fmt: skip
+    grads = [
+        torch.autograd.grad(y[:, a].sum(), s, create_graph=create_graph, retain_graph=True)[0]
+        for a in range(y.shape[1])
+    ]
     return torch.stack([(g * u).sum(-1) for g in grads], dim=-1)
 
 
@@ -114,7 +118,9 @@ def test_forward_mode_effects_equal_reverse_mode_and_come_with_the_action(head):
     out = net(z)
     y, effects = net.stack().decode_with_effects(out.s.unsqueeze(0))
     torch.testing.assert_close(y[0], out.y, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(effects[0], _reverse_mode_effects(net, out.s), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(
+        effects[0], _reverse_mode_effects(net, out.s), rtol=1e-10, atol=1e-12
+    )
     torch.testing.assert_close(net.local_effects(out.s), effects[0], rtol=0, atol=0)
 
 
@@ -137,7 +143,11 @@ def test_active_concepts_effects_are_the_full_effects_on_active_blocks_and_zero_
         s = stack.preactivations(z)
         y, eff = stack.decode_with_effects(s, None, treatment if active else None)
         eff = eff if active else eff * mask
-        return y, eff, torch.autograd.grad((eff * target).sum() + y.sum(), params, allow_unused=True)
+        return (
+            y,
+            eff,
+            torch.autograd.grad((eff * target).sum() + y.sum(), params, allow_unused=True),
+        )
 
     (y, got, got_grads), (want_y, want, want_grads) = run(True), run(False)
     torch.testing.assert_close(y, want_y, rtol=0, atol=0)
@@ -190,11 +200,20 @@ def test_squash_jvp_matches_central_differences():
 def test_a_stack_of_members_computes_what_each_member_computes_alone(head):
     from ccwnet.model import Stack
 
-    nets = [CCWNet(6, SPEC, head, concept_dim=4, hidden=(8, 5),
-                   generator=torch.Generator().manual_seed(s)).double() for s in range(3)]  # fmt: skip
-    stack = Stack(SPEC, nets[0].settings,
-                  {k: torch.stack([dict(n.named_parameters())[k] for n in nets]) for k, _ in
-                   nets[0].named_parameters()})  # fmt: skip
+    nets = [
+        CCWNet(
+            6, SPEC, head, concept_dim=4, hidden=(8, 5), generator=torch.Generator().manual_seed(s)
+        ).double()
+        for s in range(3)
+    ]
+    stack = Stack(
+        SPEC,
+        nets[0].settings,
+        {
+            k: torch.stack([dict(n.named_parameters())[k] for n in nets])
+            for k, _ in nets[0].named_parameters()
+        },
+    )
     g = torch.Generator().manual_seed(1)
     own = torch.randn(3, 7, 6, generator=g, dtype=torch.float64)  # each member its own rows
     shared = torch.randn(7, 6, generator=g, dtype=torch.float64)  # rows every member reads
@@ -249,7 +268,6 @@ def test_the_logit_scale_multiplies_the_block_means_of_the_concept_logits(head):
         CCWNet(6, SPEC, head, logit_scale=0.0)
 
 
-
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("rows", [1, 300])  # within one tile of the compiled path, and over two
 def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows, monkeypatch):
@@ -258,8 +276,15 @@ def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows, mon
     calls = []
     compiled = ccwnet.model.route_rows
     monkeypatch.setattr(ccwnet.model, "route_rows", lambda *a: calls.append(1) or compiled(*a))
-    net = CCWNet(6, SPEC, "capsule", concept_dim=4, hidden=(8,), capsules=3,
-                 generator=torch.Generator().manual_seed(3)).to(dtype)  # fmt: skip
+    net = CCWNet(
+        6,
+        SPEC,
+        "capsule",
+        concept_dim=4,
+        hidden=(8,),
+        capsules=3,
+        generator=torch.Generator().manual_seed(3),
+    ).to(dtype)
     stack = net.stack()
     g = torch.Generator().manual_seed(4)
     c = net.normalize(3.0 * torch.randn(1, rows, 4, 4, dtype=dtype, generator=g))
@@ -277,7 +302,9 @@ def test_compiled_routing_without_grad_equals_the_autograd_path(dtype, rows, mon
 
 @pytest.mark.parametrize("head", HEADS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("draws", [5, 32, 100])  # capsule tiles of 12 queries, of 2, and over 64 lanes
+@pytest.mark.parametrize(
+    "draws", [5, 32, 100]
+)  # capsule tiles of 12 queries, of 2, and over 64 lanes
 def test_compiled_hybrid_mean_equals_the_mean_over_built_hybrids(head, dtype, draws, monkeypatch):
     """Each head's compiled hybrids (never written out) against the hybrids written out and
     combined by the autograd path: single swaps of either pair and the joint swap, two members
@@ -290,15 +317,27 @@ def test_compiled_hybrid_mean_equals_the_mean_over_built_hybrids(head, dtype, dr
         kernel = getattr(ccwnet.model, name)
         monkeypatch.setattr(ccwnet.model, name, lambda *a, k=kernel: calls.append(1) or k(*a))
     torch.manual_seed(5)
-    nets = [CCWNet(6, SPEC, head, concept_dim=4, hidden=(8,), capsules=3,
-                   generator=torch.Generator().manual_seed(s)).to(dtype) for s in (1, 2)]  # fmt: skip
+    nets = [
+        CCWNet(
+            6,
+            SPEC,
+            head,
+            concept_dim=4,
+            hidden=(8,),
+            capsules=3,
+            generator=torch.Generator().manual_seed(s),
+        ).to(dtype)
+        for s in (1, 2)
+    ]
     for net in nets:  # a bias that matters
         with torch.no_grad():
             for name, p in net.named_parameters():
                 if name == "b":
                     p.normal_()
     weights = [dict(n.named_parameters()) for n in nets]
-    joined = Stack(SPEC, nets[0].settings, {k: torch.stack([w[k] for w in weights]) for k in weights[0]})
+    joined = Stack(
+        SPEC, nets[0].settings, {k: torch.stack([w[k] for w in weights]) for k in weights[0]}
+    )
     B, N = 7, 11
     f = joined.features(nets[0].normalize(3.0 * torch.randn(2, B, 4, 4, dtype=dtype)))
     donor_f = joined.features(nets[0].normalize(3.0 * torch.randn(2, N, 4, 4, dtype=dtype)))

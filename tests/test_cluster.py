@@ -38,10 +38,20 @@ def test_backend_and_address_are_checked(monkeypatch):
 
 def _stage(data, project, **env):
     """The smoke ccwnet stage on data, in the project, with env on top of ours (no RAY_ADDRESS)."""
-    cmd = [sys.executable, "-m", "pipeline.stages", "ccwnet", "--profile", "smoke", "--data", str(data)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.stages",
+        "ccwnet",
+        "--profile",
+        "smoke",
+        "--data",
+        str(data),
+    ]
     ours = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    return subprocess.run(cmd, cwd=project, capture_output=True, text=True, timeout=600,
-                          env={**ours, **env})  # fmt: skip
+    return subprocess.run(
+        cmd, cwd=project, capture_output=True, text=True, timeout=600, env={**ours, **env}
+    )
 
 
 @pytest.mark.slow

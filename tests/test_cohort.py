@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig, load_model
-from ccwnet.cohort import clip_per_member
 from ccwnet.explain import evaluate
+from ccwnet.optim import clip_per_member
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -32,8 +32,16 @@ def _one(cfg, train=None, val=None, **kw):
 
 @pytest.mark.parametrize("head", ["cbm", "capsule", "attention"])
 def test_a_run_learns_and_logs(head, tmp_path):
-    cfg = TrainConfig(head=head, concept_dim=4, hidden=(16,), epochs=4, warmup_epochs=2,
-                      batch_size=128, learning_rate=3e-3, checkpoint_every=2)  # fmt: skip
+    cfg = TrainConfig(
+        head=head,
+        concept_dim=4,
+        hidden=(16,),
+        epochs=4,
+        warmup_epochs=2,
+        batch_size=128,
+        learning_rate=3e-3,
+        checkpoint_every=2,
+    )
     run = _one(cfg, _data(1500, 0), _data(300, 1), checkpoint_dirs=[tmp_path])
     history = run.fit()[0]
     assert [r["epoch"] for r in history] == [0, 1, 2, 3]
@@ -71,18 +79,34 @@ def test_config_checks_and_members_that_cannot_share_a_cohort():
 def test_the_reference_model_lags_and_gives_every_target():
     from ccwnet.mediation import indirect_from_features
 
-    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128,
-                      refresh_fraction=0.1, lambda_align=0.05, samples=8, pool_size=8)  # fmt: skip
+    cfg = TrainConfig(
+        concept_dim=4,
+        hidden=(8,),
+        epochs=3,
+        warmup_epochs=1,
+        batch_size=128,
+        refresh_fraction=0.1,
+        lambda_align=0.05,
+        samples=8,
+        pool_size=8,
+    )
     run = _one(cfg)
     run.fit()
-    moved = [(run.lagged.w[k] - v).abs().max().item() for k, v in run.params.items()]
+    moved = [(run.reference.w[k] - v).abs().max().item() for k, v in run.params.items()]
     assert max(moved) > 0  # it lags...
     # ...and the targets of the last epoch come from it: its features of both folds and its head.
-    lagged, folds = run.lagged, run.donors.folds
-    feats = [run._features(lagged, run.train.z, rows) for rows in folds]
+    reference, folds = run.reference, run.donors.folds
+    feats = [run._features(reference, run.train.z, rows) for rows in folds]
     for k, rows in enumerate(folds):
-        want = indirect_from_features(SPEC, lagged.combine, feats[1 - k], run.train.treatment[rows],
-                                      feats[k], run.donors.train[k], cfg.samples)  # fmt: skip
+        want = indirect_from_features(
+            SPEC,
+            reference.combine,
+            feats[1 - k],
+            run.train.treatment[rows],
+            feats[k],
+            run.donors.train[k],
+            cfg.samples,
+        )
         torch.testing.assert_close(run.targets[:, rows], want)
 
 
@@ -107,8 +131,15 @@ def test_the_trainer_leaves_torch_global_generator_alone():
 
 
 def test_every_constructor_setting_round_trips_through_config_and_file(tmp_path):
-    cfg = TrainConfig(head="capsule", concept_dim=3, hidden=(8, 6), capsules=3, routing_iters=2,
-                      epochs=2, warmup_epochs=1)  # fmt: skip
+    cfg = TrainConfig(
+        head="capsule",
+        concept_dim=3,
+        hidden=(8, 6),
+        capsules=3,
+        routing_iters=2,
+        epochs=2,
+        warmup_epochs=1,
+    )
     run = _one(cfg, _data(300, 0), _data(100, 1))
     assert run.params["W"].shape[2] == 3 and run.settings["hidden"] == (8, 6)
     run.fit()
@@ -145,19 +176,22 @@ def test_an_unlabelled_pair_gives_no_concept_loss():
         flipped[::3, 1] = ~flipped[::3, 1]  # what an unlabelled pair says must not matter
         loss = model.concept_loss(out.s, out.c, data.treatment, data.labelled)
         assert loss.item() == pytest.approx(
-            model.concept_loss(out.s, out.c, flipped, data.labelled).item())
+            model.concept_loss(out.s, out.c, flipped, data.labelled).item()
+        )
         assert loss.item() != pytest.approx(model.concept_loss(out.s, out.c, flipped).item())
         everyone = torch.ones_like(data.treatment)  # all labelled = the unmasked loss
         assert model.concept_loss(out.s, out.c, data.treatment, everyone).item() == pytest.approx(
-            model.concept_loss(out.s, out.c, data.treatment).item())
+            model.concept_loss(out.s, out.c, data.treatment).item()
+        )
 
 
 def test_rows_with_an_unlabelled_pair_are_no_donors_targets_or_scores():
     from ccwnet.explain import explain, final_references
 
     train, val = _unlabelled(_data(900, 0)), _unlabelled(_data(300, 1))
-    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=256,
-                      lambda_align=0.05)  # fmt: skip
+    cfg = TrainConfig(
+        concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=256, lambda_align=0.05
+    )
     run = Cohort(SPEC, [cfg], train, val)
     run.fit()
     incomplete = set(range(0, 900, 3))
@@ -171,7 +205,9 @@ def test_rows_with_an_unlabelled_pair_are_no_donors_targets_or_scores():
     assert not ex.active[::3].any() and ex.active[1::3].sum(dim=1).eq(2).all()
     metrics = evaluate(model, val, cfg)
     correct = (ex.scores[:, 1] > 0) == val.treatment[:, 1]
-    assert metrics["acc_Climb_Dive"] == pytest.approx(correct[val.labelled[:, 1]].double().mean().item())
+    assert metrics["acc_Climb_Dive"] == pytest.approx(
+        correct[val.labelled[:, 1]].double().mean().item()
+    )
     assert metrics["acc_all_Climb_Dive"] == pytest.approx(correct.double().mean().item())
     assert metrics["acc_Lead_Lag"] == metrics["acc_all_Lead_Lag"]
 
@@ -199,8 +235,9 @@ def test_clipping_scales_each_member_by_its_own_norm():
 
 
 def test_clipping_bounds_each_step():
-    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1, batch_size=600,
-                      learning_rate=0.1)  # fmt: skip
+    cfg = TrainConfig(
+        concept_dim=4, hidden=(8,), epochs=2, warmup_epochs=1, batch_size=600, learning_rate=0.1
+    )
     moved = {}
     for clip in (0.0, 1e-9):
         run = _one(replace(cfg, grad_clip=clip))
@@ -241,7 +278,9 @@ def test_one_warm_up_forked_into_both_regimes_equals_two_runs_from_scratch():
 
 def test_a_seeds_baseline_and_causal_members_read_the_same_minibatches():
     base = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128)
-    run = Cohort(SPEC, [replace(base, lambda_align=lam) for lam in (0.0, 0.05)], _data(600, 0), _data(200, 1))
+    run = Cohort(
+        SPEC, [replace(base, lambda_align=lam) for lam in (0.0, 0.05)], _data(600, 0), _data(200, 1)
+    )
     assert run.stream_of == [0, 0] and len(run.streams) == 1
     other = Cohort(SPEC, [base, replace(base, seed=1)], _data(600, 0), _data(200, 1))
     assert other.stream_of == [0, 1]
@@ -255,9 +294,19 @@ def test_a_member_trains_as_it_would_alone_whoever_shares_its_cohort(head):
     and member (seed 0, causal) with another partner."""
     double = lambda d: Dataset(d.z.double(), d.x.double(), d.treatment, d.y.double())  # noqa: E731
     train, val = double(_data(960, 0)), double(_data(200, 1))
-    base = TrainConfig(head=head, concept_dim=4, hidden=(12,), epochs=10, warmup_epochs=4,
-                       batch_size=32, learning_rate=3e-3, grad_clip=1.0, samples=8, pool_size=16,
-                       logit_scale=10.0 if head == "attention" else 1.0)  # fmt: skip
+    base = TrainConfig(
+        head=head,
+        concept_dim=4,
+        hidden=(12,),
+        epochs=10,
+        warmup_epochs=4,
+        batch_size=32,
+        learning_rate=3e-3,
+        grad_clip=1.0,
+        samples=8,
+        pool_size=16,
+        logit_scale=10.0 if head == "attention" else 1.0,
+    )
     seeds = (0, 1)
     warm = Cohort(SPEC, [replace(base, seed=s, lambda_align=0.0) for s in seeds], train, val)
     warm.fit(until=base.warmup_epochs)
@@ -270,7 +319,11 @@ def test_a_member_trains_as_it_would_alone_whoever_shares_its_cohort(head):
         for k, v in alone.params.items():
             torch.testing.assert_close(cohort.params[k][m], v[0], rtol=1e-9, atol=1e-11)
         ours, theirs = cohort.histories[m][-1], alone.histories[0][-1]
-        for key in ("val_mse", "val_alignment", "train_align_loss" if cfg.lambda_align else "train_mse"):
+        for key in (
+            "val_mse",
+            "val_alignment",
+            "train_align_loss" if cfg.lambda_align else "train_mse",
+        ):
             assert ours[key] == pytest.approx(theirs[key], rel=1e-9, abs=1e-12), key
         assert cohort.selected_epochs[m] == alone.selected_epochs[0]
     partner = Cohort(SPEC, [configs[2], replace(configs[2], seed=7)], train, val)
@@ -285,7 +338,9 @@ def test_validation_alignment_on_a_subset_and_fit_metrics_on_every_row():
     whole, some = _one(cfg, train, val), _one(replace(cfg, val_rows=50), train, val)
     whole.fit(), some.fit()
     assert len(some.val_subset) == 50 and len(whole.val_subset) == 200
-    assert some.histories[0][-1]["val_mse"] == pytest.approx(evaluate(some.model(0), val, cfg)["mse"])
+    assert some.histories[0][-1]["val_mse"] == pytest.approx(
+        evaluate(some.model(0), val, cfg)["mse"]
+    )
     assert some.histories[0][-1]["val_alignment"] != whole.histories[0][-1]["val_alignment"]
     two = Cohort(SPEC, [replace(cfg, val_rows=50), replace(cfg, val_rows=50, seed=3)], train, val)
     two.fit()
@@ -310,13 +365,27 @@ def _weights_equal(model, state) -> bool:
 
 
 def test_keep_best_ends_each_member_on_its_own_best_aligning_epoch(tmp_path):
-    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=6, warmup_epochs=2, batch_size=128,
-                      checkpoint_every=1, keep="best")  # fmt: skip
-    _HandSetObjective.objectives = {0: [0.0, 0.0, 5.0, 1.0, 3.0, 2.0],   # best aligning: 3
-                                    1: [9.0, 9.0, 0.5, 4.0, 3.0, 2.0]}   # best aligning: 2
+    cfg = TrainConfig(
+        concept_dim=4,
+        hidden=(8,),
+        epochs=6,
+        warmup_epochs=2,
+        batch_size=128,
+        checkpoint_every=1,
+        keep="best",
+    )
+    _HandSetObjective.objectives = {
+        0: [0.0, 0.0, 5.0, 1.0, 3.0, 2.0],  # best aligning: 3
+        1: [9.0, 9.0, 0.5, 4.0, 3.0, 2.0],
+    }  # best aligning: 2
     dirs = [tmp_path / "a", tmp_path / "b"]
-    run = _HandSetObjective(SPEC, [cfg, replace(cfg, seed=1, lambda_align=0.1)], _data(600, 0),
-                            _data(200, 1), checkpoint_dirs=dirs)  # fmt: skip
+    run = _HandSetObjective(
+        SPEC,
+        [cfg, replace(cfg, seed=1, lambda_align=0.1)],
+        _data(600, 0),
+        _data(200, 1),
+        checkpoint_dirs=dirs,
+    )
     run.fit()
     assert run.selected_epochs == [3, 2]  # the warm-up's lower objectives are never selected
     for m, (epoch, folder) in enumerate(zip((3, 2), dirs, strict=True)):
@@ -331,13 +400,25 @@ def test_keep_best_ends_each_member_on_its_own_best_aligning_epoch(tmp_path):
 def test_a_baseline_estimates_its_alignment_every_few_epochs_and_on_its_kept_one():
     """Skipping a baseline's estimates changes no member's training, and its kept epoch (3,
     set by hand, between estimates) is estimated once training is done."""
-    cfg = TrainConfig(concept_dim=4, hidden=(8,), epochs=7, warmup_epochs=2, batch_size=128, keep="best",
-                      samples=8, pool_size=8)  # every pooled donor drawn: no Monte Carlo choice  # fmt: skip
-    _HandSetObjective.objectives = {0: [0.0, 0.0, 5.0, 1.0, 3.0, 2.0, 4.0],
-                                    1: [0.0, 0.0, 5.0, 4.0, 3.0, 2.0, 1.0]}  # fmt: skip
+    cfg = TrainConfig(
+        concept_dim=4,
+        hidden=(8,),
+        epochs=7,
+        warmup_epochs=2,
+        batch_size=128,
+        keep="best",
+        samples=8,
+        pool_size=8,
+    )  # every pooled donor drawn: no Monte Carlo choice
+    _HandSetObjective.objectives = {
+        0: [0.0, 0.0, 5.0, 1.0, 3.0, 2.0, 4.0],
+        1: [0.0, 0.0, 5.0, 4.0, 3.0, 2.0, 1.0],
+    }
     runs = []
     for every in (1, 3):
-        configs = [replace(cfg, baseline_alignment_every=every, lambda_align=lam) for lam in (0.0, 0.1)]
+        configs = [
+            replace(cfg, baseline_alignment_every=every, lambda_align=lam) for lam in (0.0, 0.1)
+        ]
         run = _HandSetObjective(SPEC, configs, _data(600, 0), _data(200, 1))
         run.fit()
         runs.append(run)
@@ -347,23 +428,36 @@ def test_a_baseline_estimates_its_alignment_every_few_epochs_and_on_its_kept_one
     assert estimated == [3, 4, 6]  # kept; (4 + 1 - 2) % 3 == 0; last
     assert -1.0 <= sparse.histories[0][3]["val_alignment"] <= 1.0
     # Estimated after training through the kept (epoch 3) weights: what estimating it then gave.
-    late, then = sparse.histories[0][3]["val_alignment"], every_epoch.histories[0][3]["val_alignment"]
+    late, then = (
+        sparse.histories[0][3]["val_alignment"],
+        every_epoch.histories[0][3]["val_alignment"],
+    )
     assert late == pytest.approx(then, abs=1e-5)
-    assert abs(late - every_epoch.histories[0][6]["val_alignment"]) > 1e-4  # the last weights would differ
+    assert (
+        abs(late - every_epoch.histories[0][6]["val_alignment"]) > 1e-4
+    )  # the last weights would differ
     assert all("val_alignment" in r for r in sparse.histories[1] if r["aligning"])
     for k, v in sparse.params.items():
         assert torch.equal(v, every_epoch.params[k])
     # The causal member's estimates go through one member's passes here and two there: float32 rounding.
-    pd.testing.assert_frame_equal(_drop_seconds(sparse.histories[1]), _drop_seconds(every_epoch.histories[1]),
-                                  rtol=1e-4, atol=1e-6)  # fmt: skip
-    assert [r["val_mse"] for r in sparse.histories[0]] == [r["val_mse"] for r in every_epoch.histories[0]]
+    pd.testing.assert_frame_equal(
+        _drop_seconds(sparse.histories[1]),
+        _drop_seconds(every_epoch.histories[1]),
+        rtol=1e-4,
+        atol=1e-6,
+    )
+    assert [r["val_mse"] for r in sparse.histories[0]] == [
+        r["val_mse"] for r in every_epoch.histories[0]
+    ]
     with pytest.raises(ValueError, match="baseline_alignment_every"):
         TrainConfig(baseline_alignment_every=0)
 
 
 def test_keep_last_and_the_objective_of_each_regime():
     base = TrainConfig(concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128)
-    run = Cohort(SPEC, [replace(base, lambda_align=lam) for lam in (0.0, 0.5)], _data(600, 0), _data(200, 1))
+    run = Cohort(
+        SPEC, [replace(base, lambda_align=lam) for lam in (0.0, 0.5)], _data(600, 0), _data(200, 1)
+    )
     histories = run.fit()
     assert run.selected_epochs == [2, 2]
     for lam, history in zip((0.0, 0.5), histories, strict=True):
@@ -383,9 +477,19 @@ def test_the_compiled_step_trains_as_the_eager_one():
     the same weights, history and selected epochs as the eager step's, to rounding."""
     double = lambda d: Dataset(d.z.double(), d.x.double(), d.treatment, d.y.double())  # noqa: E731
     train, val = double(_data(300, 0)), double(_data(100, 1))
-    base = TrainConfig(head="capsule", concept_dim=4, hidden=(12,), epochs=5, warmup_epochs=2,
-                       batch_size=64, learning_rate=3e-3, grad_clip=1.0, samples=8, pool_size=16,
-                       keep="best")  # fmt: skip
+    base = TrainConfig(
+        head="capsule",
+        concept_dim=4,
+        hidden=(12,),
+        epochs=5,
+        warmup_epochs=2,
+        batch_size=64,
+        learning_rate=3e-3,
+        grad_clip=1.0,
+        samples=8,
+        pool_size=16,
+        keep="best",
+    )
     runs = []
     for compiled in (False, True):
         cfg = replace(base, compile=compiled)
@@ -415,46 +519,77 @@ def test_validation_alignment_is_the_held_out_estimate_through_the_members_own_w
     from ccwnet.mediation import References, ReferenceSet
 
     train, val = _data(600, 0), _data(200, 1)
-    cfg = TrainConfig(head=head, concept_dim=4, hidden=(8,), epochs=3, warmup_epochs=1, batch_size=128,
-                      samples=8, pool_size=8)  # every pooled donor drawn: no Monte Carlo choice  # fmt: skip
+    cfg = TrainConfig(
+        head=head,
+        concept_dim=4,
+        hidden=(8,),
+        epochs=3,
+        warmup_epochs=1,
+        batch_size=128,
+        samples=8,
+        pool_size=8,
+    )  # every pooled donor drawn: no Monte Carlo choice
     run = _one(cfg, train, val)
     run.fit()
     row = run._validate(aligning=True)[0]
     model, fold0 = run.model(0), run.donors.folds[0]
     mediators = model(train.z[fold0]).c.detach()
-    own = References(ReferenceSet.build(train.x[fold0], train.treatment[fold0], mediators, cfg.caliper,
-                                        cfg.tau), model.frozen_decoder())  # fmt: skip
+    own = References(
+        ReferenceSet.build(train.x[fold0], train.treatment[fold0], mediators, cfg.caliper, cfg.tau),
+        model.frozen_decoder(),
+    )
     ex = explain(model, val, cfg, own, pool=run.donors.val)
     assert row["val_alignment"] == pytest.approx(float(ex.cos[ex.active].mean()), abs=1e-5)
-    lagged = References(own.reference, run.lagged.select(slice(0, 1)))  # the reference model
-    lag = explain(model, val, cfg, lagged, pool=run.donors.val)
+    through_reference = References(own.reference, run.reference.select(slice(0, 1)))
+    lag = explain(model, val, cfg, through_reference, pool=run.donors.val)
     assert abs(float(lag.cos[lag.active].mean()) - row["val_alignment"]) > 1e-3  # the lag shows
 
 
-@pytest.mark.parametrize("as_tensors", [False, True])
-def test_the_written_out_adam_update_is_torch_optim_adams(as_tensors):
-    """_adam_ (both the eager form, step size as floats, and the compiled step's, as 0-d
-    tensors) against torch.optim.Adam on the same gradients for 20 steps, float64: an error in
-    its bias corrections would pass the cohort-versus-alone tests, which share it."""
-    from ccwnet.cohort import AdamState, _adam_
+def test_the_compiled_steps_written_out_adam_is_torch_optim_adams():
+    """adam_update_ (the compiled step's Adam, step size and bias correction as 0-d tensors,
+    ccwnet.optim.count_step counting the steps) against torch.optim.Adam on the same gradients
+    for 20 steps, float64: an error in its bias corrections would pass the compiled-versus-eager
+    test, whose few steps barely reach them. A member's moments, selected, go on as its own."""
+    from ccwnet import optim
 
     g = torch.Generator().manual_seed(0)
-    start = {"a": torch.randn(3, 4, 5, generator=g, dtype=torch.float64),
-             "b": torch.randn(3, 7, generator=g, dtype=torch.float64)}  # fmt: skip
+    start = {
+        "a": torch.randn(3, 4, 5, generator=g, dtype=torch.float64),
+        "b": torch.randn(3, 7, generator=g, dtype=torch.float64),
+    }
     ours = {k: v.clone() for k, v in start.items()}
     theirs = [torch.nn.Parameter(v.clone()) for v in start.values()]
     reference = torch.optim.Adam(theirs, lr=0.01)
-    adam = AdamState(ours)
-    for _ in range(20):
-        grads = {k: torch.randn(v.shape, generator=g, dtype=torch.float64) * 0.1 for k, v in start.items()}
+    mine = optim.adam(ours, 0.01)
+    for step in range(20):
+        if step == 10:  # the second half from member 1's moments alone, in fresh optimizers
+            one = torch.tensor([1])
+            ours = {k: v[one].clone() for k, v in ours.items()}
+            mine = optim.select(mine, ours, one)
+            states = [reference.state[p] for p in theirs]
+            theirs = [torch.nn.Parameter(p.detach()[one].clone()) for p in theirs]
+            reference = torch.optim.Adam(theirs, lr=0.01)
+            for p, st in zip(theirs, states, strict=True):
+                reference.state[p] = {
+                    "step": st["step"].clone(),
+                    "exp_avg": st["exp_avg"][one].clone(),
+                    "exp_avg_sq": st["exp_avg_sq"][one].clone(),
+                }
+        grads = {
+            k: torch.randn(v.shape, generator=g, dtype=torch.float64) * 0.1 for k, v in ours.items()
+        }
         for p, gr in zip(theirs, grads.values(), strict=True):
             p.grad = gr.clone()
         reference.step()
-        step_size, bias2_sqrt = adam.next_step(0.01)
-        if as_tensors:
-            # In the weights' dtype, as the cohort hands them (data.z.new_tensor).
-            step_size, bias2_sqrt = start["a"].new_tensor(step_size), start["a"].new_tensor(bias2_sqrt)
-        _adam_(ours, grads, (adam.exp_avg, adam.exp_avg_sq), step_size, bias2_sqrt)
-    assert adam.steps == 20
+        step_size, bias2_sqrt = map(start["a"].new_tensor, optim.count_step(mine))
+        with torch.no_grad():
+            optim.adam_update_(
+                list(ours.values()),
+                list(grads.values()),
+                optim.moments(mine),
+                step_size,
+                bias2_sqrt,
+            )
+    assert all(float(st["step"]) == 20 for st in mine.state.values())
     for got, want in zip(ours.values(), theirs, strict=True):
         torch.testing.assert_close(got, want.detach(), rtol=1e-12, atol=1e-14)

@@ -17,11 +17,11 @@ from pyacmi import Acmi
 from aircraft.lead import Segment
 from aircraft.trail_env import STATE_NAMES, TrailConfig
 from pipeline.concepts import SPEC, joint_name
-from pipeline.config import get_profile
 from pipeline.flying.flights import Flight
 from pipeline.flying.interventions import Case, draw_cases, score_cases
 from pipeline.flying.whatif import WhatIf, parse_whatifs
 from pipeline.infra.artifacts import read_table
+from pipeline.profiles import get_profile
 from pipeline.reporting.acmi import Event, Recording, escape
 from pipeline.reporting.debrief import debrief_markdown, label_events, moments
 from pipeline.reporting.pilot import Stick, end_line
@@ -40,10 +40,15 @@ def _hand_recording() -> Recording:
     rec.add_object("1a2", Name="F-16C", Type="Air+FixedWing", CallSign="Chase, 2")
     for k in range(3):
         t = 0.1 * k
-        rec.frame(t, {"101": np.array([-117.001 + 1e-5 * k, 37.002, 4500.0 + k, 10.0, 2.0, 90.0]),
-                      "1a2": np.array([-117.003, 37.001 - 1e-5 * k, 4400.0, -5.0, 1.0, 359.5])},
-                  {"1a2": {"Score_Lead_Lag": 0.25 * k, "InCone": k != 1, "Active": "Lead-Dive"}},
-                  [Event("Message", "Lead, then Lag", "1a2")] if k == 1 else [])  # fmt: skip
+        rec.frame(
+            t,
+            {
+                "101": np.array([-117.001 + 1e-5 * k, 37.002, 4500.0 + k, 10.0, 2.0, 90.0]),
+                "1a2": np.array([-117.003, 37.001 - 1e-5 * k, 4400.0, -5.0, 1.0, 359.5]),
+            },
+            {"1a2": {"Score_Lead_Lag": 0.25 * k, "InCone": k != 1, "Active": "Lead-Dive"}},
+            [Event("Message", "Lead, then Lag", "1a2")] if k == 1 else [],
+        )
     return rec
 
 
@@ -70,8 +75,11 @@ def test_text_is_escaped_and_frames_must_move_forward(tmp_path):
     assert Event("Bookmark", "out, again").line() == "0,Event=Bookmark|out\\, again"
     assert Event("Message", "hi", "102").line() == "0,Event=Message|102|hi"
     text = _hand_recording().text()
-    assert text.splitlines()[:3] == ["FileType=text/acmi/tacview", "FileVersion=2.2",
-                                     "0,ReferenceTime=2026-01-01T12:00:00Z"]  # fmt: skip
+    assert text.splitlines()[:3] == [
+        "FileType=text/acmi/tacview",
+        "FileVersion=2.2",
+        "0,ReferenceTime=2026-01-01T12:00:00Z",
+    ]
     assert "0,Event=Message|1a2|Lead\\, then Lag" in text
     rec = _hand_recording()
     with pytest.raises(ValueError, match="must increase"):
@@ -88,16 +96,20 @@ def test_what_ifs_parse_and_refuse_bad_input():
     assert (WhatIf.parse("Climb@1.5:2").pair, WhatIf.parse("Climb@1.5:2").first) == (1, True)
     assert parse_whatifs("Lag@40:10, Dive@70:5") == (w, WhatIf("Dive", 70.0, 5.0))
     assert parse_whatifs("") == parse_whatifs("none") == ()
-    with pytest.raises(ValueError, match="no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"):
+    with pytest.raises(
+        ValueError, match="no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"
+    ):
         WhatIf.parse("Loop@1:2")
     for bad in ("Lag", "Lag@40", "Lag@x:1", "Lag@-1:2", "Lag@3:0"):
         with pytest.raises(ValueError):
             WhatIf.parse(bad)
-    for text, message in [("Lead@5:inf", "what-if Lead@5:inf: the duration must be a finite time > 0 s"),
-                          ("Lead@nan:5", "the start must be a time >= 0 s"),
-                          ("Lag@40:10,,Dive@5:5", "an empty one between commas"),
-                          (",", "an empty one between commas"),
-                          ("Lag@40:10, Lag@40.0:10", "what-if Lag@40:10 is given twice")]:  # fmt: skip
+    for text, message in [
+        ("Lead@5:inf", "what-if Lead@5:inf: the duration must be a finite time > 0 s"),
+        ("Lead@nan:5", "the start must be a time >= 0 s"),
+        ("Lag@40:10,,Dive@5:5", "an empty one between commas"),
+        (",", "an empty one between commas"),
+        ("Lag@40:10, Lag@40.0:10", "what-if Lag@40:10 is given twice"),
+    ]:
         with pytest.raises(ValueError, match=re.escape(message)):
             parse_whatifs(text)
     assert WhatIf("Dive", 110, 20).clipped(120.0) == WhatIf("Dive", 110, 10)
@@ -118,11 +130,18 @@ def test_a_concepts_push_is_told_in_g_and_degrees_per_second():
 
 def _steps(lead, climb, cone) -> pd.DataFrame:
     n = len(lead)
-    frame = {"t_s": np.arange(n) / 10, "range_ft": np.full(n, 1000.0), "aspect_deg": np.full(n, 38.0),
-             "concept_lead": np.array(lead, bool), "concept_climb": np.array(climb, bool),
-             "labelled_lead": np.ones(n, bool), "labelled_climb": np.ones(n, bool),
-             "in_cone": np.array(cone, bool), "score_Lead_Lag": np.full(n, 2.0),
-             "score_Climb_Dive": np.full(n, -1.0)}  # fmt: skip
+    frame = {
+        "t_s": np.arange(n) / 10,
+        "range_ft": np.full(n, 1000.0),
+        "aspect_deg": np.full(n, 38.0),
+        "concept_lead": np.array(lead, bool),
+        "concept_climb": np.array(climb, bool),
+        "labelled_lead": np.ones(n, bool),
+        "labelled_climb": np.ones(n, bool),
+        "in_cone": np.array(cone, bool),
+        "score_Lead_Lag": np.full(n, 2.0),
+        "score_Climb_Dive": np.full(n, -1.0),
+    }
     for name in SPEC.names:
         frame[f"da_{name}_pitch"], frame[f"da_{name}_roll"] = np.full(n, 0.1), np.full(n, -0.2)
         frame[f"cos_{name}"] = np.full(n, 0.9)
@@ -150,9 +169,16 @@ def _lost_lead_flight():
     steps["score_Climb_Dive"] = 0.01
     steps["da_Lead_pitch"], steps["da_Lead_roll"] = 0.5, -0.2
     steps["da_Dive_pitch"], steps["da_Dive_roll"] = 0.01, 0.0
-    states = pd.DataFrame({"bank_deg": np.linspace(0.0, -130.0, n), "pitch_deg": np.linspace(2.0, -36.0, n),
-                           "nz_g": np.full(n, 1.0), "alt_ft": np.linspace(15_000.0, 10_600.0, n),
-                           "speed_kt": np.full(n, 400.0), "closure_fps": np.zeros(n)})  # fmt: skip
+    states = pd.DataFrame(
+        {
+            "bank_deg": np.linspace(0.0, -130.0, n),
+            "pitch_deg": np.linspace(2.0, -36.0, n),
+            "nz_g": np.full(n, 1.0),
+            "alt_ft": np.linspace(15_000.0, 10_600.0, n),
+            "speed_kt": np.full(n, 400.0),
+            "closure_fps": np.zeros(n),
+        }
+    )
     plan = (Segment("straight", 5.0), Segment("turn", 20.0, bank_deg=45.0, direction="left"))
     return steps, states, plan
 
@@ -161,27 +187,43 @@ def test_the_debrief_tells_a_hand_built_flight_summary_first_flicker_merged_and_
     steps, states, plan = _lost_lead_flight()
     env = TrailConfig()
     end = end_line("lost_lead", steps, states, env.episode_s)
-    assert end.startswith("The flight ended at 9.9 s of its 120 s by `lost_lead`: the chase 130° "
-                          "left bank, 36° nose-down, 1.0 g, 400 kt, 4,400 ft below its start")  # fmt: skip
-    text = debrief_markdown(RunKey("cbm", "causal", 0), 10001, steps, states, plan, env, 1.0, end, [], [])
+    assert end.startswith(
+        "The flight ended at 9.9 s of its 120 s by `lost_lead`: the chase 130° "
+        "left bank, 36° nose-down, 1.0 g, 400 kt, 4,400 ft below its start"
+    )
+    text = debrief_markdown(
+        RunKey("cbm", "causal", 0), 10001, steps, states, plan, env, 1.0, end, [], []
+    )
     summary, flight = text.split("## The flight")
-    assert "- **The lead** flew: 0 to 5 s: straight and level; 5 to 10 s: a left turn at 45° bank." in summary
-    assert "held the cone 70.0% of the 10.0 s flown (7.0 s inside); it left it 1 time, 3.0 s outside" in summary
-    assert ("at 7.0 s and never came back: it fell behind (range 1,600 ft > 1,500), at worst it fell "
-            "behind (range 6,000 ft > 1,500), while the lead flew a left turn at 45° bank"
-            ) in summary  # fmt: skip
+    assert (
+        "- **The lead** flew: 0 to 5 s: straight and level; 5 to 10 s: a left turn at 45° bank."
+        in summary
+    )
+    assert (
+        "held the cone 70.0% of the 10.0 s flown (7.0 s inside); it left it 1 time, 3.0 s outside"
+        in summary
+    )
+    assert (
+        "at 7.0 s and never came back: it fell behind (range 1,600 ft > 1,500), at worst it fell "
+        "behind (range 6,000 ft > 1,500), while the lead flew a left turn at 45° bank"
+    ) in summary
     assert "- **The end.** " + end in summary
     # Lead pushes 0.54 action units on 40 steps, Lag 0.22 on 60, Dive 0.01 on 100: Lead leads.
-    assert ("The wrapper leaned most on **Lead** (active 40% of the steps): on average it asks 0.20 g "
-            "of pitch and 2.9°/s of roll per step; the data agree (cos ≥ 0.5) on 100% of its 40 "
-            "steps with an estimate (mean cos +0.90).") in summary  # fmt: skip
+    assert (
+        "The wrapper leaned most on **Lead** (active 40% of the steps): on average it asks 0.20 g "
+        "of pitch and 2.9°/s of roll per step; the data agree (cos ≥ 0.5) on 100% of its 40 "
+        "steps with an estimate (mean cos +0.90)."
+    ) in summary
     # 20 flicker changes are one event at the held label's start, with the span they took.
     events = [x for x in flight.splitlines() if x.startswith("- **t = ")]
     assert [x for x in events if "→" in x] == [
         "- **t = 5.0 s**, Lead-Dive → Lag-Dive, after 10 brief changes through Lag-Dive, Lead-Dive "
-        "from 3.0 to 5.0 s: 66° left bank, 1.0 g, range 1,000 ft, aspect 38°, range steady."]  # fmt: skip
-    assert any(x.startswith("- **t = 7.0 s**, leaves the cone: fell behind (range 1,600 ft > 1,500): ")
-               for x in events)  # fmt: skip
+        "from 3.0 to 5.0 s: 66° left bank, 1.0 g, range 1,000 ft, aspect 38°, range steady."
+    ]
+    assert any(
+        x.startswith("- **t = 7.0 s**, leaves the cone: fell behind (range 1,600 ft > 1,500): ")
+        for x in events
+    )
     assert events[-1] == "- **t = 9.9 s**, the end: " + end
     lead = "**Lead** (the wrapper holds it too, score +2.0): asks pull 0.20 g, roll left 2.9°/s per step"
     assert lead in flight
@@ -193,10 +235,13 @@ def test_flicker_away_and_back_is_one_event_and_held_changes_are_each_told():
     hz = 10
     labels = ["A"] * 50 + ["B", "A"] * 5 + ["A"] * 40 + ["C"] * 30
     said = label_events(labels, hz, hold_s=2.0)
-    assert said == [(50, "A flickers: 9 brief changes through A, B from 5.0 to 5.9 s, then A again"),
-                    (100, "A → C")]  # fmt: skip
+    assert said == [
+        (50, "A flickers: 9 brief changes through A, B from 5.0 to 5.9 s, then A again"),
+        (100, "A → C"),
+    ]
     assert label_events(["A"] * 30 + ["B", "C"] * 3, hz, 2.0) == [
-        (30, "A flickers to the end: 6 brief changes through B, C from 3.0 to 3.6 s")]
+        (30, "A flickers to the end: 6 brief changes through B, C from 3.0 to 3.6 s")
+    ]
     assert label_events(["A"] * 10, hz, 2.0) == [] and label_events([], hz, 2.0) == []
 
 
@@ -205,7 +250,9 @@ def test_cases_are_drawn_reproducibly_where_the_window_fits():
     a = draw_cases([1, 2, 3], 50, window_steps=30, max_steps=200, hz=10, seed=4)
     assert a == draw_cases([1, 2, 3], 50, window_steps=30, max_steps=200, hz=10, seed=4)
     assert {c.flight_seed for c in a} <= {1, 2, 3} and {c.pair for c in a} == {0, 1}
-    assert all(c.step >= 10 and c.step + 30 < 200 for c in a) and [c.case for c in a] == list(range(50))
+    assert all(c.step >= 10 and c.step + 30 < 200 for c in a) and [c.case for c in a] == list(
+        range(50)
+    )
     with pytest.raises(ValueError, match="leaves no room"):
         draw_cases([1], 5, window_steps=195, max_steps=200, hz=10, seed=0)
 
@@ -214,24 +261,52 @@ def _flight(range_ft, alt_ft, y) -> Flight:
     n = len(range_ft)
     chase = np.zeros((n, len(STATE_NAMES)))
     chase[:, STATE_NAMES.index("alt_ft")] = alt_ft
-    return Flight({}, {"t_s": np.arange(n) / 10, "range_ft": np.asarray(range_ft, float),
-                       "chase": chase, "y": np.asarray(y, np.float32)})  # fmt: skip
+    return Flight(
+        {},
+        {
+            "t_s": np.arange(n) / 10,
+            "range_ft": np.asarray(range_ft, float),
+            "chase": chase,
+            "y": np.asarray(y, np.float32),
+        },
+    )
 
 
 def test_a_case_is_scored_against_its_explanation_and_the_factual_outcome():
     # The factual flight: range 1000 ft and 15,000 ft throughout, action (0.1, 0) at t0 = step 2.
     factual = {7: _flight([1000.0] * 6, [15000.0] * 6, [[0.1, 0.0]] * 6)}
-    explained = pd.DataFrame({"flight_seed": 7, "step": np.arange(6), "concept_lead": True,
-                              "concept_climb": False,
-                              **{f"{k}_{n}_{a}": 0.0 for k in ("da", "ie") for n in SPEC.names
-                                 for a in ("pitch", "roll")}})  # fmt: skip
+    explained = pd.DataFrame(
+        {
+            "flight_seed": 7,
+            "step": np.arange(6),
+            "concept_lead": True,
+            "concept_climb": False,
+            **{
+                f"{k}_{n}_{a}": 0.0
+                for k in ("da", "ie")
+                for n in SPEC.names
+                for a in ("pitch", "roll")
+            },
+        }
+    )
     # At t0 the chase is Lead: leaving it, the explanation says, pulls less (-Da = (-0.2, 0)).
     explained.loc[2, ["da_Lead_pitch", "ie_Lead_pitch", "ie_Lead_roll"]] = [0.2, 0.3, -0.1]
     case = Case(0, 7, 2, 0)
-    flown = {"case": 0, "y0": np.array([0.0, 0.05]), "range_end": 1040.0, "alt_end": 14990.0,
-             "steps": 4, "swapped": 3, "already": 1}  # the window: 3 steps, read at step 5
+    flown = {
+        "case": 0,
+        "y0": np.array([0.0, 0.05]),
+        "range_end": 1040.0,
+        "alt_end": 14990.0,
+        "steps": 4,
+        "swapped": 3,
+        "already": 1,
+    }  # the window: 3 steps, read at step 5
     row = score_cases(RunKey("cbm", "causal", 0), [case], [flown], factual, explained, 3).iloc[0]
-    assert (row["from_concept"], row["to_concept"], row["expected"]) == ("Lead", "Lag", "range opens")
+    assert (row["from_concept"], row["to_concept"], row["expected"]) == (
+        "Lead",
+        "Lag",
+        "range opens",
+    )
     np.testing.assert_allclose([row["dy_pitch"], row["dy_roll"]], [-0.1, 0.05], atol=1e-7)
     assert row["cos_da"] == pytest.approx(0.1 / math.hypot(-0.1, 0.05), abs=1e-6)
     cos_ie = (0.03 + 0.005) / (math.hypot(0.1, 0.05) * math.hypot(0.3, 0.1))  # -IE = (-0.3, 0.1)
@@ -239,11 +314,17 @@ def test_a_case_is_scored_against_its_explanation_and_the_factual_outcome():
     assert row["sign_ie"] == 1.0 and row["sign_da"] == 0.5  # -Da's roll is 0: no sign to agree
     assert row["d_range_ft"] == pytest.approx(40.0) and row["outcome_agrees"] == 1.0
     # The same swap to Climb from Dive ends 10 ft lower: it disagrees; an early end has no outcome.
-    climb = score_cases(RunKey("cbm", "causal", 0), [Case(1, 7, 2, 1)], [flown], factual,
-                        explained, 3).iloc[0]  # fmt: skip
-    assert (climb["to_concept"], climb["d_alt_ft"], climb["outcome_agrees"]) == ("Climb", -10.0, 0.0)
-    ended = score_cases(RunKey("cbm", "causal", 0), [case], [{**flown, "steps": 2}], factual,
-                        explained, 3).iloc[0]  # fmt: skip
+    climb = score_cases(
+        RunKey("cbm", "causal", 0), [Case(1, 7, 2, 1)], [flown], factual, explained, 3
+    ).iloc[0]
+    assert (climb["to_concept"], climb["d_alt_ft"], climb["outcome_agrees"]) == (
+        "Climb",
+        -10.0,
+        0.0,
+    )
+    ended = score_cases(
+        RunKey("cbm", "causal", 0), [case], [{**flown, "steps": 2}], factual, explained, 3
+    ).iloc[0]
     assert math.isnan(ended["outcome_agrees"]) and math.isnan(ended["d_range_ft"])
 
 
@@ -254,8 +335,18 @@ def debriefed(smoke, tmp_path_factory):
     `make all` left it)."""
     data = tmp_path_factory.mktemp("debrief") / "smoke"
     shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("debrief"))
-    cmd = [sys.executable, "-m", "pipeline.stages", "debrief", "--profile", "smoke", "--data",
-           str(data), "--whatif", "Lag@5:3,Dive@12:20"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.stages",
+        "debrief",
+        "--profile",
+        "smoke",
+        "--data",
+        str(data),
+        "--whatif",
+        "Lag@5:3,Dive@12:20",
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     folders = sorted((data / "debrief").glob("*/*/*"))
@@ -265,10 +356,13 @@ def debriefed(smoke, tmp_path_factory):
 
 @pytest.mark.slow
 def test_make_debrief_runs_the_stage_with_the_asked_run_flight_and_what_ifs(project):
-    plan = make(project, "-n", "debrief", "RUN=cbm-causal-s0", "FLIGHT=10000",
-                "WHATIF=Lag@5:3,Dive@12:20").stdout  # fmt: skip
-    assert ("-m pipeline.stages debrief --profile smoke --data data/smoke --run 'cbm-causal-s0' "
-            "--flight '10000' --whatif 'Lag@5:3,Dive@12:20'") in plan
+    plan = make(
+        project, "-n", "debrief", "RUN=cbm-causal-s0", "FLIGHT=10000", "WHATIF=Lag@5:3,Dive@12:20"
+    ).stdout
+    assert (
+        "-m pipeline.stages debrief --profile smoke --data data/smoke --run 'cbm-causal-s0' "
+        "--flight '10000' --whatif 'Lag@5:3,Dive@12:20'"
+    ) in plan
 
 
 @pytest.mark.slow
@@ -287,15 +381,20 @@ def test_the_replay_is_jsbsims_flight(debriefed):
     acmi.load_acmi(str(folder / "flight.acmi"))
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
     key = RunKey(*run.split("-")[:2], int(run.split("-s")[-1]))
-    mine = flights[(flights["head"] == key.head) & (flights["regime"] == key.regime)
-                   & (flights["seed"] == key.seed) & (flights["flight_seed"] == seed)]  # fmt: skip
+    mine = flights[
+        (flights["head"] == key.head)
+        & (flights["regime"] == key.regime)
+        & (flights["seed"] == key.seed)
+        & (flights["flight_seed"] == seed)
+    ]
     times = np.array(acmi.timeframes)
     assert len(times) == len(mine) and (np.diff(times) > 0).all()
     assert {"101", "102", "201", "202"} <= set(acmi.objects)
     # Fly it again here and read JSBSim's own properties at a few steps.
     profile = read_profile(smoke / "eval" / "config.json", "evaluate")
-    backbone = Backbone.load(smoke / "expert" / "policy.zip", profile.expert,
-                             profile.rollouts.latent_layers)
+    backbone = Backbone.load(
+        smoke / "expert" / "policy.zip", profile.expert, profile.rollouts.latent_layers
+    )
     policy = WrappedPolicy.load(backbone, smoke / "ccwnet" / run / "model.pt")
     env = TrailEnv(profile.env)
     obs, _ = env.reset(seed=seed)
@@ -306,8 +405,12 @@ def test_the_replay_is_jsbsims_flight(debriefed):
                 fdm, o, t = f16.fdm, acmi.objects[obj], times[k]
                 lat = fdm["position/lat-geod-deg"]
                 assert abs(o.latitude(t) - lat) * M_PER_DEG < 1.0
-                assert abs(o.longitude(t) - fdm["position/long-gc-deg"]) * M_PER_DEG * \
-                    math.cos(math.radians(lat)) < 1.0
+                assert (
+                    abs(o.longitude(t) - fdm["position/long-gc-deg"])
+                    * M_PER_DEG
+                    * math.cos(math.radians(lat))
+                    < 1.0
+                )
                 assert abs(o.altitude(t) - fdm["position/h-sl-meters"]) < 1.0
                 assert o.roll(t) == pytest.approx(fdm["attitude/phi-deg"], abs=0.01)
                 assert o.pitch(t) == pytest.approx(fdm["attitude/theta-deg"], abs=0.01)
@@ -323,8 +426,10 @@ def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed):
     smoke = folder.parents[3]
     run, seed = folder.parents[1].name, int(folder.parent.name)
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
-    mine = flights[(flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str)
-                    == run) & (flights["flight_seed"] == seed)].sort_values("step")  # fmt: skip
+    mine = flights[
+        (flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str) == run)
+        & (flights["flight_seed"] == seed)
+    ].sort_values("step")
     joint = (mine["concept_lead"].astype(str) + mine["concept_climb"].astype(str)).to_numpy()
     changes = np.flatnonzero(joint[1:] != joint[:-1]) + 1
     cone = mine["in_cone"].to_numpy()
@@ -356,8 +461,10 @@ def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed):
     whatifs = read_table(folder / "whatif.parquet", WHATIF_SCHEMA)
     assert list(dict.fromkeys(whatifs["whatif"])) == ["Lag@5:3", "Dive@12:8"]
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
-    mine = flights[(flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str)
-                    == run) & (flights["flight_seed"] == seed)].set_index("step")  # fmt: skip
+    mine = flights[
+        (flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str) == run)
+        & (flights["flight_seed"] == seed)
+    ].set_index("step")
     cols = ["chase_pos_n", "chase_pos_e", "chase_pos_d", "a_pitch", "a_roll"]
     for label, g in whatifs.groupby("whatif"):
         start = round(WhatIf.parse(label).start_s * 10)
@@ -374,12 +481,15 @@ def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("args", "expected"), [
-    (("RUN=cbm-causal-s9",), "no explained run 'cbm-causal-s9'; the explained runs are cbm-"),
-    (("FLIGHT=4",), "no explained flight 4; the flights are 10000"),
-    (("WHATIF=Loop@1:2",), "no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"),
-    (("WHATIF=Lag@50:2",), "starts after the flight's end (20 s)"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (("RUN=cbm-causal-s9",), "no explained run 'cbm-causal-s9'; the explained runs are cbm-"),
+        (("FLIGHT=4",), "no explained flight 4; the flights are 10000"),
+        (("WHATIF=Loop@1:2",), "no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"),
+        (("WHATIF=Lag@50:2",), "starts after the flight's end (20 s)"),
+    ],
+)
 def test_bad_debrief_requests_are_one_line_errors(project, smoke, args, expected):
     done = make(project, "debrief", *args)
     assert done.returncode != 0
@@ -408,16 +518,29 @@ def test_h5_cases_are_the_same_for_every_run_and_agree_with_the_explained_flight
     assert runs.ngroups == flights.groupby(["head", "regime", "seed"]).ngroups
     ev, hz = profile.evaluate, profile.env.agent_hz
     window = round(ev.intervention_window_s * hz)
-    drawn = draw_cases(sorted(flights["flight_seed"].unique()), ev.interventions, window,
-                       profile.env.max_steps, hz, ev.intervention_seed)  # fmt: skip
+    drawn = draw_cases(
+        sorted(flights["flight_seed"].unique()),
+        ev.interventions,
+        window,
+        profile.env.max_steps,
+        hz,
+        ev.intervention_seed,
+    )
     for (head, regime, seed), g in runs:
-        mine = flights[(flights["head"] == head) & (flights["regime"] == regime)
-                       & (flights["seed"] == seed)]  # fmt: skip
+        mine = flights[
+            (flights["head"] == head) & (flights["regime"] == regime) & (flights["seed"] == seed)
+        ]
         lasts = mine.groupby("flight_seed")["step"].max()
         # Every drawn case whose factual flight lasts through its window, and no other.
-        expect = {(c.case, c.flight_seed, c.step, SPEC.pair_names[c.pair]) for c in drawn
-                  if lasts[c.flight_seed] >= c.step + window}  # fmt: skip
-        assert set(g[["case", "flight_seed", "step", "pair"]].itertuples(index=False, name=None)) == expect
+        expect = {
+            (c.case, c.flight_seed, c.step, SPEC.pair_names[c.pair])
+            for c in drawn
+            if lasts[c.flight_seed] >= c.step + window
+        }
+        assert (
+            set(g[["case", "flight_seed", "step", "pair"]].itertuples(index=False, name=None))
+            == expect
+        )
     at = flights.set_index(["head", "regime", "seed", "flight_seed", "step"])
     for row in cases.itertuples():
         step = at.loc[(row.head, row.regime, row.seed, row.flight_seed, row.step)]
@@ -429,29 +552,44 @@ def test_h5_cases_are_the_same_for_every_run_and_agree_with_the_explained_flight
     # One case flown again here, from reset rather than from the replayed prefix.
     row = cases.iloc[0]
     run = f"{row['head']}-{row['regime']}-s{row['seed']}"
-    backbone = Backbone.load(smoke / "expert" / "policy.zip", profile.expert,
-                             profile.rollouts.latent_layers)
+    backbone = Backbone.load(
+        smoke / "expert" / "policy.zip", profile.expert, profile.rollouts.latent_layers
+    )
     policy = WrappedPolicy.load(backbone, smoke / "ccwnet" / run / "model.pt")
     references = final_references(policy.model, policy.config, load_split(smoke)["train"])
     whatif = WhatIf(row["to_concept"], row["step"] / hz, profile.evaluate.intervention_window_s)
-    pilot = InterveningPilot(policy, references, whatif, profile.labels.lead_rule,
-                             policy.config.samples, whatif.seed(int(row["flight_seed"])))  # fmt: skip
+    pilot = InterveningPilot(
+        policy,
+        references,
+        whatif,
+        profile.labels.lead_rule,
+        policy.config.samples,
+        whatif.seed(int(row["flight_seed"])),
+    )
     env, coach = TrailEnv(profile.env), Teacher(profile.env)
     cf = fly(env, coach, Sortie(seed=int(row["flight_seed"]), backbone=pilot))
     factual = fly(env, coach, Sortie(seed=int(row["flight_seed"]), backbone=policy))
     k = int(row["step"])
-    np.testing.assert_allclose(cf.trace["y"][k] - factual.trace["y"][k],
-                               [row["dy_pitch"], row["dy_roll"]], atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        cf.trace["y"][k] - factual.trace["y"][k], [row["dy_pitch"], row["dy_roll"]], atol=1e-6
+    )
     end = k + round(profile.evaluate.intervention_window_s * hz)
-    assert cf.trace["range_ft"][end] - factual.trace["range_ft"][end] == \
-        pytest.approx(row["d_range_ft"], abs=1e-6)
+    assert cf.trace["range_ft"][end] - factual.trace["range_ft"][end] == pytest.approx(
+        row["d_range_ft"], abs=1e-6
+    )
 
 
-@pytest.mark.parametrize(("flight", "message"), [
-    ("abc", "debrief: error: FLIGHT = 'abc': must be a whole number, a held-out flight seed or -1"),
-    ("-2", "debrief: error: FLIGHT = -2: must be a held-out flight seed, or -1"),
-    ("2.5", "must be a whole number"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("flight", "message"),
+    [
+        (
+            "abc",
+            "debrief: error: FLIGHT = 'abc': must be a whole number, a held-out flight seed or -1",
+        ),
+        ("-2", "debrief: error: FLIGHT = -2: must be a held-out flight seed, or -1"),
+        ("2.5", "must be a whole number"),
+    ],
+)
 def test_a_bad_flight_is_one_line_before_anything_runs(tmp_path, flight, message):
     from pipeline.stages import debrief
 
@@ -462,15 +600,20 @@ def test_a_bad_flight_is_one_line_before_anything_runs(tmp_path, flight, message
 
 
 @pytest.mark.slow
-def test_the_docs_smoke_example_runs_and_a_second_request_keeps_the_firsts_what_ifs(smoke, tmp_path):
+def test_the_docs_smoke_example_runs_and_a_second_request_keeps_the_firsts_what_ifs(
+    smoke, tmp_path
+):
     import shlex
 
     from conftest import copy_project
 
     project = copy_project(tmp_path / "ccw")  # its own copy: the shared smoke data stay as made
     shutil.copytree(smoke, project / "data" / "smoke")
-    line = next(x for x in (ROOT / "docs" / "debrief.md").read_text().splitlines()
-                if x.startswith("make debrief PROFILE=smoke"))  # fmt: skip
+    line = next(
+        x
+        for x in (ROOT / "docs" / "debrief.md").read_text().splitlines()
+        if x.startswith("make debrief PROFILE=smoke")
+    )
     done = make(project, *shlex.split(line)[1:])
     assert done.returncode == 0, done.stderr[-2000:]
     flight = project / "data" / "smoke" / "debrief" / "cbm-causal-s0" / "10001"
@@ -478,6 +621,8 @@ def test_the_docs_smoke_example_runs_and_a_second_request_keeps_the_firsts_what_
     again = make(project, "debrief", "FLIGHT=10001")  # the same flight, no what-ifs
     assert again.returncode == 0, again.stderr[-2000:]
     assert (flight / "as-flown" / "debrief.md").is_file()
-    assert (flight / "whatif-Lag-5-3" / "whatif.parquet").is_file(), "the first request's what-ifs stay"
+    assert (flight / "whatif-Lag-5-3" / "whatif.parquet").is_file(), (
+        "the first request's what-ifs stay"
+    )
     listed = make(project, "list").stdout
     assert "cbm-causal-s0 flight 10001 (as-flown)" in listed and "(whatif-Lag-5-3)" in listed

@@ -5,7 +5,13 @@ import torch
 
 from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig
 from ccwnet.donors import build_donors
-from ccwnet.mediation import draw_pool, effects_from_pool, indirect_from_pool, treatment_codes
+from ccwnet.mediation import (
+    draw_pool,
+    effects_from_pool,
+    indirect_from_features,
+    split_decoder,
+    treatment_codes,
+)
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
@@ -100,4 +106,8 @@ def test_indirect_effects_alone_equal_those_of_the_full_estimate():
     decoder = lambda m: torch.tanh(m.sum(dim=(1, 2))[:, None] * torch.tensor([1.0, -0.5]))  # noqa: E731
     args = (SPEC, decoder, mediators, train.treatment[:50], mediators[:50], pool, 8)
     full = effects_from_pool(*args)
-    assert torch.equal(indirect_from_pool(*args), full.ie)  # all 8 pool donors: no sampling
+    features, combine = split_decoder(decoder, mediators)
+    alone = indirect_from_features(
+        SPEC, combine, features(mediators), train.treatment[:50], features(mediators[:50]), pool, 8
+    )
+    assert torch.equal(alone, full.ie)  # all 8 pool donors: no sampling

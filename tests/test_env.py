@@ -152,8 +152,11 @@ def test_untrimmable_condition_raises_trim_error():
 def test_docstring_tables_every_observation_with_its_unit_and_scale():
     from aircraft.trail_env import OBSERVATIONS
 
-    rows = [line.split("|")[1:-1] for line in TrailEnv.__doc__.splitlines()
-            if line.strip().startswith("| ") and line.count("|") == 6]  # fmt: skip
+    rows = [
+        line.split("|")[1:-1]
+        for line in TrailEnv.__doc__.splitlines()
+        if line.strip().startswith("| ") and line.count("|") == 6
+    ]
     table = {}
     for cells in rows:
         index, names, unit, scale, _ = (c.strip() for c in cells)
@@ -235,12 +238,23 @@ def test_geodetic_info_is_jsbsims_own_position_and_attitude_in_degrees_and_metre
     env.reset(seed=3)
     for _ in range(20):
         _, _, _, _, info = env.step(np.array([0.4, 0.3]))
-    assert aircraft.GEODETIC_NAMES == ("lon_deg", "lat_deg", "alt_m", "roll_deg", "pitch_deg",
-                                       "yaw_deg")  # fmt: skip
+    assert aircraft.GEODETIC_NAMES == (
+        "lon_deg",
+        "lat_deg",
+        "alt_m",
+        "roll_deg",
+        "pitch_deg",
+        "yaw_deg",
+    )
     for name, f16 in (("lead", env.lead), ("chase", env.chase)):
         fdm, geo = f16.fdm, info[f"{name}_geodetic"]
-        expect = [fdm["position/long-gc-deg"], fdm["position/lat-geod-deg"],
-                  fdm["position/h-sl-meters"], fdm["attitude/phi-deg"], fdm["attitude/theta-deg"],
-                  fdm["attitude/psi-deg"] % 360.0]  # fmt: skip
+        expect = [
+            fdm["position/long-gc-deg"],
+            fdm["position/lat-geod-deg"],
+            fdm["position/h-sl-meters"],
+            fdm["attitude/phi-deg"],
+            fdm["attitude/theta-deg"],
+            fdm["attitude/psi-deg"] % 360.0,
+        ]
         np.testing.assert_allclose(geo, expect, rtol=0, atol=1e-6)
         assert geo[2] == pytest.approx(info[name][STATE_NAMES.index("alt_ft")] * 0.3048)

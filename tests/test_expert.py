@@ -17,8 +17,10 @@ def test_multipliers_rise_over_their_limit_and_fall_to_zero_under_it():
         lam.update(np.zeros(4))
     np.testing.assert_allclose(lam.values, [0.0, 0.0, 1.0, 1.5])  # clamped at zero, at limit 0 held
     row = lam.columns(np.array([0.5, 0.0, 0.0, 0.0]))
-    assert row == {**{f"cost_{n}": c for n, c in zip(SAFETY_NAMES, (0.5, 0, 0, 0), strict=True)},
-                   **{f"multiplier_{n}": v for n, v in zip(SAFETY_NAMES, lam.values, strict=True)}}  # fmt: skip
+    assert row == {
+        **{f"cost_{n}": c for n, c in zip(SAFETY_NAMES, (0.5, 0, 0, 0), strict=True)},
+        **{f"multiplier_{n}": v for n, v in zip(SAFETY_NAMES, lam.values, strict=True)},
+    }
 
 
 def test_fixed_penalties_when_not_lagrangian():
@@ -47,7 +49,7 @@ def test_the_warm_start_flies_the_training_plans_and_nothing_else_changes():
     from dataclasses import replace
 
     from aircraft.lead import PlanConfig
-    from pipeline.config import get_profile
+    from pipeline.profiles import get_profile
     from pipeline.stages.expert import training_task
 
     profile = get_profile("smoke")
@@ -60,8 +62,8 @@ def test_the_warm_start_flies_the_training_plans_and_nothing_else_changes():
 
 def test_the_multipliers_reach_the_env_processes_reward():
     """The callback pushes multipliers with env_method through SB3's wrappers: they must land."""
-    from pipeline.config import get_profile
     from pipeline.learning.ppo import make_vec_env
+    from pipeline.profiles import get_profile
 
     vec_env = make_vec_env(get_profile("smoke"), 1, seed=0)
     try:
@@ -83,10 +85,17 @@ class _RecordingPool:
 
         for s in sorties:
             self.sorties.append(s)
-            trace = {"obs": np.zeros((4, self.obs_dim), np.float32),
-                     "coach": np.zeros((4, 2), np.float32), "in_cone": np.ones(4, bool)}  # fmt: skip
-            summary = {"steps": 4, "return": 0.0, "termination": "time_limit",
-                       "safety_violations": 0}  # fmt: skip
+            trace = {
+                "obs": np.zeros((4, self.obs_dim), np.float32),
+                "coach": np.zeros((4, 2), np.float32),
+                "in_cone": np.ones(4, bool),
+            }
+            summary = {
+                "steps": 4,
+                "return": 0.0,
+                "termination": "time_limit",
+                "safety_violations": 0,
+            }
             yield Flight(summary, trace)
 
 
@@ -95,14 +104,21 @@ def test_dagger_rounds_hand_over_to_the_student_by_beta_decay():
     import time
     from dataclasses import replace
 
-    from pipeline.config import get_profile
     from pipeline.learning.imitation import warm_start
     from pipeline.learning.log import TrainingLog
     from pipeline.learning.ppo import build_model, make_vec_env
+    from pipeline.profiles import get_profile
 
     smoke = get_profile("smoke")
-    cfg = replace(smoke.expert, bc_episodes=1, dagger_rounds=3, dagger_episodes=2,
-                  dagger_beta=0.4, dagger_beta_decay=0.5, bc_epochs=1)  # fmt: skip
+    cfg = replace(
+        smoke.expert,
+        bc_episodes=1,
+        dagger_rounds=3,
+        dagger_episodes=2,
+        dagger_beta=0.4,
+        dagger_beta_decay=0.5,
+        bc_epochs=1,
+    )
     profile = replace(smoke, expert=cfg)
     vec_env = make_vec_env(profile, 1, seed=0)
     try:
@@ -119,8 +135,8 @@ def test_dagger_rounds_hand_over_to_the_student_by_beta_decay():
 def test_ppo_learns_without_leaving_a_logger_folder_in_the_temp_dir(tmp_path, monkeypatch):
     import tempfile
 
-    from pipeline.config import get_profile
     from pipeline.learning.ppo import build_model, make_vec_env
+    from pipeline.profiles import get_profile
 
     monkeypatch.setenv("TMPDIR", str(tmp_path))
     monkeypatch.setattr(tempfile, "tempdir", None)  # re-read TMPDIR

@@ -94,8 +94,9 @@ def test_a_replayed_prefix_lands_on_the_recorded_state_and_until_cuts_the_flight
     bb = _tiny_backbone()
     whole = fly(env, teacher, Sortie(seed=5, backbone=bb))
     k, until = 17, 3.0
-    part = fly(env, teacher, Sortie(seed=5, backbone=bb, prefix=whole.trace["flown"][:k],
-                                    until_s=until))  # fmt: skip
+    part = fly(
+        env, teacher, Sortie(seed=5, backbone=bb, prefix=whole.trace["flown"][:k], until_s=until)
+    )
     steps = round(until * CONFIG.agent_hz) - k
     assert part.summary["steps"] == len(part.trace["t_s"]) == steps
     assert part.summary["termination"] == "until" and part.trace["truncated"][-1]
@@ -128,5 +129,8 @@ def test_a_pilot_that_steers_by_the_step_is_asked_with_obs_and_info():
 
 def test_a_prefix_that_ends_the_flight_is_refused():
     with pytest.raises(ValueError, match="nothing is left to fly"):
-        fly(TrailEnv(CONFIG), Teacher(CONFIG),
-            Sortie(seed=1, backbone=_tiny_backbone(), prefix=np.zeros((CONFIG.max_steps, 2))))
+        fly(
+            TrailEnv(CONFIG),
+            Teacher(CONFIG),
+            Sortie(seed=1, backbone=_tiny_backbone(), prefix=np.zeros((CONFIG.max_steps, 2))),
+        )

@@ -16,9 +16,9 @@ import pandas as pd
 import pytest
 from conftest import VENV, copy_project, make, rerecord, wall_clock_aside
 
-from pipeline.config import get_profile
 from pipeline.flying.backbone import Backbone
 from pipeline.infra.provenance import check_upstream, digest
+from pipeline.profiles import get_profile
 
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")
@@ -34,7 +34,9 @@ def _copy(project: Path, dest: Path) -> Path:
 
 
 def _files(data: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(data)): p.read_bytes() for p in sorted(data.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(data)): p.read_bytes() for p in sorted(data.rglob("*")) if p.is_file()
+    }
 
 
 def _error_line(done: subprocess.CompletedProcess) -> str:
@@ -50,13 +52,18 @@ def untouched(project, tmp_path_factory) -> Path:
     return _copy(project, tmp_path_factory.mktemp("untouched"))
 
 
-@pytest.mark.parametrize("profile", ["", " ", "smoke ", os.path.join("..", ".."), "nope", "smoke default"])
+@pytest.mark.parametrize(
+    "profile", ["", " ", "smoke ", os.path.join("..", ".."), "nope", "smoke default"]
+)
 @pytest.mark.parametrize("target", ["clean", "all", "labels", "test", "help"])
 def test_a_bad_profile_is_refused_before_anything_runs(untouched, profile, target):
     copy = untouched
     before = _files(copy / "data")
-    done = subprocess.run(["make", "-C", str(copy), f"VENV={VENV}", f"PROFILE={profile}", target],
-                          capture_output=True, text=True)  # fmt: skip
+    done = subprocess.run(
+        ["make", "-C", str(copy), f"VENV={VENV}", f"PROFILE={profile}", target],
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode != 0
     errors = [x for x in done.stderr.splitlines() if "***" in x]
     assert len(errors) == 1 and "use one of: smoke default paper" in errors[0]
@@ -88,7 +95,9 @@ def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path
     config.write_text(original)  # undone: nothing to redo
     assert planned() == []
     smoke = 'Profile(\n        name="smoke",'
-    config.write_text(original.replace(smoke, smoke + "\n        report=ReportConfig(alpha=0.1),", 1))
+    config.write_text(
+        original.replace(smoke, smoke + "\n        report=ReportConfig(alpha=0.1),", 1)
+    )
     assert planned() == ["report"]
     config.write_text(original)
     assert planned() == []
@@ -110,7 +119,7 @@ def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path
         ("eval/metrics.parquet", "report", "evaluate"),
         ("expert/policy.zip", "rollouts", "expert"),
     ],
-)  # fmt: skip
+)
 def test_the_command_a_corrupt_input_names_repairs_it(project, tmp_path, file, reader, maker):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
@@ -137,7 +146,9 @@ def test_the_command_a_corrupt_input_names_repairs_it(project, tmp_path, file, r
         np.testing.assert_array_equal(mine.head_weight, theirs.head_weight)
 
 
-def test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_repairs_it(project, tmp_path):
+def test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_repairs_it(
+    project, tmp_path
+):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     path = data / "eval" / "flights.parquet"
@@ -147,9 +158,11 @@ def test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_r
     done = make(copy, "all")
     assert done.returncode != 0 and "pipeline.stages" not in done.stdout, "nothing reran"
     line = _error_line(done)
-    assert line == ("verify: error: data/smoke/eval/flights.parquet: is not the file evaluate wrote "
-                    "(its SHA-256 differs from data/smoke/eval/config.json) "
-                    "(remake it: make evaluate PROFILE=smoke)"), line  # fmt: skip
+    assert line == (
+        "verify: error: data/smoke/eval/flights.parquet: is not the file evaluate wrote "
+        "(its SHA-256 differs from data/smoke/eval/config.json) "
+        "(remake it: make evaluate PROFILE=smoke)"
+    ), line
     listed = make(copy, "verify")
     assert listed.returncode != 0 and "verify: expert: 3 files as recorded" in listed.stdout
     assert "verify: evaluate: 3 files as recorded, 1 not" in listed.stdout
@@ -169,11 +182,16 @@ def _frame_edit(path: Path, edit) -> None:
     (df if edited is None else edited).to_parquet(path)
 
 
-@pytest.mark.parametrize(("value", "words"), [
-    ("twenty", "env.episode_s = 'twenty': must be a finite number"),
-    (-5.0, "env.episode_s = -5.0: must be > 0 s"),
-])  # fmt: skip
-def test_a_bad_setting_in_a_stages_record_is_one_line_and_changes_nothing(project, tmp_path, value, words):
+@pytest.mark.parametrize(
+    ("value", "words"),
+    [
+        ("twenty", "env.episode_s = 'twenty': must be a finite number"),
+        (-5.0, "env.episode_s = -5.0: must be > 0 s"),
+    ],
+)
+def test_a_bad_setting_in_a_stages_record_is_one_line_and_changes_nothing(
+    project, tmp_path, value, words
+):
     import json
 
     copy = _copy(project, tmp_path)
@@ -186,27 +204,45 @@ def test_a_bad_setting_in_a_stages_record_is_one_line_and_changes_nothing(projec
     done = _stage(copy, "rollouts")
     assert done.returncode == 1
     line = _error_line(done)
-    assert line == f"rollouts: error: data/smoke/expert/config.json: recorded settings: {words} " \
-                   "(remake it: make expert PROFILE=smoke)", line
+    assert (
+        line == f"rollouts: error: data/smoke/expert/config.json: recorded settings: {words} "
+        "(remake it: make expert PROFILE=smoke)"
+    ), line
     assert _files(data) == before
 
 
 @pytest.mark.parametrize(
     ("file", "stage", "edit", "words"),
     [
-        ("labels.parquet", "ccwnet", lambda df: df.__setitem__("pursuit_angle_deg", np.inf),
-         "column 'pursuit_angle_deg' holds inf"),
-        ("labels.parquet", "ccwnet", lambda df: df.loc.__setitem__((0, "split"), "tset"),
-         "column 'split' holds 'tset', not one of train, val, test"),
-        ("rollouts.parquet", "labels", lambda df: df.loc.__setitem__((3, "lead_pos_n"), np.inf),
-         "column 'lead_pos_n' holds inf"),
-        ("ccwnet/runs.parquet", "evaluate", lambda df: df.loc.__setitem__((0, "head"), "cmb"),
-         "column 'head' holds 'cmb'"),
+        (
+            "labels.parquet",
+            "ccwnet",
+            lambda df: df.__setitem__("pursuit_angle_deg", np.inf),
+            "column 'pursuit_angle_deg' holds inf",
+        ),
+        (
+            "labels.parquet",
+            "ccwnet",
+            lambda df: df.loc.__setitem__((0, "split"), "tset"),
+            "column 'split' holds 'tset', not one of train, val, test",
+        ),
+        (
+            "rollouts.parquet",
+            "labels",
+            lambda df: df.loc.__setitem__((3, "lead_pos_n"), np.inf),
+            "column 'lead_pos_n' holds inf",
+        ),
+        (
+            "ccwnet/runs.parquet",
+            "evaluate",
+            lambda df: df.loc.__setitem__((0, "head"), "cmb"),
+            "column 'head' holds 'cmb'",
+        ),
         ("ccwnet/runs.parquet", "evaluate", lambda df: df.iloc[:0], "has no rows"),
         ("eval/metrics.parquet", "report", lambda df: df.iloc[:0], "has no rows"),
         ("expert/eval.parquet", "evaluate", lambda df: df.iloc[:0], "has no rows"),
     ],
-)  # fmt: skip
+)
 def test_values_that_used_to_pass_are_refused(project, tmp_path, file, stage, edit, words):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
@@ -236,11 +272,19 @@ def test_evaluate_checks_each_model_file(project, tmp_path, how):
         target.write_bytes(np.random.default_rng(1).bytes(target.stat().st_size))
         words = "not a model file: its bytes are not a torch archive"
     else:
-        subprocess.run([sys.executable, "-c", (
-            "import os, torch\n"
-            "class P:\n"
-            f"    def __reduce__(self): return (os.system, ('touch {marker}',))\n"
-            f"torch.save({{'state_dict': P()}}, '{target}')\n")], check=True)  # fmt: skip
+        subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                (
+                    "import os, torch\n"
+                    "class P:\n"
+                    f"    def __reduce__(self): return (os.system, ('touch {marker}',))\n"
+                    f"torch.save({{'state_dict': P()}}, '{target}')\n"
+                ),
+            ],
+            check=True,
+        )
         words = "refused, since loading them could run code"
     rerecord(data, target)
     before = _files(data)
@@ -253,26 +297,43 @@ def test_evaluate_checks_each_model_file(project, tmp_path, how):
 
 
 def _times(data: Path) -> dict[str, tuple[int, bytes]]:
-    return {str(p.relative_to(data)): (p.stat().st_mtime_ns, p.read_bytes())
-            for p in sorted(data.rglob("*")) if p.is_file()}  # fmt: skip
+    return {
+        str(p.relative_to(data)): (p.stat().st_mtime_ns, p.read_bytes())
+        for p in sorted(data.rglob("*"))
+        if p.is_file()
+    }
 
 
-def test_another_profiles_folder_is_refused_without_a_remake_hint_and_left_current(project, tmp_path):
+def test_another_profiles_folder_is_refused_without_a_remake_hint_and_left_current(
+    project, tmp_path
+):
     copy = _copy(project, tmp_path)
     shutil.copytree(copy / "data" / "smoke", copy / "data" / "default")
     smoke = copy / "data" / "smoke"
     before = _times(smoke)
-    cases = (("labels", ()), ("labels", ("--data", "data/smoke")), ("expert", ("--data", "data/smoke")))
+    cases = (
+        ("labels", ()),
+        ("labels", ("--data", "data/smoke")),
+        ("expert", ("--data", "data/smoke")),
+    )
     for stage, extra in cases:
-        done = subprocess.run([sys.executable, "-m", "pipeline.stages", stage, "--profile", "default", *extra],
-                              cwd=copy, capture_output=True, text=True)  # fmt: skip
+        done = subprocess.run(
+            [sys.executable, "-m", "pipeline.stages", stage, "--profile", "default", *extra],
+            cwd=copy,
+            capture_output=True,
+            text=True,
+        )
         assert done.returncode == 1
         line = _error_line(done)
         assert "holds the data of profile 'smoke', not 'default'" in line, line
         assert "remake it" not in line and "--profile default --data" not in line, line
     assert _times(smoke) == before, "a refused run changes nothing, file times included"
-    done = subprocess.run(["make", "-n", "report", "PROFILE=smoke"], cwd=copy, capture_output=True, text=True)
-    assert done.returncode == 0 and "pipeline.stages" not in done.stdout, "smoke stays current: " + done.stdout
+    done = subprocess.run(
+        ["make", "-n", "report", "PROFILE=smoke"], cwd=copy, capture_output=True, text=True
+    )
+    assert done.returncode == 0 and "pipeline.stages" not in done.stdout, (
+        "smoke stays current: " + done.stdout
+    )
 
 
 def test_bad_data_folders_and_disks_get_one_line(project, tmp_path):
@@ -287,16 +348,19 @@ def test_bad_data_folders_and_disks_get_one_line(project, tmp_path):
         "def refuse(*a, **k): raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), 'data/smoke/x')\n"
         "labels.write_table = refuse\n"
         "labels.main(['--profile', 'smoke'])\n"
-    )  # fmt: skip
+    )
     data = copy / "data" / "smoke"
     before = _files(data)
     done = subprocess.run([sys.executable, "-c", script], cwd=copy, capture_output=True, text=True)
     assert done.returncode == 1
-    assert _error_line(done) == ("labels: error: data/smoke/x: No space left on device (the disk "
-                                 "is full); earlier outputs are untouched")  # fmt: skip
+    assert _error_line(done) == (
+        "labels: error: data/smoke/x: No space left on device (the disk "
+        "is full); earlier outputs are untouched"
+    )
     after = _files(data)
     assert {k: v for k, v in after.items() if not k.startswith("provenance")} == {
-        k: v for k, v in before.items() if not k.startswith("provenance")}
+        k: v for k, v in before.items() if not k.startswith("provenance")
+    }
 
 
 # ---------------------------------------------------- interrupts, kills
@@ -333,8 +397,12 @@ def test_workers_die_with_a_killed_stage_and_write_nothing(project, tmp_path):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     before = _files(data / "ccwnet")
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.stages", "ccwnet", "--profile", "smoke"],
-                            cwd=copy, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.stages", "ccwnet", "--profile", "smoke"],
+        cwd=copy,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     _wait_for(proc, b"ccwnet:")  # its progress bar: the workers are starting
     deadline = time.monotonic() + 30
     while len(_children(proc.pid)) < SMOKE.ccwnet.workers and time.monotonic() < deadline:
@@ -352,17 +420,23 @@ def test_workers_die_with_a_killed_stage_and_write_nothing(project, tmp_path):
     assert _files(data / "ccwnet") == before  # the run folders are as they were
 
 
-@pytest.mark.parametrize(("stage", "started"), [("expert", b"expert: warm start"),
-                                                ("ccwnet", b"ccwnet:"),
-                                                ("evaluate", b"evaluate: flights")])  # fmt: skip
+@pytest.mark.parametrize(
+    ("stage", "started"),
+    [("expert", b"expert: warm start"), ("ccwnet", b"ccwnet:"), ("evaluate", b"evaluate: flights")],
+)
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_an_interrupt_is_one_line_and_leaves_nothing_behind(project, tmp_path, stage, started, sig):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     before = _files(data)
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.stages", stage, "--profile", "smoke"],
-                            cwd=copy, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True, **_DEFAULT_SIGINT)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.stages", stage, "--profile", "smoke"],
+        cwd=copy,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        **_DEFAULT_SIGINT,
+    )
     _wait_for(proc, started)
     time.sleep(0.5)
     os.killpg(proc.pid, sig)  # as a terminal's Ctrl-C: to every process of the stage
@@ -370,18 +444,26 @@ def test_an_interrupt_is_one_line_and_leaves_nothing_behind(project, tmp_path, s
     assert proc.returncode == 1
     text = err.decode()
     assert "Traceback" not in text, text[-3000:]
-    assert text.strip().splitlines()[-1] == f"{stage}: interrupted; outputs left as they were before the run"
+    assert (
+        text.strip().splitlines()[-1]
+        == f"{stage}: interrupted; outputs left as they were before the run"
+    )
     after = _files(data)
     assert {k: v for k, v in after.items() if not k.startswith("provenance")} == {
-        k: v for k, v in before.items() if not k.startswith("provenance")}
+        k: v for k, v in before.items() if not k.startswith("provenance")
+    }
     assert not [p for p in data.rglob(".*")], "a temporary file or staging folder was left"
 
 
 def test_an_interrupt_while_starting_is_one_line(project, tmp_path):
     copy = _copy(project, tmp_path)
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.stages", "ccwnet", "--profile", "smoke"],
-                            cwd=copy, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            **_DEFAULT_SIGINT)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.stages", "ccwnet", "--profile", "smoke"],
+        cwd=copy,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        **_DEFAULT_SIGINT,
+    )
     time.sleep(0.4)  # inside the imports of torch and the project
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
@@ -403,10 +485,24 @@ def _tables(data: Path) -> dict[str, pd.DataFrame]:
 def test_make_all_recovers_from_interrupts_and_kills_at_random_moments(project, tmp_path):
     copy = copy_project(tmp_path / "ccw")
     rng = np.random.default_rng(2026)
-    cmd = ["make", "-C", str(copy), f"VENV={VENV}", "-o", f"{VENV}/.installed", "PROFILE=smoke", "all"]
+    cmd = [
+        "make",
+        "-C",
+        str(copy),
+        f"VENV={VENV}",
+        "-o",
+        f"{VENV}/.installed",
+        "PROFILE=smoke",
+        "all",
+    ]
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                start_new_session=True, **_DEFAULT_SIGINT)  # fmt: skip
+        proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+            **_DEFAULT_SIGINT,
+        )
         try:
             proc.wait(timeout=float(rng.uniform(3.0, 35.0)))
         except subprocess.TimeoutExpired:
@@ -435,7 +531,8 @@ def test_inputs_made_from_other_upstream_outputs_are_refused(project, tmp_path):
     assert done.returncode == 1
     assert _error_line(done) == (
         "labels: error: data/smoke/rollouts.json: was made from other expert outputs than those "
-        "in data/smoke/expert/config.json (remake it: make rollouts PROFILE=smoke)")
+        "in data/smoke/expert/config.json (remake it: make rollouts PROFILE=smoke)"
+    )
 
 
 def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
@@ -445,15 +542,19 @@ def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
     _frame_edit(data / "rollouts.parquet", lambda df: df.drop(columns=last))
     rerecord(data, data / "rollouts.parquet")
     inputs = data / "donors" / "inputs.json"  # donors matched on these rollouts' rows
-    inputs.write_text(json.dumps({**json.loads(inputs.read_text()),
-                                  "rollouts": digest(data / "rollouts.parquet")}))  # fmt: skip
+    inputs.write_text(
+        json.dumps(
+            {**json.loads(inputs.read_text()), "rollouts": digest(data / "rollouts.parquet")}
+        )
+    )
     rerecord(data, inputs)
     done = _stage(copy, "evaluate")
     assert done.returncode == 1
     assert _error_line(done) == (
         f"evaluate: error: data/smoke/rollouts.parquet: holds latents of width "
         f"{SMOKE.latent_width - 1}, the expert's are {SMOKE.latent_width} "
-        f"(remake it: make rollouts PROFILE=smoke)")
+        f"(remake it: make rollouts PROFILE=smoke)"
+    )
 
 
 def test_donors_matched_on_other_labels_or_rows_are_refused(project, tmp_path):
@@ -469,15 +570,19 @@ def test_donors_matched_on_other_labels_or_rows_are_refused(project, tmp_path):
         assert done.returncode == 1
         assert _error_line(done) == (
             f"{stage}: error: data/smoke/donors/donors.parquet: was matched on other labels than "
-            f"data/smoke/labels.parquet (their SHA-256 differs) (remake it: make donors PROFILE=smoke)")
+            f"data/smoke/labels.parquet (their SHA-256 differs) (remake it: make donors PROFILE=smoke)"
+        )
     shutil.copy(project / "data" / "smoke" / "donors" / "inputs.json", inputs)
     rerecord(data, inputs)
     last_val = lambda df: df.drop(index=df.index[df["split"] == "val"][-1:])  # noqa: E731
     _frame_edit(data / "donors" / "donors.parquet", last_val)
     rerecord(data, data / "donors" / "donors.parquet")
-    n_val = int((pd.read_parquet(project / "data" / "smoke" / "labels.parquet")["split"] == "val").sum())
+    n_val = int(
+        (pd.read_parquet(project / "data" / "smoke" / "labels.parquet")["split"] == "val").sum()
+    )
     done = _stage(copy, "ccwnet")
     assert done.returncode == 1
     assert _error_line(done) == (
         f"ccwnet: error: data/smoke/donors/donors.parquet: has {n_val - 1} val queries, the val "
-        f"split {n_val} rows (remake it: make donors PROFILE=smoke)")
+        f"split {n_val} rows (remake it: make donors PROFILE=smoke)"
+    )

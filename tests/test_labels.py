@@ -13,8 +13,11 @@ from pipeline.tables.shared import SPLITS
 def _rows(chase_vel, chase_euler, lead_pos=(1000.0, 500.0, 0.0), lead_vel=(600.0, 0.0, 0.0)):
     n = len(chase_vel)
     aspect = np.degrees(np.arctan2(lead_pos[1], lead_pos[0]))  # chase at the origin
-    cols = {"episode": np.zeros(n, np.int64), "step": np.arange(n, dtype=np.int64),
-            "aspect_deg": np.full(n, aspect)}  # fmt: skip
+    cols = {
+        "episode": np.zeros(n, np.int64),
+        "step": np.arange(n, dtype=np.int64),
+        "aspect_deg": np.full(n, aspect),
+    }
     for i, axis in enumerate("ned"):
         cols[f"lead_pos_{axis}"] = np.full(n, lead_pos[i])
         cols[f"lead_vel_{axis}"] = np.full(n, lead_vel[i])
@@ -42,7 +45,9 @@ def test_known_geometries():
     assert out["concept_lead"][[0, 1, 3, 4, 5]].tolist() == [False, True, False, False, False]
     literal = label(rows, lead_rule="line_of_sight")["concept_lead"]
     assert literal[[0, 1, 3, 4, 5]].tolist() == [True, True, False, True, True]
-    np.testing.assert_allclose(out["flight_path_deg"][1], -np.degrees(np.arcsin(30 / np.hypot(600, 30))))
+    np.testing.assert_allclose(
+        out["flight_path_deg"][1], -np.degrees(np.arcsin(30 / np.hypot(600, 30)))
+    )
     assert out["concept_climb"].tolist() == [True, False, False, False, False, True]
 
 
@@ -51,11 +56,16 @@ def _synthetic_labels(episodes=40, steps=50, seed=0):
     frames = []
     for e in range(episodes):
         lead_share = rng.uniform(0.1, 0.9)
-        frames.append(pd.DataFrame({
-            "episode": e, "step": np.arange(steps),
-            "concept_lead": rng.random(steps) < lead_share,
-            "concept_climb": rng.random(steps) < 0.5,
-        }))  # fmt: skip
+        frames.append(
+            pd.DataFrame(
+                {
+                    "episode": e,
+                    "step": np.arange(steps),
+                    "concept_lead": rng.random(steps) < lead_share,
+                    "concept_climb": rng.random(steps) < 0.5,
+                }
+            )
+        )
     return pd.concat(frames, ignore_index=True)
 
 

@@ -77,8 +77,9 @@ def test_linear_decoder_recovers_known_effects_and_naive_does_not(data, tau, tol
     # with the bandwidth, as a consistent estimator's should.
     ref, (C, T, M) = data
     reference = ReferenceSet.build(*ref, tau=tau)
-    eff = interventional_effects(SPEC, linear, reference, C, T, M, samples=32,
-                                 generator=torch.Generator().manual_seed(0))  # fmt: skip
+    eff = interventional_effects(
+        SPEC, linear, reference, C, T, M, samples=32, generator=torch.Generator().manual_seed(0)
+    )
     Tr, y = reference.treatment, linear(reference.mediators)
     for p in (0, 1):
         err = _pair_error(eff, T, p)
@@ -94,8 +95,16 @@ def test_linear_decoder_recovers_known_effects_and_naive_does_not(data, tau, tol
 
 def test_interaction_decoder_shows_the_known_residual(data):
     ref, (C, T, M) = data
-    eff = interventional_effects(SPEC, interacting, ReferenceSet.build(*ref), C, T, M, samples=8,
-                                 generator=torch.Generator().manual_seed(0))  # fmt: skip
+    eff = interventional_effects(
+        SPEC,
+        interacting,
+        ReferenceSet.build(*ref),
+        C,
+        T,
+        M,
+        samples=8,
+        generator=torch.Generator().manual_seed(0),
+    )
     # Y_L + Y_C - Y_obs - Y_both = -2 <dm0, dm2> for the product term of blocks 0 and 2.
     truth = -2.0 * (_true_delta(0, T)[:, 0] * _true_delta(1, T)[:, 2]).sum(-1)
     assert ((eff.ie_mu[:, 0] * truth) > 0).double().mean() > 0.95
@@ -112,8 +121,12 @@ def test_diagnostics_match_hand_counts_and_fallback():
     ref = ReferenceSet.build(C, T, M, caliper=0.5, tau=0.25)
     assert treatment_codes(T).tolist() == [0, 0, 0, 1, 1]
     # Group 0: mean 11/3, std 4.497; standardised distances from a query at 0 to its rows.
-    m = ref.match(torch.tensor([[0.0]], dtype=torch.float64), 0, samples=4,
-                  generator=torch.Generator().manual_seed(0))  # fmt: skip
+    m = ref.match(
+        torch.tensor([[0.0]], dtype=torch.float64),
+        0,
+        samples=4,
+        generator=torch.Generator().manual_seed(0),
+    )
     sd = C[:3].std(unbiased=False).item()
     expect = torch.tensor([0.0, 1.0, 100.0], dtype=torch.float64) / sd**2
     assert m.accepts.item() == int((expect <= 0.25).sum())  # rows at 0 and 1
@@ -127,16 +140,24 @@ def test_diagnostics_match_hand_counts_and_fallback():
     assert summarize([m, far])["accepts_fraction"] == pytest.approx((2 / 3 + 0 / 2) / 2)
     assert summarize([m, far])["accepts_per_sample"] == pytest.approx(1.0)
     one_pair = ConceptSpec(pairs=(("A", "a"),))
-    eff = interventional_effects(one_pair, lambda x: x.sum(dim=(1, 2))[:, None], ref,
-                                 torch.tensor([[50.0]], dtype=torch.float64),
-                                 torch.tensor([[False]]), M[:1], samples=3)  # fmt: skip
+    eff = interventional_effects(
+        one_pair,
+        lambda x: x.sum(dim=(1, 2))[:, None],
+        ref,
+        torch.tensor([[50.0]], dtype=torch.float64),
+        torch.tensor([[False]]),
+        M[:1],
+        samples=3,
+    )
     assert eff.diagnostics["fallback_rate"] == 1.0 and eff.diagnostics["coverage"] == 0.0
     assert tuple(eff.diagnostics) == DIAGNOSTICS  # the names every table's columns are built from
 
 
 def test_empty_group_is_a_clear_error():
     with pytest.raises(ValueError, match="group 1 has no reference rows"):
-        ReferenceSet.build(torch.zeros(3, 1), torch.zeros(3, 1, dtype=torch.bool), torch.zeros(3, 2, 1))
+        ReferenceSet.build(
+            torch.zeros(3, 1), torch.zeros(3, 1, dtype=torch.bool), torch.zeros(3, 2, 1)
+        )
 
 
 def test_pooled_fast_path_agrees_with_direct_draws(data):
@@ -144,15 +165,18 @@ def test_pooled_fast_path_agrees_with_direct_draws(data):
 
     ref, (C, T, M) = data
     reference = ReferenceSet.build(*ref)
-    direct = interventional_effects(SPEC, linear, reference, C, T, M, samples=8,
-                                    generator=torch.Generator().manual_seed(3))  # fmt: skip
+    direct = interventional_effects(
+        SPEC, linear, reference, C, T, M, samples=8, generator=torch.Generator().manual_seed(3)
+    )
     pool = draw_pool(reference, C, T, size=64, generator=torch.Generator().manual_seed(4))
     assert pool.single[0].shape == (len(C), 64)
     for key in ("coverage", "fallback_rate"):  # matching on C alone: the same support
         assert pool.diagnostics[key] == direct.diagnostics[key]
     assert pool.diagnostics["ess"] == pytest.approx(direct.diagnostics["ess"])
     gen = torch.Generator().manual_seed(5)
-    fast = effects_from_pool(SPEC, linear, reference.mediators, T, M, pool, samples=8, generator=gen)
+    fast = effects_from_pool(
+        SPEC, linear, reference.mediators, T, M, pool, samples=8, generator=gen
+    )
     for p in (0, 1):
         assert abs(_pair_error(fast, T, p) - _pair_error(direct, T, p)) < 0.05
     # Mediators re-read from a "new model" flow through the same matches.
@@ -171,8 +195,16 @@ def test_intervening_on_a_pair_moves_the_action_by_the_known_effect(data):
     for p in (0, 1):
         flipped = T.clone()
         flipped[:, p] = ~T[:, p]
-        y = intervene(SPEC, references, C, M, flipped, p, samples=32,
-                      generator=torch.Generator().manual_seed(p))  # fmt: skip
+        y = intervene(
+            SPEC,
+            references,
+            C,
+            M,
+            flipped,
+            p,
+            samples=32,
+            generator=torch.Generator().manual_seed(p),
+        )
         truth = linear(_true_delta(p, T))
         err = ((linear(M) - y - truth).norm(dim=1).mean() / truth.norm(dim=1).mean()).item()
         assert err < 0.2, f"pair {p}: relative error {err:.3f}"
@@ -202,10 +234,14 @@ def test_compiled_matching_draws_the_kernels_inverse_cdf_on_any_thread_count():
     queries[0] = 40.0  # beyond every row's caliper: the nearest-row fallback
     uniforms = torch.rand(90, 16, generator=g, dtype=torch.float64)
     want, accepts, ess = _kernel_draws(ref, queries, uniforms, caliper=1.0, tau=0.25)
-    runs = [match_rows(ref.numpy(), queries.numpy(), uniforms.numpy(), 1.0, 0.25, threads)
-            for threads in (1, 2)]  # fmt: skip
+    runs = [
+        match_rows(ref.numpy(), queries.numpy(), uniforms.numpy(), 1.0, 0.25, threads)
+        for threads in (1, 2)
+    ]
     for a, b in zip(*runs, strict=True):
-        assert (a == b).all() or (torch.isnan(torch.from_numpy(a)) == torch.isnan(torch.from_numpy(b))).all()
+        assert (a == b).all() or (
+            torch.isnan(torch.from_numpy(a)) == torch.isnan(torch.from_numpy(b))
+        ).all()
     draws, got_accepts, got_ess, closest, kept = (torch.from_numpy(x) for x in runs[0])
     # A uniform within rounding of a cumulative weight may land on either side: all but a few.
     assert (draws == want).double().mean() > 0.999
@@ -213,9 +249,12 @@ def test_compiled_matching_draws_the_kernels_inverse_cdf_on_any_thread_count():
     dist = ((queries[:, None, :] - ref[None]) ** 2).mean(-1)
     some = (dist <= 1.0).any(1)  # queries with a row in the caliper (multinomial needs a weight)
     w = torch.softmax((-dist[some] / 0.125).masked_fill(dist[some] > 1.0, float("-inf")), 1)
-    multinomial = torch.multinomial(w, 16, replacement=True, generator=torch.Generator().manual_seed(3))
-    same_stream = torch.rand(int(some.sum()), 16, generator=torch.Generator().manual_seed(3),
-                             dtype=torch.float64)
+    multinomial = torch.multinomial(
+        w, 16, replacement=True, generator=torch.Generator().manual_seed(3)
+    )
+    same_stream = torch.rand(
+        int(some.sum()), 16, generator=torch.Generator().manual_seed(3), dtype=torch.float64
+    )
     ours = match_rows(ref.numpy(), queries[some].numpy(), same_stream.numpy(), 1.0, 0.25, 1)[0]
     assert (torch.from_numpy(ours) == multinomial).double().mean() > 0.999
     assert (draws[0] == ((ref - 40.0) ** 2).sum(1).argmin()).all() and got_accepts[0] == 0
@@ -252,15 +291,25 @@ def test_intervening_reads_only_the_drawn_donors_features(data, head):
 
     ref, (C, T, M) = data
     reference = ReferenceSet.build(*ref, tau=0.05)
-    net = CCWNet(3, SPEC, head, concept_dim=D, hidden=(8,),
-                 generator=torch.Generator().manual_seed(3)).double()  # fmt: skip
+    net = CCWNet(
+        3, SPEC, head, concept_dim=D, hidden=(8,), generator=torch.Generator().manual_seed(3)
+    ).double()
     decoder = net.frozen_decoder()
     flipped = T[:50].clone()
     flipped[:, 1] = ~flipped[:, 1]
-    got = intervene(SPEC, References(reference, decoder), C[:50], M[:50], flipped, 1, samples=16,
-                    generator=torch.Generator().manual_seed(4))  # fmt: skip
-    donors, _ = _draw_from(reference, C[:50], treatment_codes(flipped), 16,
-                           torch.Generator().manual_seed(4))  # fmt: skip
+    got = intervene(
+        SPEC,
+        References(reference, decoder),
+        C[:50],
+        M[:50],
+        flipped,
+        1,
+        samples=16,
+        generator=torch.Generator().manual_seed(4),
+    )
+    donors, _ = _draw_from(
+        reference, C[:50], treatment_codes(flipped), 16, torch.Generator().manual_seed(4)
+    )
     features, combine = split_decoder(decoder, M[:50])
     want = _hybrid_mean(SPEC, combine, features(M[:50]), features(reference.mediators), {1: donors})
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)

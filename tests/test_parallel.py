@@ -4,7 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipeline.infra.parallel import WorkerPool, imap_jobs, split_longest_first
+from pipeline.infra.parallel import FanOut, WorkerPool, imap_jobs, split_longest_first
 
 ROOT = Path(__file__).parents[1]
 
@@ -15,8 +15,8 @@ def _square(state, job):
 
 def test_results_come_in_job_order_with_one_worker_or_two():
     jobs = list(range(12))
-    assert list(imap_jobs(_square, jobs, 1, "t", "job")) == [j * j for j in jobs]
-    assert list(imap_jobs(_square, jobs, 2, "t", "job")) == [j * j for j in jobs]
+    assert list(imap_jobs(FanOut(_square, jobs, 1, "t", "job"))) == [j * j for j in jobs]
+    assert list(imap_jobs(FanOut(_square, jobs, 2, "t", "job"))) == [j * j for j in jobs]
 
 
 def test_an_interrupt_after_workers_were_killed_still_ends_the_pool():
@@ -36,9 +36,10 @@ def test_an_interrupt_after_workers_were_killed_still_ends_the_pool():
         "        raise KeyboardInterrupt\n"
         "except KeyboardInterrupt:\n"
         "    print('ended')\n"
-    )  # fmt: skip
-    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True,
-                          text=True, timeout=60)  # fmt: skip
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
     assert done.returncode == 0 and done.stdout.strip() == "ended", done.stderr[-2000:]
 
 
@@ -71,11 +72,22 @@ def test_a_long_group_is_split_only_where_that_evens_the_workers():
     # Whole heads on two workers: capsule (9) against cbm + attention (12). Capsule halved
     # (5.4 + 3.6): 10.6 against 10.4; attention halved as well would give 11.8, so it stays.
     assert split_longest_first(heads(5, costs), 2) == [
-        ("attention", (0, 1, 2, 3, 4)), ("capsule", (0, 1, 2)), ("cbm", (0, 1, 2, 3, 4)), ("capsule", (3, 4))]
+        ("attention", (0, 1, 2, 3, 4)),
+        ("capsule", (0, 1, 2)),
+        ("cbm", (0, 1, 2, 3, 4)),
+        ("capsule", (3, 4)),
+    ]
     # One worker gains nothing from a split; one member each cannot be split; longest first.
     assert split_longest_first(heads(3, costs), 1) == [
-        ("capsule", (0, 1, 2)), ("attention", (0, 1, 2)), ("cbm", (0, 1, 2))]
-    assert split_longest_first(heads(1, costs), 2) == [("capsule", (0,)), ("attention", (0,)), ("cbm", (0,))]
+        ("capsule", (0, 1, 2)),
+        ("attention", (0, 1, 2)),
+        ("cbm", (0, 1, 2)),
+    ]
+    assert split_longest_first(heads(1, costs), 2) == [
+        ("capsule", (0,)),
+        ("attention", (0,)),
+        ("cbm", (0,)),
+    ]
     # One group of four on two workers: two halves, and no further.
     assert split_longest_first([("a", "wxyz", 1.0)], 2) == [("a", ("w", "x")), ("a", ("y", "z"))]
 
@@ -85,14 +97,18 @@ def test_the_paper_profiles_cohorts_and_runs_parquets_order_whatever_order_they_
     in exactly one cohort; rows handed back cohort by cohort come out head, regime, seed."""
     import itertools
 
-    from pipeline.config import get_profile
+    from pipeline.profiles import get_profile
     from pipeline.stages import ccwnet
 
     cfg = get_profile("paper").ccwnet
     jobs = ccwnet._jobs(get_profile("paper"), Path("/staged"), {})
     layout = [(head, sorted({key.seed for key, _ in runs})) for _, _, head, runs, _ in jobs]
-    assert layout == [("attention", [0, 1, 2, 3, 4]), ("capsule", [0, 1, 2]), ("cbm", [0, 1, 2, 3, 4]),
-                      ("capsule", [3, 4])]  # fmt: skip
+    assert layout == [
+        ("attention", [0, 1, 2, 3, 4]),
+        ("capsule", [0, 1, 2]),
+        ("cbm", [0, 1, 2, 3, 4]),
+        ("capsule", [3, 4]),
+    ]
     assert [index for _, index, *_ in jobs] == [0, 1, 2, 3]
     keys = [key for *_, runs, _ in jobs for key, _ in runs]
     want = list(itertools.product(cfg.heads, cfg.regimes, cfg.seeds))

@@ -77,7 +77,7 @@ def test_no_feasible_candidate_falls_back_to_the_teacher(monkeypatch):
         (lambda: Cone(min_aspect_deg=50.0, max_aspect_deg=40.0), "min_aspect_deg"),
         (lambda: Cone(min_range_ft=2000.0), "min_range_ft"),
     ],
-)  # fmt: skip
+)
 def test_a_config_that_makes_no_sense_names_its_field(make, field):
     with pytest.raises(ValueError, match=field):
         make()
@@ -130,9 +130,13 @@ def test_the_chase_model_follows_jsbsim_for_a_few_seconds(autothrottle):
             lead = infos[start + k]["lead"]
             alt, speed = (float(v) for v in lead[state_index("alt_ft", "vt_fps")])
             v_t = point_mass.speed_target(
-                state, speed, alt + speed**2 / (2 * G_FPS2),
-                float(np.linalg.norm(state[:3] - lead[:3])), alt_ref - state[2], dynamics,
-            )  # fmt: skip
+                state,
+                speed,
+                alt + speed**2 / (2 * G_FPS2),
+                float(np.linalg.norm(state[:3] - lead[:3])),
+                alt_ref - state[2],
+                dynamics,
+            )
             point_mass.step(state, *map(float, actions[start + k]), dynamics, v_t)
         errors.append(float(np.linalg.norm(state[:3] - infos[start + 30]["chase"][:3])))
     assert np.median(errors) < 20.0 and max(errors) < 60.0, errors  # measured: 12 ft, 35 ft
@@ -146,9 +150,13 @@ def test_the_hand_written_plans_go_outside_the_generators_ranges():
     for name, plan in HAND_PLANS.items():
         segments = parse_plan(plan)
         assert sum(s.duration_s for s in segments) >= TrailConfig().episode_s, name
-        outside = [s for s in segments
-                   if s.bank_deg > ranges.bank_deg[1] or s.gamma_deg > ranges.gamma_deg[1]
-                   or s.duration_s > ranges.segment_s[1]]  # fmt: skip
+        outside = [
+            s
+            for s in segments
+            if s.bank_deg > ranges.bank_deg[1]
+            or s.gamma_deg > ranges.gamma_deg[1]
+            or s.duration_s > ranges.segment_s[1]
+        ]
         assert outside, f"{name} stays inside the generator's ranges"
 
 
@@ -156,11 +164,15 @@ def test_teacher_eval_flies_the_generated_and_the_hand_written_plans(capsys):
     from aircraft.hand_plans import HAND_PLANS
     from pipeline.reporting import teacher_eval
 
-    teacher_eval.main(["--policy", "teacher", "--episodes", "1", "--hand-seeds", "1",
-                       "--workers", "1"])  # fmt: skip
+    teacher_eval.main(
+        ["--policy", "teacher", "--episodes", "1", "--hand-seeds", "1", "--workers", "1"]
+    )
     lines = capsys.readouterr().out.splitlines()
-    flown = {tuple(line.split()[:2]) for line in lines[1:] if line.startswith("  ") and
-             len(line.split()) == 3}  # fmt: skip
+    flown = {
+        tuple(line.split()[:2])
+        for line in lines[1:]
+        if line.startswith("  ") and len(line.split()) == 3
+    }
     assert flown == {("generated", "10000"), *((name, "10000") for name in HAND_PLANS)}
     assert "held-out seeds, in-cone fraction over 1 flights:" in lines
     assert f"hand-written plans, in-cone fraction over {len(HAND_PLANS)} flights:" in lines
@@ -173,8 +185,9 @@ def _held_state(chase_pos, speed=600.0):
     from aircraft import point_mass
 
     s = dict.fromkeys(point_mass.STATE, 0.0)
-    s.update(pos_n=chase_pos[0], pos_e=chase_pos[1], pos_d=chase_pos[2], speed=speed, nz=1.0,
-             nz_cmd=1.0)  # fmt: skip
+    s.update(
+        pos_n=chase_pos[0], pos_e=chase_pos[1], pos_d=chase_pos[2], speed=speed, nz=1.0, nz_cmd=1.0
+    )
     return np.array([s[n] for n in point_mass.STATE])
 
 
@@ -203,9 +216,15 @@ def test_the_compiled_cost_is_the_cone_geometry_of_the_stepped_state(offset):
     exc = float(band_excursion(asp, rng, cone))
     half_a = 0.5 * (cone.max_aspect_deg - cone.min_aspect_deg)
     half_r = 0.5 * (cone.max_range_ft - cone.min_range_ft)
-    expected = (pc.w_outside * (exc > 0) + pc.w_excursion * exc**2
-                + pc.w_center * (((asp - cone.center_aspect_deg) / half_a) ** 2
-                                 + ((rng - cone.center_range_ft) / half_r) ** 2))  # fmt: skip
+    expected = (
+        pc.w_outside * (exc > 0)
+        + pc.w_excursion * exc**2
+        + pc.w_center
+        * (
+            ((asp - cone.center_aspect_deg) / half_a) ** 2
+            + ((rng - cone.center_range_ft) / half_r) ** 2
+        )
+    )
     assert cost == pytest.approx(expected, rel=1e-9, abs=1e-12)
     # Level flight at 1 g and wings level: the step is straight ahead at speed / agent_hz.
     np.testing.assert_allclose(pos - state[:3], (60.0, 0.0, 0.0), atol=0.05)
@@ -232,7 +251,9 @@ def _steady_trail(config: TrailConfig, slower_fps: float) -> dict:
     lead = np.zeros(12)
     lead[state_index("vel_n", "alt_ft", "vt_fps", "nz")] = (speed, 15_000.0, speed, 1.0)
     chase = lead.copy()
-    chase[state_index("pos_n", "pos_e")] = cone.center_range_ft * np.array((-np.cos(asp), np.sin(asp)))
+    chase[state_index("pos_n", "pos_e")] = cone.center_range_ft * np.array(
+        (-np.cos(asp), np.sin(asp))
+    )
     chase[state_index("vel_n", "vt_fps")] = speed - slower_fps
     return {"lead": lead, "chase": chase, "cmd": (1.0, 0.0)}
 

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.config import get_profile
-from pipeline.infra import provenance
+from pipeline.infra import codehash, provenance
 from pipeline.infra.artifacts import ArtifactError
-from pipeline.infra.provenance import STAGES, check_upstream, refresh, stamp, stamp_path
+from pipeline.infra.graph import STAGES
+from pipeline.infra.provenance import check_upstream, refresh, stamp, stamp_path
+from pipeline.profiles import get_profile
 
 SMOKE = get_profile("smoke")
 
@@ -23,9 +24,13 @@ def _changed(edited) -> list[str]:
 def test_a_setting_changes_the_stamps_of_its_stage_and_those_after_it():
     rollouts = replace(SMOKE, rollouts=replace(SMOKE.rollouts, samples=1_100))
     assert _changed(rollouts) == ["rollouts", "labels", "donors", "ccwnet", "evaluate", "report"]
-    longer = replace(SMOKE, ccwnet=replace(SMOKE.ccwnet, train=replace(SMOKE.ccwnet.train, epochs=4)))
+    longer = replace(
+        SMOKE, ccwnet=replace(SMOKE.ccwnet, train=replace(SMOKE.ccwnet.train, epochs=4))
+    )
     assert _changed(longer) == ["ccwnet", "evaluate", "report"]  # the donors stay
-    wider = replace(SMOKE, ccwnet=replace(SMOKE.ccwnet, train=replace(SMOKE.ccwnet.train, caliper=2.0)))
+    wider = replace(
+        SMOKE, ccwnet=replace(SMOKE.ccwnet, train=replace(SMOKE.ccwnet.train, caliper=2.0))
+    )
     assert _changed(wider) == ["donors", "ccwnet", "evaluate", "report"]
     report = replace(SMOKE, report=replace(SMOKE.report, alpha=0.1))
     assert _changed(report) == ["report"]
@@ -35,24 +40,28 @@ def test_a_setting_changes_the_stamps_of_its_stage_and_those_after_it():
 
 
 def test_parallelism_is_not_a_setting_of_the_results():
-    faster = replace(SMOKE, rollouts=replace(SMOKE.rollouts, n_workers=7),
-                     ccwnet=replace(SMOKE.ccwnet, workers=5))  # fmt: skip
+    faster = replace(
+        SMOKE,
+        rollouts=replace(SMOKE.rollouts, n_workers=7),
+        ccwnet=replace(SMOKE.ccwnet, workers=5),
+    )
     assert _changed(faster) == []
 
 
 def test_code_hashes_follow_the_imports_and_ignore_docs(tmp_path, monkeypatch):
-    hashes = provenance.code_hashes("pipeline.stages.labels")
+    hashes = codehash.code_hashes("pipeline.stages.labels")
     assert "pipeline.concepts" in hashes and "aircraft.geometry" in hashes
     assert "pipeline.stages.ccwnet" not in hashes and "pipeline.config" not in hashes
     root = tmp_path / "root"
-    shutil.copytree(provenance.ROOT / "pipeline", root / "pipeline")
-    shutil.copytree(provenance.ROOT / "aircraft", root / "aircraft")
-    shutil.copytree(provenance.ROOT / "ccwnet", root / "ccwnet")
-    monkeypatch.setattr(provenance, "ROOT", root)
+    shutil.copytree(codehash.ROOT / "pipeline", root / "pipeline")
+    shutil.copytree(codehash.ROOT / "aircraft", root / "aircraft")
+    shutil.copytree(codehash.ROOT / "ccwnet", root / "ccwnet")
+    shutil.copytree(codehash.ROOT / "fieldrules", root / "fieldrules")
+    monkeypatch.setattr(codehash, "ROOT", root)
 
     def hashes_now():
-        provenance.code_hashes.cache_clear()
-        return provenance.code_hashes("pipeline.stages.labels")
+        codehash.code_hashes.cache_clear()
+        return codehash.code_hashes("pipeline.stages.labels")
 
     concepts = root / "pipeline" / "concepts.py"
     text = concepts.read_text()
@@ -60,13 +69,13 @@ def test_code_hashes_follow_the_imports_and_ignore_docs(tmp_path, monkeypatch):
     assert hashes_now() == hashes  # docs and comments are not code
     concepts.write_text(text + "\nEXTRA = 1\n")
     assert hashes_now()["pipeline.concepts"] != hashes["pipeline.concepts"]
-    provenance.code_hashes.cache_clear()
+    codehash.code_hashes.cache_clear()
 
 
 def test_code_hashes_resolve_names_a_package_only_gathers():
     """`from ccwnet import ConceptSpec` depends on ccwnet.spec, not on all of ccwnet: editing
     the wrapper's training or mediation must not rerun the expert, its rollouts or the labels."""
-    code = {s: set(provenance.code_hashes(f"pipeline.stages.{s}")) for s in STAGES}
+    code = {s: set(codehash.code_hashes(f"pipeline.stages.{s}")) for s in STAGES}
     assert not any(m.startswith("ccwnet") for m in code["expert"] | code["rollouts"])
     assert "ccwnet.spec" in code["labels"] and "ccwnet.mediation" not in code["labels"]
     assert {"ccwnet.mediation", "ccwnet.model", "ccwnet.cohort"} <= code["ccwnet"]
@@ -91,11 +100,17 @@ def test_records_refuse_another_profiles_inputs_and_changed_files(smoke, tmp_pat
     shutil.copytree(smoke, data)
     check_upstream(SMOKE, data, "report")  # as made: accepted
     default = get_profile("default")
-    with pytest.raises(ArtifactError, match="holds the data of profile 'smoke', not 'default'") as exc:
+    with pytest.raises(
+        ArtifactError, match="holds the data of profile 'smoke', not 'default'"
+    ) as exc:
         check_upstream(default, data, "labels")
-    assert exc.value.target == "" and "provenance" in str(exc.value.path)  # no remake: nothing is wrong
+    assert exc.value.target == "" and "provenance" in str(
+        exc.value.path
+    )  # no remake: nothing is wrong
     shutil.rmtree(data / "provenance")  # no stamps: the upstream record still says whose it is
-    with pytest.raises(ArtifactError, match="holds the data of profile 'smoke', not 'default'") as exc:
+    with pytest.raises(
+        ArtifactError, match="holds the data of profile 'smoke', not 'default'"
+    ) as exc:
         check_upstream(default, data, "labels")
     assert exc.value.target == "" and exc.value.path.name == "rollouts.json"
     labels = data / "labels.parquet"
@@ -114,12 +129,15 @@ def test_every_record_holds_its_stamp_profile_and_hashes(smoke):
         for rel, sha in record["outputs"].items():
             assert provenance.digest(smoke / rel) == sha
     assert set(json.loads((smoke / "ccwnet" / "config.json").read_text())["inputs"]) == {
-        "rollouts", "labels", "donors"}
+        "rollouts",
+        "labels",
+        "donors",
+    }
 
 
 def test_show_and_the_report_print_the_stamps(project, smoke):
     text = (smoke / "report" / "REPORT.md").read_text()
-    section = text[text.index("## Provenance"):]
+    section = text[text.index("## Provenance") :]
     for stage in STAGES:
         assert f"- {stage}: made" in section
         assert stamp(SMOKE, stage)["id"] in section
@@ -128,7 +146,7 @@ def test_show_and_the_report_print_the_stamps(project, smoke):
 
 
 def test_profile_names_agree_with_the_makefile():
-    from pipeline.config import PROFILES
+    from pipeline.profiles import PROFILES
 
     makefile = (Path(__file__).parents[1] / "Makefile").read_text()
     line = next(x for x in makefile.splitlines() if x.startswith("PROFILES :="))

@@ -19,11 +19,12 @@ from conftest import make, rerecord
 from aircraft.hand_plans import HAND_PLANS
 from aircraft.teacher import Teacher
 from aircraft.trail_env import OBSERVATION_NAMES, SAFETY_NAMES, TrailEnv
-from pipeline.config import get_profile, to_json
 from pipeline.flying.backbone import Backbone
 from pipeline.flying.flights import episode_frame
 from pipeline.infra.artifacts import read_table
 from pipeline.infra.cli import TIMING_SCHEMA
+from pipeline.overrides import to_json
+from pipeline.profiles import get_profile
 from pipeline.stages import rollouts
 from pipeline.tables.expert import EVAL_SCHEMA, TRAINING_SCHEMA
 from pipeline.tables.rollouts import read_rollouts, rollout_schema
@@ -34,8 +35,16 @@ ROOT = Path(__file__).parents[1]
 
 
 def _stage(module: str, data: Path, *extra: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", f"pipeline.stages.{module}", "--profile", "smoke", "--data",
-           str(data), *extra]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        f"pipeline.stages.{module}",
+        "--profile",
+        "smoke",
+        "--data",
+        str(data),
+        *extra,
+    ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
 
 
@@ -58,8 +67,10 @@ def test_make_all_ends_with_the_report_path_and_headline(project, smoke):
         assert f"({name}.png)" in text
     timings = sorted(p.stem for p in (smoke / "timings").glob("*.parquet"))
     assert timings == ["ccwnet", "donors", "evaluate", "expert", "labels", "report", "rollouts"]
-    peaks = {p.stem: read_table(p, TIMING_SCHEMA)["peak_gib"].item()
-             for p in (smoke / "timings").glob("*.parquet")}  # fmt: skip
+    peaks = {
+        p.stem: read_table(p, TIMING_SCHEMA)["peak_gib"].item()
+        for p in (smoke / "timings").glob("*.parquet")
+    }
     # At least a python with torch loaded (~0.2 GiB), far below the machine's memory.
     assert all(0.1 < gib < 8.0 for gib in peaks.values()), peaks
     assert "| stage | minutes | peak memory (GiB) |" in text
@@ -88,8 +99,14 @@ def test_stages_are_file_targets(project, smoke):
     _touch(smoke, [smoke / "rollouts.parquet"])
     assert "stages labels " in make(project, "-n", "all").stdout
     # Put the chain back in order for the other tests.
-    _touch(smoke, [smoke / "labels.parquet"], smoke.glob("donors/*"), smoke.glob("ccwnet/**/*"),
-           smoke.glob("eval/*"), smoke.glob("report/*"))  # fmt: skip
+    _touch(
+        smoke,
+        [smoke / "labels.parquet"],
+        smoke.glob("donors/*"),
+        smoke.glob("ccwnet/**/*"),
+        smoke.glob("eval/*"),
+        smoke.glob("report/*"),
+    )
     assert make(project, "-q", report).returncode == 0
 
 
@@ -119,7 +136,9 @@ def test_expert_outputs(smoke):
     costs = ppo[[f"cost_{n}" for n in SAFETY_NAMES]].to_numpy()
     lam, cfg_ppo = multipliers.to_numpy(), SMOKE.expert.ppo
     np.testing.assert_allclose(lam[0], cfg_ppo.multiplier_init)
-    expected = np.maximum(0.0, lam[:-1] + cfg_ppo.multiplier_lr * (costs[:-1] - cfg_ppo.cost_limits))
+    expected = np.maximum(
+        0.0, lam[:-1] + cfg_ppo.multiplier_lr * (costs[:-1] - cfg_ppo.cost_limits)
+    )
     np.testing.assert_allclose(lam[1:], expected)
     assert training["validation"].notna().sum() >= 2  # the warm start, then PPO checkpoints
     evaluation = read_table(out / "eval.parquet", EVAL_SCHEMA)
@@ -138,7 +157,9 @@ def test_expert_outputs(smoke):
     # paper_teacher is the reactive teacher flown with the paper's fixed throttle.
     assert SMOKE.env.chase_autothrottle
     fixed = replace(SMOKE.env, chase_autothrottle=False)
-    first = evaluation[(evaluation["policy"] == "paper_teacher") & (evaluation["plan"] == "generated")].iloc[0]
+    first = evaluation[
+        (evaluation["policy"] == "paper_teacher") & (evaluation["plan"] == "generated")
+    ].iloc[0]
     env, teacher = TrailEnv(fixed), Teacher(fixed)  # flown here by hand, not by the pipeline
     _, info = env.reset(seed=int(first["seed"]))
     steps = in_cone = 0
@@ -198,9 +219,13 @@ def test_same_seed_same_expert(smoke, tmp_path):
         np.testing.assert_array_equal(wa, wb)
         np.testing.assert_array_equal(ba, bb)
     for name, schema in (("eval", EVAL_SCHEMA), ("training", TRAINING_SCHEMA)):
-        mine, again = (read_table(d / "expert" / f"{name}.parquet", schema) for d in (smoke, tmp_path))
-        pd.testing.assert_frame_equal(mine.drop(columns="seconds", errors="ignore"),
-                                      again.drop(columns="seconds", errors="ignore"))  # fmt: skip
+        mine, again = (
+            read_table(d / "expert" / f"{name}.parquet", schema) for d in (smoke, tmp_path)
+        )
+        pd.testing.assert_frame_equal(
+            mine.drop(columns="seconds", errors="ignore"),
+            again.drop(columns="seconds", errors="ignore"),
+        )
 
 
 def test_interrupted_rollouts_leave_no_file(smoke, tmp_path, monkeypatch):
@@ -274,13 +299,19 @@ def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_
     pool = SMOKE.ccwnet.train.pool_size
     table = read_table(smoke / "donors" / "donors.parquet", donors_schema(pool))
     labels = pd.read_parquet(smoke / "labels.parquet")
-    codes = {split: (labels.loc[labels["split"] == split, list(TREATMENT_COLUMNS)].to_numpy(int)
-                     * [1, 2]).sum(axis=1) for split in ("train", "val", "test")}  # fmt: skip
+    codes = {
+        split: (
+            labels.loc[labels["split"] == split, list(TREATMENT_COLUMNS)].to_numpy(int) * [1, 2]
+        ).sum(axis=1)
+        for split in ("train", "val", "test")
+    }
     folds = table[table["split"] == "train"].set_index("row")["fold"]
     for p, pair in enumerate(("Lead_Lag", "Climb_Dive")):
         for swap in ("single", "both"):
             donors = table[donor_columns(pair, swap, pool)].to_numpy()
-            query = np.array([codes[s][r] for s, r in zip(table["split"], table["row"], strict=True)])
+            query = np.array(
+                [codes[s][r] for s, r in zip(table["split"], table["row"], strict=True)]
+            )
             assert (codes["train"][donors] == (query ^ (1 << p))[:, None]).all()
             train = (table["split"] == "train").to_numpy()
             other = folds.reindex(donors[train].ravel()).to_numpy().reshape(donors[train].shape)
@@ -289,31 +320,48 @@ def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_
     donors = read_donors(smoke, splits, pool)
     assert len(donors.val.single[0]) == len(splits["val"]) == (table["split"] == "val").sum()
     data = tmp_path / "smoke"
-    shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("donors", "ccwnet", "eval", "report"))
+    shutil.copytree(
+        smoke, data, ignore=shutil.ignore_patterns("donors", "ccwnet", "eval", "report")
+    )
     assert _stage("donors", data).returncode == 0
     for name in ("donors", "overlap"):
-        pd.testing.assert_frame_equal(pd.read_parquet(smoke / "donors" / f"{name}.parquet"),
-                                      pd.read_parquet(data / "donors" / f"{name}.parquet"),
-                                      check_exact=True)  # fmt: skip
+        pd.testing.assert_frame_equal(
+            pd.read_parquet(smoke / "donors" / f"{name}.parquet"),
+            pd.read_parquet(data / "donors" / f"{name}.parquet"),
+            check_exact=True,
+        )
 
 
-@pytest.mark.parametrize("per_read", [64, 3])  # 3: the latent and covariates in several parts, one short
+@pytest.mark.parametrize(
+    "per_read", [64, 3]
+)  # 3: the latent and covariates in several parts, one short
 def test_the_splits_are_the_rows_of_the_tables_by_hand(smoke, per_read, monkeypatch):
     from pipeline.concepts import LABELLED_COLUMNS, TREATMENT_COLUMNS
     from pipeline.tables import splits as module
     from pipeline.tables.splits import X_COLUMNS, Y_COLUMNS, load_split
 
     monkeypatch.setattr(module, "_COLUMNS_PER_READ", per_read)
-    rollouts, labels = pd.read_parquet(smoke / "rollouts.parquet"), pd.read_parquet(smoke / "labels.parquet")
+    rollouts, labels = (
+        pd.read_parquet(smoke / "rollouts.parquet"),
+        pd.read_parquet(smoke / "labels.parquet"),
+    )
     z_cols = [c for c in rollouts.columns if c.startswith("z_")]
     splits = load_split(smoke)
     for name, data in splits.items():
         rows = (labels["split"] == name).to_numpy()
-        for got, frame, cols in ((data.z, rollouts, z_cols), (data.x, rollouts, X_COLUMNS),
-                                 (data.y, rollouts, Y_COLUMNS), (data.treatment, labels, TREATMENT_COLUMNS),
-                                 (data.labelled, labels, LABELLED_COLUMNS)):  # fmt: skip
-            np.testing.assert_array_equal(got.numpy(), frame.loc[rows, list(cols)].to_numpy(got.numpy().dtype))
-            assert got.is_contiguous()  # row-major: minibatches gather rows (the frame is column-major)
+        for got, frame, cols in (
+            (data.z, rollouts, z_cols),
+            (data.x, rollouts, X_COLUMNS),
+            (data.y, rollouts, Y_COLUMNS),
+            (data.treatment, labels, TREATMENT_COLUMNS),
+            (data.labelled, labels, LABELLED_COLUMNS),
+        ):
+            np.testing.assert_array_equal(
+                got.numpy(), frame.loc[rows, list(cols)].to_numpy(got.numpy().dtype)
+            )
+            assert (
+                got.is_contiguous()
+            )  # row-major: minibatches gather rows (the frame is column-major)
     assert sum(len(d) for d in splits.values()) == len(rollouts)
 
 
@@ -323,9 +371,13 @@ def test_both_regimes_go_on_from_one_warm_up(smoke):
     cfg = SMOKE.ccwnet
     for head in cfg.heads:
         for seed in cfg.seeds:
-            first = [read_table(smoke / "ccwnet" / f"{head}-{regime}-s{seed}" / "history.parquet",
-                                history_schema()).iloc[: cfg.train.warmup_epochs]
-                     for regime in ("baseline", "causal")]  # fmt: skip
+            first = [
+                read_table(
+                    smoke / "ccwnet" / f"{head}-{regime}-s{seed}" / "history.parquet",
+                    history_schema(),
+                ).iloc[: cfg.train.warmup_epochs]
+                for regime in ("baseline", "causal")
+            ]
             # The wall-clock seconds too: the very same epochs, not two runs of them.
             pd.testing.assert_frame_equal(*first, check_exact=True)
             warm = smoke / "ccwnet" / "warmup" / f"{head}-s{seed}" / "checkpoints"
@@ -381,8 +433,13 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     # IE only where the geometric label makes a concept active; cos NaN elsewhere, and on the
     # steps where a pair is unlabelled (level flight: no alignment score).
     complete = flights["labelled_lead"] & flights["labelled_climb"]
-    assert complete.any() and (flights["labelled_climb"] == (flights["flight_path_deg"].abs()
-                                                            > SMOKE.labels.climb_deadband_deg)).all()
+    assert (
+        complete.any()
+        and (
+            flights["labelled_climb"]
+            == (flights["flight_path_deg"].abs() > SMOKE.labels.climb_deadband_deg)
+        ).all()
+    )
     for name, first, col in (
         ("Lead", True, "concept_lead"),
         ("Lag", False, "concept_lead"),
@@ -409,8 +466,9 @@ def test_flights_explain_every_step_of_the_closed_loop(smoke):
     np.testing.assert_array_equal(labels["concept_lead"], one["concept_lead"])
     refs = final_references(policy.model, policy.config, load_split(smoke)["train"])
     treatment = one[["concept_lead", "concept_climb"]].to_numpy()
-    ex = policy.explain(trace["obs"], treatment, refs,
-                        torch.Generator().manual_seed(policy.config.seed))  # fmt: skip
+    ex = policy.explain(
+        trace["obs"], treatment, refs, torch.Generator().manual_seed(policy.config.seed)
+    )
     for j, name in enumerate(SPEC.names):
         np.testing.assert_allclose(one[f"da_{name}_roll"], ex.effects[:, j, 1].numpy(), atol=1e-6)
         np.testing.assert_allclose(one[f"ie_{name}_pitch"], ex.ie[:, j, 0].numpy(), atol=1e-6)
@@ -425,14 +483,19 @@ def test_report_numbers_equal_a_recomputation_from_metrics(smoke):
     summary = read_table(smoke / "report" / "summary.parquet", SUMMARY_SCHEMA)
     text = (smoke / "report" / "REPORT.md").read_text()
     for (head, regime), g in metrics.groupby(["head", "regime"]):
-        means = g[["mse", "acc_Lead_Lag", "acc_Climb_Dive", "acc_all_Climb_Dive", "alignment"]].mean()
-        mine = summary[(summary["table"] == "table3") & (summary["head"] == head)
-                       & (summary["row"] == regime)].set_index("metric")["mean"]  # fmt: skip
+        means = g[
+            ["mse", "acc_Lead_Lag", "acc_Climb_Dive", "acc_all_Climb_Dive", "alignment"]
+        ].mean()
+        mine = summary[
+            (summary["table"] == "table3") & (summary["head"] == head) & (summary["row"] == regime)
+        ].set_index("metric")["mean"]
         np.testing.assert_allclose(mine[means.index], means.to_numpy(), rtol=1e-12)
         # One seed: the cells are the plain means.
-        row = (f"| {head} | {regime} | {means['mse']:.4f} | {means['acc_Lead_Lag']:.3f} | "
-               f"{means['acc_Climb_Dive']:.3f} | {means['acc_all_Climb_Dive']:.3f} | "
-               f"{means['alignment']:.3f} |")  # fmt: skip
+        row = (
+            f"| {head} | {regime} | {means['mse']:.4f} | {means['acc_Lead_Lag']:.3f} | "
+            f"{means['acc_Climb_Dive']:.3f} | {means['acc_all_Climb_Dive']:.3f} | "
+            f"{means['alignment']:.3f} |"
+        )
         assert row in text
     for _, g in metrics.groupby("head"):
         b, c = (g[g["regime"] == r].set_index("seed")["alignment"] for r in ("baseline", "causal"))
@@ -456,10 +519,14 @@ def _corrupt(path: Path, how: str) -> None:
 
 @pytest.mark.parametrize(
     ("how", "expected"),
-    [("missing", "missing column 'alignment'"), ("mistyped", "column 'seed'"),
-     ("nan", "column 'mse' holds NaN"), ("truncated", "not a complete parquet file"),
-     ("deleted", "not found (make it: python -m pipeline.stages evaluate --profile smoke")],
-)  # fmt: skip
+    [
+        ("missing", "missing column 'alignment'"),
+        ("mistyped", "column 'seed'"),
+        ("nan", "column 'mse' holds NaN"),
+        ("truncated", "not a complete parquet file"),
+        ("deleted", "not found (make it: python -m pipeline.stages evaluate --profile smoke"),
+    ],
+)
 def test_bad_input_stops_the_report_with_one_line(smoke, tmp_path, how, expected):
     """The report's own reads (with the record's hash check out of the way: the file's record
     agrees with it) name the file and the column."""
@@ -542,10 +609,13 @@ def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke, tmp_pat
     from pipeline.reporting.drawing import _warmup_epochs
     from pipeline.stages import evaluate, report
 
-    other = replace(SMOKE, env=replace(SMOKE.env, episode_s=99.0),
-                    expert=replace(SMOKE.expert, eval_episodes=7, held_out_seed=20_000),
-                    rollouts=replace(SMOKE.rollouts, latent_layers=(-1,)),
-                    labels=replace(SMOKE.labels, lead_rule="line_of_sight"))  # fmt: skip
+    other = replace(
+        SMOKE,
+        env=replace(SMOKE.env, episode_s=99.0),
+        expert=replace(SMOKE.expert, eval_episodes=7, held_out_seed=20_000),
+        rollouts=replace(SMOKE.rollouts, latent_layers=(-1,)),
+        labels=replace(SMOKE.labels, lead_rule="line_of_sight"),
+    )
     assert SMOKE.rollouts.latent_layers != (-1,)  # else the check below proves nothing
     resolved, seeds = evaluate.resolve(other, smoke)
     assert resolved.env == SMOKE.env and resolved.labels.lead_rule == SMOKE.labels.lead_rule
@@ -563,8 +633,11 @@ def test_later_stages_learn_how_earlier_ones_ran_from_their_files(smoke, tmp_pat
 
 
 def test_make_venv_needs_python_3_11(tmp_path):
-    done = subprocess.run(["make", "-C", str(ROOT), "venv", f"VENV={tmp_path}/venv",
-                           "PYTHON_BOOT=false"], capture_output=True, text=True)  # fmt: skip
+    done = subprocess.run(
+        ["make", "-C", str(ROOT), "venv", f"VENV={tmp_path}/venv", "PYTHON_BOOT=false"],
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode != 0 and not (tmp_path / "venv").exists()
     lines = [line for line in done.stderr.splitlines() if not line.startswith(("make:", "make["))]
     assert len(lines) == 1 and "needs Python 3.11" in lines[0]
@@ -586,9 +659,24 @@ def test_set_runs_the_chain_in_a_folder_of_its_own_and_the_report_says_so(projec
     recorded = read_profile(other / "report" / "config.json", "report")
     assert recorded.overrides == ("report.alpha=0.1",) and recorded.report.alpha == 0.1
     assert make(project, "-q", "report", "SET=report.alpha=0.1").returncode == 0  # current
-    refused = subprocess.run([sys.executable, "-m", "pipeline.stages", "report", "--profile", "smoke",
-                              "--set", "report.alpha=0.1", "--data", "data/smoke"], cwd=project,
-                             capture_output=True, text=True, timeout=120)  # fmt: skip
+    refused = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.stages",
+            "report",
+            "--profile",
+            "smoke",
+            "--set",
+            "report.alpha=0.1",
+            "--data",
+            "data/smoke",
+        ],
+        cwd=project,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
     assert "never into the smoke profile's data/smoke" in refused.stderr
 
@@ -598,11 +686,24 @@ def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smo
 
     root = tmp_path / "data"
     shutil.copytree(smoke, root / "smoke")
-    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown").mkdir(parents=True, exist_ok=True)
-    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown" / "debrief.md").write_text("# x\n")
+    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown").mkdir(
+        parents=True, exist_ok=True
+    )
+    (root / "smoke" / "debrief" / "cbm-causal-s0" / "10001" / "as-flown" / "debrief.md").write_text(
+        "# x\n"
+    )
     (root / "stray").mkdir()  # no stamps: not a data folder
     text = listing(root)
-    for stage in ("expert", "rollouts", "labels", "donors", "ccwnet", "evaluate", "report", "debrief"):
+    for stage in (
+        "expert",
+        "rollouts",
+        "labels",
+        "donors",
+        "ccwnet",
+        "evaluate",
+        "report",
+        "debrief",
+    ):
         assert re.search(rf"^  {stage} +\w", text, re.M), stage
     assert f"{root / 'smoke'}/ (make ... PROFILE=smoke)" in text and "stray" not in text
     assert all(f"  {s:<9} current" in text for s in ("expert", "ccwnet", "report")), text
@@ -610,16 +711,27 @@ def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smo
     assert f"runs: {len(runs)}, <head>-<regime>-s<seed> for head cbm, capsule, attention" in text
     flights = pd.read_parquet(smoke / "eval" / "flights.parquet")
     seeds = ", ".join(str(s) for s in sorted(flights["flight_seed"].unique()))
-    assert f"held-out flights {seeds}" in text and "debriefs: cbm-causal-s0 flight 10001 (as-flown)" in text
+    assert (
+        f"held-out flights {seeds}" in text
+        and "debriefs: cbm-causal-s0 flight 10001 (as-flown)" in text
+    )
     assert "No data yet" in listing(tmp_path / "empty")
     listed = make(project, "list")
     assert listed.returncode == 0 and "data/smoke/ (make ... PROFILE=smoke)" in listed.stdout
-    helped = subprocess.run([sys.executable, "-m", "pipeline.stages", "--help"], cwd=project,
-                            capture_output=True, text=True)  # fmt: skip
+    helped = subprocess.run(
+        [sys.executable, "-m", "pipeline.stages", "--help"],
+        cwd=project,
+        capture_output=True,
+        text=True,
+    )
     assert helped.returncode == 0 and "usage: python -m pipeline.stages <stage>" in helped.stdout
     assert "data/smoke/" in helped.stdout
-    wrong = subprocess.run([sys.executable, "-m", "pipeline.stages", "--hepl"], cwd=project,
-                           capture_output=True, text=True)  # fmt: skip
+    wrong = subprocess.run(
+        [sys.executable, "-m", "pipeline.stages", "--hepl"],
+        cwd=project,
+        capture_output=True,
+        text=True,
+    )
     assert wrong.returncode == 2 and "no stage '--hepl'; the stages:" in wrong.stderr
 
 
@@ -627,7 +739,9 @@ def test_check_reproduction_names_the_first_artifact_and_round_that_differ(smoke
     from pipeline.reporting import reproduction
 
     ref = tmp_path / "ref.json"
-    reproduction.main(["--profile", "smoke", "--data", str(smoke), "--reference", str(ref), "--write"])
+    reproduction.main(
+        ["--profile", "smoke", "--data", str(smoke), "--reference", str(ref), "--write"]
+    )
     written = json.loads(ref.read_text())
     recorded = written["digests"]
     assert "expert/policy.zip" in recorded and "expert/training.parquet[bc 0]" in recorded
@@ -665,4 +779,6 @@ def test_the_recorded_smoke_digests_name_every_artifact_of_the_smoke_chain(smoke
     mine = digests(smoke)
     assert set(recorded) == set(mine)
     same = sum(mine[k] == recorded[k] for k in recorded)
-    print(f"smoke chain: {same} of {len(recorded)} artifacts as recorded in reproduction/smoke.json")
+    print(
+        f"smoke chain: {same} of {len(recorded)} artifacts as recorded in reproduction/smoke.json"
+    )

@@ -29,10 +29,14 @@ def _package_imports(package: str) -> set[str]:
     return {m for p in (ROOT / package).rglob("*.py") for m in _imports(p)}
 
 
-@pytest.mark.parametrize(("package", "forbidden"), [
-    ("ccwnet", ("aircraft", "pipeline", "gymnasium", "jsbsim")),
-    ("aircraft", ("ccwnet", "pipeline", "torch")),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("package", "forbidden"),
+    [
+        ("ccwnet", ("aircraft", "pipeline", "gymnasium", "jsbsim")),
+        ("aircraft", ("ccwnet", "pipeline", "torch")),
+        ("fieldrules", ("aircraft", "ccwnet", "pipeline")),
+    ],
+)
 def test_lower_packages_import_neither_each_other_nor_pipeline(package, forbidden):
     bad = {m for m in _package_imports(package) if m.split(".")[0] in forbidden}
     assert not bad, f"{package} imports {sorted(bad)}"
@@ -46,19 +50,36 @@ def test_each_make_target_is_a_stage_module_and_no_stage_imports_another():
         assert f"$(call STAGE,{stage})" in makefile
         others = {m for m in _imports(folder / f"{stage}.py") if m.startswith("pipeline.stages")}
         assert not others, f"stage {stage} imports {sorted(others)}"
-    shared = {m for p in (ROOT / "pipeline").rglob("*.py") if "stages" not in p.parts
-              for m in _imports(p)}  # fmt: skip
-    assert not {m for m in shared if m.startswith("pipeline.stages")}, "a shared module imports a stage"
+    shared = {
+        m for p in (ROOT / "pipeline").rglob("*.py") if "stages" not in p.parts for m in _imports(p)
+    }
+    assert not {m for m in shared if m.startswith("pipeline.stages")}, (
+        "a shared module imports a stage"
+    )
 
 
-ROOMS = ("concepts", "bounds", "config", "infra", "tables", "flying", "learning", "reporting", "stages")
+ROOMS = (
+    "concepts",
+    "config",
+    "overrides",
+    "profiles",
+    "infra",
+    "tables",
+    "flying",
+    "learning",
+    "reporting",
+    "stages",
+)
 """pipeline's rooms, lowest first: a module imports only from its own room or lower ones."""
 
 
 def _pipeline_graph(package: str = "pipeline") -> dict[str, set[str]]:
     """module -> the package's modules it imports (any depth, TYPE_CHECKING included)."""
-    modules = {".".join(p.relative_to(ROOT).with_suffix("").parts): p
-               for p in (ROOT / package).rglob("*.py") if p.name != "__init__.py"}  # fmt: skip
+    modules = {
+        ".".join(p.relative_to(ROOT).with_suffix("").parts): p
+        for p in (ROOT / package).rglob("*.py")
+        if p.name != "__init__.py"
+    }
     return {m: {n for n in _imports(p) if n in modules} - {m} for m, p in modules.items()}
 
 
@@ -66,7 +87,7 @@ def _assert_no_cycle(graph: dict[str, set[str]]) -> None:
     done: set[str] = set()
 
     def visit(m: str, path: tuple[str, ...]) -> None:
-        assert m not in path, "import cycle: " + " -> ".join((*path[path.index(m):], m))
+        assert m not in path, "import cycle: " + " -> ".join((*path[path.index(m) :], m))
         if m not in done:
             for n in sorted(graph[m]):
                 visit(n, (*path, m))
@@ -92,9 +113,11 @@ def test_pipeline_rooms_import_only_downwards_and_nothing_imports_in_a_cycle():
 
 def test_the_room_check_sees_an_upward_import_and_a_cycle(tmp_path, monkeypatch):
     """The check above on a hand-built tree: it must not pass an import it cannot see."""
-    tree = {"pipeline/infra/a.py": "from pipeline.flying.b import X\n",
-            "pipeline/flying/b.py": "from pipeline.flying.c import Y\n",
-            "pipeline/flying/c.py": "def f():\n    from pipeline.flying.b import X\n"}  # fmt: skip
+    tree = {
+        "pipeline/infra/a.py": "from pipeline.flying.b import X\n",
+        "pipeline/flying/b.py": "from pipeline.flying.c import Y\n",
+        "pipeline/flying/c.py": "def f():\n    from pipeline.flying.b import X\n",
+    }
     for rel, text in tree.items():
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_text(text)
@@ -103,7 +126,9 @@ def test_the_room_check_sees_an_upward_import_and_a_cycle(tmp_path, monkeypatch)
     assert graph["pipeline.infra.a"] == {"pipeline.flying.b"}
     assert graph["pipeline.flying.c"] == {"pipeline.flying.b"}
     monkeypatch.setattr(sys.modules[__name__], "ROOMS", ("infra", "flying"))
-    with pytest.raises(AssertionError, match=re.escape("higher room: pipeline.infra.a -> pipeline.flying.b")):
+    with pytest.raises(
+        AssertionError, match=re.escape("higher room: pipeline.infra.a -> pipeline.flying.b")
+    ):
         test_pipeline_rooms_import_only_downwards_and_nothing_imports_in_a_cycle()
     (tmp_path / "pipeline/infra/a.py").write_text("")
     with pytest.raises(AssertionError, match="import cycle"):
@@ -113,15 +138,22 @@ def test_the_room_check_sees_an_upward_import_and_a_cycle(tmp_path, monkeypatch)
 def _tracked_text_files() -> list[Path]:
     out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True)
     if out.returncode != 0:  # not a git checkout (a copied tree): every source file
-        return [p for p in ROOT.rglob("*") if p.is_file() and ".venv" not in p.parts
-                and "data" not in p.parts[len(ROOT.parts):][:1]]  # fmt: skip
+        return [
+            p
+            for p in ROOT.rglob("*")
+            if p.is_file()
+            and ".venv" not in p.parts
+            and "data" not in p.parts[len(ROOT.parts) :][:1]
+        ]
     return [ROOT / line for line in out.stdout.splitlines()]
 
 
 def test_no_tracked_file_points_outside_the_repository():
     up = re.escape("..") + r"/[\w./-]+"
     absolute = r"(?<![\w.])/(?:work|home|root|tmp/base|Users)/[\w./-]+"
-    named = "|".join(re.escape(n) for n in ("DESIGN" + ".md", "issue " + "note", "shared/" + "notes"))
+    named = "|".join(
+        re.escape(n) for n in ("DESIGN" + ".md", "issue " + "note", "shared/" + "notes")
+    )
     pattern = re.compile(f"({up})|({absolute})|({named})")
     hits = []
     for path in _tracked_text_files():
@@ -142,16 +174,31 @@ def test_ccwnet_public_surface_is_the_wrapping_workflow():
     import ccwnet
 
     assert all(hasattr(ccwnet, name) for name in ccwnet.__all__)
-    assert set(ccwnet.__all__) == {"CCWNet", "Cohort", "ConceptSpec", "Dataset", "Explanation",
-                                   "HEADS", "TrainConfig", "Wrapper", "load_model", "save_model"}  # fmt: skip
+    assert set(ccwnet.__all__) == {
+        "CCWNet",
+        "Cohort",
+        "ConceptSpec",
+        "Dataset",
+        "Explanation",
+        "HEADS",
+        "TrainConfig",
+        "Wrapper",
+        "load_model",
+        "save_model",
+    }
     example = (ROOT / "examples" / "wrap_a_policy.py").read_text()
     assert "cohort.wrapper(" in example and ".explain(" in example and ".metrics(" in example
 
 
 @pytest.mark.slow
 def test_example_wraps_a_policy_that_is_not_an_aircraft():
-    done = subprocess.run([sys.executable, str(ROOT / "examples" / "wrap_a_policy.py")],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "wrap_a_policy.py")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     table, _, explained = done.stdout.partition("\n\n")
     rows = {line.split()[0]: line.split()[1:] for line in table.splitlines()[1:]}
@@ -166,18 +213,23 @@ def test_example_wraps_a_policy_that_is_not_an_aircraft():
 def test_the_makefile_declares_the_stage_graph_that_provenance_does():
     """One graph: each stage's Make rule builds STAGES' target from its upstream stages' targets
     and its own stamp, so that Make and the provenance checks can never disagree."""
-    from pipeline.infra.provenance import STAGES as GRAPH
+    from pipeline.infra.graph import STAGES as GRAPH
 
     makefile = (ROOT / "Makefile").read_text()
     paths = dict(re.findall(r"^([A-Z]+) := \$\(DATA\)/(\S+)$", makefile, re.M))
-    stage_of = {var: name for name, s in GRAPH.items() for var, path in paths.items()
-                if path == s.target}  # fmt: skip
+    stage_of = {
+        var: name for name, s in GRAPH.items() for var, path in paths.items() if path == s.target
+    }
     assert set(stage_of.values()) == set(GRAPH), f"Make variables for {sorted(GRAPH)}: {paths}"
     for var, name in stage_of.items():
         rule = re.search(rf"^\$\({var}\): ([^|\n]*)", makefile, re.M)
         assert rule, f"no rule builds $({var}) ({name})"
         prereqs = rule.group(1).split()
         assert f"$(call STAMP,{name})" in rule.group(1), f"{name}'s rule omits its stamp"
-        upstream = {stage_of[p[2:-1]] for p in prereqs if p.startswith("$(") and p[2:-1] in stage_of}
+        upstream = {
+            stage_of[p[2:-1]] for p in prereqs if p.startswith("$(") and p[2:-1] in stage_of
+        }
         assert upstream == set(GRAPH[name].upstream), f"{name}: Make {sorted(upstream)}"
-        assert re.search(rf"^\t\$\(call STAGE,{name}\)$", makefile[rule.end():].split("\n\n")[0], re.M)
+        assert re.search(
+            rf"^\t\$\(call STAGE,{name}\)$", makefile[rule.end() :].split("\n\n")[0], re.M
+        )

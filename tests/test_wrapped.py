@@ -14,8 +14,12 @@ SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 
 def _policy(head="capsule"):
     rng = np.random.default_rng(0)
-    bb = Backbone([(rng.normal(0, 0.3, (8, 24)), np.zeros(8))],
-                  (rng.normal(0, 0.3, (2, 8)), np.zeros(2)), -np.ones(2), np.ones(2))  # fmt: skip
+    bb = Backbone(
+        [(rng.normal(0, 0.3, (8, 24)), np.zeros(8))],
+        (rng.normal(0, 0.3, (2, 8)), np.zeros(2)),
+        -np.ones(2),
+        np.ones(2),
+    )
     model = CCWNet(8, SPEC, head, 4, generator=torch.Generator().manual_seed(0))
     return WrappedPolicy(bb, model), rng
 
@@ -44,8 +48,11 @@ def test_explain_against_finite_differences_and_hand_made_interventions():
     # One reference row per treatment group: every match is that row (nearest neighbour).
     groups = np.array([[True, True], [True, False], [False, True], [False, False]])
     x_ref = rng.normal(size=(4, 24)).astype(np.float32)
-    refs = final_references(model, policy.config,
-                            Dataset.from_numpy(policy.latent(x_ref), x_ref, groups, np.zeros((4, 2))))
+    refs = final_references(
+        model,
+        policy.config,
+        Dataset.from_numpy(policy.latent(x_ref), x_ref, groups, np.zeros((4, 2))),
+    )
     ex = policy.explain(x, treatment, refs, torch.Generator().manual_seed(0))
 
     with torch.no_grad():

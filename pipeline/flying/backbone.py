@@ -93,8 +93,10 @@ class Backbone:
         modules = list(policy.mlp_extractor.policy_net)
         linears = [m for m in modules if isinstance(m, nn.Linear)]
         acts = [m for m in modules if not isinstance(m, nn.Linear)]
-        if not linears or any(not isinstance(a, nn.Tanh) for a in acts) or len(acts) != len(
-            linears
+        if (
+            not linears
+            or any(not isinstance(a, nn.Tanh) for a in acts)
+            or len(acts) != len(linears)
         ):
             raise ValueError("the expert's policy branch must be Linear + Tanh layers")
         as_np = lambda t: t.detach().cpu().numpy().copy()  # noqa: E731
@@ -117,24 +119,39 @@ class Backbone:
         with reading(path, "expert", "expert policy") as path, zipfile.ZipFile(path) as archive:
             pth = archive.read("policy.pth")
             if not pth.startswith(b"PK\x03\x04"):  # every torch.save file is a zip archive
-                raise ArtifactError(path, "policy.pth: not a model file: its bytes are not a torch archive")
+                raise ArtifactError(
+                    path, "policy.pth: not a model file: its bytes are not a torch archive"
+                )
             try:
                 state = torch.load(io.BytesIO(pth), map_location="cpu", weights_only=True)
             except pickle.UnpicklingError:
-                raise ArtifactError(path, "policy.pth: holds objects other than tensors; refused, "
-                                          "since loading them could run code") from None  # fmt: skip
+                raise ArtifactError(
+                    path,
+                    "policy.pth: holds objects other than tensors; refused, "
+                    "since loading them could run code",
+                ) from None
         as_np = lambda key: state[key].numpy().astype(np.float32)  # noqa: E731
         try:
             net = "mlp_extractor.policy_net"
-            layers = [(as_np(f"{net}.{2 * i}.weight"), as_np(f"{net}.{2 * i}.bias"))
-                      for i in range(len(widths))]  # fmt: skip
+            layers = [
+                (as_np(f"{net}.{2 * i}.weight"), as_np(f"{net}.{2 * i}.bias"))
+                for i in range(len(widths))
+            ]
             head = (as_np("action_net.weight"), as_np("action_net.bias"))
         except (KeyError, AttributeError, TypeError):
-            raise ArtifactError(path, "is not a PPO policy of Linear + tanh layers", "expert") from None
+            raise ArtifactError(
+                path, "is not a PPO policy of Linear + tanh layers", "expert"
+            ) from None
         shapes = tuple(w.shape[0] for w, _ in layers)
         if shapes != widths or head[0].shape != (len(ACTION_NAMES), widths[-1]):
-            raise ArtifactError(path, f"has layers {shapes}, but the expert stage recorded "
-                                      f"{widths}", "expert")  # fmt: skip
+            raise ArtifactError(
+                path, f"has layers {shapes}, but the expert stage recorded {widths}", "expert"
+            )
         low, high = ACTION_BOUNDS
-        return cls(layers, head, np.full(len(ACTION_NAMES), low), np.full(len(ACTION_NAMES), high),
-                   latent_layers)  # fmt: skip
+        return cls(
+            layers,
+            head,
+            np.full(len(ACTION_NAMES), low),
+            np.full(len(ACTION_NAMES), high),
+            latent_layers,
+        )

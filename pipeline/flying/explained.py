@@ -25,8 +25,18 @@ def flight_frame(flight: Flight, rules: LabelConfig) -> pd.DataFrame:
     the observations x_* (which flights.parquet leaves out) for the estimates."""
     steps = episode_frame(flight)
     labels = label(steps, rules.lead_rule, rules.climb_deadband_deg)
-    out = steps[["step", "t_s", *POSITION_COLUMNS, "range_ft", "aspect_deg", "in_cone",
-                 *(f"a_{n}" for n in ACTION_NAMES), *X_COLUMNS]].copy()  # fmt: skip
+    out = steps[
+        [
+            "step",
+            "t_s",
+            *POSITION_COLUMNS,
+            "range_ft",
+            "aspect_deg",
+            "in_cone",
+            *(f"a_{n}" for n in ACTION_NAMES),
+            *X_COLUMNS,
+        ]
+    ].copy()
     out.insert(0, "flight_seed", np.int64(flight.summary["seed"]))
     for col in ("pursuit_angle_deg", "flight_path_deg", *TREATMENT_COLUMNS, *LABELLED_COLUMNS):
         out[col] = labels[col].to_numpy()
@@ -53,10 +63,13 @@ def explain_frame(
 ) -> pd.DataFrame:
     """`flight_frame` rows (with their latents z) and their explanation columns, IE matched
     against references with draws seeded by the run's seed."""
-    steps = Dataset.from_numpy(z, frame[list(X_COLUMNS)].to_numpy(),
-                               frame[list(TREATMENT_COLUMNS)].to_numpy(),
-                               frame[[f"a_{n}" for n in ACTION_NAMES]].to_numpy(),
-                               labelled=frame[list(LABELLED_COLUMNS)].to_numpy())  # fmt: skip
+    steps = Dataset.from_numpy(
+        z,
+        frame[list(X_COLUMNS)].to_numpy(),
+        frame[list(TREATMENT_COLUMNS)].to_numpy(),
+        frame[[f"a_{n}" for n in ACTION_NAMES]].to_numpy(),
+        labelled=frame[list(LABELLED_COLUMNS)].to_numpy(),
+    )
     explained = explain(model, steps, cfg, references, torch.Generator().manual_seed(cfg.seed))
     return frame.assign(**explanation_columns(explained))
 

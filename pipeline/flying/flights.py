@@ -40,7 +40,7 @@ __all__ = [
     "episode_frame",
     "fly",
     "summary_frame",
-]  # fmt: skip
+]
 
 UNTIL = "until"
 """The end of a flight that its sortie's `until_s` cut short."""
@@ -95,8 +95,10 @@ class Sortie:
         if self.coach not in COACHES:
             raise ValueError(f"Sortie.coach must be one of {COACHES}, got {self.coach!r}")
         if self.plan != GENERATED and self.plan not in HAND_PLANS:
-            raise ValueError(f"Sortie.plan must be {GENERATED!r} or one of {sorted(HAND_PLANS)}, "
-                             f"got {self.plan!r}")  # fmt: skip
+            raise ValueError(
+                f"Sortie.plan must be {GENERATED!r} or one of {sorted(HAND_PLANS)}, "
+                f"got {self.plan!r}"
+            )
 
 
 class Flight(NamedTuple):
@@ -130,8 +132,10 @@ def fly(env: TrailEnv, coach: Coach, sortie: Sortie) -> Flight:
     for action in () if sortie.prefix is None else sortie.prefix:
         obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32))
         if terminated or truncated:
-            raise ValueError(f"the prefix of sortie {sortie.seed} ends its flight "
-                             f"({info['termination']}): nothing is left to fly")  # fmt: skip
+            raise ValueError(
+                f"the prefix of sortie {sortie.seed} ends its flight "
+                f"({info['termination']}): nothing is left to fly"
+            )
     until = np.inf if sortie.until_s is None else sortie.until_s
     while not (terminated or truncated):
         use_coach = bb is None or (sortie.beta > 0.0 and rng.random() < sortie.beta)
@@ -157,9 +161,24 @@ def fly(env: TrailEnv, coach: Coach, sortie: Sortie) -> Flight:
 
 
 _STEP_KEYS = (
-    "obs", "z", "y", "flown", "coach", "t_s", "range_ft", "aspect_deg", "in_cone", "safety",
-    "lead", "chase", "lead_geodetic", "chase_geodetic", "reward", "terminated", "truncated",
-)  # fmt: skip
+    "obs",
+    "z",
+    "y",
+    "flown",
+    "coach",
+    "t_s",
+    "range_ft",
+    "aspect_deg",
+    "in_cone",
+    "safety",
+    "lead",
+    "chase",
+    "lead_geodetic",
+    "chase_geodetic",
+    "reward",
+    "terminated",
+    "truncated",
+)
 
 
 def _head(pilot: Pilot, z: np.ndarray, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
@@ -169,12 +188,21 @@ def _head(pilot: Pilot, z: np.ndarray, obs: np.ndarray, info: dict[str, Any]) ->
 
 def _append(rows: dict[str, list], obs, z, y, flown, coached, info) -> None:
     for key, value in (
-        ("obs", obs), ("z", z), ("y", y), ("flown", flown), ("coach", coached),
-        ("t_s", info["t_s"]), ("range_ft", info["range_ft"]), ("aspect_deg", info["aspect_deg"]),
-        ("in_cone", info["in_cone"]), ("safety", info["safety"]), ("lead", info["lead"]),
-        ("chase", info["chase"]), ("lead_geodetic", info["lead_geodetic"]),
+        ("obs", obs),
+        ("z", z),
+        ("y", y),
+        ("flown", flown),
+        ("coach", coached),
+        ("t_s", info["t_s"]),
+        ("range_ft", info["range_ft"]),
+        ("aspect_deg", info["aspect_deg"]),
+        ("in_cone", info["in_cone"]),
+        ("safety", info["safety"]),
+        ("lead", info["lead"]),
+        ("chase", info["chase"]),
+        ("lead_geodetic", info["lead_geodetic"]),
         ("chase_geodetic", info["chase_geodetic"]),
-    ):  # fmt: skip
+    ):
         rows[key].append(value)
 
 
@@ -186,8 +214,11 @@ def _summary(
     # Steps lost to an early termination count as outside: the fraction is over the full flight
     # (of the part a prefix or until_s leaves to fly).
     start = 0 if sortie.prefix is None else len(sortie.prefix)
-    stop = cfg.max_steps if sortie.until_s is None else min(cfg.max_steps,
-                                                            round(sortie.until_s * cfg.agent_hz))
+    stop = (
+        cfg.max_steps
+        if sortie.until_s is None
+        else min(cfg.max_steps, round(sortie.until_s * cfg.agent_hz))
+    )
     planned = max(1, stop - start)
     return {
         "seed": sortie.seed,
@@ -268,19 +299,24 @@ def episode_frame(flight: Flight) -> pd.DataFrame:
         "t_s": tr["t_s"].astype(np.float64),
     }
     for block, names, key in (
-        ("x", OBSERVATION_NAMES, "obs"), ("y", ACTION_NAMES, "y"), ("a", ACTION_NAMES, "flown"),
-        ("lead", STATE_NAMES, "lead"), ("chase", STATE_NAMES, "chase"),
+        ("x", OBSERVATION_NAMES, "obs"),
+        ("y", ACTION_NAMES, "y"),
+        ("a", ACTION_NAMES, "flown"),
+        ("lead", STATE_NAMES, "lead"),
+        ("chase", STATE_NAMES, "chase"),
         ("safety", SAFETY_NAMES, "safety"),
-    ):  # fmt: skip
+    ):
         cols.update({f"{block}_{n}": tr[key][:, i] for i, n in enumerate(names)})
     cols.update({f"z_{i}": tr["z"][:, i] for i in range(tr["z"].shape[1])})
     cols.update(
-        range_ft=tr["range_ft"], aspect_deg=tr["aspect_deg"], in_cone=tr["in_cone"].astype(bool),
-        reward=tr["reward"].astype(np.float64), terminated=tr["terminated"].astype(bool),
+        range_ft=tr["range_ft"],
+        aspect_deg=tr["aspect_deg"],
+        in_cone=tr["in_cone"].astype(bool),
+        reward=tr["reward"].astype(np.float64),
+        terminated=tr["terminated"].astype(bool),
         truncated=tr["truncated"].astype(bool),
-    )  # fmt: skip
+    )
     ending = np.full(steps, "", dtype=object)
     ending[-1] = flight.summary["termination"]
     cols["termination"] = ending
     return pd.DataFrame(cols)
-

@@ -38,8 +38,11 @@ def held_out_sorties(
     plans = [(GENERATED, cfg.held_out_seed + i) for i in range(cfg.eval_episodes)]
     plans += [(p, cfg.held_out_seed + i) for p in HAND_PLANS for i in range(cfg.hand_plan_seeds)]
     names = [n for n in policies if paper_teacher or n != "paper_teacher"]
-    return [(name, Sortie(seed=seed, plan=plan, coach="planner" if name == "planner" else "teacher"))
-            for name in names for plan, seed in plans]  # fmt: skip
+    return [
+        (name, Sortie(seed=seed, plan=plan, coach="planner" if name == "planner" else "teacher"))
+        for name in names
+        for plan, seed in plans
+    ]
 
 
 def held_out_flights(
@@ -53,8 +56,10 @@ def held_out_flights(
     theirs = [s for (name, _), s in zip(jobs, sorties, strict=True) if name == "paper_teacher"]
     bar = tqdm(total=len(sorties), desc="expert: held-out flights", unit="flight")
     flights: dict[str, list[Flight]] = {"ours": [], "theirs": []}
-    for key, flown in (("ours", pool.map(ours)),
-                       ("theirs", paper_pool.map(theirs) if theirs else iter(()))):  # fmt: skip
+    for key, flown in (
+        ("ours", pool.map(ours)),
+        ("theirs", paper_pool.map(theirs) if theirs else iter(())),
+    ):
         for flight in flown:
             flights[key].append(flight)
             bar.update()

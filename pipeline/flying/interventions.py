@@ -38,8 +38,12 @@ __all__ = ["Case", "CaseJob", "case_kit", "draw_cases", "fly_cases", "score_case
 
 _ALT = int(state_index("alt_ft")[0])
 _EPS = 1e-12
-_EXPECTED = {"Lead": "range closes", "Lag": "range opens", "Climb": "ends higher",
-             "Dive": "ends lower"}  # fmt: skip
+_EXPECTED = {
+    "Lead": "range closes",
+    "Lag": "range opens",
+    "Climb": "ends higher",
+    "Dive": "ends lower",
+}
 """What swapping to each concept should do over the window, in a pilot's terms."""
 
 
@@ -59,8 +63,10 @@ def draw_cases(
 ) -> list[Case]:
     """`count` cases over the flights `seeds`, t0 from 1 s in to where the window still fits."""
     if max_steps - window_steps - 1 <= hz:
-        raise ValueError(f"an intervention window of {window_steps} steps leaves no room in a "
-                         f"flight of {max_steps} steps")  # fmt: skip
+        raise ValueError(
+            f"an intervention window of {window_steps} steps leaves no room in a "
+            f"flight of {max_steps} steps"
+        )
     rng = np.random.default_rng(seed)
     flights = rng.choice(np.asarray(seeds), count)
     steps = rng.integers(hz, max_steps - window_steps - 1, count)
@@ -105,16 +111,28 @@ def fly_cases(kit: tuple[Dataset, TrailEnv, Teacher], job: CaseJob) -> list[dict
     for case, first in zip(job.cases, job.targets, strict=True):
         concept = SPEC.names[2 * case.pair + (0 if first else 1)]
         whatif = WhatIf(concept, case.step / hz, job.window_steps / hz)
-        pilot = InterveningPilot(policy, references, whatif, job.lead_rule, cfg.samples,
-                                 whatif.seed(case.flight_seed))  # fmt: skip
-        sortie = Sortie(seed=case.flight_seed, backbone=pilot,
-                        prefix=job.prefixes[case.flight_seed][: case.step],
-                        until_s=(case.step + job.window_steps + 1) / hz)  # fmt: skip
+        pilot = InterveningPilot(
+            policy, references, whatif, job.lead_rule, cfg.samples, whatif.seed(case.flight_seed)
+        )
+        sortie = Sortie(
+            seed=case.flight_seed,
+            backbone=pilot,
+            prefix=job.prefixes[case.flight_seed][: case.step],
+            until_s=(case.step + job.window_steps + 1) / hz,
+        )
         flight = fly(env, coach, sortie)
         tr = flight.trace
-        out.append({"case": case.case, "y0": tr["y"][0], "range_end": float(tr["range_ft"][-1]),
-                    "alt_end": float(tr["chase"][-1, _ALT]), "steps": len(tr["t_s"]),
-                    "swapped": pilot.swapped, "already": pilot.already})  # fmt: skip
+        out.append(
+            {
+                "case": case.case,
+                "y0": tr["y"][0],
+                "range_end": float(tr["range_ft"][-1]),
+                "alt_end": float(tr["chase"][-1, _ALT]),
+                "steps": len(tr["t_s"]),
+                "swapped": pilot.swapped,
+                "already": pilot.already,
+            }
+        )
     return out
 
 
@@ -154,18 +172,29 @@ def score_cases(
         d_range = cf["range_end"] - float(f["range_ft"][end]) if full else np.nan
         d_alt = cf["alt_end"] - float(f["chase"][end, _ALT]) if full else np.nan
         sign = {"Lead": -d_range, "Lag": d_range, "Climb": d_alt, "Dive": -d_alt}[target]
-        rows.append({
-            **key._asdict(), "case": case.case, "flight_seed": case.flight_seed,
-            "step": case.step, "t0_s": float(f["t_s"][case.step]),
-            "pair": SPEC.pair_names[case.pair], "from_concept": source, "to_concept": target,
-            **{f"dy_{a}": dy[k] for k, a in enumerate(ACTION_NAMES)},
-            **{f"pred_ie_{a}": ie[k] for k, a in enumerate(ACTION_NAMES)},
-            **{f"pred_da_{a}": da[k] for k, a in enumerate(ACTION_NAMES)},
-            "cos_ie": _cos(dy, ie), "cos_da": _cos(dy, da),
-            "sign_ie": float(np.mean(np.sign(dy) == np.sign(ie))),
-            "sign_da": float(np.mean(np.sign(dy) == np.sign(da))),
-            "d_range_ft": d_range, "d_alt_ft": d_alt, "expected": _EXPECTED[target],
-            "outcome_agrees": float(sign > 0.0) if full else np.nan,
-            "swapped_steps": cf["swapped"], "already_steps": cf["already"],
-        })  # fmt: skip
+        rows.append(
+            {
+                **key._asdict(),
+                "case": case.case,
+                "flight_seed": case.flight_seed,
+                "step": case.step,
+                "t0_s": float(f["t_s"][case.step]),
+                "pair": SPEC.pair_names[case.pair],
+                "from_concept": source,
+                "to_concept": target,
+                **{f"dy_{a}": dy[k] for k, a in enumerate(ACTION_NAMES)},
+                **{f"pred_ie_{a}": ie[k] for k, a in enumerate(ACTION_NAMES)},
+                **{f"pred_da_{a}": da[k] for k, a in enumerate(ACTION_NAMES)},
+                "cos_ie": _cos(dy, ie),
+                "cos_da": _cos(dy, da),
+                "sign_ie": float(np.mean(np.sign(dy) == np.sign(ie))),
+                "sign_da": float(np.mean(np.sign(dy) == np.sign(da))),
+                "d_range_ft": d_range,
+                "d_alt_ft": d_alt,
+                "expected": _EXPECTED[target],
+                "outcome_agrees": float(sign > 0.0) if full else np.nan,
+                "swapped_steps": cf["swapped"],
+                "already_steps": cf["already"],
+            }
+        )
     return pd.DataFrame(rows)

@@ -42,14 +42,19 @@ class WhatIf:
 
     def __post_init__(self) -> None:
         if self.concept not in SPEC.names:
-            raise ValueError(f"no concept {self.concept!r}; the concepts are "
-                             f"{', '.join(SPEC.names)}")  # fmt: skip
+            raise ValueError(
+                f"no concept {self.concept!r}; the concepts are {', '.join(SPEC.names)}"
+            )
         if not (np.isfinite(self.start_s) and self.start_s >= 0.0):
-            raise ValueError(f"what-if {self.concept}@{self.start_s:g}: the start must be a time "
-                             f">= 0 s since the flight began")  # fmt: skip
+            raise ValueError(
+                f"what-if {self.concept}@{self.start_s:g}: the start must be a time "
+                f">= 0 s since the flight began"
+            )
         if not (np.isfinite(self.duration_s) and self.duration_s > 0.0):
-            raise ValueError(f"what-if {self.concept}@{self.start_s:g}:{self.duration_s:g}: the "
-                             f"duration must be a finite time > 0 s")  # fmt: skip
+            raise ValueError(
+                f"what-if {self.concept}@{self.start_s:g}:{self.duration_s:g}: the "
+                f"duration must be a finite time > 0 s"
+            )
 
     @classmethod
     def parse(cls, text: str) -> WhatIf:
@@ -57,7 +62,9 @@ class WhatIf:
         concept, at, times = text.strip().partition("@")
         start, colon, duration = times.partition(":")
         if not (at and colon):
-            raise ValueError(f"what-if {text!r}: write it as Concept@start:duration, e.g. Lag@40:10")
+            raise ValueError(
+                f"what-if {text!r}: write it as Concept@start:duration, e.g. Lag@40:10"
+            )
         try:
             return cls(concept.strip(), float(start), float(duration))
         except ValueError as err:
@@ -157,6 +164,14 @@ class InterveningPilot:
         mediators = model(torch.as_tensor(np.asarray(z, np.float32)[None])).c
         covariates = self.references.reference.covariates
         x = torch.as_tensor(np.asarray(obs)[None], dtype=covariates.dtype)
-        y = intervene(model.spec, self.references, x, mediators, torch.as_tensor(target), w.pair,
-                      self.samples, self.generator)  # fmt: skip
+        y = intervene(
+            model.spec,
+            self.references,
+            x,
+            mediators,
+            torch.as_tensor(target),
+            w.pair,
+            self.samples,
+            self.generator,
+        )
         return y[0].numpy()

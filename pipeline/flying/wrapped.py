@@ -28,13 +28,17 @@ __all__ = ["WrappedPolicy", "load_run"]
 class WrappedPolicy:
     """A CCW-Net head on the frozen backbone; numpy in and out, deterministic."""
 
-    def __init__(self, backbone: Backbone, model: CCWNet, config: TrainConfig | None = None) -> None:
+    def __init__(
+        self, backbone: Backbone, model: CCWNet, config: TrainConfig | None = None
+    ) -> None:
         """ValueError if the model reads a latent of another width than the backbone gives."""
         if model.latent_dim != backbone.latent_dim:
-            raise ValueError(f"the model reads a latent of width {model.latent_dim}, but the "
-                             f"backbone gives {backbone.latent_dim} (hidden layers "
-                             f"{backbone.latent_layers}): load the backbone with the "
-                             f"latent_layers its rollouts were logged with")  # fmt: skip
+            raise ValueError(
+                f"the model reads a latent of width {model.latent_dim}, but the "
+                f"backbone gives {backbone.latent_dim} (hidden layers "
+                f"{backbone.latent_layers}): load the backbone with the "
+                f"latent_layers its rollouts were logged with"
+            )
         self.backbone, self.model = backbone, model.eval()
         self.config = config or TrainConfig(head=model.head_kind)
 
@@ -85,12 +89,18 @@ def load_run(data: Path, key: RunKey, path: str, backbone: Backbone) -> tuple[CC
             raise ArtifactError(file, str(err).removeprefix(f"{file}: "), "ccwnet") from None
     said = {k: identity.get(k) for k in ("head", "regime", "seed")}
     if said != key._asdict():
-        raise ArtifactError(file, f"is the model of run {identity.get('run', '?')}, "
-                                  f"not {key.name} as runs.parquet says", "ccwnet")  # fmt: skip
+        raise ArtifactError(
+            file,
+            f"is the model of run {identity.get('run', '?')}, not {key.name} as runs.parquet says",
+            "ccwnet",
+        )
     rollouts = read_record(data, "rollouts")["outputs"]["rollouts.parquet"]
     if identity.get("rollouts") != rollouts:
         raise ArtifactError(file, "was trained on other rollouts than rollouts.parquet", "ccwnet")
     if model.latent_dim != backbone.latent_dim:
-        raise ArtifactError(file, f"reads a latent of width {model.latent_dim}, the expert's is "
-                                  f"{backbone.latent_dim}", "ccwnet")  # fmt: skip
+        raise ArtifactError(
+            file,
+            f"reads a latent of width {model.latent_dim}, the expert's is {backbone.latent_dim}",
+            "ccwnet",
+        )
     return model, cfg

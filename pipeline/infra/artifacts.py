@@ -189,8 +189,9 @@ def leftovers(path: Path | str) -> list[Path]:
     path = Path(path)
     if not path.parent.is_dir():
         return []
-    return sorted(p for kind in ("tmp", "staging", "old")
-                  for p in path.parent.glob(f".{path.name}.*.{kind}"))  # fmt: skip
+    return sorted(
+        p for kind in ("tmp", "staging", "old") for p in path.parent.glob(f".{path.name}.*.{kind}")
+    )
 
 
 @contextlib.contextmanager

@@ -17,10 +17,12 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.config import Profile, profile_from
+from pipeline.config import Profile
 from pipeline.infra.artifacts import ArtifactError, Column, Schema, leftovers, replaced, write_table
+from pipeline.infra.graph import STAGES
 from pipeline.infra.memory import PeakMemory
-from pipeline.infra.provenance import STAGES, check_upstream, invalidate, refresh
+from pipeline.infra.provenance import check_upstream, invalidate, refresh
+from pipeline.profiles import profile_from
 
 __all__ = [
     "TIMING_SCHEMA",
@@ -59,16 +61,24 @@ def parse_stage_args(
     if data.exists() and not data.is_dir():
         parser.exit(2, f"{parser.prog}: error: --data {data}: is a file, not a folder\n")
     if profile.overrides and data.resolve() == (Path.cwd() / "data" / profile.base).resolve():
-        parser.exit(2, f"{parser.prog}: error: settings changed by --set go to data/{profile.name}, "
-                       f"never into the {profile.base} profile's data/{profile.base}\n")  # fmt: skip
+        parser.exit(
+            2,
+            f"{parser.prog}: error: settings changed by --set go to data/{profile.name}, "
+            f"never into the {profile.base} profile's data/{profile.base}\n",
+        )
     return profile, data, args
 
 
 def set_option(parser: argparse.ArgumentParser) -> None:
     """--set key=value (repeatable; Make's SET= arrives through the environment instead)."""
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="change a setting of the profile, e.g. ccwnet.train.epochs=40; the "
-                             "run's data go to a folder of their own")  # fmt: skip
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="change a setting of the profile, e.g. ccwnet.train.epochs=40; the "
+        "run's data go to a folder of their own",
+    )
 
 
 def show_option(parser: argparse.ArgumentParser) -> None:
@@ -84,8 +94,12 @@ def remake_command(stage: str, profile: Profile, data: Path) -> str:
 
 
 def _disk_problem(err: OSError) -> str:
-    hint = {errno.ENOSPC: "the disk is full", errno.EROFS: "the disk is read-only",
-            errno.EACCES: "no permission", errno.EDQUOT: "over the disk quota"}.get(err.errno)  # fmt: skip
+    hint = {
+        errno.ENOSPC: "the disk is full",
+        errno.EROFS: "the disk is read-only",
+        errno.EACCES: "no permission",
+        errno.EDQUOT: "over the disk quota",
+    }.get(err.errno)
     what = f"{err.filename}: " if err.filename else ""
     return f"{what}{err.strerror or err}" + (f" ({hint})" if hint else "")
 
@@ -94,8 +108,10 @@ def _interrupted(name: str, since: int) -> str:
     done = replaced()[since:]
     if not done:
         return f"{name}: interrupted; outputs left as they were before the run"
-    return (f"{name}: interrupted after replacing {', '.join(str(p) for p in done)}; "
-            f"the rest is as before the run, and Make reruns the stage")  # fmt: skip
+    return (
+        f"{name}: interrupted after replacing {', '.join(str(p) for p in done)}; "
+        f"the rest is as before the run, and Make reruns the stage"
+    )
 
 
 def run_stage(
@@ -122,8 +138,12 @@ def run_stage(
             for out in STAGES[name].outputs:
                 for left in leftovers(data / out):
                     left.unlink() if left.is_file() else shutil.rmtree(left, True)
-            row = {"stage": name, "seconds": time.perf_counter() - start, "peak_gib": memory.peak_gib,
-                   "finished_utc": datetime.now(UTC).isoformat(timespec="seconds")}  # fmt: skip
+            row = {
+                "stage": name,
+                "seconds": time.perf_counter() - start,
+                "peak_gib": memory.peak_gib,
+                "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+            }
             write_table(pd.DataFrame([row]), data / "timings" / f"{name}.parquet", TIMING_SCHEMA)
     except ArtifactError as err:
         if err.target in STAGES:
@@ -158,7 +178,6 @@ def _leave_interrupted(message: str) -> None:
     os._exit(1)
 
 
-
 def stage_main(
     name: str,
     description: str,
@@ -179,8 +198,12 @@ TIMING_SCHEMA = Schema(
     (
         Column("stage", "string", "the stage (its Make target)", values=tuple(STAGES)),
         Column("seconds", "float64", "wall-clock seconds of the stage's last successful run"),
-        Column("peak_gib", "float64", "its peak memory, GiB: the proportional set sizes of the stage's "
-               "process and its workers summed, sampled every 0.5 s"),
+        Column(
+            "peak_gib",
+            "float64",
+            "its peak memory, GiB: the proportional set sizes of the stage's "
+            "process and its workers summed, sampled every 0.5 s",
+        ),
         Column("finished_utc", "string", "when it finished, ISO 8601 UTC"),
     ),
     target="all",

@@ -18,10 +18,8 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 from urllib.parse import urlsplit
 
-from tqdm import tqdm
-
 from pipeline.infra.cli import StageError
-from pipeline.infra.parallel import imap_jobs
+from pipeline.infra.parallel import FanOut, counted, imap_jobs
 
 __all__ = ["BACKENDS", "ClusterError", "backend", "connect", "fan_out"]
 
@@ -53,8 +51,10 @@ def _probe(address: str) -> None:
     try:
         socket.create_connection((parts.hostname, parts.port), timeout=_PROBE_S).close()
     except OSError as err:
-        raise ClusterError(f"RAY_ADDRESS={address!r} is unreachable ({err.strerror or err}); start "
-                           f"the cluster with `ray start --head` or unset RAY_ADDRESS") from None  # fmt: skip
+        raise ClusterError(
+            f"RAY_ADDRESS={address!r} is unreachable ({err.strerror or err}); start "
+            f"the cluster with `ray start --head` or unset RAY_ADDRESS"
+        ) from None
 
 
 def connect(workers: int) -> None:
@@ -90,18 +90,19 @@ class _Worker:
         return fn(self.state, job)
 
 
-def _ray_jobs(fn, jobs, workers, desc, unit, make_state, args) -> Iterator[Any]:
-    """fan_out's Ray path (fan_out's arguments): one actor per worker, results in job order."""
+def _ray_jobs(work: FanOut) -> Iterator[Any]:
+    """fan_out's Ray path: one actor per worker, results in job order."""
     import ray
     from ray.util import ActorPool
 
     actor = ray.remote(num_cpus=1)(_Worker)
-    actors = [actor.remote(make_state, args) for _ in range(max(1, min(workers, len(jobs))))]
+    actors = [actor.remote(work.make_state, work.args) for _ in range(work.processes)]
     try:
-        with tqdm(total=len(jobs), desc=f"{desc} (ray)", unit=unit) as bar:
-            for out in ActorPool(actors).map(lambda a, job: a.run.remote(fn, job), jobs):
-                bar.update()
-                yield out
+        yield from counted(
+            work,
+            ActorPool(actors).map(lambda a, job: a.run.remote(work.fn, job), work.jobs),
+            " (ray)",
+        )
     finally:
         for a in actors:
             ray.kill(a)
@@ -117,9 +118,10 @@ def fan_out(
     args: tuple = (),
 ) -> Iterator[Any]:
     """fn(state, job) for every job, in job order, on the backend `PARALLEL` names (see the
-    module docstring), with a progress bar."""
+    module docstring), with a progress bar (the fields of pipeline.infra.parallel.FanOut)."""
+    work = FanOut(fn, jobs, workers, desc, unit, make_state, args)
     if backend() == "local":
-        yield from imap_jobs(fn, jobs, workers, desc, unit, make_state, args)
+        yield from imap_jobs(work)
         return
     connect(workers)
-    yield from _ray_jobs(fn, jobs, workers, desc, unit, make_state, args)
+    yield from _ray_jobs(work)

@@ -16,11 +16,20 @@ import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from multiprocessing.pool import TERMINATE
-from typing import Any
+from typing import Any, NamedTuple
 
 from tqdm import tqdm
 
-__all__ = ["WorkerPool", "ignoring_sigint", "imap_jobs", "quiet_broken_connections", "split_longest_first"]
+__all__ = [
+    "FanOut",
+    "Job",
+    "WorkerPool",
+    "counted",
+    "ignoring_sigint",
+    "imap_jobs",
+    "quiet_broken_connections",
+    "split_longest_first",
+]
 
 _STATE: Any = None  # a worker process's own state
 _PR_SET_PDEATHSIG = 1
@@ -134,51 +143,81 @@ class WorkerPool:
         self.close(graceful=exc_type is None)
 
 
-def imap_jobs(
-    fn: Callable[[Any, Any], Any],
-    jobs: Sequence[Any],
-    workers: int,
-    desc: str,
-    unit: str,
-    make_state: Callable[..., Any] | None = None,
-    args: tuple = (),
-) -> Iterator[Any]:
-    """fn(state, job) for every job, in job order, on up to `workers` processes, with a
-    progress bar. Leaving the loop early terminates the workers."""
-    with (
-        tqdm(total=len(jobs), desc=desc, unit=unit) as bar,
-        WorkerPool(max(1, min(workers, len(jobs))), make_state, args) as pool,
-    ):
-        for out in pool.imap(fn, jobs):
+class FanOut(NamedTuple):
+    """Jobs to run as fn(state, job), in job order, each worker's state made once."""
+
+    fn: Callable[[Any, Any], Any]
+    """What a worker runs for one job."""
+    jobs: Sequence[Any]
+    """The jobs."""
+    workers: int
+    """Processes (or Ray actors) at most."""
+    desc: str
+    """The progress bar's label."""
+    unit: str
+    """What one job is called on the bar."""
+    make_state: Callable[..., Any] | None = None
+    """Builds a worker's state from args (None: the state is None)."""
+    args: tuple = ()
+    """make_state's arguments."""
+
+    @property
+    def processes(self) -> int:
+        """Workers to start: no more than there are jobs."""
+        return max(1, min(self.workers, len(self.jobs)))
+
+
+def counted(work: FanOut, results: Iterator[Any], suffix: str = "") -> Iterator[Any]:
+    """results, one per job, under a progress bar."""
+    with tqdm(total=len(work.jobs), desc=work.desc + suffix, unit=work.unit) as bar:
+        for out in results:
             bar.update()
             yield out
 
 
-Job = tuple[Any, tuple[Any, ...]]
+def imap_jobs(work: FanOut) -> Iterator[Any]:
+    """Every job's result, in job order, from up to `work.workers` local processes, with a
+    progress bar. Leaving the loop early terminates the workers."""
+    with WorkerPool(work.processes, work.make_state, work.args) as pool:
+        yield from counted(work, pool.imap(work.fn, work.jobs))
+
+
+class Job(NamedTuple):
+    """Some members of one group, run as one job."""
+
+    key: Any
+    """The group's key."""
+    members: tuple[Any, ...]
+    """The members."""
 
 
 def _schedule_length(jobs: Sequence[Job], cost: dict[Any, float], workers: int) -> float:
     """When the last of `workers` processes ends, each taking the next job (longest first)."""
     loads = [0.0] * workers
-    for key, members in sorted(jobs, key=lambda j: -cost[j[0]] * len(j[1])):
+    for key, members in sorted(jobs, key=lambda j: -cost[j.key] * len(j.members)):
         loads[loads.index(min(loads))] += cost[key] * len(members)
     return max(loads)
 
 
-def split_longest_first(groups: Sequence[tuple[Any, Sequence[Any], float]], workers: int) -> list[Job]:
+def split_longest_first(
+    groups: Sequence[tuple[Any, Sequence[Any], float]], workers: int
+) -> list[Job]:
     """Groups (key, members, cost of a member) as jobs (key, members) for `workers` processes
     that take them longest first, in that order: the longest job that has several members is
     halved (its first half apart from the rest) as long as that shortens the schedule."""
     cost = {key: c for key, _, c in groups}
-    jobs: list[Job] = [(key, tuple(members)) for key, members, _ in groups]
+    jobs = [Job(key, tuple(members)) for key, members, _ in groups]
     while True:
-        splittable = [j for j in jobs if len(j[1]) > 1]
+        splittable = [j for j in jobs if len(j.members) > 1]
         if not splittable:
             break
-        key, members = max(splittable, key=lambda j: cost[j[0]] * len(j[1]))
-        half = (len(members) + 1) // 2
-        split = [j for j in jobs if j != (key, members)] + [(key, members[:half]), (key, members[half:])]
+        longest = max(splittable, key=lambda j: cost[j.key] * len(j.members))
+        half = (len(longest.members) + 1) // 2
+        split = [j for j in jobs if j != longest] + [
+            Job(longest.key, longest.members[:half]),
+            Job(longest.key, longest.members[half:]),
+        ]
         if _schedule_length(split, cost, workers) >= _schedule_length(jobs, cost, workers):
             break
         jobs = split
-    return sorted(jobs, key=lambda j: -cost[j[0]] * len(j[1]))
+    return sorted(jobs, key=lambda j: -cost[j.key] * len(j.members))

@@ -15,7 +15,6 @@ refuses inputs whose record names another profile or whose files no longer match
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import hashlib
 import importlib.metadata
@@ -24,21 +23,20 @@ import os
 import sys
 import typing
 from collections.abc import Iterable
-from dataclasses import dataclass
 from datetime import UTC, datetime
-from functools import cache
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import Profile, from_dict, profile_from
+from pipeline.config import Profile
 from pipeline.infra.artifacts import ArtifactError, atomic_path, reading, require
+from pipeline.infra.codehash import code_hashes
+from pipeline.infra.graph import STAGES, Stage, stage_settings
+from pipeline.overrides import from_dict
+from pipeline.profiles import profile_from
 
 __all__ = [
-    "STAGES",
-    "Stage",
     "check_folder",
     "check_upstream",
-    "code_hashes",
     "digest",
     "invalidate",
     "output_problems",
@@ -51,196 +49,11 @@ __all__ = [
     "write_record",
 ]
 
-ROOT = Path(__file__).resolve().parents[2]
-_PACKAGES_OF_PROJECT = ("aircraft", "ccwnet", "pipeline")
 LIBRARIES = ("jsbsim", "numpy", "pandas", "pyarrow", "torch", "gymnasium", "stable_baselines3")
 """Third-party libraries whose version is part of every stamp."""
-RESULT_FREE = frozenset({"workers", "n_workers"})
-"""Settings that change how fast a stage runs, never what it computes: not in the stamps."""
-NOT_CODE = frozenset({"pipeline.config", "pipeline.infra.provenance"})
-"""Modules whose hash is left out of the code hashes: the profiles' values are the stamps'
-settings already (editing one stage's settings must not rerun every stage), and provenance
-only records how outputs were made."""
 
 
-@dataclass(frozen=True)
-class Stage:
-    """One stage as Make and the provenance checks see it (paths relative to the data folder)."""
-
-    name: str
-    settings: tuple[str, ...]
-    """The Profile fields the stage reads itself."""
-    upstream: tuple[str, ...]
-    """The stages whose outputs it reads."""
-    target: str
-    """Its Make target: written last."""
-    record: str
-    """Its provenance record."""
-    outputs: tuple[str, ...]
-    """What it writes: files, or one folder it replaces whole."""
-
-
-STAGES: dict[str, Stage] = {
-    s.name: s
-    for s in (
-        Stage("expert", ("env", "expert"), (), "expert/policy.zip", "expert/config.json",
-              ("expert",)),
-        Stage("rollouts", ("rollouts",), ("expert",), "rollouts.parquet", "rollouts.json",
-              ("rollouts.parquet", "rollouts.json")),
-        Stage("labels", ("labels",), ("rollouts",), "labels.parquet", "labels.json",
-              ("label_balance.parquet", "labels.parquet", "labels.json")),
-        Stage("donors", ("matching",), ("rollouts", "labels"), "donors/donors.parquet",
-              "donors/config.json", ("donors",)),
-        Stage("ccwnet", ("ccwnet",), ("rollouts", "labels", "donors"), "ccwnet/runs.parquet",
-              "ccwnet/config.json", ("ccwnet",)),
-        Stage("evaluate", ("evaluate",), ("expert", "labels", "donors", "ccwnet"),
-              "eval/metrics.parquet",
-              "eval/config.json", ("eval",)),
-        Stage("report", ("report",), ("expert", "ccwnet", "evaluate"), "report/REPORT.md",
-              "report/config.json", ("report",)),
-    )
-}  # fmt: skip
-
-
-def _closure(stage: str) -> list[str]:
-    """The stage and every stage upstream of it, upstream first."""
-    out: list[str] = []
-    for up in STAGES[stage].upstream:
-        out += [s for s in _closure(up) if s not in out]
-    return [*out, stage]
-
-
-def _without_result_free(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _without_result_free(v) for k, v in value.items() if k not in RESULT_FREE}
-    return value
-
-
-def settings(profile: Profile, stage: str) -> dict[str, Any]:
-    """The parts of the profile the stage's outputs depend on: its own and those upstream."""
-    fields = sorted({f for s in _closure(stage) for f in STAGES[s].settings})
-    return {"name": profile.name,
-            **{f: _without_result_free(dataclasses.asdict(getattr(profile, f))) for f in fields}}  # fmt: skip
-
-
-# ------------------------------------------------------------------- code
-def _module_file(module: str) -> Path | None:
-    base = ROOT.joinpath(*module.split("."))
-    for path in (base.with_suffix(".py"), base / "__init__.py"):
-        if path.is_file():
-            return path
-    return None
-
-
-def _is_package(module: str) -> bool:
-    path = _module_file(module)
-    return path is not None and path.name == "__init__.py"
-
-
-def _absolute(module: str, node: ast.ImportFrom) -> str:
-    """The module an `ImportFrom` in `module` reads, relative imports resolved."""
-    base = node.module or ""
-    if not node.level:
-        return base
-    package = module if _is_package(module) else module.rpartition(".")[0]
-    parts = package.split(".")[: len(package.split(".")) - node.level + 1]
-    return ".".join([*parts, base]) if base else ".".join(parts)
-
-
-def _reexports(package: str) -> dict[str, str] | None:
-    """For a package whose __init__ only gathers names (imports, `__all__`, docs), the module
-    that defines each name it exports; None for a package with code of its own."""
-    tree = ast.parse(_module_file(package).read_text(), filename=package)
-    found: dict[str, str] = {}
-    for node in tree.body:
-        if isinstance(node, ast.ImportFrom):
-            source = _absolute(package, node)
-            for alias in node.names:
-                found[alias.asname or alias.name] = _defining(source, alias.name)
-        elif not (isinstance(node, ast.Import) or _is_all(node) or _is_docstring(node)):
-            return None
-    return found
-
-
-def _is_all(node: ast.stmt) -> bool:
-    return isinstance(node, ast.Assign) and [getattr(t, "id", "") for t in node.targets] == [
-        "__all__"
-    ]
-
-
-def _is_docstring(node: ast.stmt) -> bool:
-    return isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)
-
-
-def _defining(module: str, name: str) -> str:
-    """The project module whose code `from module import name` runs for `name`."""
-    if _module_file(f"{module}.{name}") is not None:
-        return f"{module}.{name}"
-    if module.split(".")[0] in _PACKAGES_OF_PROJECT and _is_package(module):
-        names = _reexports(module)
-        if names is not None and name in names:
-            return names[name]
-    return module
-
-
-def _imports(module: str, tree: ast.Module) -> set[str]:
-    """The project modules `module` imports (at any depth of its code), with their packages.
-
-    A package whose __init__ only gathers names is no dependency of its own: importing a name
-    through it depends on the module that defines the name, so that editing one part of a
-    library does not rerun the stages that use another part of it."""
-    found: set[str] = set()
-    for node in ast.walk(tree):
-        names: list[str] = []
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            base = _absolute(module, node)
-            names = [_defining(base, a.name) for a in node.names] if node.names[0].name != "*" \
-                else [base]
-        for name in names:
-            parts = name.split(".")
-            if parts[0] not in _PACKAGES_OF_PROJECT:
-                continue
-            for k in range(1, len(parts) + 1):  # a package's __init__ runs on import too
-                prefix = ".".join(parts[:k])
-                if _module_file(prefix) is None:
-                    continue
-                if k < len(parts) and _is_package(prefix) and _reexports(prefix) is not None:
-                    continue  # it only gathers names: its imports run, its code is none
-                found.add(prefix)
-    return found - {module}
-
-
-def _strip_docstrings(tree: ast.Module) -> ast.Module:
-    """The tree without its bare string statements: docs are not code."""
-    for node in ast.walk(tree):
-        body = getattr(node, "body", None)
-        if isinstance(body, list):
-            kept = [s for s in body
-                    if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant)
-                            and isinstance(s.value.value, str))]  # fmt: skip
-            node.body = kept or [ast.Pass()]
-    return tree
-
-
-@cache
-def code_hashes(module: str) -> dict[str, str]:
-    """SHA-256 of the code (comments and docstrings aside) of `module` and of every project
-    module it imports, transitively, by module name."""
-    hashes: dict[str, str] = {}
-    todo = [module]
-    while todo:
-        name = todo.pop()
-        if name in hashes:
-            continue
-        tree = ast.parse(_module_file(name).read_text(), filename=name)
-        if name not in NOT_CODE:  # a stage that runs a settings class's code imports it itself
-            todo += sorted(_imports(name, tree))
-        hashes[name] = hashlib.sha256(ast.dump(_strip_docstrings(tree)).encode()).hexdigest()
-    return {k: v for k, v in sorted(hashes.items()) if k not in NOT_CODE}
-
-
+# ----------------------------------------------------------------- stamps
 def _libraries() -> dict[str, str]:
     out = {"python": ".".join(map(str, sys.version_info[:2]))}
     for lib in LIBRARIES:
@@ -256,10 +69,9 @@ def _short(content: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-# ----------------------------------------------------------------- stamps
 def stamp(profile: Profile, stage: str) -> dict[str, Any]:
     """What the stage's outputs depend on besides its input files, with short hashes."""
-    wanted = settings(profile, stage)
+    wanted = stage_settings(profile, stage)
     code = code_hashes(f"pipeline.stages.{stage}")
     libraries = _libraries()
     return {
@@ -334,8 +146,11 @@ def _outputs(data: Path, spec: Stage, staged: Path | None) -> tuple[list[tuple[s
         files = [(rel, data / rel) for rel in spec.outputs if (data / rel).is_file()]
         return files, data / spec.record
     (folder,) = spec.outputs
-    files = [(f"{folder}/{p.relative_to(staged)}", p) for p in sorted(staged.rglob("*"))
-             if p.is_file() and not p.name.startswith(".")]  # fmt: skip
+    files = [
+        (f"{folder}/{p.relative_to(staged)}", p)
+        for p in sorted(staged.rglob("*"))
+        if p.is_file() and not p.name.startswith(".")
+    ]
     return files, staged / Path(spec.record).relative_to(folder)
 
 
@@ -384,9 +199,12 @@ def read_record(data: Path, stage: str) -> dict[str, Any]:
 def _other_profile(profile: Profile, data: Path, made: str, where: Path) -> ArtifactError:
     """A folder of another profile's data: named without a remake command (nothing in it is
     wrong, and remaking it under this profile would mix two profiles in one folder)."""
-    return ArtifactError(where, f"holds the data of profile '{made}', not '{profile.name}': run "
-                                f"profile '{made}' on {data}, or give profile '{profile.name}' a "
-                                f"folder of its own (data/{profile.name} by default)")  # fmt: skip
+    return ArtifactError(
+        where,
+        f"holds the data of profile '{made}', not '{profile.name}': run "
+        f"profile '{made}' on {data}, or give profile '{profile.name}' a "
+        f"folder of its own (data/{profile.name} by default)",
+    )
 
 
 def check_folder(profile: Profile, data: Path) -> None:
@@ -414,8 +232,12 @@ def check_upstream(profile: Profile, data: Path, stage: str) -> None:
             raise _other_profile(profile, data, made, path)
         for source, made_from in record.get("inputs", {}).items():
             if read_record(data, source)["stamp"]["id"] != made_from:
-                raise ArtifactError(path, f"was made from other {source} outputs than those in "
-                                          f"{data / STAGES[source].record}", up)  # fmt: skip
+                raise ArtifactError(
+                    path,
+                    f"was made from other {source} outputs than those in "
+                    f"{data / STAGES[source].record}",
+                    up,
+                )
         for problem in output_problems(data, up, record):
             raise problem
 
@@ -429,8 +251,11 @@ def output_problems(data: Path, stage: str, record: dict[str, Any]) -> list[Arti
         if not file.is_file():
             found.append(ArtifactError(file, f"not found, though {path.name} lists it", stage))
         elif digest(file) != sha:
-            found.append(ArtifactError(file, f"is not the file {stage} wrote (its SHA-256 differs "
-                                             f"from {path})", stage))  # fmt: skip
+            found.append(
+                ArtifactError(
+                    file, f"is not the file {stage} wrote (its SHA-256 differs from {path})", stage
+                )
+            )
     return found
 
 
@@ -441,11 +266,16 @@ def status(profile: Profile, data: Path, stage: str) -> str:
     if made["id"] == now["id"]:
         state = "current"
     else:
-        what = [k for k, key in (("settings", "settings_id"), ("code", "code_id"))
-                if made[key] != now[key]] or ["libraries"]  # fmt: skip
+        what = [
+            k
+            for k, key in (("settings", "settings_id"), ("code", "code_id"))
+            if made[key] != now[key]
+        ] or ["libraries"]
         state = f"out of date: {' and '.join(what)} changed since"
-    return (f"{stage}: made {record['made_utc']} under profile '{made['profile']}', stamp "
-            f"{made['id']} (settings {made['settings_id']}, code {made['code_id']}); {state}")  # fmt: skip
+    return (
+        f"{stage}: made {record['made_utc']} under profile '{made['profile']}', stamp "
+        f"{made['id']} (settings {made['settings_id']}, code {made['code_id']}); {state}"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -455,8 +285,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", type=Path, default=None)
     parser.add_argument("--stage", choices=list(STAGES), action="append")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--folder", action="store_true",
-                        help="print the profile's data folder (with --set or SET) and stop")  # fmt: skip
+    parser.add_argument(
+        "--folder",
+        action="store_true",
+        help="print the profile's data folder (with --set or SET) and stop",
+    )
     args = parser.parse_args(argv)
     try:
         profile = profile_from(args.profile, args.set)
@@ -475,8 +308,9 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"provenance: error: {err.filename}: {err.strerror}")
 
 
-def read_profile(path: Path, target: str, base: Profile | None = None,
-                 sections: tuple[str, ...] = ()) -> Profile:  # fmt: skip
+def read_profile(
+    path: Path, target: str, base: Profile | None = None, sections: tuple[str, ...] = ()
+) -> Profile:
     """The resolved profile an earlier stage recorded in `path` (its provenance record, under
     "profile"); ArtifactError naming `target` if it is missing or unreadable. With `sections`,
     only those (e.g. env, expert) are read from the record, into `base`: a stage reads of an
@@ -489,13 +323,17 @@ def read_profile(path: Path, target: str, base: Profile | None = None,
             return from_dict(Profile, recorded)
         assert base is not None, "read_profile: sections need a base profile"
         hints = typing.get_type_hints(Profile)
-        return dataclasses.replace(base, **{s: from_dict(hints[s], recorded[s], f"{s}.") for s in sections})
+        return dataclasses.replace(
+            base, **{s: from_dict(hints[s], recorded[s], f"{s}.") for s in sections}
+        )
     except json.JSONDecodeError as err:
         raise ArtifactError(path, f"not valid JSON ({err})", target) from None
     except ValueError as err:  # a setting that is not what it must be, named by from_dict
         raise ArtifactError(path, f"recorded settings: {err}", target) from None
     except (TypeError, KeyError, AttributeError) as err:
-        raise ArtifactError(path, f"not a readable profile ({type(err).__name__}: {err})", target) from None
+        raise ArtifactError(
+            path, f"not a readable profile ({type(err).__name__}: {err})", target
+        ) from None
 
 
 if __name__ == "__main__":

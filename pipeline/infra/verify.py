@@ -14,10 +14,12 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.config import Profile, profile_from
+from pipeline.config import Profile
 from pipeline.infra.artifacts import ArtifactError
 from pipeline.infra.cli import remake_command
-from pipeline.infra.provenance import STAGES, check_folder, invalidate, output_problems, read_record
+from pipeline.infra.graph import STAGES
+from pipeline.infra.provenance import check_folder, invalidate, output_problems, read_record
+from pipeline.profiles import profile_from
 
 __all__ = ["Finding", "main", "verify"]
 
@@ -37,16 +39,24 @@ def _check_stage(profile: Profile, data: Path, stage: str) -> Finding:
     remake = remake_command(stage, profile, data)
     if not (data / spec.record).is_file():
         if (data / spec.target).is_file():
-            return Finding(stage, True, 0, (f"{data / spec.record}: not found, though "
-                                            f"{spec.target} is there (remake it: {remake})",))  # fmt: skip
+            return Finding(
+                stage,
+                True,
+                0,
+                (
+                    f"{data / spec.record}: not found, though "
+                    f"{spec.target} is there (remake it: {remake})",
+                ),
+            )
         return Finding(stage, False, 0, ())
     try:
         record = read_record(data, stage)
     except ArtifactError as err:
         return Finding(stage, True, 0, (err.line(remake),))
     problems = output_problems(data, stage, record)
-    return Finding(stage, True, len(record["outputs"]) - len(problems),
-                   tuple(p.line(remake) for p in problems))  # fmt: skip
+    return Finding(
+        stage, True, len(record["outputs"]) - len(problems), tuple(p.line(remake) for p in problems)
+    )
 
 
 def verify(profile: Profile, data: Path) -> list[Finding]:
@@ -76,8 +86,11 @@ def main(argv: list[str] | None = None) -> None:
     problems = [p for f in findings for p in f.problems]
     if not args.quiet:
         for f in findings:
-            state = (f"{f.matched} file{'s' * (f.matched != 1)} as recorded" if f.made else "not made yet") + (
-                f", {len(f.problems)} not" if f.problems else "")  # fmt: skip
+            state = (
+                f"{f.matched} file{'s' * (f.matched != 1)} as recorded"
+                if f.made
+                else "not made yet"
+            ) + (f", {len(f.problems)} not" if f.problems else "")
             print(f"verify: {f.stage}: {state}")
     for line in problems:
         print(f"verify: error: {line}", file=sys.stderr)

@@ -25,8 +25,14 @@ from pipeline.flying.flights import FlightPool, Sortie
 from pipeline.learning.imitation import actor_parameters
 from pipeline.learning.log import TrainingLog
 
-__all__ = ["LagrangianMonitor", "Multipliers", "build_model", "fine_tune", "make_vec_env",
-           "validation_score"]  # fmt: skip
+__all__ = [
+    "LagrangianMonitor",
+    "Multipliers",
+    "build_model",
+    "fine_tune",
+    "make_vec_env",
+    "validation_score",
+]
 
 
 def _make_env(config):
@@ -62,20 +68,33 @@ def build_model(profile: Profile, vec_env):
         "log_std_init": ppo.log_std_init,
     }
     model = PPO(
-        "MlpPolicy", vec_env, learning_rate=ppo.learning_rate, n_steps=ppo.n_steps,
-        batch_size=ppo.batch_size, n_epochs=ppo.n_epochs, gamma=ppo.gamma,
-        gae_lambda=ppo.gae_lambda, clip_range=ppo.clip_range, ent_coef=ppo.ent_coef,
-        vf_coef=ppo.vf_coef, max_grad_norm=ppo.max_grad_norm, target_kl=ppo.target_kl,
-        policy_kwargs=policy_kwargs, seed=cfg.seed, device="cpu", verbose=0,
-    )  # fmt: skip
+        "MlpPolicy",
+        vec_env,
+        learning_rate=ppo.learning_rate,
+        n_steps=ppo.n_steps,
+        batch_size=ppo.batch_size,
+        n_epochs=ppo.n_epochs,
+        gamma=ppo.gamma,
+        gae_lambda=ppo.gae_lambda,
+        clip_range=ppo.clip_range,
+        ent_coef=ppo.ent_coef,
+        vf_coef=ppo.vf_coef,
+        max_grad_norm=ppo.max_grad_norm,
+        target_kl=ppo.target_kl,
+        policy_kwargs=policy_kwargs,
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+    )
     # SB3's own logger makes a folder /tmp/SB3-<time> at every learn(): one that writes nowhere.
     model.set_logger(Logger(folder=None, output_formats=[]))
     return model
 
 
 def validation_score(pool: FlightPool, backbone: Backbone, cfg: ExpertConfig) -> float:
-    sorties = [Sortie(seed=cfg.validation_seed + i, backbone=backbone)
-               for i in range(cfg.eval_episodes)]  # fmt: skip
+    sorties = [
+        Sortie(seed=cfg.validation_seed + i, backbone=backbone) for i in range(cfg.eval_episodes)
+    ]
     return float(np.mean([f.summary["in_cone"] for f in pool.map(sorties)]))
 
 
@@ -108,8 +127,9 @@ class LagrangianMonitor(BaseCallback):
     the value-only warm-up updates, and the validation of checkpoints every few updates into
     `best` (score, state dict, PPO step)."""
 
-    def __init__(self, pool: FlightPool, profile: Profile, log: TrainingLog,
-                 best: dict[str, Any]) -> None:  # fmt: skip
+    def __init__(
+        self, pool: FlightPool, profile: Profile, log: TrainingLog, best: dict[str, Any]
+    ) -> None:
         super().__init__()
         self.pool, self.cfg, self.ppo = pool, profile.expert, profile.expert.ppo
         self.log, self.best = log, best
@@ -157,12 +177,15 @@ class LagrangianMonitor(BaseCallback):
         self.log.timesteps = self.base_steps + self.model.num_timesteps
         mean_costs = self.costs / self.steps
         self.log.add(
-            phase="ppo", update=self.update, in_cone=self.in_cone / self.steps,
+            phase="ppo",
+            update=self.update,
+            in_cone=self.in_cone / self.steps,
             mean_return=np.mean(self.returns) if self.returns else np.nan,
             episode_len=np.mean(self.lengths) if self.lengths else np.nan,
-            terminations=self.terms, safety_violations=self.unsafe / self.steps,
+            terminations=self.terms,
+            safety_violations=self.unsafe / self.steps,
             **self.multipliers.columns(mean_costs),
-        )  # fmt: skip
+        )
         self.multipliers.update(mean_costs)
         self._push_multipliers()
         self.update += 1
@@ -183,8 +206,11 @@ class LagrangianMonitor(BaseCallback):
         score = validation_score(self.pool, Backbone.from_policy(self.model.policy), self.cfg)
         self.log.rows[-1]["validation"] = score
         if score > self.best["score"]:
-            self.best.update(score=score, state=copy.deepcopy(self.model.policy.state_dict()),
-                             at=self.model.num_timesteps)  # fmt: skip
+            self.best.update(
+                score=score,
+                state=copy.deepcopy(self.model.policy.state_dict()),
+                at=self.model.num_timesteps,
+            )
 
     def _on_training_end(self) -> None:
         self._record_losses()
@@ -196,8 +222,11 @@ def fine_tune(model, pool: FlightPool, profile: Profile, log: TrainingLog) -> di
     """PPO(-Lagrangian) on the warm-started model; the state dict of the best validated
     checkpoint (the warm start itself when no PPO checkpoint beats it)."""
     cfg, ppo = profile.expert, profile.expert.ppo
-    best = {"score": validation_score(pool, Backbone.from_policy(model.policy), cfg),
-            "state": copy.deepcopy(model.policy.state_dict()), "at": 0}  # fmt: skip
+    best = {
+        "score": validation_score(pool, Backbone.from_policy(model.policy), cfg),
+        "state": copy.deepcopy(model.policy.state_dict()),
+        "at": 0,
+    }
     log.rows[-1]["validation"] = best["score"]
     if ppo.timesteps > 0:
         monitor = LagrangianMonitor(pool, profile, log, best)

@@ -91,8 +91,10 @@ class Recording:
             if obj not in self.objects:
                 raise KeyError(f"object {obj} was not declared with add_object")
             lon, lat, alt, roll, pitch, yaw = (float(v) for v in pose)
-            fields = [f"T={lon - self.reference_lon:.7f}|{lat - self.reference_lat:.7f}|"
-                      f"{alt:.2f}|{roll:.2f}|{pitch:.2f}|{yaw:.2f}"]  # fmt: skip
+            fields = [
+                f"T={lon - self.reference_lon:.7f}|{lat - self.reference_lat:.7f}|"
+                f"{alt:.2f}|{roll:.2f}|{pitch:.2f}|{yaw:.2f}"
+            ]
             extra = dict(properties.get(obj, {}))
             if obj not in self._seen:
                 extra = {**self.objects[obj], **extra}
@@ -102,9 +104,12 @@ class Recording:
         self._lines += [e.line() for e in events]
 
     def text(self) -> str:
-        head = [*_HEADER, f"0,ReferenceTime={self.reference_time}",
-                f"0,ReferenceLongitude={self.reference_lon:.7f}",
-                f"0,ReferenceLatitude={self.reference_lat:.7f}"]  # fmt: skip
+        head = [
+            *_HEADER,
+            f"0,ReferenceTime={self.reference_time}",
+            f"0,ReferenceLongitude={self.reference_lon:.7f}",
+            f"0,ReferenceLatitude={self.reference_lat:.7f}",
+        ]
         if self.title:
             head.append(f"0,Title={escape(self.title)}")
         return "\n".join(head + self._lines) + "\n"

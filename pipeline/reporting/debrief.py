@@ -18,8 +18,17 @@ from pipeline.flying.whatif import WhatIf
 from pipeline.reporting.pilot import Stick, excursions, figure, plan_lines, runs, state_words
 from pipeline.tables.shared import RunKey
 
-__all__ = ["active_names", "debrief_markdown", "events", "joint_names", "label_events", "moments",
-           "narrate", "summary_lines", "whatif_changes"]  # fmt: skip
+__all__ = [
+    "active_names",
+    "debrief_markdown",
+    "events",
+    "joint_names",
+    "label_events",
+    "moments",
+    "narrate",
+    "summary_lines",
+    "whatif_changes",
+]
 
 _UNDECIDED = 0.05
 """|score| below which the wrapper is told as undecided between a pair's concepts."""
@@ -29,11 +38,16 @@ _LISTED = 5
 
 def _why_no_estimate(row: pd.Series) -> str:
     """Why a step's active concept has no interventional estimate."""
-    unlabelled = [SPEC.pair_names[p].replace("_", "/") for p, c in enumerate(LABELLED_COLUMNS)
-                  if c in row.index and not row[c]]  # fmt: skip
+    unlabelled = [
+        SPEC.pair_names[p].replace("_", "/")
+        for p, c in enumerate(LABELLED_COLUMNS)
+        if c in row.index and not row[c]
+    ]
     if unlabelled:
-        return (f"{' and '.join(unlabelled)} is unlabelled here, level flight inside the deadband, "
-                f"and the data's effects are estimated on fully labelled steps only")  # fmt: skip
+        return (
+            f"{' and '.join(unlabelled)} is unlabelled here, level flight inside the deadband, "
+            f"and the data's effects are estimated on fully labelled steps only"
+        )
     return "no matched donors within the caliper at this state"
 
 
@@ -67,8 +81,10 @@ def _concept_line(row: pd.Series, name: str, stick: Stick) -> str:
 
 def joint_names(steps: pd.DataFrame) -> list[str]:
     """Each step's joint concept label, e.g. Lag-Dive."""
-    return [joint_name(bool(a), bool(b)) for a, b in
-            zip(steps["concept_lead"], steps["concept_climb"], strict=True)]  # fmt: skip
+    return [
+        joint_name(bool(a), bool(b))
+        for a, b in zip(steps["concept_lead"], steps["concept_climb"], strict=True)
+    ]
 
 
 def moments(steps: pd.DataFrame) -> list[tuple[int, str]]:
@@ -82,7 +98,9 @@ def moments(steps: pd.DataFrame) -> list[tuple[int, str]]:
         if joint[i] != joint[i - 1]:
             out.append((i, f"{joint[i - 1]} → {joint[i]}"))
         if cone[i] != cone[i - 1]:
-            out.append((i, "back inside the cone" if cone[i] else "cone violation: leaves the cone"))
+            out.append(
+                (i, "back inside the cone" if cone[i] else "cone violation: leaves the cone")
+            )
     return out
 
 
@@ -97,8 +115,10 @@ def label_events(labels: list[str], hz: int, hold_s: float) -> list[tuple[int, s
 
     def brief(between: list[tuple[int, int, str]]) -> str:
         names = sorted({r[2] for r in between})
-        return (f"{len(between)} brief change{'s' * (len(between) != 1)} through "
-                f"{', '.join(names)} from {between[0][0] / hz:.1f} to {between[-1][1] / hz:.1f} s")  # fmt: skip
+        return (
+            f"{len(between)} brief change{'s' * (len(between) != 1)} through "
+            f"{', '.join(names)} from {between[0][0] / hz:.1f} to {between[-1][1] / hz:.1f} s"
+        )
 
     for i, j in itertools.pairwise(held):
         (_, _, before), between, (start, _, now) = spans[i], spans[i + 1 : j], spans[j]
@@ -123,12 +143,15 @@ def events(steps: pd.DataFrame, cone: Cone, hz: int, hold_s: float) -> list[tupl
         if ex.first > 0:
             out.append((ex.first, f"leaves the cone: {ex.why}"))
         if ex.back:
-            out.append((ex.last + 1, f"back inside the cone after {(ex.last + 1 - ex.first) / hz:.1f} s"))
+            out.append(
+                (ex.last + 1, f"back inside the cone after {(ex.last + 1 - ex.first) / hz:.1f} s")
+            )
     return sorted(out, key=lambda e: e[0])
 
 
-def narrate(steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, hold_s: float,
-            end: str) -> list[str]:  # fmt: skip
+def narrate(
+    steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, hold_s: float, end: str
+) -> list[str]:
     """The flight in a pilot's words, one Markdown item per event (see `events`), the end last."""
     stick, lines, last = Stick.of(env), [], -1
     for i, what in events(steps, env.cone, env.agent_hz, hold_s):
@@ -138,7 +161,9 @@ def narrate(steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, hold_s:
             lines += [f"  - {_concept_line(row, n, stick)}" for n in active_names(row)]
         last = i
     lines.append(f"- **t = {steps['t_s'].iloc[-1]:.1f} s**, the end: {end}")
-    lines += [f"  - {_concept_line(steps.iloc[-1], n, stick)}" for n in active_names(steps.iloc[-1])]
+    lines += [
+        f"  - {_concept_line(steps.iloc[-1], n, stick)}" for n in active_names(steps.iloc[-1])
+    ]
     return lines
 
 
@@ -164,39 +189,54 @@ def _leaning(steps: pd.DataFrame, stick: Stick) -> str:
     if len(known) == 0:
         data = f"no interventional estimate on any of its steps: {_why_no_estimate(mine.iloc[0])}"
     else:
-        data = (f"the data agree (cos ≥ 0.5) on {np.mean(known >= 0.5):.0%} of its {len(known)} "
-                f"steps with an estimate (mean cos {known.mean():+.2f})")  # fmt: skip
+        data = (
+            f"the data agree (cos ≥ 0.5) on {np.mean(known >= 0.5):.0%} of its {len(known)} "
+            f"steps with an estimate (mean cos {known.mean():+.2f})"
+        )
         if len(known) < len(mine):
             why = _why_no_estimate(mine[np.isnan(cos)].iloc[0])
             data += f"; {len(mine) - len(known)} steps have none ({why})"
     g, rate = figure(mean[0] * stick.g_per_unit), figure(mean[1] * stick.deg_s_per_unit, 1)
-    return (f"The wrapper leaned most on **{name}** (active {share}): on average it asks {g} g of "
-            f"pitch and {rate}°/s of roll per step; {data}.")  # fmt: skip
+    return (
+        f"The wrapper leaned most on **{name}** (active {share}): on average it asks {g} g of "
+        f"pitch and {rate}°/s of roll per step; {data}."
+    )
 
 
-def summary_lines(steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, plan, end: str) -> list[str]:
+def summary_lines(
+    steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, plan, end: str
+) -> list[str]:
     """The debrief's summary: the lead's maneuvers, how well the chase held the cone, where and
     why it left it, how the flight ended, and the concept the wrapper leaned on."""
     hz, inside = env.agent_hz, steps["in_cone"].to_numpy(bool)
     flown_s = len(steps) / hz
-    out = ["- **The lead** flew: " + "; ".join(plan_lines(plan, flown_s)) + "." if plan else
-           "- **The lead**: its plan is not recorded."]  # fmt: skip
+    out = [
+        "- **The lead** flew: " + "; ".join(plan_lines(plan, flown_s)) + "."
+        if plan
+        else "- **The lead**: its plan is not recorded."
+    ]
     found = excursions(steps, env.cone)
-    held = (f"- **The chase** held the cone {inside.mean():.1%} of the {flown_s:.1f} s flown "
-            f"({inside.sum() / hz:.1f} s inside)")  # fmt: skip
+    held = (
+        f"- **The chase** held the cone {inside.mean():.1%} of the {flown_s:.1f} s flown "
+        f"({inside.sum() / hz:.1f} s inside)"
+    )
     if not found:
         out.append(held + ", never leaving it.")
     else:
-        out.append(held + f"; it left it {len(found)} time{'s' * (len(found) != 1)}, "
-                   f"{(~inside).sum() / hz:.1f} s outside in all:")  # fmt: skip
+        out.append(
+            held + f"; it left it {len(found)} time{'s' * (len(found) != 1)}, "
+            f"{(~inside).sum() / hz:.1f} s outside in all:"
+        )
         for ex in found[:_LISTED]:
             t0, dur = ex.first / hz, (ex.last + 1 - ex.first) / hz
             lead = _maneuver_at(plan, t0)
             stay = f"for {dur:.1f} s" if ex.back else "and never came back"
             worst = "" if ex.worst == ex.why else f", at worst it {ex.worst}"
-            out.append(f"  - at {t0:.1f} s {stay}: it {ex.why}{worst}"
-                       + (f", while the lead flew {lead}" if lead else "")
-                       + f" ({joint_names(steps.iloc[[ex.first]])[0]} at the exit).")  # fmt: skip
+            out.append(
+                f"  - at {t0:.1f} s {stay}: it {ex.why}{worst}"
+                + (f", while the lead flew {lead}" if lead else "")
+                + f" ({joint_names(steps.iloc[[ex.first]])[0]} at the exit)."
+            )
         if len(found) > _LISTED:
             out.append(f"  - and {len(found) - _LISTED} more (see the events).")
     out += [f"- **The end.** {end}", "- " + _leaning(steps, Stick.of(env))]
@@ -212,26 +252,42 @@ def _maneuver_at(plan, t_s: float) -> str:
     return ""
 
 
-def whatif_changes(factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapped: tuple[int, int],
-             hz: int) -> list[str]:  # fmt: skip
+def whatif_changes(
+    factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapped: tuple[int, int], hz: int
+) -> list[str]:
     k0, k1 = round(whatif.start_s * hz), min(round(whatif.end_s * hz), len(factual) - 1, len(f) - 1)
     win = slice(k0, k1)
 
     def cells(g: pd.DataFrame) -> list[str]:
-        return [f"{g['in_cone'].mean():.1%}", f"{g['in_cone'].iloc[win].mean():.1%}",
-                f"{g['range_ft'].iloc[k1]:.0f}", f"{g['aspect_deg'].iloc[k1]:.1f}",
-                f"{-(g['chase_pos_d'].iloc[k1] - g['chase_pos_d'].iloc[k0]):+.0f}"]  # fmt: skip
+        return [
+            f"{g['in_cone'].mean():.1%}",
+            f"{g['in_cone'].iloc[win].mean():.1%}",
+            f"{g['range_ft'].iloc[k1]:.0f}",
+            f"{g['aspect_deg'].iloc[k1]:.1f}",
+            f"{-(g['chase_pos_d'].iloc[k1] - g['chase_pos_d'].iloc[k0]):+.0f}",
+        ]
 
     note = f"{swapped[0]} steps swapped, {swapped[1]} of them already {whatif.concept}"
     if swapped[1] == swapped[0]:
         note += ": the flight flew it anyway, so the swap only redraws it"
-    return [f"| {whatif.label} | as flown | " + " | ".join(cells(factual)) + " | |",
-            f"| {whatif.label} | what-if | " + " | ".join(cells(f)) + f" | {note} |"]
+    return [
+        f"| {whatif.label} | as flown | " + " | ".join(cells(factual)) + " | |",
+        f"| {whatif.label} | what-if | " + " | ".join(cells(f)) + f" | {note} |",
+    ]
 
 
-def debrief_markdown(key: RunKey, seed: int, steps: pd.DataFrame, states: pd.DataFrame, plan,
-                     env: TrailConfig, hold_s: float, end: str, table: list[str],
-                     clipped: list[str]) -> str:  # fmt: skip
+def debrief_markdown(
+    key: RunKey,
+    seed: int,
+    steps: pd.DataFrame,
+    states: pd.DataFrame,
+    plan,
+    env: TrailConfig,
+    hold_s: float,
+    end: str,
+    table: list[str],
+    clipped: list[str],
+) -> str:
     """The whole debrief of one flight: summary, events, what-ifs."""
     parts = [
         f"# Debrief: {key.name}, held-out flight {seed}",
@@ -270,7 +326,10 @@ def debrief_markdown(key: RunKey, seed: int, steps: pd.DataFrame, states: pd.Dat
             "|---|---|---|---|---|---|---|---|",
             *table,
             "",
-            *(f"The what-if {c} ran past the flight's end and was clipped to it.\n" for c in clipped),
+            *(
+                f"The what-if {c} ran past the flight's end and was clipped to it.\n"
+                for c in clipped
+            ),
             "![whatif](whatif.png)",
             "",
         ]

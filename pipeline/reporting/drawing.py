@@ -46,8 +46,12 @@ def draw(inputs: Inputs, summary: pd.DataFrame, cfg: ReportConfig, out: Path) ->
     figures.save(figures.alignment(inputs.metrics, list(SPEC.names), alpha), out / "alignment.png")
     deltas = summary[(summary["table"] == "table3") & (summary["row"] == "delta")]
     figures.save(figures.deltas(deltas, [(m, label) for m, label, _ in TABLE3]), out / "deltas.png")
-    panels = [("val_alignment", "alignment"), ("val_mse", "MSE"),
-              ("val_acc_Lead_Lag", "Acc-LL"), ("val_acc_Climb_Dive", "Acc-CD")]  # fmt: skip
+    panels = [
+        ("val_alignment", "alignment"),
+        ("val_mse", "MSE"),
+        ("val_acc_Lead_Lag", "Acc-LL"),
+        ("val_acc_Climb_Dive", "Acc-CD"),
+    ]
     fig = figures.training(inputs.histories, panels, _warmup_epochs(inputs.histories))
     figures.save(fig, out / "training.png")
     figures.save(figures.phi_mu(inputs.metrics, alpha), out / "phi_mu.png")
@@ -58,8 +62,10 @@ def draw(inputs: Inputs, summary: pd.DataFrame, cfg: ReportConfig, out: Path) ->
         (inputs.flights["regime"] == "causal") & (inputs.flights["flight_seed"] == seed)
     ]
     run_seed = int(shown["seed"].min())
-    panels_by_head = {f"{h} causal s{run_seed}": g for h, g in
-                      shown[shown["seed"] == run_seed].groupby("head", sort=False)}  # fmt: skip
+    panels_by_head = {
+        f"{h} causal s{run_seed}": g
+        for h, g in shown[shown["seed"] == run_seed].groupby("head", sort=False)
+    }
     figures.save(figures.track(panels_by_head, f"Held-out flight {seed}"), out / "track.png")
     fig = figures.timeline(panels_by_head, inputs.evaluated.env.cone, list(SPEC.names))
     figures.save(fig, out / "timeline.png")

@@ -19,8 +19,9 @@ from pipeline.reporting.stats import mean_ci
 __all__ = ["alignment", "deltas", "phi_mu", "save", "timeline", "track", "training"]
 
 REGIME_COLOURS = {"baseline": "tab:red", "causal": "tab:blue"}  # as in the paper's figures
-JOINT_COLOURS = dict(zip(JOINT_LABELS, ("tab:green", "tab:olive", "tab:purple", "tab:orange"),
-                         strict=True))  # fmt: skip
+JOINT_COLOURS = dict(
+    zip(JOINT_LABELS, ("tab:green", "tab:olive", "tab:purple", "tab:orange"), strict=True)
+)
 """(Lead?, Climb?) -> colour of the chase's track."""
 
 
@@ -39,8 +40,15 @@ def _bars(ax, groups: list[str], series: dict[str, list], alpha: float) -> None:
         means = np.array([e.mean for e in est])
         err = np.nan_to_num(np.array([e.half_width for e in est]))
         pos = np.arange(len(groups)) + (k - (len(series) - 1) / 2) * width
-        ax.bar(pos, means, width, yerr=err, capsize=3, label=regime,
-               color=REGIME_COLOURS.get(regime, f"C{k}"))  # fmt: skip
+        ax.bar(
+            pos,
+            means,
+            width,
+            yerr=err,
+            capsize=3,
+            label=regime,
+            color=REGIME_COLOURS.get(regime, f"C{k}"),
+        )
     ax.set_xticks(np.arange(len(groups)), groups)
     ax.axhline(0.0, color="black", lw=0.6)
 
@@ -48,8 +56,9 @@ def _bars(ax, groups: list[str], series: dict[str, list], alpha: float) -> None:
 def alignment(metrics: pd.DataFrame, concepts: list[str], alpha: float) -> plt.Figure:
     """Test causal alignment per concept and overall, baseline vs causal, one panel per head."""
     heads = list(dict.fromkeys(metrics["head"]))
-    fig, axes = plt.subplots(1, len(heads), figsize=(4.2 * len(heads), 3.4), sharey=True,
-                             squeeze=False)  # fmt: skip
+    fig, axes = plt.subplots(
+        1, len(heads), figsize=(4.2 * len(heads), 3.4), sharey=True, squeeze=False
+    )
     groups = [*concepts, "mean"]
     cols = [*(f"cos_{c}" for c in concepts), "alignment"]
     for ax, head in zip(axes[0], heads, strict=True):
@@ -85,12 +94,24 @@ def training(histories: pd.DataFrame, panels: list[tuple[str, str]], warmup: int
     styles = dict(zip(heads, ("-", "--", ":", "-."), strict=False))
     for ax, (col, title) in zip(axes[0], panels, strict=True):
         for (head, regime), g in histories.groupby(["head", "regime"], sort=False):
-            by_epoch = g.dropna(subset=[col]).groupby("epoch")[col]  # a baseline's alignment is sparse
+            by_epoch = g.dropna(subset=[col]).groupby("epoch")[
+                col
+            ]  # a baseline's alignment is sparse
             mean = by_epoch.mean()
-            ax.plot(mean.index, mean.to_numpy(), styles[head], color=REGIME_COLOURS.get(regime),
-                    label=f"{head} {regime}")  # fmt: skip
-            ax.fill_between(mean.index, by_epoch.min(), by_epoch.max(),
-                            color=REGIME_COLOURS.get(regime), alpha=0.12)  # fmt: skip
+            ax.plot(
+                mean.index,
+                mean.to_numpy(),
+                styles[head],
+                color=REGIME_COLOURS.get(regime),
+                label=f"{head} {regime}",
+            )
+            ax.fill_between(
+                mean.index,
+                by_epoch.min(),
+                by_epoch.max(),
+                color=REGIME_COLOURS.get(regime),
+                alpha=0.12,
+            )
         ax.axvline(warmup - 0.5, color="grey", ls="--", lw=1)
         ax.set_title(title)
         ax.set_xlabel("epoch")
@@ -103,8 +124,10 @@ def training(histories: pd.DataFrame, panels: list[tuple[str, str]], warmup: int
 def phi_mu(metrics: pd.DataFrame, alpha: float) -> plt.Figure:
     """Test interaction share phi_mu per head, baseline vs causal."""
     heads = list(dict.fromkeys(metrics["head"]))
-    series = {r: [g.loc[g["head"] == h, "phi_mu"].to_numpy() for h in heads]
-              for r, g in metrics.groupby("regime")}  # fmt: skip
+    series = {
+        r: [g.loc[g["head"] == h, "phi_mu"].to_numpy() for h in heads]
+        for r, g in metrics.groupby("regime")
+    }
     fig, ax = plt.subplots(figsize=(5.0, 3.2))
     _bars(ax, heads, series, alpha)
     ax.set_ylabel("test φ_μ = <IE_μ, TE> / |TE|²")
@@ -113,19 +136,23 @@ def phi_mu(metrics: pd.DataFrame, alpha: float) -> plt.Figure:
     return fig
 
 
-H5_PANELS = (("cos_da", "action: cos(dy, -Δâ_j)"), ("sign_da", "action: sign agreement with -Δâ_j"),
-             ("outcome_agrees", "outcome: share with the concept's sign"))  # fmt: skip
+H5_PANELS = (
+    ("cos_da", "action: cos(dy, -Δâ_j)"),
+    ("sign_da", "action: sign agreement with -Δâ_j"),
+    ("outcome_agrees", "outcome: share with the concept's sign"),
+)
 
 
 def h5(cases: pd.DataFrame, alpha: float) -> plt.Figure:
     """H5: per head and regime, how well explanations predict in-flight interventions, mean ±
     the t interval over cases."""
     heads = list(dict.fromkeys(cases["head"]))
-    fig, axes = plt.subplots(1, len(H5_PANELS), figsize=(4.4 * len(H5_PANELS), 3.4),
-                             squeeze=False)  # fmt: skip
+    fig, axes = plt.subplots(1, len(H5_PANELS), figsize=(4.4 * len(H5_PANELS), 3.4), squeeze=False)
     for ax, (col, title) in zip(axes[0], H5_PANELS, strict=True):
-        series = {r: [g.loc[g["head"] == h, col].dropna().to_numpy() for h in heads]
-                  for r, g in cases.groupby("regime")}  # fmt: skip
+        series = {
+            r: [g.loc[g["head"] == h, col].dropna().to_numpy() for h in heads]
+            for r, g in cases.groupby("regime")
+        }
         _bars(ax, heads, series, alpha)
         ax.set_title(title, fontsize=10)
     axes[0, 0].legend()
@@ -140,17 +167,32 @@ def track(flights: dict[str, pd.DataFrame], suptitle: str) -> plt.Figure:
     fig = plt.figure(figsize=(5.2 * len(flights), 5.0))
     for k, (title, f) in enumerate(flights.items()):
         ax = fig.add_subplot(1, len(flights), k + 1, projection="3d")
-        ax.plot(f["lead_pos_e"], f["lead_pos_n"], -f["lead_pos_d"], color="black", lw=1.2,
-                label="lead")  # fmt: skip
+        ax.plot(
+            f["lead_pos_e"], f["lead_pos_n"], -f["lead_pos_d"], color="black", lw=1.2, label="lead"
+        )
         lead, climb = f["score_Lead_Lag"] > 0, f["score_Climb_Dive"] > 0
         for (is_lead, is_climb), colour in JOINT_COLOURS.items():
             sel = (lead == is_lead) & (climb == is_climb)
-            ax.scatter(f.loc[sel, "chase_pos_e"], f.loc[sel, "chase_pos_n"], -f.loc[sel, "chase_pos_d"],
-                       s=3, color=colour, depthshade=False,
-                       label=f"chase: {joint_name(is_lead, is_climb)}")  # fmt: skip
+            ax.scatter(
+                f.loc[sel, "chase_pos_e"],
+                f.loc[sel, "chase_pos_n"],
+                -f.loc[sel, "chase_pos_d"],
+                s=3,
+                color=colour,
+                depthshade=False,
+                label=f"chase: {joint_name(is_lead, is_climb)}",
+            )
         out = ~f["in_cone"]
-        ax.scatter(f.loc[out, "chase_pos_e"], f.loc[out, "chase_pos_n"], -f.loc[out, "chase_pos_d"],
-                   s=14, marker="x", color="red", lw=0.6, label="outside the cone")  # fmt: skip
+        ax.scatter(
+            f.loc[out, "chase_pos_e"],
+            f.loc[out, "chase_pos_n"],
+            -f.loc[out, "chase_pos_d"],
+            s=14,
+            marker="x",
+            color="red",
+            lw=0.6,
+            label="outside the cone",
+        )
         ax.set_xlabel("east, ft")
         ax.set_ylabel("north, ft")
         ax.set_zlabel("height, ft")
@@ -163,8 +205,9 @@ def track(flights: dict[str, pd.DataFrame], suptitle: str) -> plt.Figure:
 def timeline(flights: dict[str, pd.DataFrame], cone, concepts: list[str]) -> plt.Figure:
     """Per policy, over one flight: the trail geometry against the cone, the wrapper's concept
     scores against the geometric labels, and cos(Δâ_j, IE_j) of the active concepts."""
-    fig, axes = plt.subplots(3, len(flights), figsize=(4.8 * len(flights), 7.5), sharex=True,
-                             squeeze=False)  # fmt: skip
+    fig, axes = plt.subplots(
+        3, len(flights), figsize=(4.8 * len(flights), 7.5), sharex=True, squeeze=False
+    )
     for k, (title, f) in enumerate(flights.items()):
         t = f["t_s"].to_numpy()
         geo, score, cos = axes[:, k]
@@ -174,18 +217,36 @@ def timeline(flights: dict[str, pd.DataFrame], cone, concepts: list[str]) -> plt
         rng.plot(t, f["range_ft"], color="tab:brown", lw=1, label="range, ft")
         rng.axhspan(cone.min_range_ft, cone.max_range_ft, color="tab:brown", alpha=0.08)
         outside = ~f["in_cone"].to_numpy()
-        geo.fill_between(t, 0, 1, where=outside, color="red", alpha=0.15, lw=0,
-                         transform=geo.get_xaxis_transform(), label="outside the cone")  # fmt: skip
+        geo.fill_between(
+            t,
+            0,
+            1,
+            where=outside,
+            color="red",
+            alpha=0.15,
+            lw=0,
+            transform=geo.get_xaxis_transform(),
+            label="outside the cone",
+        )
         geo.set_title(title, fontsize=10)
         geo.set_ylabel("aspect, deg (band grey)")
         rng.set_ylabel("range, ft", color="tab:brown")
-        for col, label, colour in (("score_Lead_Lag", "Lead (+) / Lag (-)", "tab:green"),
-                                   ("score_Climb_Dive", "Climb (+) / Dive (-)", "tab:purple")):
+        for col, label, colour in (
+            ("score_Lead_Lag", "Lead (+) / Lag (-)", "tab:green"),
+            ("score_Climb_Dive", "Climb (+) / Dive (-)", "tab:purple"),
+        ):
             score.plot(t, f[col], color=colour, lw=1, label=f"score {label}")
         truth = f["concept_lead"].to_numpy(float) * 2 - 1
         lim = float(np.abs(f[["score_Lead_Lag", "score_Climb_Dive"]].to_numpy()).max() or 1.0)
-        score.plot(t, truth * lim * 1.05, ".", ms=1.5, color="tab:green", alpha=0.5,
-                   label="geometric Lead/Lag")  # fmt: skip
+        score.plot(
+            t,
+            truth * lim * 1.05,
+            ".",
+            ms=1.5,
+            color="tab:green",
+            alpha=0.5,
+            label="geometric Lead/Lag",
+        )
         score.axhline(0.0, color="black", lw=0.6)
         score.set_ylabel("concept score")
         for name in concepts:
@@ -202,7 +263,9 @@ def timeline(flights: dict[str, pd.DataFrame], cone, concepts: list[str]) -> plt
 
 
 def whatif(
-    factual: pd.DataFrame, whatifs: dict[str, pd.DataFrame], windows: dict[str, tuple[float, float]],
+    factual: pd.DataFrame,
+    whatifs: dict[str, pd.DataFrame],
+    windows: dict[str, tuple[float, float]],
     cone,
 ) -> plt.Figure:
     """Factual and what-if flights of one seed together: the tracks from above and in height,
@@ -211,8 +274,13 @@ def whatif(
     (plan, height), (rng, asp) = axes
     t = factual["t_s"].to_numpy()
     plan.plot(factual["lead_pos_e"], factual["lead_pos_n"], color="black", lw=1.2, label="lead")
-    plan.plot(factual["chase_pos_e"], factual["chase_pos_n"], color="tab:blue", lw=1.2,
-              label="chase, as flown")  # fmt: skip
+    plan.plot(
+        factual["chase_pos_e"],
+        factual["chase_pos_n"],
+        color="tab:blue",
+        lw=1.2,
+        label="chase, as flown",
+    )
     height.plot(t, -factual["chase_pos_d"], color="tab:blue", lw=1.2)
     height.plot(t, -factual["lead_pos_d"], color="black", lw=1.0)
     rng.plot(t, factual["range_ft"], color="tab:blue", lw=1.2)
@@ -221,10 +289,19 @@ def whatif(
         colour = f"C{k + 1}"
         t0, t1 = windows[name]
         after = f["t_s"] >= t0
-        plan.plot(f.loc[after, "chase_pos_e"], f.loc[after, "chase_pos_n"], color=colour, lw=1.0,
-                  ls="--", label=f"what-if {name}")  # fmt: skip
-        for ax, col, sign in ((height, "chase_pos_d", -1.0), (rng, "range_ft", 1.0),
-                              (asp, "aspect_deg", 1.0)):  # fmt: skip
+        plan.plot(
+            f.loc[after, "chase_pos_e"],
+            f.loc[after, "chase_pos_n"],
+            color=colour,
+            lw=1.0,
+            ls="--",
+            label=f"what-if {name}",
+        )
+        for ax, col, sign in (
+            (height, "chase_pos_d", -1.0),
+            (rng, "range_ft", 1.0),
+            (asp, "aspect_deg", 1.0),
+        ):
             ax.plot(f.loc[after, "t_s"], sign * f.loc[after, col], color=colour, lw=1.0, ls="--")
             ax.axvspan(t0, t1, color=colour, alpha=0.12, lw=0)
     rng.axhspan(cone.min_range_ft, cone.max_range_ft, color="grey", alpha=0.15)

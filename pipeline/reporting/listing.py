@@ -15,9 +15,10 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.config import PROFILES, profile_from
 from pipeline.infra.artifacts import ArtifactError
-from pipeline.infra.provenance import STAGES, status
+from pipeline.infra.graph import STAGES
+from pipeline.infra.provenance import status
+from pipeline.profiles import PROFILES, profile_from
 
 __all__ = ["folders", "listing", "main", "stage_lines"]
 
@@ -29,7 +30,9 @@ def stage_lines() -> list[str]:
     imported: the stages' imports take seconds)."""
     lines = []
     names = [p.stem for p in _STAGES_DIR.glob("*.py") if not p.stem.startswith("_")]
-    for name in sorted(names, key=lambda n: (list(STAGES).index(n) if n in STAGES else len(STAGES), n)):
+    for name in sorted(
+        names, key=lambda n: (list(STAGES).index(n) if n in STAGES else len(STAGES), n)
+    ):
         doc = ast.get_docstring(ast.parse((_STAGES_DIR / f"{name}.py").read_text())) or ""
         first = doc.splitlines()[0] if doc else ""
         what = first.split(":", 1)[1].strip() if ":" in first else first
@@ -41,7 +44,9 @@ def stage_lines() -> list[str]:
 def folders(root: Path) -> list[tuple[Path, str, tuple[str, ...]]]:
     """(folder, base profile, overrides) of each folder under root that a stage has stamped."""
     out = []
-    for folder in sorted(p for p in root.iterdir() if (p / "provenance").is_dir()) if root.is_dir() else []:
+    for folder in (
+        sorted(p for p in root.iterdir() if (p / "provenance").is_dir()) if root.is_dir() else []
+    ):
         name, overrides = folder.name, ()
         for stage in STAGES.values():
             try:
@@ -65,16 +70,19 @@ def _runs(data: Path) -> str:
     heads, regimes = list(dict.fromkeys(runs["head"])), list(dict.fromkeys(runs["regime"]))
     seeds = sorted({int(s) for s in runs["seed"]})
     if len(runs) == len(heads) * len(regimes) * len(seeds) == len(runs.drop_duplicates()):
-        return (f"{len(runs)}, <head>-<regime>-s<seed> for head {', '.join(heads)}; regime "
-                f"{', '.join(regimes)}; seed {_seeds(seeds)}")  # fmt: skip
+        return (
+            f"{len(runs)}, <head>-<regime>-s<seed> for head {', '.join(heads)}; regime "
+            f"{', '.join(regimes)}; seed {_seeds(seeds)}"
+        )
     return f"{len(runs)}: " + ", ".join(f"{r.head}-{r.regime}-s{r.seed}" for r in runs.itertuples())
 
 
 def _flights(data: Path) -> tuple[list[str], list[int]]:
     """The explained runs and the held-out flight seeds in eval/flights.parquet."""
     try:
-        flights = pd.read_parquet(data / "eval" / "flights.parquet",
-                                  columns=["head", "regime", "seed", "flight_seed"])  # fmt: skip
+        flights = pd.read_parquet(
+            data / "eval" / "flights.parquet", columns=["head", "regime", "seed", "flight_seed"]
+        )
     except (OSError, ValueError):
         return [], []
     runs = flights[["head", "regime", "seed"]].drop_duplicates()
@@ -83,8 +91,10 @@ def _flights(data: Path) -> tuple[list[str], list[int]]:
 
 
 def _debriefs(data: Path) -> list[str]:
-    return sorted(f"{md.parents[2].name} flight {md.parents[1].name} ({md.parent.name})"
-                  for md in (data / "debrief").glob("*/*/*/debrief.md"))  # fmt: skip
+    return sorted(
+        f"{md.parents[2].name} flight {md.parents[1].name} ({md.parent.name})"
+        for md in (data / "debrief").glob("*/*/*/debrief.md")
+    )
 
 
 def _seeds(seeds: list[int]) -> str:
@@ -102,8 +112,15 @@ def _folder_lines(folder: Path, base: str, overrides: tuple[str, ...]) -> list[s
     for stage in STAGES:
         try:
             state = status(profile, folder, stage).split("; ", 1)[1]
-        except (ArtifactError, KeyError, TypeError, ValueError):  # a listing names what it cannot read
-            state = "not made" if not (folder / STAGES[stage].target).exists() else "record unreadable"
+        except (
+            ArtifactError,
+            KeyError,
+            TypeError,
+            ValueError,
+        ):  # a listing names what it cannot read
+            state = (
+                "not made" if not (folder / STAGES[stage].target).exists() else "record unreadable"
+            )
         lines.append(f"  {stage:<9} {state}")
     runs = _runs(folder)
     if runs:
@@ -119,12 +136,19 @@ def _folder_lines(folder: Path, base: str, overrides: tuple[str, ...]) -> list[s
 
 def listing(root: Path = Path("data")) -> str:
     """The stages and every data folder's contents, as text."""
-    lines = ["Stages (make <stage> PROFILE=<profile>, or python -m pipeline.stages <stage> "
-             "--profile <profile> [--data FOLDER] [--set KEY=VALUE]):", *stage_lines(), "",
-             f"Profiles: {', '.join(PROFILES)}", ""]  # fmt: skip
+    lines = [
+        "Stages (make <stage> PROFILE=<profile>, or python -m pipeline.stages <stage> "
+        "--profile <profile> [--data FOLDER] [--set KEY=VALUE]):",
+        *stage_lines(),
+        "",
+        f"Profiles: {', '.join(PROFILES)}",
+        "",
+    ]
     found = folders(root)
     if not found:
-        lines.append(f"No data yet under {root}/: make all PROFILE=smoke makes some in a few minutes.")
+        lines.append(
+            f"No data yet under {root}/: make all PROFILE=smoke makes some in a few minutes."
+        )
     for folder, base, overrides in found:
         lines += [*_folder_lines(folder, base, overrides), ""]
     return "\n".join(lines).rstrip() + "\n"

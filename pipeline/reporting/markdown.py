@@ -12,7 +12,8 @@ from aircraft.hand_plans import GENERATED
 from aircraft.trail_env import TIME_LIMIT
 from pipeline.concepts import JOINT_LABELS, joint_name
 from pipeline.config import Profile
-from pipeline.infra.provenance import STAGES, stamp, status
+from pipeline.infra.graph import STAGES
+from pipeline.infra.provenance import stamp, status
 from pipeline.reporting.drawing import FIGURES
 from pipeline.reporting.stats import MIN_TEST_N, Estimate, mean_ci, paired
 from pipeline.reporting.summary import H5_METRICS, TABLE3, TABLE4, Inputs, estimate, unsafe_share
@@ -22,8 +23,11 @@ from pipeline.tables.expert import EXPERT_BASELINES
 __all__ = ["HEADLINE", "headline", "provenance_lines", "render"]
 
 
-TABLE4_HEADERS = {"accepts_per_sample": "accepts (count)", "accepts_fraction": "accepts (fraction)",
-                  "fallback_rate": "fallback %"}  # fmt: skip
+TABLE4_HEADERS = {
+    "accepts_per_sample": "accepts (count)",
+    "accepts_fraction": "accepts (fraction)",
+    "fallback_rate": "fallback %",
+}
 
 
 HEADLINE = ("<!-- headline -->", "<!-- /headline -->")
@@ -59,8 +63,16 @@ def _md_table4(summary: pd.DataFrame) -> str:
     part = summary[summary["table"] == "table4"]
     rows = []
     for (head, regime), _ in part.groupby(["head", "row"], sort=False):
-        rows.append([head, regime, *(_table4_cell(estimate(summary, "table4", head, regime, m).mean, m, d)
-                                     for m, d in TABLE4)])  # fmt: skip
+        rows.append(
+            [
+                head,
+                regime,
+                *(
+                    _table4_cell(estimate(summary, "table4", head, regime, m).mean, m, d)
+                    for m, d in TABLE4
+                ),
+            ]
+        )
     return _table(["head", "regime", *(TABLE4_HEADERS.get(m, m) for m, _ in TABLE4)], rows)
 
 
@@ -88,14 +100,34 @@ def _md_closed_loop(summary: pd.DataFrame, loop: pd.DataFrame) -> str:
         if head != "expert":
             d = estimate(summary, "closed_loop", head, f"delta_expert_{regime}", "in_cone")
             delta = f"{_cell(d, 3, signed=True)} ({p_label(d)})"
-        rows.append([head, regime, str(len(g)), _cell(est, 3), delta,
-                     f"{g['time_outside_s'].mean():.1f}", f"{g['worst_range_ft'].max():.0f}",
-                     f"{g['worst_aspect_deg'].max():.1f}", str(int(g["safety_violations"].sum())),
-                     str(int((g["termination"] == "lost_lead").sum())),
-                     str(round(unsafe_share(g) * len(g)))])  # fmt: skip
-    header = ["policy", "regime", "flights", "in-cone", "Δ vs expert", "time outside, s (mean)",
-              "worst range excursion, ft", "worst aspect excursion, deg",
-              "soft-limit steps (total)", "lost-lead ends", "safety ends"]  # fmt: skip
+        rows.append(
+            [
+                head,
+                regime,
+                str(len(g)),
+                _cell(est, 3),
+                delta,
+                f"{g['time_outside_s'].mean():.1f}",
+                f"{g['worst_range_ft'].max():.0f}",
+                f"{g['worst_aspect_deg'].max():.1f}",
+                str(int(g["safety_violations"].sum())),
+                str(int((g["termination"] == "lost_lead").sum())),
+                str(round(unsafe_share(g) * len(g))),
+            ]
+        )
+    header = [
+        "policy",
+        "regime",
+        "flights",
+        "in-cone",
+        "Δ vs expert",
+        "time outside, s (mean)",
+        "worst range excursion, ft",
+        "worst aspect excursion, deg",
+        "soft-limit steps (total)",
+        "lost-lead ends",
+        "safety ends",
+    ]
     return _table(header, rows)
 
 
@@ -104,9 +136,17 @@ def _md_explained(summary: pd.DataFrame) -> str:
     rows = []
     for (head, regime), g in part.groupby(["head", "row"], sort=False):
         v = g.set_index("metric")
-        rows.append([head, regime, str(int(v.loc["alignment", "n"])),
-                     *(f"{v.loc[m, 'mean']:.3f}" for m in ("acc_Lead_Lag", "acc_Climb_Dive",
-                                                          "alignment", "phi_mu"))])  # fmt: skip
+        rows.append(
+            [
+                head,
+                regime,
+                str(int(v.loc["alignment", "n"])),
+                *(
+                    f"{v.loc[m, 'mean']:.3f}"
+                    for m in ("acc_Lead_Lag", "acc_Climb_Dive", "alignment", "phi_mu")
+                ),
+            ]
+        )
     return _table(["head", "regime", "steps", "Acc-LL", "Acc-CD", "alignment", "φ_μ"], rows)
 
 
@@ -121,8 +161,10 @@ def _md_h5(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
             cells = []
             for metric, _, digits in H5_METRICS:
                 est = estimate(summary, "h5", head, row, metric)
-                cells.append(_cell(est, digits, signed=row == "delta")
-                             + (f" ({p_label(est)})" if row == "delta" else ""))  # fmt: skip
+                cells.append(
+                    _cell(est, digits, signed=row == "delta")
+                    + (f" ({p_label(est)})" if row == "delta" else "")
+                )
             n = estimate(summary, "h5", head, row, "cos_da").n
             rows.append([head, "Δ" if row == "delta" else row, str(n), *cells])
     table = _table(["head", "regime", "cases", *(label for _, label, _ in H5_METRICS)], rows)
@@ -151,11 +193,16 @@ def _md_h5(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
 
 
 def _md_context(inputs: Inputs) -> str:
-    lines = ["Planner, teacher and expert on the held-out flights (expert/eval.parquet): "
-             "generated lead plans on the held-out seeds, and the hand-written plans "
-             "(aircraft.hand_plans) outside the generator's ranges.", "",
-             _md_expert_eval(inputs.expert_eval), "",
-             "Joint concept labels per split (label_balance.parquet):", ""]  # fmt: skip
+    lines = [
+        "Planner, teacher and expert on the held-out flights (expert/eval.parquet): "
+        "generated lead plans on the held-out seeds, and the hand-written plans "
+        "(aircraft.hand_plans) outside the generator's ranges.",
+        "",
+        _md_expert_eval(inputs.expert_eval),
+        "",
+        "Joint concept labels per split (label_balance.parquet):",
+        "",
+    ]
     bal = inputs.balance
     rows = []
     for split, g in bal.groupby("split", sort=False):
@@ -174,8 +221,9 @@ def _md_expert_eval(ev: pd.DataFrame) -> str:
         for policy, g in ev[kinds == kind].groupby("policy", sort=False):
             est = mean_ci(g["in_cone"])
             early = int((g["termination"] != TIME_LIMIT).sum())
-            rows.append([kind, policy, str(len(g)), _cell(est, 3), f"{g['in_cone'].min():.3f}",
-                         str(early)])  # fmt: skip
+            rows.append(
+                [kind, policy, str(len(g)), _cell(est, 3), f"{g['in_cone'].min():.3f}", str(early)]
+            )
         part = ev[kinds == kind].pivot(index=["plan", "seed"], columns="policy", values="in_cone")
         for base in (b for b in EXPERT_BASELINES if {"expert", b} <= set(part.columns)):
             d = paired(part["expert"], part[base])
@@ -191,8 +239,13 @@ def _md_timings(timings: pd.DataFrame) -> str:
         return "No stage timings recorded (timings/*.parquet are written by each stage's run)."
     order = [s for s in STAGES if s != "report"]  # the report times itself
     t = timings.set_index("stage").reindex([s for s in order if s in set(timings["stage"])])
-    rows = [[s, f"{r['seconds'] / 60:.1f}", f"{r['peak_gib']:.2f}", r["finished_utc"]] for s, r in t.iterrows()]
-    rows.append(["total", f"{t['seconds'].sum() / 60:.1f}", f"{t['peak_gib'].max():.2f} (largest)", ""])
+    rows = [
+        [s, f"{r['seconds'] / 60:.1f}", f"{r['peak_gib']:.2f}", r["finished_utc"]]
+        for s, r in t.iterrows()
+    ]
+    rows.append(
+        ["total", f"{t['seconds'].sum() / 60:.1f}", f"{t['peak_gib'].max():.2f} (largest)", ""]
+    )
     return _table(["stage", "minutes", "peak memory (GiB)", "finished (UTC)"], rows)
 
 
@@ -201,8 +254,10 @@ def provenance_lines(profile: Profile, data: Path) -> list[str]:
     report's own: the one it is being made with)."""
     lines = [status(profile, data, stage) for stage in STAGES if stage != "report"]
     made = stamp(profile, "report")
-    lines.append(f"report: made under profile '{profile.name}', stamp {made['id']} (settings "
-                 f"{made['settings_id']}, code {made['code_id']})")  # fmt: skip
+    lines.append(
+        f"report: made under profile '{profile.name}', stamp {made['id']} (settings "
+        f"{made['settings_id']}, code {made['code_id']})"
+    )
     return lines
 
 
@@ -299,8 +354,11 @@ def _md_overrides(flown: Profile) -> list[str]:
     if not flown.overrides:
         return []
     items = ", ".join(f"`{o}`" for o in flown.overrides)
-    return [f"Settings changed from profile `{flown.base}` for this run (`SET=`): {items}; "
-            f"the rest is the `{flown.base}` profile's.", ""]
+    return [
+        f"Settings changed from profile `{flown.base}` for this run (`SET=`): {items}; "
+        f"the rest is the `{flown.base}` profile's.",
+        "",
+    ]
 
 
 def headline(report: Path) -> str:

@@ -17,8 +17,17 @@ from aircraft.geometry import Cone, aspect_overshoot_deg, range_overshoot_ft
 from aircraft.lead import Segment
 from aircraft.trail_env import STATE_NAMES, TIME_LIMIT, TrailConfig
 
-__all__ = ["Excursion", "Stick", "chase_states", "end_line", "excursions", "figure", "plan_lines", "runs",
-           "state_words"]
+__all__ = [
+    "Excursion",
+    "Stick",
+    "chase_states",
+    "end_line",
+    "excursions",
+    "figure",
+    "plan_lines",
+    "runs",
+    "state_words",
+]
 
 _FPS_PER_KT = 1.6878098571
 
@@ -72,20 +81,36 @@ def chase_states(flight_trace: dict[str, np.ndarray], steps: pd.DataFrame, hz: i
     col = {n: chase[:, STATE_NAMES.index(n)] for n in ("phi", "theta", "alt_ft", "vt_fps", "nz")}
     rng = steps["range_ft"].to_numpy(np.float64)
     closure = -np.gradient(rng) * hz if len(rng) > 1 else np.zeros(len(rng))
-    return pd.DataFrame({"bank_deg": np.degrees(col["phi"]), "pitch_deg": np.degrees(col["theta"]),
-                         "nz_g": col["nz"], "alt_ft": col["alt_ft"],
-                         "speed_kt": col["vt_fps"] / _FPS_PER_KT, "closure_fps": closure})  # fmt: skip
+    return pd.DataFrame(
+        {
+            "bank_deg": np.degrees(col["phi"]),
+            "pitch_deg": np.degrees(col["theta"]),
+            "nz_g": col["nz"],
+            "alt_ft": col["alt_ft"],
+            "speed_kt": col["vt_fps"] / _FPS_PER_KT,
+            "closure_fps": closure,
+        }
+    )
 
 
 def state_words(state: pd.Series, row: pd.Series) -> str:
     """The chase at one step: bank, load factor, range, aspect and closure."""
     bank = state["bank_deg"]
-    side = "wings level" if abs(bank) < 5 else f"{abs(bank):.0f}° {'right' if bank > 0 else 'left'} bank"
+    side = (
+        "wings level"
+        if abs(bank) < 5
+        else f"{abs(bank):.0f}° {'right' if bank > 0 else 'left'} bank"
+    )
     closing = state["closure_fps"]
-    close = f"closing {closing:.0f} ft/s" if closing >= 0.5 else (
-        f"opening {-closing:.0f} ft/s" if closing <= -0.5 else "range steady")  # fmt: skip
-    return (f"{side}, {state['nz_g']:.1f} g, range {row['range_ft']:,.0f} ft, aspect "
-            f"{row['aspect_deg']:.0f}°, {close}")  # fmt: skip
+    close = (
+        f"closing {closing:.0f} ft/s"
+        if closing >= 0.5
+        else (f"opening {-closing:.0f} ft/s" if closing <= -0.5 else "range steady")
+    )
+    return (
+        f"{side}, {state['nz_g']:.1f} g, range {row['range_ft']:,.0f} ft, aspect "
+        f"{row['aspect_deg']:.0f}°, {close}"
+    )
 
 
 def _segment_words(seg: Segment) -> str:
@@ -121,10 +146,13 @@ def _side(range_ft: float, aspect_deg: float, cone: Cone) -> str:
     elif range_ft < cone.min_range_ft:
         sides.append(f"closed in too tight (range {range_ft:,.0f} ft < {cone.min_range_ft:,.0f})")
     if aspect_deg > cone.max_aspect_deg:
-        sides.append(f"slid too far off the tail (aspect {aspect_deg:.1f}° > {cone.max_aspect_deg:g}°)")
+        sides.append(
+            f"slid too far off the tail (aspect {aspect_deg:.1f}° > {cone.max_aspect_deg:g}°)"
+        )
     elif aspect_deg < cone.min_aspect_deg:
-        sides.append(f"drifted in line behind the lead (aspect {aspect_deg:.1f}° < "
-                     f"{cone.min_aspect_deg:g}°)")  # fmt: skip
+        sides.append(
+            f"drifted in line behind the lead (aspect {aspect_deg:.1f}° < {cone.min_aspect_deg:g}°)"
+        )
     return " and ".join(sides) or "left the cone"
 
 
@@ -146,14 +174,23 @@ def excursions(steps: pd.DataFrame, cone: Cone) -> list[Excursion]:
     """Every stretch of steps outside the cone, in time order."""
     out = ~steps["in_cone"].to_numpy(bool)
     rng, asp = steps["range_ft"].to_numpy(np.float64), steps["aspect_deg"].to_numpy(np.float64)
-    over = (range_overshoot_ft(rng, cone).clip(0) / cone.max_range_ft
-            + aspect_overshoot_deg(asp, cone).clip(0) / cone.max_aspect_deg)  # fmt: skip
+    over = (
+        range_overshoot_ft(rng, cone).clip(0) / cone.max_range_ft
+        + aspect_overshoot_deg(asp, cone).clip(0) / cone.max_aspect_deg
+    )
     found = []
     for i, end in runs(out):
         if out[i]:
             k = i + int(np.argmax(over[i:end]))
-            found.append(Excursion(i, end - 1, end < len(out), _side(rng[i], asp[i], cone),
-                                   _side(rng[k], asp[k], cone)))  # fmt: skip
+            found.append(
+                Excursion(
+                    i,
+                    end - 1,
+                    end < len(out),
+                    _side(rng[i], asp[i], cone),
+                    _side(rng[k], asp[k], cone),
+                )
+            )
     return found
 
 
@@ -161,12 +198,17 @@ def end_line(termination: str, steps: pd.DataFrame, states: pd.DataFrame, planne
     """How the flight ended and the chase's state at its last step."""
     last, s = steps.iloc[-1], states.iloc[-1]
     t = float(last["t_s"])
-    how = (f"ran its full {planned_s:.0f} s" if termination == TIME_LIMIT
-           else f"ended at {t:.1f} s of its {planned_s:.0f} s by `{termination}`")  # fmt: skip
+    how = (
+        f"ran its full {planned_s:.0f} s"
+        if termination == TIME_LIMIT
+        else f"ended at {t:.1f} s of its {planned_s:.0f} s by `{termination}`"
+    )
     drop = float(s["alt_ft"] - states["alt_ft"].iloc[0])
     height = f"{abs(drop):,.0f} ft {'below' if drop < 0 else 'above'} its start"
     nose = f"{abs(s['pitch_deg']):.0f}° nose-{'down' if s['pitch_deg'] < 0 else 'up'}"
-    return (f"The flight {how}: the chase {abs(s['bank_deg']):.0f}° "
-            f"{'right' if s['bank_deg'] > 0 else 'left'} bank, {nose}, {s['nz_g']:.1f} g, "
-            f"{s['speed_kt']:.0f} kt, {height}; range {last['range_ft']:,.0f} ft, aspect "
-            f"{last['aspect_deg']:.0f}°, {'inside' if last['in_cone'] else 'outside'} the cone.")  # fmt: skip
+    return (
+        f"The flight {how}: the chase {abs(s['bank_deg']):.0f}° "
+        f"{'right' if s['bank_deg'] > 0 else 'left'} bank, {nose}, {s['nz_g']:.1f} g, "
+        f"{s['speed_kt']:.0f} kt, {height}; range {last['range_ft']:,.0f} ft, aspect "
+        f"{last['aspect_deg']:.0f}°, {'inside' if last['in_cone'] else 'outside'} the cone."
+    )

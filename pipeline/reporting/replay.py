@@ -18,13 +18,23 @@ __all__ = ["recording"]
 _LEAD_ID, _CHASE_ID, _WHATIF_ID = "101", "102", 0x201
 
 
-def recording(cfg_time: str, flight: Flight, steps: pd.DataFrame, run: str,
-               whatifs: list[tuple[WhatIf, Flight]], hz: int) -> Recording:  # fmt: skip
+def recording(
+    cfg_time: str,
+    flight: Flight,
+    steps: pd.DataFrame,
+    run: str,
+    whatifs: list[tuple[WhatIf, Flight]],
+    hz: int,
+) -> Recording:
     """The flight, its what-ifs' chases (from their start) and the moments as ACMI."""
     tr = flight.trace
     lon0, lat0 = (float(v) for v in tr["lead_geodetic"][0, :2])
-    rec = Recording(cfg_time, round(lon0, 2), round(lat0, 2),
-                    f"Extended trail: {run}, held-out flight {flight.summary['seed']}")  # fmt: skip
+    rec = Recording(
+        cfg_time,
+        round(lon0, 2),
+        round(lat0, 2),
+        f"Extended trail: {run}, held-out flight {flight.summary['seed']}",
+    )
     plane = {"Name": "F-16C", "Type": "Air+FixedWing"}
     rec.add_object(_LEAD_ID, **plane, Color="Blue", CallSign="Lead")
     rec.add_object(_CHASE_ID, **plane, Color="Green", CallSign=f"Chase ({run})")
@@ -38,10 +48,17 @@ def recording(cfg_time: str, flight: Flight, steps: pd.DataFrame, run: str,
     joint = joint_names(steps)
     for i in range(len(steps)):
         row = steps.iloc[i]
-        props = {"InCone": bool(row["in_cone"]), "Active": joint[i],
-                 **{f"Score_{p}": row[f"score_{p}"] for p in SPEC.pair_names},
-                 **{f"{kind}_{n}_{a}": row[f"{col}_{n}_{a}"] for kind, col in (("Da", "da"),
-                    ("IE", "ie")) for n in SPEC.names for a in ACTION_NAMES}}  # fmt: skip
+        props = {
+            "InCone": bool(row["in_cone"]),
+            "Active": joint[i],
+            **{f"Score_{p}": row[f"score_{p}"] for p in SPEC.pair_names},
+            **{
+                f"{kind}_{n}_{a}": row[f"{col}_{n}_{a}"]
+                for kind, col in (("Da", "da"), ("IE", "ie"))
+                for n in SPEC.names
+                for a in ACTION_NAMES
+            },
+        }
         poses = {_LEAD_ID: tr["lead_geodetic"][i], _CHASE_ID: tr["chase_geodetic"][i]}
         events = []
         where = f"range {row['range_ft']:.0f} ft, aspect {row['aspect_deg']:.1f}°"

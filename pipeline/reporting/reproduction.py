@@ -24,7 +24,8 @@ import numpy as np
 import pandas as pd
 
 from pipeline.infra.artifacts import ArtifactError, atomic_path
-from pipeline.infra.provenance import STAGES, read_record
+from pipeline.infra.graph import STAGES
+from pipeline.infra.provenance import read_record
 
 __all__ = ["content_digest", "digests", "main"]
 
@@ -33,7 +34,9 @@ _KINDS = (".parquet", ".zip", ".pt")
 
 
 def _wall_clock_aside(frame: pd.DataFrame) -> pd.DataFrame:
-    return frame.drop(columns=[c for c in frame.columns if c == "seconds" or c.startswith("seconds_")])
+    return frame.drop(
+        columns=[c for c in frame.columns if c == "seconds" or c.startswith("seconds_")]
+    )
 
 
 def _table_digest(path: Path) -> str:
@@ -42,7 +45,11 @@ def _table_digest(path: Path) -> str:
     for col in sorted(frame.columns):
         values = frame[col].to_numpy()
         h.update(col.encode() + b"\0")
-        h.update(values.tobytes() if values.dtype.kind in "biuf" else "\0".join(map(str, values)).encode())
+        h.update(
+            values.tobytes()
+            if values.dtype.kind in "biuf"
+            else "\0".join(map(str, values)).encode()
+        )
     return h.hexdigest()
 
 
@@ -53,7 +60,9 @@ def _tensors_digest(path: Path) -> str:
 
     def visit(obj, key: str) -> None:
         if isinstance(obj, torch.Tensor):
-            h.update(key.encode() + b"\0" + np.ascontiguousarray(obj.detach().cpu().numpy()).tobytes())
+            h.update(
+                key.encode() + b"\0" + np.ascontiguousarray(obj.detach().cpu().numpy()).tobytes()
+            )
         elif isinstance(obj, dict):
             for k in sorted(obj, key=str):
                 visit(obj[k], f"{key}/{k}")
@@ -95,9 +104,11 @@ def _round_digests(path: Path, rel: str) -> dict[str, str]:
     """A digest per row of the expert's training log (the BC fit, each DAgger round, each PPO
     update), so that two machines' first differing round is named."""
     frame = _wall_clock_aside(pd.read_parquet(path))
-    return {f"{rel}[{row.phase} {row.update}]":  # repr: a float's exact shortest form
-            hashlib.sha256("\0".join(map(repr, row[1:])).encode()).hexdigest()
-            for row in frame.itertuples()}  # fmt: skip
+    return {
+        f"{rel}[{row.phase} {row.update}]":  # repr: a float's exact shortest form
+        hashlib.sha256("\0".join(map(repr, row[1:])).encode()).hexdigest()
+        for row in frame.itertuples()
+    }
 
 
 _MKL_PROBE = "import torch; torch.ones(64, 64) @ torch.ones(64, 64)"
@@ -117,18 +128,24 @@ def machine() -> dict[str, str]:
     on it (its banner, from a product run with MKL_VERBOSE=1 in a child process)."""
     cpu = platform.processor() or "unknown"
     try:
-        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                 if ln.startswith("model name")]  # fmt: skip
+        names = [
+            ln.split(":", 1)[1].strip()
+            for ln in Path("/proc/cpuinfo").read_text().splitlines()
+            if ln.startswith("model name")
+        ]
         cpu = names[0] if names else cpu
     except OSError:
         pass
     env = {**os.environ, "MKL_VERBOSE": "1"}
     try:
-        out = subprocess.run([sys.executable, "-c", _MKL_PROBE], env=env, capture_output=True, text=True,
-                             timeout=120).stdout  # fmt: skip
+        out = subprocess.run(
+            [sys.executable, "-c", _MKL_PROBE], env=env, capture_output=True, text=True, timeout=120
+        ).stdout
     except (OSError, subprocess.TimeoutExpired):
         out = ""
-    banner = next((ln for ln in out.splitlines() if ln.startswith("MKL_VERBOSE") and "architecture" in ln), "")
+    banner = next(
+        (ln for ln in out.splitlines() if ln.startswith("MKL_VERBOSE") and "architecture" in ln), ""
+    )
     mkl = mkl_branch(banner)  # "unknown" without a banner (no MKL, or the probe failed)
     if os.environ.get("MKL_CBWR"):
         mkl += f" (MKL_CBWR={os.environ['MKL_CBWR']})"
@@ -142,21 +159,31 @@ def _describe(m: dict[str, str] | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="make check-reproduction", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="make check-reproduction", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--profile", default="smoke")
     parser.add_argument("--data", type=Path, default=None)
     parser.add_argument("--reference", type=Path, default=None, help="reproduction/<profile>.json")
-    parser.add_argument("--write", action="store_true", help="record this run's digests as the reference")
+    parser.add_argument(
+        "--write", action="store_true", help="record this run's digests as the reference"
+    )
     args = parser.parse_args(argv)
     data = args.data or Path("data") / args.profile
     reference = args.reference or ROOT / "reproduction" / f"{args.profile}.json"
     mine = digests(data)
     if not mine:
-        sys.exit(f"check-reproduction: error: {data}: no stage records (make all PROFILE={args.profile})")
+        sys.exit(
+            f"check-reproduction: error: {data}: no stage records (make all PROFILE={args.profile})"
+        )
     if args.write:
         with atomic_path(reference) as tmp:
-            tmp.write_text(json.dumps({"profile": args.profile, "machine": machine(), "digests": mine},
-                                      indent=1) + "\n")  # fmt: skip
+            tmp.write_text(
+                json.dumps(
+                    {"profile": args.profile, "machine": machine(), "digests": mine}, indent=1
+                )
+                + "\n"
+            )
         print(f"check-reproduction: {len(mine)} digests written to {reference}")
         return
     try:
@@ -167,13 +194,19 @@ def main(argv: list[str] | None = None) -> None:
     same = [r for r in recorded if mine.get(r) == recorded[r]]
     differ = [r for r in recorded if r in mine and mine[r] != recorded[r]]
     missing = [r for r in recorded if r not in mine]
-    print(f"check-reproduction: {data} against {reference.name}: {len(same)} of {len(recorded)} "
-          f"artifacts as recorded")  # fmt: skip
+    print(
+        f"check-reproduction: {data} against {reference.name}: {len(same)} of {len(recorded)} "
+        f"artifacts as recorded"
+    )
     if differ:
-        print(f"check-reproduction: first to differ (stage order): {differ[0]}; {len(differ)} differ")
+        print(
+            f"check-reproduction: first to differ (stage order): {differ[0]}; {len(differ)} differ"
+        )
         # MKL's branch is the one numerical path the project does not pin (docs/reproducibility.md).
-        print(f"check-reproduction: the reference's machine: {_describe(record.get('machine'))}; "
-              f"this machine: {_describe(machine())}")  # fmt: skip
+        print(
+            f"check-reproduction: the reference's machine: {_describe(record.get('machine'))}; "
+            f"this machine: {_describe(machine())}"
+        )
     if missing:
         print(f"check-reproduction: not made here: {', '.join(missing)}")
     if differ or missing:

@@ -30,14 +30,27 @@ __all__ = [
 ]
 
 
-TABLE3 = (("mse", "test MSE", 4), ("acc_Lead_Lag", "Acc-LL", 3), ("acc_Climb_Dive", "Acc-CD", 3),
-          ("acc_all_Climb_Dive", "Acc-CD all rows", 3), ("alignment", "alignment", 3))  # fmt: skip
+TABLE3 = (
+    ("mse", "test MSE", 4),
+    ("acc_Lead_Lag", "Acc-LL", 3),
+    ("acc_Climb_Dive", "Acc-CD", 3),
+    ("acc_all_Climb_Dive", "Acc-CD all rows", 3),
+    ("alignment", "alignment", 3),
+)
 """(metrics column, label, decimals) of Table 3's columns: Acc-CD on the rows where Climb/Dive is
 labelled (outside the level-flight deadband), and on all rows against the sign of the angle."""
 
 
-TABLE4 = (("coverage", 3), ("accepts_per_sample", 1), ("accepts_fraction", 3), ("ess", 1),
-          ("fallback_rate", 4), ("dist_min", 4), ("dist_median", 3), ("dist_p90", 3))  # fmt: skip
+TABLE4 = (
+    ("coverage", 3),
+    ("accepts_per_sample", 1),
+    ("accepts_fraction", 3),
+    ("ess", 1),
+    ("fallback_rate", 4),
+    ("dist_min", 4),
+    ("dist_median", 3),
+    ("dist_p90", 3),
+)
 """(metrics column, decimals) of Table 4: accepts as a count and as a fraction of the target
 group (the paper's), the fallback rate shown in percent as the paper does."""
 
@@ -60,8 +73,17 @@ class Inputs(NamedTuple):
 
 
 def _row(table: str, head: str, row: str, metric: str, est: Estimate) -> dict:
-    return {"table": table, "head": head, "row": row, "metric": metric, "mean": est.mean,
-            "low": est.low, "high": est.high, "n": est.n, "p": est.p}  # fmt: skip
+    return {
+        "table": table,
+        "head": head,
+        "row": row,
+        "metric": metric,
+        "mean": est.mean,
+        "low": est.low,
+        "high": est.high,
+        "n": est.n,
+        "p": est.p,
+    }
 
 
 def table3(metrics: pd.DataFrame, alpha: float) -> pd.DataFrame:
@@ -70,7 +92,8 @@ def table3(metrics: pd.DataFrame, alpha: float) -> pd.DataFrame:
     for head in dict.fromkeys(metrics["head"]):
         part = metrics[metrics["head"] == head]
         both = part[part["regime"] == "baseline"].merge(
-            part[part["regime"] == "causal"], on="seed", suffixes=("_b", "_c"))  # fmt: skip
+            part[part["regime"] == "causal"], on="seed", suffixes=("_b", "_c")
+        )
         for metric, _, _ in TABLE3:
             for regime in ("baseline", "causal"):
                 values = part.loc[part["regime"] == regime, metric]
@@ -117,8 +140,12 @@ def explained_table(flights: pd.DataFrame, alpha: float) -> pd.DataFrame:
         labelled = g["labelled_climb"].to_numpy()
         acc_cd = ((g["score_Climb_Dive"] > 0) == g["concept_climb"])[labelled].mean()
         cos = g[[f"cos_{n}" for n in SPEC.names]].to_numpy()
-        values = {"acc_Lead_Lag": acc_ll, "acc_Climb_Dive": acc_cd,
-                  "alignment": np.nanmean(cos), "phi_mu": g["phi_mu"].mean()}  # fmt: skip
+        values = {
+            "acc_Lead_Lag": acc_ll,
+            "acc_Climb_Dive": acc_cd,
+            "alignment": np.nanmean(cos),
+            "phi_mu": g["phi_mu"].mean(),
+        }
         for metric, value in values.items():
             rows.append(
                 _row(
@@ -132,8 +159,12 @@ def explained_table(flights: pd.DataFrame, alpha: float) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-H5_METRICS = (("cos_da", "cos(dy, -Δâ)", 3), ("sign_da", "sign agreement, Δâ", 3),
-              ("cos_ie", "cos(dy, -IE)", 3), ("outcome_agrees", "outcome agrees", 3))  # fmt: skip
+H5_METRICS = (
+    ("cos_da", "cos(dy, -Δâ)", 3),
+    ("sign_da", "sign agreement, Δâ", 3),
+    ("cos_ie", "cos(dy, -IE)", 3),
+    ("outcome_agrees", "outcome agrees", 3),
+)
 """H5's metrics (eval/interventions.parquet columns), their labels and digits."""
 
 
@@ -147,14 +178,21 @@ def h5_table(cases: pd.DataFrame, alpha: float) -> pd.DataFrame:
                 rows.append(_row("h5", head, regime, metric, mean_ci(r[metric].dropna(), alpha)))
             wide = g.pivot(index=["seed", "case"], columns="regime", values=metric).dropna()
             if {"baseline", "causal"} <= set(wide.columns):
-                rows.append(_row("h5", head, "delta", metric,
-                                 paired(wide["causal"], wide["baseline"], alpha)))  # fmt: skip
+                rows.append(
+                    _row(
+                        "h5", head, "delta", metric, paired(wide["causal"], wide["baseline"], alpha)
+                    )
+                )
     return pd.DataFrame(rows, columns=SUMMARY_SCHEMA.names)
 
 
 def estimate(summary: pd.DataFrame, table: str, head: str, row: str, metric: str) -> Estimate:
-    hit = summary[(summary["table"] == table) & (summary["head"] == head) & (summary["row"] == row)
-                  & (summary["metric"] == metric)]  # fmt: skip
+    hit = summary[
+        (summary["table"] == table)
+        & (summary["head"] == head)
+        & (summary["row"] == row)
+        & (summary["metric"] == metric)
+    ]
     r = hit.iloc[0]
     return Estimate(r["mean"], r["low"], r["high"], int(r["n"]), r["p"])
 
@@ -166,6 +204,13 @@ def unsafe_share(flights: pd.DataFrame) -> float:
 
 def summarize(inputs: Inputs, alpha: float) -> pd.DataFrame:
     """Every table's summary rows (report/summary.parquet)."""
-    return pd.concat([table3(inputs.metrics, alpha), table4(inputs.metrics, alpha),
-                      closed_loop_table(inputs.loop, alpha), explained_table(inputs.flights, alpha),
-                      h5_table(inputs.cases, alpha)], ignore_index=True)  # fmt: skip
+    return pd.concat(
+        [
+            table3(inputs.metrics, alpha),
+            table4(inputs.metrics, alpha),
+            closed_loop_table(inputs.loop, alpha),
+            explained_table(inputs.flights, alpha),
+            h5_table(inputs.cases, alpha),
+        ],
+        ignore_index=True,
+    )

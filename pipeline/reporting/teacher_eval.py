@@ -12,9 +12,10 @@ import argparse
 
 from aircraft.planner import PlannerConfig
 from aircraft.trail_env import HELD_OUT_SEED, TrailConfig
-from pipeline.config import ExpertConfig, override
+from pipeline.config import ExpertConfig
 from pipeline.flying.flights import FlightPool, summary_frame
 from pipeline.flying.held_out import held_out_sorties
+from pipeline.overrides import override
 from pipeline.reporting.side_by_side import side_by_side
 
 __all__ = ["COACH_POLICIES", "main"]
@@ -30,26 +31,38 @@ def _settings(base, items: list[str], flag: str):
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m pipeline.reporting.teacher_eval",
-                                     description=__doc__.splitlines()[0])  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="python -m pipeline.reporting.teacher_eval", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--episodes", type=int, default=20, help="held-out seeds, generated plans")
     parser.add_argument("--seed", type=int, default=HELD_OUT_SEED, help="first seed")
     parser.add_argument("--policy", choices=[*COACH_POLICIES, "both"], default="both")
-    parser.add_argument("--hand-seeds", type=int, default=3,
-                        help="seeds (initial conditions) per hand-written plan")  # fmt: skip
+    parser.add_argument(
+        "--hand-seeds", type=int, default=3, help="seeds (initial conditions) per hand-written plan"
+    )
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override a PlannerConfig field (repeatable)")  # fmt: skip
-    parser.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override a TrailConfig field (repeatable), e.g. "
-                             "chase_autothrottle=false")  # fmt: skip
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a PlannerConfig field (repeatable)",
+    )
+    parser.add_argument(
+        "--env-set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a TrailConfig field (repeatable), e.g. chase_autothrottle=false",
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.hand_seeds < 0 or args.workers < 1:
         parser.error("--episodes and --workers must be >= 1, --hand-seeds >= 0")
     planner = _settings(PlannerConfig(), args.set, "--set")
     env = _settings(TrailConfig(), args.env_set, "--env-set")
-    cfg = ExpertConfig(held_out_seed=args.seed, eval_episodes=args.episodes,
-                       hand_plan_seeds=args.hand_seeds)  # fmt: skip
+    cfg = ExpertConfig(
+        held_out_seed=args.seed, eval_episodes=args.episodes, hand_plan_seeds=args.hand_seeds
+    )
     names = COACH_POLICIES if args.policy == "both" else (args.policy,)
     jobs = held_out_sorties(cfg, policies=names)
     with FlightPool(env, args.workers, planner if "planner" in names else None) as pool:

@@ -42,8 +42,10 @@ def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> li
     verdict = _overall(ok, up) + (
         " (direction only: no test was run)" if untested and all(ok) else ""
     )
-    lines.append(f"**H1** causal alignment rises under CCW-Net for every head: **{verdict}**. "
-                 f"Δ alignment: {', '.join(cells)}.")  # fmt: skip
+    lines.append(
+        f"**H1** causal alignment rises under CCW-Net for every head: **{verdict}**. "
+        f"Δ alignment: {', '.join(cells)}."
+    )
     # H2: closed-loop flying no worse than the frozen expert: the task (in-cone fraction, in
     # which losing the lead already counts as time outside) and safety (limits), separately.
     expert = loop[loop["head"] == "expert"]
@@ -55,29 +57,39 @@ def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> li
         inc = estimate(summary, "closed_loop", head, "causal", "in_cone").mean
         unsafe, soft = unsafe_share(mine), mine["safety_violations"].mean()
         ok.append(e_in - inc <= cfg.in_cone_tolerance and unsafe <= e_unsafe and soft <= e_soft)
-        cells.append(f"{head} in-cone {inc:.3f} vs {e_in:.3f}, safety ends {unsafe:.0%} vs "
-                     f"{e_unsafe:.0%}, soft-limit steps {_soft(mine)} vs {_soft(expert)}, "
-                     f"lost-lead ends {_lost(mine):.0%} vs {_lost(expert):.0%}")  # fmt: skip
-    lines.append(f"**H2** the causal wrappers fly no worse than the frozen expert (in-cone drop "
-                 f"≤ {cfg.in_cone_tolerance}; no more safety ends or soft-limit steps per "
-                 f"flight): **{_overall(ok)}**. {'; '.join(cells)}.")  # fmt: skip
+        cells.append(
+            f"{head} in-cone {inc:.3f} vs {e_in:.3f}, safety ends {unsafe:.0%} vs "
+            f"{e_unsafe:.0%}, soft-limit steps {_soft(mine)} vs {_soft(expert)}, "
+            f"lost-lead ends {_lost(mine):.0%} vs {_lost(expert):.0%}"
+        )
+    lines.append(
+        f"**H2** the causal wrappers fly no worse than the frozen expert (in-cone drop "
+        f"≤ {cfg.in_cone_tolerance}; no more safety ends or soft-limit steps per "
+        f"flight): **{_overall(ok)}**. {'; '.join(cells)}."
+    )
     # H3: test MSE no worse than the baseline wrapper's.
     ok, cells = [], []
     for head in heads:
         d = estimate(summary, "table3", head, "delta", "mse")
         ok.append(d.mean <= cfg.mse_tolerance)
         cells.append(f"{head} {d.mean:+.4f} ({p_label(d)})")
-    lines.append(f"**H3** test MSE stays within {cfg.mse_tolerance} of the baseline wrapper: "
-                 f"**{_overall(ok)}**. Δ MSE: {', '.join(cells)}.")  # fmt: skip
+    lines.append(
+        f"**H3** test MSE stays within {cfg.mse_tolerance} of the baseline wrapper: "
+        f"**{_overall(ok)}**. Δ MSE: {', '.join(cells)}."
+    )
     # H4: concept accuracies no worse than the baseline wrapper's.
     ok, cells = [], []
     for head in heads:
         d_ll = estimate(summary, "table3", head, "delta", "acc_Lead_Lag")
         d_cd = estimate(summary, "table3", head, "delta", "acc_Climb_Dive")
         ok.append(min(d_ll.mean, d_cd.mean) >= -cfg.accuracy_tolerance)
-        cells.append(f"{head} LL {d_ll.mean:+.3f} ({p_label(d_ll)}), CD {d_cd.mean:+.3f} ({p_label(d_cd)})")
-    lines.append(f"**H4** concept accuracies drop by at most {cfg.accuracy_tolerance} against "
-                 f"the baseline: **{_overall(ok)}**. {'; '.join(cells)}.")  # fmt: skip
+        cells.append(
+            f"{head} LL {d_ll.mean:+.3f} ({p_label(d_ll)}), CD {d_cd.mean:+.3f} ({p_label(d_cd)})"
+        )
+    lines.append(
+        f"**H4** concept accuracies drop by at most {cfg.accuracy_tolerance} against "
+        f"the baseline: **{_overall(ok)}**. {'; '.join(cells)}."
+    )
     h5 = h5_verdict(summary, cfg)
     return lines + ([h5] if h5 else [])
 
@@ -96,11 +108,15 @@ def h5_verdict(summary: pd.DataFrame, cfg: ReportConfig) -> str:
         o = estimate(summary, "h5", head, "delta", "outcome_agrees")
         up.append(d.mean > 0)
         ok.append(d.mean > 0 and d.tested and d.p < cfg.alpha)
-        cells.append(f"{head} Δcos {d.mean:+.3f} ({p_label(d)}), Δoutcome {o.mean:+.3f} ({p_label(o)})")
-    return (f"**H5** (beyond the paper) the causal regime's explanations predict what an "
-            f"intervention on a concept does in flight better than the baseline's (action: "
-            f"cos(dy, -Δâ_j) at t0; outcome: the flown consequence has the concept's sign): "
-            f"**{_overall(ok)}** at the action level. {'; '.join(cells)}.")  # fmt: skip
+        cells.append(
+            f"{head} Δcos {d.mean:+.3f} ({p_label(d)}), Δoutcome {o.mean:+.3f} ({p_label(o)})"
+        )
+    return (
+        f"**H5** (beyond the paper) the causal regime's explanations predict what an "
+        f"intervention on a concept does in flight better than the baseline's (action: "
+        f"cos(dy, -Δâ_j) at t0; outcome: the flown consequence has the concept's sign): "
+        f"**{_overall(ok)}** at the action level. {'; '.join(cells)}."
+    )
 
 
 def _lost(flights: pd.DataFrame) -> float:

@@ -24,7 +24,9 @@ def main() -> None:
     if not known or importlib.util.find_spec(f"pipeline.stages.{name}") is None:
         from pipeline.reporting.listing import stage_lines
 
-        print("\n".join([USAGE, f"no stage {name!r}; the stages:", *stage_lines()]), file=sys.stderr)
+        print(
+            "\n".join([USAGE, f"no stage {name!r}; the stages:", *stage_lines()]), file=sys.stderr
+        )
         sys.exit(2)
     try:
         stage = importlib.import_module(f"pipeline.stages.{name}")

@@ -24,7 +24,7 @@ import json
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -47,21 +47,43 @@ from pipeline.tables.shared import RunKey
 
 __all__ = ["main"]
 
-_TEST_METRICS = ("mse", *(f"acc_{p}" for p in SPEC.pair_names),
-                 *(f"acc_all_{p}" for p in SPEC.pair_names), "alignment", "phi_mu")  # fmt: skip
+_TEST_METRICS = (
+    "mse",
+    *(f"acc_{p}" for p in SPEC.pair_names),
+    *(f"acc_all_{p}" for p in SPEC.pair_names),
+    "alignment",
+    "phi_mu",
+)
 
 
-Inputs = tuple[dict[str, Dataset], Donors, Any]
-"""What a worker holds: the splits and the donors every run shares, and the channel of the
-stage's epoch bar (pipeline.infra.progress)."""
+class Inputs(NamedTuple):
+    """What a worker holds."""
+
+    splits: dict[str, Dataset]
+    """The train, validation and test splits every run shares."""
+    donors: Donors
+    """The donors every run shares."""
+    channel: Any
+    """The channel of the stage's epoch bar (pipeline.infra.progress)."""
 
 
 def _inputs(data: Path, pool_size: int, channel: Any) -> Inputs:
-    return (*splits_and_donors(data, pool_size), channel)
+    return Inputs(*splits_and_donors(data, pool_size), channel)
 
-Job = tuple[Path, int, str, list[tuple[RunKey, TrainConfig]], dict[str, Any]]
-"""One cohort: the staging folder, its index, the head, its runs and what their model files say
-they learnt (identity)."""
+
+class Job(NamedTuple):
+    """One cohort."""
+
+    staged: Path
+    """The staging folder."""
+    index: int
+    """Its index (runs.parquet's cohort)."""
+    head: str
+    """The head."""
+    runs: list[tuple[RunKey, TrainConfig]]
+    """Its runs."""
+    identity: dict[str, Any]
+    """What their model files say they learnt from."""
 
 
 def _train_cohort(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
@@ -78,13 +100,23 @@ def _train_cohort(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
     warm_dirs = [staged / "warmup" / f"{head}-s{s}" / "checkpoints" for s in seeds]
     warm_epochs = warm_cfgs[0].warmup_epochs
     start = time.perf_counter()
-    warm = Cohort(SPEC, warm_cfgs, splits["train"], splits["val"], donors, warm_dirs,
-                  progress=lambda epoch, rows: advance(channel, len(rows)))  # fmt: skip
+    warm = Cohort(
+        SPEC,
+        warm_cfgs,
+        splits["train"],
+        splits["val"],
+        donors,
+        warm_dirs,
+        progress=lambda epoch, rows: advance(channel, len(rows)),
+    )
     warm.fit(until=warm_epochs)
     for m, folder in enumerate(warm_dirs):  # where both regimes go on from
         warm.save(m, folder / f"epoch{warm_epochs:03d}.pt")
-    cohort = warm.fork([cfg for _, cfg in runs], [seeds.index(cfg.seed) for _, cfg in runs],
-                       [staged / key.name / "checkpoints" for key, _ in runs])  # fmt: skip
+    cohort = warm.fork(
+        [cfg for _, cfg in runs],
+        [seeds.index(cfg.seed) for _, cfg in runs],
+        [staged / key.name / "checkpoints" for key, _ in runs],
+    )
     cohort.fit()
     seconds = time.perf_counter() - start
     schema = history_schema()
@@ -99,20 +131,32 @@ def _train_cohort(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
         with atomic_path(folder / "config.json") as tmp:
             tmp.write_text(json.dumps({"run": key.name, "train": asdict(cfg)}, indent=2) + "\n")
         cohort.save(m, folder / "model.pt", {**identity, **key._asdict(), "run": key.name})
-        test = held_out_metrics(cohort.model(m), cfg, splits["train"], splits["test"], pool=donors.test)
+        test = held_out_metrics(
+            cohort.model(m), cfg, splits["train"], splits["test"], pool=donors.test
+        )
         kept = history.iloc[cohort.selected_epochs[m]]
-        rows.append({**key._asdict(), "lambda_align": cfg.lambda_align,
-                     "path": str(Path("ccwnet") / key.name), "epoch": int(kept["epoch"]),
-                     "val_mse": float(kept["val_mse"]), "val_alignment": float(kept["val_alignment"]),
-                     **{f"test_{k}": float(test[k]) for k in _TEST_METRICS},
-                     "cohort": index, "seconds": seconds})  # fmt: skip
+        rows.append(
+            {
+                **key._asdict(),
+                "lambda_align": cfg.lambda_align,
+                "path": str(Path("ccwnet") / key.name),
+                "epoch": int(kept["epoch"]),
+                "val_mse": float(kept["val_mse"]),
+                "val_alignment": float(kept["val_alignment"]),
+                **{f"test_{k}": float(test[k]) for k in _TEST_METRICS},
+                "cohort": index,
+                "seconds": seconds,
+            }
+        )
     return rows
 
 
 def trained_on(data: Path) -> dict[str, str]:
     """The SHA-256 of the rollouts and labels a model is trained on, as their records hold."""
-    return {"rollouts": read_record(data, "rollouts")["outputs"]["rollouts.parquet"],
-            "labels": read_record(data, "labels")["outputs"]["labels.parquet"]}  # fmt: skip
+    return {
+        "rollouts": read_record(data, "rollouts")["outputs"]["rollouts.parquet"],
+        "labels": read_record(data, "labels")["outputs"]["labels.parquet"],
+    }
 
 
 def _jobs(profile: Profile, staged: Path, identity: dict[str, Any]) -> list[Job]:
@@ -121,20 +165,36 @@ def _jobs(profile: Profile, staged: Path, identity: dict[str, Any]) -> list[Job]
     cfg = profile.ccwnet
     costs = dict(cfg.head_costs)
     groups = [(head, cfg.seeds, costs.get(head, 1.0)) for head in cfg.heads]
-    return [(staged, i, head, [(RunKey(head, regime, seed), cfg.run_config(head, seed, lam))
-                               for regime, lam in cfg.regimes.items() for seed in seeds], identity)
-            for i, (head, seeds) in enumerate(split_longest_first(groups, cfg.workers))]  # fmt: skip
+    return [
+        Job(
+            staged,
+            i,
+            head,
+            [
+                (RunKey(head, regime, seed), cfg.run_config(head, seed, lam))
+                for regime, lam in cfg.regimes.items()
+                for seed in seeds
+            ],
+            identity,
+        )
+        for i, (head, seeds) in enumerate(split_longest_first(groups, cfg.workers))
+    ]
 
 
 def _in_order(rows: list[dict[str, Any]], cfg: CCWNetConfig) -> list[dict[str, Any]]:
     """runs.parquet's rows head by head, then regime, then seed, however the cohorts ran."""
-    rank = {(h, r, s): i for i, (h, r, s) in enumerate(itertools.product(cfg.heads, cfg.regimes, cfg.seeds))}
+    rank = {
+        (h, r, s): i
+        for i, (h, r, s) in enumerate(itertools.product(cfg.heads, cfg.regimes, cfg.seeds))
+    }
     return sorted(rows, key=lambda row: rank[(row["head"], row["regime"], row["seed"])])
 
 
 def run(profile: Profile, data: Path) -> None:
     cfg = profile.ccwnet
-    splits_and_donors(data, cfg.train.pool_size)  # fail early, with a clear error, before any worker starts
+    splits_and_donors(
+        data, cfg.train.pool_size
+    )  # fail early, with a clear error, before any worker starts
     connect(cfg.workers)  # and before any training when Ray is asked for and cannot start
     identity = trained_on(data)
     with staged_folder(data / "ccwnet") as staged:
@@ -142,13 +202,24 @@ def run(profile: Profile, data: Path) -> None:
         # The bar counts member-epochs: each seed's warm-up once, then every run's aligning epochs.
         train = cfg.train
         aligning = train.epochs - train.warmup_epochs
-        total = len(cfg.heads) * len(cfg.seeds) * (train.warmup_epochs + len(cfg.regimes) * aligning)
+        total = (
+            len(cfg.heads) * len(cfg.seeds) * (train.warmup_epochs + len(cfg.regimes) * aligning)
+        )
         try:
             with UnitBar(total, "ccwnet: member-epochs", "epoch") as bar:
-                rows = [row for cohort_rows in fan_out(
-                    _train_cohort, jobs, cfg.workers, desc="ccwnet: cohorts", unit="cohort",
-                    make_state=_inputs, args=(data, cfg.train.pool_size, bar.channel))
-                    for row in cohort_rows]  # fmt: skip
+                rows = [
+                    row
+                    for cohort_rows in fan_out(
+                        _train_cohort,
+                        jobs,
+                        cfg.workers,
+                        desc="ccwnet: cohorts",
+                        unit="cohort",
+                        make_state=_inputs,
+                        args=(data, cfg.train.pool_size, bar.channel),
+                    )
+                    for row in cohort_rows
+                ]
         except NoOverlapError as err:
             raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
         table = pd.DataFrame(_in_order(rows, cfg))[RUNS_SCHEMA.names]
@@ -173,7 +244,9 @@ def show(profile: Profile, data: Path) -> None:
         cells = " ".join(f"{row[c]:10.4f} ({sd[c]:.4f})" for c in cols)
         print(f"  {head:9s} {regime:8s} {cells}")
     per_cohort = table.groupby("cohort")["seconds"].first()
-    print(f"  training: {per_cohort.sum() / 60:.1f} min of cohort time over {len(per_cohort)} cohorts")
+    print(
+        f"  training: {per_cohort.sum() / 60:.1f} min of cohort time over {len(per_cohort)} cohorts"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

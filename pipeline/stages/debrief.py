@@ -34,7 +34,7 @@ import pandas as pd
 from aircraft.teacher import Teacher
 from aircraft.trail_env import TrailEnv
 from ccwnet.explain import final_references
-from pipeline.bounds import check_value
+from fieldrules import check_value
 from pipeline.concepts import SPEC
 from pipeline.config import DebriefConfig, LabelConfig, Profile
 from pipeline.flying.backbone import Backbone
@@ -60,10 +60,6 @@ __all__ = ["main", "run"]
 _POSITION_TOLERANCE_FT = 1e-6
 
 
-
-
-
-
 def whatif_set(labels: list[str]) -> str:
     """The folder of one debrief request under <run>/<flight>/: `as-flown`, or its what-ifs
     (Lag@40:10 and Dive@70:5: `whatif-Lag-40-10+Dive-70-5`), so that no request replaces
@@ -73,35 +69,54 @@ def whatif_set(labels: list[str]) -> str:
     return "whatif-" + "+".join(re.sub(r"[^A-Za-z0-9.]+", "-", x) for x in labels)
 
 
-def _whatif_frame(flight: Flight, whatif: WhatIf, policy: WrappedPolicy, references,
-                  rules: LabelConfig, key: RunKey) -> pd.DataFrame:  # fmt: skip
-    frame = explain_frame(policy.model, policy.config, flight_frame(flight, rules),
-                          flight.trace["z"], references)  # fmt: skip
+def _whatif_frame(
+    flight: Flight,
+    whatif: WhatIf,
+    policy: WrappedPolicy,
+    references,
+    rules: LabelConfig,
+    key: RunKey,
+) -> pd.DataFrame:
+    frame = explain_frame(
+        policy.model, policy.config, flight_frame(flight, rules), flight.trace["z"], references
+    )
     return frame.assign(**key._asdict(), whatif=whatif.label)[WHATIF_SCHEMA.names]
 
 
 def _resolve_run(flights: pd.DataFrame, runs: pd.DataFrame, name: str) -> tuple[RunKey, str]:
     explained = flights[["head", "regime", "seed"]].drop_duplicates()
-    keys = {RunKey(r.head, r.regime, int(r.seed)).name: RunKey(r.head, r.regime, int(r.seed))
-            for r in explained.itertuples()}  # fmt: skip
+    keys = {
+        RunKey(r.head, r.regime, int(r.seed)).name: RunKey(r.head, r.regime, int(r.seed))
+        for r in explained.itertuples()
+    }
     if name not in keys:
         raise StageError(f"no explained run {name!r}; the explained runs are {', '.join(keys)}")
     key = keys[name]
-    path = runs.loc[(runs["head"] == key.head) & (runs["regime"] == key.regime)
-                    & (runs["seed"] == key.seed), "path"]  # fmt: skip
+    path = runs.loc[
+        (runs["head"] == key.head) & (runs["regime"] == key.regime) & (runs["seed"] == key.seed),
+        "path",
+    ]
     return key, str(path.iloc[0])
 
 
-def _resolve_flight(mine: pd.DataFrame, flights: pd.DataFrame, requested: int, report_rule: int) -> int:
+def _resolve_flight(
+    mine: pd.DataFrame, flights: pd.DataFrame, requested: int, report_rule: int
+) -> int:
     seeds = sorted(int(s) for s in mine["flight_seed"].unique())
     seed = requested if requested >= 0 else track_flight(flights, report_rule)
     if seed not in seeds:
-        raise StageError(f"no explained flight {seed}; the flights are {', '.join(map(str, seeds))}")
+        raise StageError(
+            f"no explained flight {seed}; the flights are {', '.join(map(str, seeds))}"
+        )
     return seed
 
 
 def run(
-    profile: Profile, data: Path, run_name: str, flight_seed: int, whatif_text: str | tuple[str, ...]
+    profile: Profile,
+    data: Path,
+    run_name: str,
+    flight_seed: int,
+    whatif_text: str | tuple[str, ...],
 ) -> Path:
     """Debrief one explained flight of one run, with its what-ifs; returns its folder."""
     check_upstream(profile, data, "report")  # the debrief reads what the report reads
@@ -109,60 +124,83 @@ def run(
     flights = read_table(data / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
     flown = read_profile(data / "eval" / "config.json", "evaluate")
     key, path = _resolve_run(flights, runs, run_name)
-    mine = flights[(flights["head"] == key.head) & (flights["regime"] == key.regime)
-                   & (flights["seed"] == key.seed)]  # fmt: skip
+    mine = flights[
+        (flights["head"] == key.head)
+        & (flights["regime"] == key.regime)
+        & (flights["seed"] == key.seed)
+    ]
     seed = _resolve_flight(mine, flights, flight_seed, profile.report.track_flight)
     steps = mine[mine["flight_seed"] == seed].sort_values("step").reset_index(drop=True)
     try:
         asked = parse_whatifs(whatif_text)
         whatifs = [w.clipped(flown.env.episode_s) for w in asked]
-        clipped = [f"{a.label} (to {w.label})" for w, a in zip(whatifs, asked, strict=True) if w != a]
+        clipped = [
+            f"{a.label} (to {w.label})" for w, a in zip(whatifs, asked, strict=True) if w != a
+        ]
     except ValueError as err:
         raise StageError(str(err)) from None
 
-    backbone = Backbone.load(data / "expert" / "policy.zip", flown.expert,
-                             flown.rollouts.latent_layers)
+    backbone = Backbone.load(
+        data / "expert" / "policy.zip", flown.expert, flown.rollouts.latent_layers
+    )
     policy = WrappedPolicy(backbone, *load_run(data, key, path, backbone))
     env, coach = TrailEnv(flown.env), Teacher(flown.env)
     flight = fly(env, coach, Sortie(seed=seed, backbone=policy))
     plan = env.plan  # the lead's maneuvers of this seed (a what-if flies the same)
     again = flight_frame(flight, flown.labels)
-    if len(again) != len(steps) or not np.allclose(again[list(POSITION_COLUMNS)],
-                                                    steps[list(POSITION_COLUMNS)], rtol=0,
-                                                    atol=_POSITION_TOLERANCE_FT):  # fmt: skip
-        raise StageError(f"{data / 'eval' / 'flights.parquet'}: flight {seed} of {key.name} "
-                         f"flies differently now (other code or settings); remake it: make "
-                         f"evaluate PROFILE={profile.name}")  # fmt: skip
+    if len(again) != len(steps) or not np.allclose(
+        again[list(POSITION_COLUMNS)],
+        steps[list(POSITION_COLUMNS)],
+        rtol=0,
+        atol=_POSITION_TOLERANCE_FT,
+    ):
+        raise StageError(
+            f"{data / 'eval' / 'flights.parquet'}: flight {seed} of {key.name} "
+            f"flies differently now (other code or settings); remake it: make "
+            f"evaluate PROFILE={profile.name}"
+        )
 
     flown_whatifs, frames, table = [], {}, []
     if whatifs:
         references = final_references(policy.model, policy.config, load_split(data)["train"])
         for w in whatifs:
-            pilot = InterveningPilot(policy, references, w, flown.labels.lead_rule,
-                                     policy.config.samples, w.seed(seed))  # fmt: skip
+            pilot = InterveningPilot(
+                policy, references, w, flown.labels.lead_rule, policy.config.samples, w.seed(seed)
+            )
             cf = fly(env, coach, Sortie(seed=seed, backbone=pilot))
             flown_whatifs.append((w, cf))
             frames[w.label] = _whatif_frame(cf, w, policy, references, flown.labels, key)
-            table += whatif_changes(steps, w, frames[w.label], (pilot.swapped, pilot.already),
-                              flown.env.agent_hz)  # fmt: skip
+            table += whatif_changes(
+                steps, w, frames[w.label], (pilot.swapped, pilot.already), flown.env.agent_hz
+            )
 
     states = chase_states(flight.trace, steps, flown.env.agent_hz)
     end = end_line(flight.summary["termination"], steps, states, flown.env.episode_s)
     # named as asked, not as clipped
     folder = data / "debrief" / key.name / str(seed) / whatif_set([w.label for w in asked])
     with staged_folder(folder) as out:
-        recording(profile.debrief.reference_time, flight, steps, key.name, flown_whatifs,
-                   flown.env.agent_hz).write(out / "flight.acmi")  # fmt: skip
+        recording(
+            profile.debrief.reference_time,
+            flight,
+            steps,
+            key.name,
+            flown_whatifs,
+            flown.env.agent_hz,
+        ).write(out / "flight.acmi")
         panel = {f"{key.name}, flight {seed}": steps}
         figures.save(figures.track(panel, f"Held-out flight {seed}"), out / "track.png")
-        figures.save(figures.timeline(panel, flown.env.cone, list(SPEC.names)), out / "timeline.png")
+        figures.save(
+            figures.timeline(panel, flown.env.cone, list(SPEC.names)), out / "timeline.png"
+        )
         if frames:
-            write_table(pd.concat(frames.values(), ignore_index=True), out / "whatif.parquet",
-                        WHATIF_SCHEMA)  # fmt: skip
+            write_table(
+                pd.concat(frames.values(), ignore_index=True), out / "whatif.parquet", WHATIF_SCHEMA
+            )
             windows = {w.label: (w.start_s, w.end_s) for w in whatifs}
             figures.save(figures.whatif(steps, frames, windows, flown.env.cone), out / "whatif.png")
-        text = debrief_markdown(key, seed, steps, states, plan, flown.env, profile.debrief.hold_s,
-                                end, table, clipped)  # fmt: skip
+        text = debrief_markdown(
+            key, seed, steps, states, plan, flown.env, profile.debrief.hold_s, end, table, clipped
+        )
         (out / "debrief.md").write_text(text)
     print(f"debrief: {folder}/ (flight.acmi, debrief.md{', whatif.parquet' if frames else ''})")
     for label in clipped:
@@ -172,9 +210,12 @@ def run(
 
 def _arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", default=None, help="<head>-<regime>-s<seed> (an explained run)")
-    parser.add_argument("--flight", default=None, help="held-out flight seed; -1: the report's track flight")
-    parser.add_argument("--whatif", default=None,
-                        help="comma-separated Concept@start_s:duration_s, e.g. Lag@40:10")  # fmt: skip
+    parser.add_argument(
+        "--flight", default=None, help="held-out flight seed; -1: the report's track flight"
+    )
+    parser.add_argument(
+        "--whatif", default=None, help="comma-separated Concept@start_s:duration_s, e.g. Lag@40:10"
+    )
 
 
 def _flight(text: str) -> int:
@@ -195,8 +236,9 @@ def main(argv: list[str] | None = None) -> None:
     name = args.run if args.run is not None else cfg.run
     flight = _flight(args.flight) if args.flight is not None else cfg.flight
     whatif = args.whatif if args.whatif is not None else cfg.whatif
-    run_stage("debrief", lambda: run(profile, data, name, flight, whatif), profile, data,
-              writes=False)  # fmt: skip
+    run_stage(
+        "debrief", lambda: run(profile, data, name, flight, whatif), profile, data, writes=False
+    )
 
 
 if __name__ == "__main__":

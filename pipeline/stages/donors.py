@@ -39,22 +39,35 @@ def run(profile: Profile, data: Path) -> None:
     sources = matched_on(data)
     start = time.perf_counter()
     try:
-        donors = build_donors(splits["train"], splits["val"], splits["test"], cfg.caliper, cfg.tau,
-                              cfg.pool_size, cfg.seed)  # fmt: skip
+        donors = build_donors(
+            splits["train"],
+            splits["val"],
+            splits["test"],
+            cfg.caliper,
+            cfg.tau,
+            cfg.pool_size,
+            cfg.seed,
+        )
     except NoOverlapError as err:
         raise StageError(f"{err} (group code = Lead + 2 * Climb); fly more rollouts") from None
     with staged_folder(data / "donors") as staged:
         write_donors(donors, splits["train"], staged, sources)
         write_record(profile, profile, data, "donors", staged=staged)
     queries = len(donors.folds[0]) + len(donors.folds[1]) + len(splits["val"]) + len(splits["test"])
-    print(f"donors: {queries} queries x {cfg.pool_size} donors per pair and swap in "
-          f"{time.perf_counter() - start:.1f} s -> {data / 'donors' / 'donors.parquet'}")
+    print(
+        f"donors: {queries} queries x {cfg.pool_size} donors per pair and swap in "
+        f"{time.perf_counter() - start:.1f} s -> {data / 'donors' / 'donors.parquet'}"
+    )
 
 
 def show(profile: Profile, data: Path) -> None:
     """Print the overlap diagnostics of each query set."""
     print(status(profile, data, "donors"))
-    print(read_table(data / "donors" / "overlap.parquet", OVERLAP_SCHEMA).round(4).to_string(index=False))
+    print(
+        read_table(data / "donors" / "overlap.parquet", OVERLAP_SCHEMA)
+        .round(4)
+        .to_string(index=False)
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

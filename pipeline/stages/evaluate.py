@@ -78,12 +78,16 @@ def closed_loop(
 ) -> tuple[pd.DataFrame, Kept]:
     """Every wrapped policy and the expert on the same held-out flights, in profile.env; also
     the flights of the runs to explain (seeds in profile.evaluate.explain_seeds)."""
-    backbone = Backbone.load(data / "expert" / "policy.zip", profile.expert,
-                             profile.rollouts.latent_layers)
+    backbone = Backbone.load(
+        data / "expert" / "policy.zip", profile.expert, profile.rollouts.latent_layers
+    )
     width = latent_width(data / "rollouts.parquet")
     if width != backbone.latent_dim:
-        raise ArtifactError(data / "rollouts.parquet", f"holds latents of width {width}, the "
-                            f"expert's are {backbone.latent_dim}", "rollouts")  # fmt: skip
+        raise ArtifactError(
+            data / "rollouts.parquet",
+            f"holds latents of width {width}, the expert's are {backbone.latent_dim}",
+            "rollouts",
+        )
     pilots: dict[RunKey, Pilot] = {EXPERT_RUN: backbone}
     for key, path in zip(run_keys(runs), runs["path"], strict=True):
         pilots[key] = WrappedPolicy(backbone, *load_run(data, key, path, backbone))
@@ -114,8 +118,7 @@ def _evaluate_run(
     path, frame, z = job
     model, cfg = load_model(path)
     references = final_references(model, cfg, splits["train"])  # for the test rows and flights
-    metrics = held_out_metrics(model, cfg, splits["train"], splits["test"], references,
-                               donors.test)  # fmt: skip
+    metrics = held_out_metrics(model, cfg, splits["train"], splits["test"], references, donors.test)
     if frame is None:
         return metrics, None
     return metrics, explain_frame(model, cfg, frame, z, references)
@@ -132,12 +135,18 @@ def offline(
         if not flights:
             jobs.append((model, None, None))
             continue
-        frame = pd.concat([flight_frame(f, profile.labels) for f in flights],
-                          ignore_index=True)  # fmt: skip
+        frame = pd.concat([flight_frame(f, profile.labels) for f in flights], ignore_index=True)
         jobs.append((model, frame, np.concatenate([f.trace["z"] for f in flights])))
     rows, explained = [], []
-    results = fan_out(_evaluate_run, jobs, profile.evaluate.workers, "evaluate: runs", "run",
-                        make_state=splits_and_donors, args=(data, profile.ccwnet.train.pool_size))  # fmt: skip
+    results = fan_out(
+        _evaluate_run,
+        jobs,
+        profile.evaluate.workers,
+        "evaluate: runs",
+        "run",
+        make_state=splits_and_donors,
+        args=(data, profile.ccwnet.train.pool_size),
+    )
     for key, (metrics, frame) in zip(keys, results, strict=True):
         rows.append({**key._asdict(), **metrics})
         if frame is not None:
@@ -150,7 +159,11 @@ _CASES_PER_JOB = 25
 
 
 def interventions(
-    profile: Profile, data: Path, runs: pd.DataFrame, kept: Kept, flights: pd.DataFrame,
+    profile: Profile,
+    data: Path,
+    runs: pd.DataFrame,
+    kept: Kept,
+    flights: pd.DataFrame,
     seeds: list[int],
 ) -> pd.DataFrame:
     """H5's cases flown for every explained run, scored (INTERVENTIONS_SCHEMA rows)."""
@@ -158,31 +171,56 @@ def interventions(
     if cfg.interventions == 0 or not kept:
         return INTERVENTIONS_SCHEMA.empty()
     window = round(cfg.intervention_window_s * env.agent_hz)
-    cases = draw_cases(seeds, cfg.interventions, window, env.max_steps, env.agent_hz,
-                       cfg.intervention_seed)  # fmt: skip
+    cases = draw_cases(
+        seeds, cfg.interventions, window, env.max_steps, env.agent_hz, cfg.intervention_seed
+    )
     jobs, parts = [], []
     for key, path in zip(run_keys(runs), runs["path"], strict=True):
         mine = {s: kept[(key, s)] for s in seeds if (key, s) in kept}
         if not mine:
             continue
         # A case needs the factual flight to last through its window to compare against it.
-        usable = [c for c in cases if c.flight_seed in mine
-                  and mine[c.flight_seed].summary["steps"] > c.step + window]  # fmt: skip
-        explained = flights[(flights["head"] == key.head) & (flights["regime"] == key.regime)
-                            & (flights["seed"] == key.seed)]  # fmt: skip
+        usable = [
+            c
+            for c in cases
+            if c.flight_seed in mine and mine[c.flight_seed].summary["steps"] > c.step + window
+        ]
+        explained = flights[
+            (flights["head"] == key.head)
+            & (flights["regime"] == key.regime)
+            & (flights["seed"] == key.seed)
+        ]
         targets = targets_of(usable, explained)
         prefixes = {s: f.trace["flown"] for s, f in mine.items()}
         for i in range(0, len(usable), _CASES_PER_JOB):
             chunk = slice(i, i + _CASES_PER_JOB)
-            jobs.append(CaseJob(data / path / "model.pt", data / "expert" / "policy.zip",
-                                profile.expert, profile.rollouts.latent_layers,
-                                profile.labels.lead_rule, window, usable[chunk],
-                                targets[chunk], prefixes))  # fmt: skip
+            jobs.append(
+                CaseJob(
+                    data / path / "model.pt",
+                    data / "expert" / "policy.zip",
+                    profile.expert,
+                    profile.rollouts.latent_layers,
+                    profile.labels.lead_rule,
+                    window,
+                    usable[chunk],
+                    targets[chunk],
+                    prefixes,
+                )
+            )
             parts.append((key, usable[chunk], mine, explained))
-    flown = fan_out(fly_cases, jobs, cfg.workers, "evaluate: H5 interventions", "job",
-                      make_state=case_kit, args=(data, env))  # fmt: skip
-    frames = [score_cases(key, chunk, out, mine, explained, window)
-              for (key, chunk, mine, explained), out in zip(parts, flown, strict=True)]  # fmt: skip
+    flown = fan_out(
+        fly_cases,
+        jobs,
+        cfg.workers,
+        "evaluate: H5 interventions",
+        "job",
+        make_state=case_kit,
+        args=(data, env),
+    )
+    frames = [
+        score_cases(key, chunk, out, mine, explained, window)
+        for (key, chunk, mine, explained), out in zip(parts, flown, strict=True)
+    ]
     return pd.concat(frames, ignore_index=True)[INTERVENTIONS_SCHEMA.names]
 
 
@@ -195,8 +233,13 @@ def resolve(profile: Profile, data: Path) -> tuple[Profile, list[int]]:
     held_out = read_table(data / "expert" / "eval.parquet", EVAL_SCHEMA)
     mine = (held_out["policy"] == "expert") & (held_out["plan"] == GENERATED)
     seeds = sorted(int(s) for s in held_out.loc[mine, "seed"])
-    resolved = replace(profile, env=trained.env, expert=trained.expert,
-                       rollouts=sampled.rollouts, labels=labelled.labels)  # fmt: skip
+    resolved = replace(
+        profile,
+        env=trained.env,
+        expert=trained.expert,
+        rollouts=sampled.rollouts,
+        labels=labelled.labels,
+    )
     return resolved, seeds
 
 
@@ -214,8 +257,10 @@ def run(profile: Profile, data: Path) -> None:
         write_table(cases, out / "interventions.parquet", INTERVENTIONS_SCHEMA)
         write_table(metrics, out / "metrics.parquet", METRICS_SCHEMA)
         write_record(profile, resolved, data, "evaluate", staged=out)
-    print(f"evaluate: {len(metrics)} runs, {len(loop)} flights, {len(flights)} explained steps "
-          f"-> {data / 'eval'}")  # fmt: skip
+    print(
+        f"evaluate: {len(metrics)} runs, {len(loop)} flights, {len(flights)} explained steps "
+        f"-> {data / 'eval'}"
+    )
     print(in_cone_table(loop))
     print(h5_table(cases))
 
@@ -224,8 +269,10 @@ def h5_table(cases: pd.DataFrame) -> str:
     if cases.empty:
         return "H5: no intervention cases flown"
     table = cases.groupby(["head", "regime"])[["cos_da", "cos_ie", "outcome_agrees"]].mean()
-    return "H5, mean over cases (action: cos(dy, -Da), cos(dy, -IE); outcome agrees):\n" + \
-        table.round(3).to_string()
+    return (
+        "H5, mean over cases (action: cos(dy, -Da), cos(dy, -IE); outcome agrees):\n"
+        + table.round(3).to_string()
+    )
 
 
 def in_cone_table(loop: pd.DataFrame) -> str:

@@ -47,14 +47,6 @@ from pipeline.tables.expert import EVAL_SCHEMA, TRAINING_SCHEMA
 __all__ = ["main", "train_expert"]
 
 
-
-
-
-
-
-
-
-
 def train_expert(profile: Profile, data: Path) -> pd.DataFrame:
     """Run the whole stage into data/expert/, which it replaces whole when all is done."""
     with staged_folder(data / "expert") as out:
@@ -101,8 +93,10 @@ def _train(profile: Profile, out: Path) -> tuple[pd.DataFrame, dict[str, Any], T
 
 
 def _print_summary(evaluation: pd.DataFrame, best: dict[str, Any], log: TrainingLog) -> None:
-    print(f"expert: kept the checkpoint at PPO step {best['at']} (validation in-cone "
-          f"{best['score']:.3f}); stage took {time.perf_counter() - log.start:.0f} s")  # fmt: skip
+    print(
+        f"expert: kept the checkpoint at PPO step {best['at']} (validation in-cone "
+        f"{best['score']:.3f}); stage took {time.perf_counter() - log.start:.0f} s"
+    )
     print(side_by_side(evaluation))
 
 
@@ -112,8 +106,10 @@ def show(profile: Profile, data: Path) -> None:
     print(status(profile, data, "expert"))
     evaluation = read_table(out / "eval.parquet", EVAL_SCHEMA)
     training = read_table(out / "training.parquet", TRAINING_SCHEMA)
-    print(f"{out}: trained in {training['seconds'].max():.0f} s over "
-          f"{training['timesteps'].max()} env steps")  # fmt: skip
+    print(
+        f"{out}: trained in {training['seconds'].max():.0f} s over "
+        f"{training['timesteps'].max()} env steps"
+    )
     print(side_by_side(evaluation))
 
 

@@ -40,7 +40,9 @@ def _assign(strata: np.ndarray, cfg: LabelConfig) -> np.ndarray:
     order = np.lexsort((rng.permutation(len(strata)), strata))  # by stratum, random within
     # Low-discrepancy positions spread every stratum over the splits in proportion.
     u = (np.arange(len(order)) * 0.6180339887498949 + rng.random()) % 1.0
-    which = np.where(u < cfg.test_fraction, 2, np.where(u < cfg.test_fraction + cfg.val_fraction, 1, 0))
+    which = np.where(
+        u < cfg.test_fraction, 2, np.where(u < cfg.test_fraction + cfg.val_fraction, 1, 0)
+    )
     out = np.empty(len(order), dtype=int)
     out[order] = which
     for k in (1, 2):  # a split must not come out empty when there are enough units
@@ -74,8 +76,15 @@ def balance(labels: pd.DataFrame) -> pd.DataFrame:
         part = labels[labels["split"] == name]
         for lead, climb in JOINT_LABELS:
             n = int(((part["concept_lead"] == lead) & (part["concept_climb"] == climb)).sum())
-            rows.append({"split": name, "concept_lead": lead, "concept_climb": climb,
-                         "rows": n, "share": n / max(len(part), 1)})  # fmt: skip
+            rows.append(
+                {
+                    "split": name,
+                    "concept_lead": lead,
+                    "concept_climb": climb,
+                    "rows": n,
+                    "share": n / max(len(part), 1),
+                }
+            )
     return pd.DataFrame(rows)
 
 
@@ -86,16 +95,27 @@ def run(profile: Profile, data: Path) -> None:
     table = balance(labels)
     write_table(table, data / "label_balance.parquet", BALANCE_SCHEMA)
     # The record first, the Make target last: a stage killed in between is rerun by Make.
-    write_table(labels, data / "labels.parquet", LABEL_SCHEMA, before_replace=lambda tmp:
-                write_record(profile, profile, data, "labels", pending={"labels.parquet": tmp}))  # fmt: skip
-    print(f"labels: {len(labels)} rows ({profile.labels.split_by} split) -> {data / 'labels.parquet'}")
+    write_table(
+        labels,
+        data / "labels.parquet",
+        LABEL_SCHEMA,
+        before_replace=lambda tmp: write_record(
+            profile, profile, data, "labels", pending={"labels.parquet": tmp}
+        ),
+    )
+    print(
+        f"labels: {len(labels)} rows ({profile.labels.split_by} split) -> {data / 'labels.parquet'}"
+    )
     level = 1.0 - labels["labelled_climb"].mean()
-    print(f"  Climb/Dive unlabelled (within {profile.labels.climb_deadband_deg:g} deg of level): "
-          f"{level:.1%} of the rows")  # fmt: skip
+    print(
+        f"  Climb/Dive unlabelled (within {profile.labels.climb_deadband_deg:g} deg of level): "
+        f"{level:.1%} of the rows"
+    )
     for name in SPLITS:
         part = table[table["split"] == name]
         shares = ", ".join(
-            f"{joint_name(r.concept_lead, r.concept_climb)} {r.share:.2f}" for r in part.itertuples()
+            f"{joint_name(r.concept_lead, r.concept_climb)} {r.share:.2f}"
+            for r in part.itertuples()
         )
         print(f"  {name}: {int(part['rows'].sum())} rows; {shares}")
 
@@ -107,7 +127,8 @@ def show(profile: Profile, data: Path) -> None:
     for name in SPLITS:
         part = table[table["split"] == name]
         shares = ", ".join(
-            f"{joint_name(r.concept_lead, r.concept_climb)} {r.share:.2f}" for r in part.itertuples()
+            f"{joint_name(r.concept_lead, r.concept_climb)} {r.share:.2f}"
+            for r in part.itertuples()
         )
         print(f"  {name}: {int(part['rows'].sum())} rows; {shares}")
 

@@ -17,7 +17,8 @@ import pandas as pd
 from pipeline.config import Profile
 from pipeline.infra.artifacts import read_table, require, staged_folder, write_table
 from pipeline.infra.cli import TIMING_SCHEMA, StageError, stage_main
-from pipeline.infra.provenance import STAGES, read_profile, status, write_record
+from pipeline.infra.graph import STAGES
+from pipeline.infra.provenance import read_profile, status, write_record
 from pipeline.reporting.drawing import draw
 from pipeline.reporting.markdown import headline, render
 from pipeline.reporting.summary import Inputs, summarize
@@ -58,10 +59,6 @@ def load_inputs(data: Path) -> Inputs:
     )
 
 
-
-
-
-
 def build(profile: Profile, data: Path) -> Path:
     """Write the report of the data folder; returns the path of REPORT.md."""
     inputs = load_inputs(data)
@@ -90,8 +87,13 @@ def show(profile: Profile, data: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    stage_main("report", __doc__.splitlines()[0],
-               lambda profile, data: print(f"report: {build(profile, data)}"), show, argv)  # fmt: skip
+    stage_main(
+        "report",
+        __doc__.splitlines()[0],
+        lambda profile, data: print(f"report: {build(profile, data)}"),
+        show,
+        argv,
+    )
 
 
 if __name__ == "__main__":

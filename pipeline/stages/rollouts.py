@@ -54,8 +54,10 @@ def collect(
     ):
         while rows < cfg.samples:
             if cfg.seed + episode + batch > reserved:
-                raise StageError(f"rollout seeds would reach the expert's validation or held-out "
-                                 f"seeds ({reserved})")  # fmt: skip
+                raise StageError(
+                    f"rollout seeds would reach the expert's validation or held-out "
+                    f"seeds ({reserved})"
+                )
             sorties = [
                 Sortie(seed=cfg.seed + e, backbone=backbone, noise=cfg.action_noise, episode=e)
                 for e in range(episode, episode + batch)
@@ -75,13 +77,18 @@ def collect(
 def run(profile: Profile, data: Path) -> None:
     # The task, the seeds and the network the expert stage used, as it recorded them.
     resolved = read_profile(data / "expert" / "config.json", "expert", profile, ("env", "expert"))
-    backbone = Backbone.load(data / "expert" / "policy.zip", resolved.expert,
-                             profile.rollouts.latent_layers)
+    backbone = Backbone.load(
+        data / "expert" / "policy.zip", resolved.expert, profile.rollouts.latent_layers
+    )
     start = time.perf_counter()
     # The record first, the Make target last: a stage killed in between is rerun by Make.
     record = partial(write_record, profile, resolved, data, "rollouts")
-    rows = collect(resolved, backbone, data / "rollouts.parquet",
-                   before_replace=lambda tmp: record(pending={"rollouts.parquet": tmp}))  # fmt: skip
+    rows = collect(
+        resolved,
+        backbone,
+        data / "rollouts.parquet",
+        before_replace=lambda tmp: record(pending={"rollouts.parquet": tmp}),
+    )
     seconds = time.perf_counter() - start
     print(
         f"rollouts: {rows} samples in {seconds:.1f} s ({rows / seconds:.0f} samples/s, "
@@ -93,8 +100,10 @@ def show(profile: Profile, data: Path) -> None:
     """Print how the finished stage's outputs were made and what they hold."""
     print(status(profile, data, "rollouts"))
     table = read_rollouts(data / "rollouts.parquet", columns=["episode", "in_cone"])
-    print(f"{data / 'rollouts.parquet'}: {len(table)} samples over {table['episode'].nunique()} "
-          f"episodes, in-cone {table['in_cone'].mean():.3f}")
+    print(
+        f"{data / 'rollouts.parquet'}: {len(table)} samples over {table['episode'].nunique()} "
+        f"episodes, in-cone {table['in_cone'].mean():.3f}"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -39,10 +39,14 @@ METRICS_SCHEMA = Schema(
     (
         *RUN_KEY_COLUMNS,
         Column("mse", "float64", "test imitation MSE"),
-        *(Column(f"acc_{a}_{b}", "float64", f"test accuracy, {a}/{b}, rows where it is labelled")
-          for a, b in SPEC.pairs),
-        *(Column(f"acc_all_{a}_{b}", "float64", f"test accuracy, {a}/{b}, all rows (sign rule)")
-          for a, b in SPEC.pairs),
+        *(
+            Column(f"acc_{a}_{b}", "float64", f"test accuracy, {a}/{b}, rows where it is labelled")
+            for a, b in SPEC.pairs
+        ),
+        *(
+            Column(f"acc_all_{a}_{b}", "float64", f"test accuracy, {a}/{b}, all rows (sign rule)")
+            for a, b in SPEC.pairs
+        ),
         Column("alignment", "float64", "test mean active cos(Da_j, IE_j)"),
         *(
             Column(f"cos_{n}", "float64", f"test cos for {n} where active", True)
@@ -83,19 +87,32 @@ FLIGHTS_SCHEMA = Schema(
         Column("concept_climb", "bool", "geometric label: Climb (True) or Dive"),
         Column("labelled_lead", "bool", "the Lead/Lag pair is labelled at this step"),
         Column("labelled_climb", "bool", "the Climb/Dive pair is labelled (outside the deadband)"),
-        *(Column(f"score_{p}", "float64", f"wrapper's score of {p}: > 0 = first")
-          for p in SPEC.pair_names),
-        *(Column(f"len_{n}", "float64", f"|c_{n}|, the concept vector's length") for n in SPEC.names),
-        *(Column(f"da_{n}_{a}", "float64", f"local effect Da_{n} on {a}")
-          for n in SPEC.names for a in ACTION_NAMES),
-        *(Column(f"ie_{n}_{a}", "float64", f"interventional IE_{n} on {a} (0 if {n} inactive)")
-          for n in SPEC.names for a in ACTION_NAMES),
-        *(Column(f"cos_{n}", "float64", f"cos(Da_{n}, IE_{n}); NaN where {n} is inactive", True)
-          for n in SPEC.names),
+        *(
+            Column(f"score_{p}", "float64", f"wrapper's score of {p}: > 0 = first")
+            for p in SPEC.pair_names
+        ),
+        *(
+            Column(f"len_{n}", "float64", f"|c_{n}|, the concept vector's length")
+            for n in SPEC.names
+        ),
+        *(
+            Column(f"da_{n}_{a}", "float64", f"local effect Da_{n} on {a}")
+            for n in SPEC.names
+            for a in ACTION_NAMES
+        ),
+        *(
+            Column(f"ie_{n}_{a}", "float64", f"interventional IE_{n} on {a} (0 if {n} inactive)")
+            for n in SPEC.names
+            for a in ACTION_NAMES
+        ),
+        *(
+            Column(f"cos_{n}", "float64", f"cos(Da_{n}, IE_{n}); NaN where {n} is inactive", True)
+            for n in SPEC.names
+        ),
         Column("phi_mu", "float64", "interaction share of the step"),
     ),
     target="evaluate",
-)  # fmt: skip
+)
 
 INTERVENTIONS_SCHEMA = Schema(
     "eval/interventions",
@@ -106,31 +123,65 @@ INTERVENTIONS_SCHEMA = Schema(
         Column("step", "int64", "t0 as an agent step"),
         Column("t0_s", "float64", "t0, s since reset"),
         Column("pair", "string", "the concept pair swapped", values=SPEC.pair_names),
-        Column("from_concept", "string", "the pair's concept at t0 in the factual flight",
-               values=SPEC.names),
+        Column(
+            "from_concept",
+            "string",
+            "the pair's concept at t0 in the factual flight",
+            values=SPEC.names,
+        ),
         Column("to_concept", "string", "the concept it is swapped to", values=SPEC.names),
-        *(Column(f"dy_{a}", "float64", f"what-if minus factual action at t0, {a}")
-          for a in ACTION_NAMES),
-        *(Column(f"pred_ie_{a}", "float64", f"-IE of from_concept at t0, {a}: the data's "
-                 f"prediction of dy") for a in ACTION_NAMES),
-        *(Column(f"pred_da_{a}", "float64", f"-Da of from_concept at t0, {a}: the wrapper's "
-                 f"explanation's prediction of dy") for a in ACTION_NAMES),
+        *(
+            Column(f"dy_{a}", "float64", f"what-if minus factual action at t0, {a}")
+            for a in ACTION_NAMES
+        ),
+        *(
+            Column(
+                f"pred_ie_{a}",
+                "float64",
+                f"-IE of from_concept at t0, {a}: the data's prediction of dy",
+            )
+            for a in ACTION_NAMES
+        ),
+        *(
+            Column(
+                f"pred_da_{a}",
+                "float64",
+                f"-Da of from_concept at t0, {a}: the wrapper's explanation's prediction of dy",
+            )
+            for a in ACTION_NAMES
+        ),
         Column("cos_ie", "float64", "cos(dy, -IE)"),
         Column("cos_da", "float64", "cos(dy, -Da): H5 at the action level"),
         Column("sign_ie", "float64", "share of action channels where sign(dy) = sign(-IE)"),
         Column("sign_da", "float64", "share of action channels where sign(dy) = sign(-Da)"),
-        Column("d_range_ft", "float64", "what-if minus factual range at the window's end, ft; "
-               "NaN if the what-if ended early", True),
-        Column("d_alt_ft", "float64", "what-if minus factual altitude at the window's end, ft; "
-               "NaN if the what-if ended early", True),
-        Column("expected", "string", "what to_concept should do: range closes (Lead), range "
-               "opens (Lag), ends higher (Climb), ends lower (Dive)"),
-        Column("outcome_agrees", "float64", "1 if the flown outcome has the expected sign, else "
-               "0; NaN if the what-if ended early: H5 at the outcome level", True),
+        Column(
+            "d_range_ft",
+            "float64",
+            "what-if minus factual range at the window's end, ft; NaN if the what-if ended early",
+            True,
+        ),
+        Column(
+            "d_alt_ft",
+            "float64",
+            "what-if minus factual altitude at the window's end, ft; "
+            "NaN if the what-if ended early",
+            True,
+        ),
+        Column(
+            "expected",
+            "string",
+            "what to_concept should do: range closes (Lead), range "
+            "opens (Lag), ends higher (Climb), ends lower (Dive)",
+        ),
+        Column(
+            "outcome_agrees",
+            "float64",
+            "1 if the flown outcome has the expected sign, else "
+            "0; NaN if the what-if ended early: H5 at the outcome level",
+            True,
+        ),
         Column("swapped_steps", "int64", "steps of the window flown under the swap"),
-        Column("already_steps", "int64", "of them, steps the geometry already labelled "
-               "to_concept"),
+        Column("already_steps", "int64", "of them, steps the geometry already labelled to_concept"),
     ),
     target="evaluate",
-)  # fmt: skip
-
+)

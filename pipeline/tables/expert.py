@@ -81,10 +81,13 @@ EVAL_SCHEMA = Schema(
         ),
         Column("seed", "int64", "held-out env seed"),
         *FLIGHT_COLUMNS,
-        Column("fallbacks", "int64", "the planner's decisions that found no finite candidate "
-               "and flew the reactive teacher's action (0 for other policies)"),
+        Column(
+            "fallbacks",
+            "int64",
+            "the planner's decisions that found no finite candidate "
+            "and flew the reactive teacher's action (0 for other policies)",
+        ),
     ),
     target="expert",
     nonempty=True,
 )
-

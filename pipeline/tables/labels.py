@@ -22,7 +22,11 @@ LABEL_SCHEMA = Schema(
         Column("concept_lead", "bool", "True = Lead pursuit, False = Lag (see lead_rule)"),
         Column("concept_climb", "bool", "True = Climb, False = Dive (the sign of flight_path_deg)"),
         Column("labelled_lead", "bool", "the Lead/Lag pair is labelled (always, today)"),
-        Column("labelled_climb", "bool", "the Climb/Dive pair is labelled: |flight_path_deg| > deadband"),
+        Column(
+            "labelled_climb",
+            "bool",
+            "the Climb/Dive pair is labelled: |flight_path_deg| > deadband",
+        ),
         Column("split", "string", "train, val or test", values=SPLITS),
     ),
     target="labels",

@@ -54,7 +54,6 @@ def rollout_schema(latent_dim: int) -> Schema:
     return Schema("rollouts", tuple(cols), target="rollouts", nonempty=True)
 
 
-
 def latent_width(path: Path | str) -> int:
     """The number of latent columns z_* of rollouts.parquet (ArtifactError if none)."""
     with reading(path, "rollouts", "parquet file") as path:
@@ -68,4 +67,3 @@ def latent_width(path: Path | str) -> int:
 def read_rollouts(path: Path | str, columns: list[str] | None = None) -> pd.DataFrame:
     """rollouts.parquet, checked against its schema (the latent width read from the file)."""
     return read_table(path, rollout_schema(latent_width(path)), columns)
-

@@ -50,10 +50,14 @@ def load_split(data: Path) -> dict[str, Dataset]:
     # Row-major, as the matrices: a frame's to_numpy() is column-major, whose rows a minibatch
     # gathers 6x slower.
     flags = lambda cols, split: torch.from_numpy(  # noqa: E731
-        np.ascontiguousarray(labels.loc[rows[split], list(cols)].to_numpy(bool)))
-    return {split: Dataset(m["z"], m["x"], flags(TREATMENT_COLUMNS, split), m["y"],
-                           flags(LABELLED_COLUMNS, split))
-            for split, m in matrices.items()}  # fmt: skip
+        np.ascontiguousarray(labels.loc[rows[split], list(cols)].to_numpy(bool))
+    )
+    return {
+        split: Dataset(
+            m["z"], m["x"], flags(TREATMENT_COLUMNS, split), m["y"], flags(LABELLED_COLUMNS, split)
+        )
+        for split, m in matrices.items()
+    }
 
 
 _COLUMNS_PER_READ = 64
