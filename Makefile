@@ -143,7 +143,7 @@ debrief: $(EVALUATE) | $(VENV)/.installed ## One explained flight as a Tacview r
 	$(call STAGE,debrief) $(if $(RUN),--run $(call quote,$(RUN))) $(if $(FLIGHT),--flight $(call quote,$(FLIGHT))) $(if $(WHATIF),--whatif $(call quote,$(WHATIF)))
 
 test: $(VENV)/.installed ## Run the whole test suite
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadgroup
 
 test-unit: $(VENV)/.installed ## Run the fast tests only (no slow flights)
 	$(PY) -m pytest -q -m "not slow"

@@ -72,17 +72,45 @@ def rerecord(data: Path, file: Path) -> None:
     record.write_text(json.dumps(content))
 
 
-@pytest.fixture(scope="session")
-def project(tmp_path_factory) -> Path:
-    """A copy of the project in which `make all PROFILE=smoke` has run."""
-    copy = copy_project(tmp_path_factory.mktemp("project") / "ccw")
+def _build_chain(copy: Path) -> None:
+    copy_project(copy)
     done = make(copy, "all")
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     (copy / "make_all.log").write_text(done.stdout)
     (copy / "make_all.err").write_text(done.stderr)
+
+
+@pytest.fixture(scope="session")
+def project(tmp_path_factory, worker_id) -> Path:
+    """A copy of the project in which `make all PROFILE=smoke` has run: built once per test
+    session, by the first worker that asks (pytest-xdist), and read by every worker."""
+    if worker_id == "master":  # not under xdist
+        copy = tmp_path_factory.mktemp("project") / "ccw"
+        _build_chain(copy)
+        return copy
+    from filelock import FileLock
+
+    shared = tmp_path_factory.getbasetemp().parent
+    copy, done = shared / "chain" / "ccw", shared / "chain" / "built"
+    with FileLock(str(shared / "chain.lock")):
+        if not done.exists():
+            _build_chain(copy)
+            done.touch()
     return copy
 
 
 @pytest.fixture(scope="session")
 def smoke(project) -> Path:
     return project / "data" / "smoke"
+
+
+def _uses_the_chain(item: pytest.Item) -> bool:
+    return "project" in getattr(item, "fixturenames", ())
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """One test of the chain first (whoever runs it builds the chain), then every test that
+    needs no chain, so that the other worker is busy while the chain builds, then the rest."""
+    chained = [i for i in items if _uses_the_chain(i)]
+    free = [i for i in items if not _uses_the_chain(i)]
+    items[:] = chained[:1] + free + chained[1:]

@@ -82,7 +82,7 @@ def test_clean_deletes_only_its_profiles_folder(project, tmp_path):
 # ---------------------------------------------------------- provenance
 def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path):
     copy = _copy(project, tmp_path)
-    config = copy / "pipeline" / "config.py"
+    config = copy / "pipeline" / "profiles.py"
     original = config.read_text()
 
     def planned() -> list[str]:

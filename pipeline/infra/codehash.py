@@ -44,10 +44,23 @@ def _absolute(module: str, node: ast.ImportFrom) -> str:
     return ".".join([*parts, base]) if base else ".".join(parts)
 
 
+def _version(module: str) -> tuple[str, str, int, int]:
+    """The module with its file as it is now (path, modification time, size): what the parses
+    below are cached by, so that an edited file is read again."""
+    path = _module_file(module)
+    status = path.stat()
+    return module, str(path), status.st_mtime_ns, status.st_size
+
+
 def _reexports(package: str) -> dict[str, str] | None:
     """For a package whose __init__ only gathers names (imports, `__all__`, docs), the module
     that defines each name it exports; None for a package with code of its own."""
-    tree = ast.parse(_module_file(package).read_text(), filename=package)
+    return _reexports_of(*_version(package))
+
+
+@cache
+def _reexports_of(package: str, path: str, _mtime: int, _size: int) -> dict[str, str] | None:
+    tree = ast.parse(Path(path).read_text(), filename=package)
     found: dict[str, str] = {}
     for node in tree.body:
         if isinstance(node, ast.ImportFrom):
@@ -131,6 +144,14 @@ def _strip_docstrings(tree: ast.Module) -> ast.Module:
 
 
 @cache
+def _analysed(module: str, path: str, _mtime: int, _size: int) -> tuple[frozenset[str], str]:
+    """The project modules a module imports, and the SHA-256 of its code."""
+    tree = ast.parse(Path(path).read_text(), filename=module)
+    imports = frozenset(_imports(module, tree))
+    return imports, hashlib.sha256(ast.dump(_strip_docstrings(tree)).encode()).hexdigest()
+
+
+@cache
 def code_hashes(module: str) -> dict[str, str]:
     """SHA-256 of the code (comments and docstrings aside) of `module` and of every project
     module it imports, transitively, by module name."""
@@ -140,8 +161,7 @@ def code_hashes(module: str) -> dict[str, str]:
         name = todo.pop()
         if name in hashes:
             continue
-        tree = ast.parse(_module_file(name).read_text(), filename=name)
+        imports, hashes[name] = _analysed(*_version(name))
         if name not in NOT_CODE:  # a stage that runs a settings class's code imports it itself
-            todo += sorted(_imports(name, tree))
-        hashes[name] = hashlib.sha256(ast.dump(_strip_docstrings(tree)).encode()).hexdigest()
+            todo += sorted(imports)
     return {k: v for k, v in sorted(hashes.items()) if k not in NOT_CODE}
