@@ -142,11 +142,11 @@ $(REPORT): $(EXPERT) $(CCWNET) $(EVALUATE) $(call STAMP,report) | $(VENV)/.insta
 debrief: $(EVALUATE) | $(VENV)/.installed ## One explained flight as a Tacview replay (flight.acmi) and a debrief, with what-if flights
 	$(call STAGE,debrief) $(if $(RUN),--run $(call quote,$(RUN))) $(if $(FLIGHT),--flight $(call quote,$(FLIGHT))) $(if $(WHATIF),--whatif $(call quote,$(WHATIF)))
 
-test: $(VENV)/.installed ## Run the whole test suite
-	$(PY) -m pytest -q -n 2 --dist loadgroup
+test: $(VENV)/.installed ## Run the whole test suite, on both cores (the smoke chain built once, shared)
+	$(PY) -m pytest -q -n 2 --dist worksteal
 
-test-unit: $(VENV)/.installed ## Run the fast tests only (no slow flights)
-	$(PY) -m pytest -q -m "not slow"
+test-unit: $(VENV)/.installed ## Run the tests that need neither the smoke chain nor slow flights
+	$(PY) -m pytest -q -n 2 --dist worksteal -m "not slow and not chain"
 
 lint: $(VENV)/.installed ## ruff: the lint rules, and the formatter's check (ruff format . fixes it)
 	$(VENV)/bin/ruff check .

@@ -182,7 +182,7 @@ def _model_root() -> Path:
 class F16:
     """One JSBSim FGFDMExec flying the bundled F-16 under the project's native control laws.
 
-    The FDM is built once; `reset` reuses it (creation costs ~40x a reset). Targets are set with
+    The FDM is built once; `reset` reuses it (creating one costs many resets). Targets are set with
     `set_rate_targets` (chase) or `set_attitude_targets` (lead); `run` advances the simulation.
     """
 

@@ -90,9 +90,9 @@ class PlannerConfig:
     guide: Literal[GUIDES] = "fixed_throttle"
     """The reactive law whose plan centres teacher_share of the samples: `fixed_throttle`, the
     teacher's law for the paper's fixed throttle (it also trades height for range, a yo-yo)
-    whatever the task's throttle, or `task`, the teacher of the task as it is. With the chase
-    autothrottle, measured on the held-out seeds and the hand-written plans: 0.996 and 0.960
-    with `fixed_throttle`, 0.996 and 0.847 with `task` (0.645 and 0.509 with no guide)."""
+    whatever the task's throttle, or `task`, the teacher of the task as it is. `fixed_throttle`
+    holds the cone better on the hand-written plans (docs/results.md, "Measured design
+    choices")."""
     teacher_refresh_s: Annotated[float, Gt(0), Unit("s")] = 1.0
     """How often the teacher's plan is flown afresh on the model, s (reused, shifted, between)."""
     nz_sigma: Annotated[float, Ge(0), Unit("g")] = 1.0
@@ -226,8 +226,8 @@ class Planner:
         """The action for the state described by the env's `info`.
 
         Knots count from the decision, and the next decision's warm start is this one's plan
-        advanced by a whole knot, so that it leads the maneuver by a knot. That measured better
-        than knots held at fixed times (seed 10001, 60 s: in cone 1.000 against 0.692).
+        advanced by a whole knot, so that it leads the maneuver by a knot (better than knots
+        held at fixed times: docs/results.md, "Measured design choices").
         """
         self.decisions += 1
         step = round(info["t_s"] * self.env_config.agent_hz)

@@ -2,8 +2,8 @@
 
 Numba compiles both (cached on disk beside this file), because the search flies hundreds of
 candidates for a hundred steps at every decision: per-candidate scalar loops in machine code
-run ~10x faster than the same model vectorised in numpy, whose per-step array overhead
-dominates at these sizes.
+beat the same model vectorised in numpy, whose per-step array overhead dominates at these
+sizes (docs/results.md, "Measured design choices").
 
 A state is a float64 vector laid out as `STATE`; `Dynamics` and `CostWeights` are plain float
 vectors built by `aircraft.planner` from its frozen configs.

@@ -97,10 +97,20 @@ class Cohort:
     """Members of one architecture (TrainConfigs differing only in seed and lambda_align),
     trained on one training split as one stacked model, each validated on `val` every epoch.
 
-    donors: the folds and donor pools to align with, shared by the runs on one dataset (see
-    ccwnet.donors); None: matched here with seed 0 when alignment starts. checkpoint_dirs: per
-    member, where its checkpoints go (None: none). progress(epoch, rows): called after every
-    epoch with each member's row of history.
+    Args:
+        spec: the concept pairs.
+        configs: one TrainConfig per member; they may differ only in seed and lambda_align.
+        train: the training split (its latent's dtype is the weights').
+        val: the validation split, scored every epoch.
+        donors: the folds and donor pools to align with, shared by the runs on one dataset
+            (see ccwnet.donors); None: matched here with seed 0 when alignment starts.
+        checkpoint_dirs: per member, where its checkpoints go (None: none).
+        progress: progress(epoch, rows), called after every epoch with each member's row of
+            history.
+
+    Raises:
+        ValueError: no member, members that differ in a shared setting, or a checkpoint
+            folder list of another length.
     """
 
     def __init__(
@@ -205,7 +215,14 @@ class Cohort:
         return net.eval()
 
     def wrapper(self, m: int) -> Wrapper:
-        """Member m, trained, as a fitted Wrapper against the cohort's training rows."""
+        """Member m, trained, as a fitted Wrapper against the cohort's training rows.
+
+        Args:
+            m: the member, in the order of the configs.
+
+        Returns:
+            A Wrapper holding a copy of the member's weights: training on changes it no more.
+        """
         return Wrapper.of(self.model(m), self.configs[m], self.train)
 
     # -------------------------------------------------------------- forking
@@ -336,8 +353,15 @@ class Cohort:
 
     # --------------------------------------------------------------- epochs
     def fit(self, until: int | None = None) -> list[list[dict[str, Any]]]:
-        """Train on from the epochs done so far to epoch `until` (default cfg.epochs); returns
-        every member's history (one dict per epoch)."""
+        """Train on from the epochs done so far.
+
+        Args:
+            until: the epoch to stop before (default: the configs' epochs, then each member
+                ends on the epoch its TrainConfig.keep names).
+
+        Returns:
+            Every member's history, one dict per epoch (data/README.md's history columns).
+        """
         cfg = self.cfg
         for epoch in range(self.epochs_done, cfg.epochs if until is None else until):
             clock = Clock()

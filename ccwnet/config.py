@@ -18,7 +18,16 @@ KEEP = ("last", "best")
 
 @settings
 class TrainConfig:
-    """One CCW-Net run."""
+    """One CCW-Net run: a fieldrules settings class, each field's rule in its annotation.
+
+    Args:
+        every field below, by name (defaults: the library's; the pipeline's profiles set
+        theirs in pipeline/profiles.py).
+
+    Raises:
+        ValueError: a value its field's rule refuses (one line naming field, value and rule),
+            warm-up epochs not below epochs, or a pool smaller than the Monte Carlo samples.
+    """
 
     head: Literal[HEADS] = "cbm"
     """cbm, capsule or attention."""
@@ -83,11 +92,9 @@ class TrainConfig:
     compile: bool = False
     """Compile each whole training step (loss, gradients, per-member clipping, Adam's update)
     with torch.compile (a C++ compiler on the CPU): the head's ~100 small tensor operations and
-    the update's ~50 fused into a few loops. Measured on this project's 2-core machine: causal
-    steps 1.4x (CBM, attention) to 1.8x (capsule) faster than eager with the loss alone
-    compiled, and the whole step 1.15-1.5x faster again, for ~40-110 s of compiling per head
-    with a cold cache (cached on disk across runs). Rounding differs from the eager step's
-    (~1e-7 per step)."""
+    the update's ~50 fused into a few loops, for a minute or two of compiling per head with a
+    cold cache (cached on disk across runs): worth it for long runs (docs/results.md,
+    "Measured design choices"). Rounding differs from the eager step's (~1e-7 per step)."""
     chunk_rows: Annotated[int, Ge(1)] = 8192
     """Rows per pass of the per-epoch estimates (targets, validation); each pass holds about
     members x chunk_rows x samples x the head's block features, so this bounds their memory."""

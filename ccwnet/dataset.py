@@ -17,19 +17,39 @@ class Dataset(NamedTuple):
     A pair that is unlabelled on a row (say, Climb/Dive in level flight) gives that row no
     concept loss for the pair; a row with any pair unlabelled is neither a donor nor scored for
     alignment, since its treatment group is not defined. It still counts for imitation.
+
+    Args:
+        z: the policy's latent, (B, latent) floats: what CCW-Net reads.
+        x: the covariates matched on, (B, p) floats (the observations).
+        treatment: (B, P) booleans, True where the pair's first concept is active.
+        y: the policy's actions, (B, A) floats in [-1, 1] (the head ends in tanh).
+        labelled: (B, P) booleans, which pairs each row labels; None: all.
     """
 
     z: torch.Tensor
+    """The policy's latent, (B, latent)."""
     x: torch.Tensor
+    """The covariates matched on, (B, p)."""
     treatment: torch.Tensor
+    """(B, P) booleans: the pair's first concept active."""
     y: torch.Tensor
+    """The policy's actions, (B, A)."""
     labelled: torch.Tensor | None = None
+    """(B, P) booleans: which pairs each row labels; None: all."""
 
     @classmethod
     def from_numpy(cls, z, x, treatment, y, device: str = "cpu", labelled=None) -> Dataset:
-        """Row-major (C-order) tensors whatever the arrays' order: a DataFrame's to_numpy() is
-        column-major, and gathering a minibatch's rows from a column-major latent took 5 ms
-        a step at the paper profile against 0.3 row-major (measured)."""
+        """A Dataset of arrays (the fields' meanings as the class's), copied once into
+        row-major (C-order) tensors whatever the arrays' order: a DataFrame's to_numpy() is
+        column-major, and a minibatch gathers whole rows of the latent.
+
+        Args:
+            z, x, treatment, y, labelled: array-likes, as the class's fields.
+            device: the torch device of the tensors.
+
+        Returns:
+            The Dataset, float32 and bool tensors that share no memory with the arrays.
+        """
         f = lambda a: _tensor(a, np.float32, device)  # noqa: E731
         b = lambda a: _tensor(a, bool, device)  # noqa: E731
         return cls(f(z), f(x), b(treatment), f(y), None if labelled is None else b(labelled))

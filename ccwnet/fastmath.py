@@ -21,7 +21,7 @@ __all__ = ["exp_nonpositive", "tanh"]
 @intrinsic
 def _float32_from_bits(typingctx, bits):
     """The float32 whose bits are the int32 `bits` (a bitcast, which vector loops keep: a
-    table of powers of two cost the exp's loops their vectorisation, measured 1.2x slower)."""
+    table of powers of two would cost the exp's loops their vectorisation)."""
 
     def codegen(context, builder, signature, args):
         return builder.bitcast(args[0], ir.FloatType())

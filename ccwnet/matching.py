@@ -4,10 +4,9 @@ For every query, the squared standardised distance D to each row of the target g
 over covariates), weights exp(-D / 2 tau^2) on the rows within the caliper (D <= caliper^2; none:
 the nearest row alone), and `samples` i.i.d. draws from those weights by inverse CDF on
 uniforms drawn beforehand. A query's rows are visited once, its distances and weights computed
-where they are used and never kept beyond a scratch row: the torch path this replaces wrote
-the (queries x rows) distances, masks and weights out (22 ns a pair, measured at the paper
-profile; the donors stage took 17 min and 13 GB, most of it the distances kept for the
-quantiles). Every sum runs in row order, and the draws come from uniforms drawn beforehand, so
+where they are used and never kept beyond a scratch row (the torch path this replaced wrote
+the (queries x rows) distances, masks and weights out: docs/results.md, "Measured design
+choices"). Every sum runs in row order, and the draws come from uniforms drawn beforehand, so
 the donors do not depend on the number of threads.
 """
 

@@ -255,8 +255,8 @@ def split_decoder(decoder: Decoder, mediators: torch.Tensor) -> tuple[Callable, 
 
 def _rows(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """features (.., N, J, F) at rows idx ((B, S), or (.., B, S) per member), as (.., B S, J F):
-    one gather of whole rows from a flat table (~3x faster than indexing the row axis of a
-    stacked tensor, measured)."""
+    one gather of whole rows from a flat table (faster than indexing the row axis of a
+    stacked tensor)."""
     *lead, N, J, F = features.shape
     table = features.reshape(-1, J * F)
     offsets = torch.arange(math.prod(lead), device=idx.device).view(*lead, 1) * N

@@ -20,8 +20,8 @@ trains a stack of many. `local_effects(s)` is the directional derivative of g o 
 u_j = s_j / (|s_j| + eps) per concept block, (.., B, J, A): J Jacobian-vector products written
 out (forward mode) beside the head's own pass, tangent j living in block j alone, so that
 training differentiates them with one ordinary backward pass. A double backward through A
-vector-Jacobian products gave the same numbers, its causal steps 1.05-1.33x as long (measured,
-docs/results.md).
+vector-Jacobian products gives the same numbers at a longer causal step (docs/results.md,
+"Measured design choices").
 """
 
 from __future__ import annotations
@@ -206,8 +206,8 @@ class Stack:
         go to its compiled routing (ccwnet.routing).
 
         The features are laid out rows-last, (J, F, M, B), for the mixing: every reduction
-        then runs over an outer axis, vectorised along the rows, where over the tiny inner
-        axes (J = 4, K = 2, A = 2) torch's kernels ran ~10x slower (measured)."""
+        then runs over an outer axis, vectorised along the rows: torch's kernels are slow over
+        the tiny inner axes (J = 4, K = 2, A = 2)."""
         w, A = self.w, self.action_dim
         compiled = f.device.type == "cpu" and not torch.is_grad_enabled()
         if self.head_kind == "capsule" and df is None and compiled:
@@ -523,7 +523,7 @@ class CCWNet(nn.Module):
 
         The scale matters for the attention head only: its psi = tanh saturates where block
         means grow, and cross-entropy on unscaled means grows them until half the concept
-        entries sit above 0.99 (measured), flattening the head and its local effects. A larger
+        entries sit above 0.99 (docs/definitions.md), flattening the head and its local effects. A larger
         scale reaches the same confidence at smaller means. CBM's softmax ignores the means."""
         lab = None if labelled is None else labelled.unsqueeze(0)
         return self.stack().concept_loss(

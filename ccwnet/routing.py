@@ -10,7 +10,7 @@ hybrids fit in cache. The arithmetic is the torch path's except where a vectoris
 float32, exp and tanh are ccwnet.fastmath's (a libm call per lane kept every loop that held
 one scalar), and the squash's scale is taken once per capsule; the two paths agree
 to ~1e-7 (tests/test_ccwnet_model.py). `error_model="numpy"` leaves divisions unchecked
-(Python's check for a zero divisor kept every loop scalar: 2.2x slower, measured). Numba
+(Python's check for a zero divisor keeps every loop scalar). Numba
 compiles it once per dtype and caches the machine code beside this file. `ccwnet.Stack` takes
 this path on the CPU when grad mode is off; training keeps the torch path, whose autograd it
 needs.
@@ -28,8 +28,7 @@ __all__ = ["route_hybrid_mean", "route_rows"]
 
 _LANES = 64
 """Rows per tile: the votes' transpose into the tile (J x K x d x 64, 16 kB in float32) stays in
-L1; 256-row tiles, whose transpose spilt to L2, ran the estimates' routing ~1.8x slower, 32-row
-ones ~1.1x slower (measured)."""
+L1 (the tile sizes tried: docs/results.md, "Measured design choices")."""
 
 
 @njit(cache=True, error_model="numpy")
@@ -172,7 +171,7 @@ def _hybrid_kernel(base, donor, donor_rows, block_pair, readout, iters, out):  #
     A tile holds whole queries, each query's S draws on adjacent lanes: the query's own blocks
     are one broadcast store per element, and only the swapped blocks are gathered. The donor
     rows of a tile are read once before they are copied, so that their cache misses overlap
-    (the copy alone waited on them one by one: ~1.3x slower at the paper profile's sizes)."""
+    (the copy alone would wait on them one by one)."""
     M, B, J, K, d = base.shape
     S = donor_rows.shape[2]
     A = readout.shape[3]

@@ -16,9 +16,17 @@ class ConceptSpec:
     The treatment of a sample is one boolean per pair: True = the pair's first concept is
     active. Concept blocks (of pre-activations, concept vectors, effects) are ordered pair by
     pair, first concept first: every place that needs the layout asks this class for it.
+
+    Args:
+        pairs: the concept names, (first, second) per pair, all distinct, e.g.
+            `(("Lead", "Lag"), ("Climb", "Dive"))`.
+
+    Raises:
+        ValueError: no pair, a pair of other than two names, or a name used twice.
     """
 
     pairs: tuple[tuple[str, str], ...]
+    """The (first, second) concept names of each pair."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pairs", tuple(tuple(p) for p in self.pairs))

@@ -4,6 +4,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 import torch
@@ -38,6 +39,14 @@ def copy_project(dest: Path) -> Path:
     return dest
 
 
+def copy_chain(project: Path, dest: Path) -> Path:
+    """A copy of the project with the chain's smoke data (file times kept: Make sees it up to
+    date), for a test that changes them: the shared chain is read by tests on both workers."""
+    copy = copy_project(dest / "ccw")
+    shutil.copytree(project / "data" / "smoke", copy / "data" / "smoke")
+    return copy
+
+
 def make(project: Path, *args: str) -> subprocess.CompletedProcess:
     """make in the copy, with this interpreter's venv taken as built (never reinstalled)."""
     cmd = [
@@ -70,6 +79,43 @@ def rerecord(data: Path, file: Path) -> None:
     else:
         content["outputs"].pop(rel)
     record.write_text(json.dumps(content))
+
+
+class Ran(NamedTuple):
+    """What a stage run in this process left: its exit status and what it wrote to stderr."""
+
+    returncode: int
+    stderr: str
+
+
+@pytest.fixture
+def in_process(monkeypatch, capsys):
+    """Run a stage's main([...]) in this process, in a folder (as `python -m pipeline.stages`
+    would there): its exit status and stderr, without paying a new interpreter's imports."""
+
+    def run(stage: str, *args: str, cwd: Path) -> Ran:
+        import importlib
+        import signal
+
+        module = importlib.import_module(f"pipeline.stages.{stage}")
+        handler = signal.getsignal(signal.SIGTERM)
+        capsys.readouterr()
+        with monkeypatch.context() as m:
+            m.chdir(cwd)
+            try:
+                module.main(list(args))
+                code = 0
+            except SystemExit as done:
+                if isinstance(done.code, str):  # what the interpreter prints, with status 1
+                    print(done.code, file=sys.stderr)
+                    code = 1
+                else:
+                    code = done.code or 0
+            finally:
+                signal.signal(signal.SIGTERM, handler)
+        return Ran(code, capsys.readouterr().err)
+
+    return run
 
 
 def _build_chain(copy: Path) -> None:
@@ -108,9 +154,26 @@ def _uses_the_chain(item: pytest.Item) -> bool:
     return "project" in getattr(item, "fixturenames", ())
 
 
+LONGEST = (
+    "test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own",
+    "test_the_command_a_corrupt_input_names_repairs_it",
+    "test_the_docs_smoke_example_runs_and_a_second_request_keeps_the_firsts_what_ifs",
+    "test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_repairs_it",
+)
+"""The chain's tests that run a stage or more: first once the chain is built, so that the two
+workers do not end on them one after the other (a scheduling hint, never a result)."""
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """One test of the chain first (whoever runs it builds the chain), then every test that
-    needs no chain, so that the other worker is busy while the chain builds, then the rest."""
+    """Each test that needs the chain marked `chain` (by the fixtures it uses); one of them
+    first (whoever runs it builds the chain), then every test that needs no chain, so that the
+    other worker is busy while the chain builds, then the rest, the longest first."""
     chained = [i for i in items if _uses_the_chain(i)]
+    for item in chained:
+        item.add_marker(pytest.mark.chain)
     free = [i for i in items if not _uses_the_chain(i)]
-    items[:] = chained[:1] + free + chained[1:]
+    rank = {name: k for k, name in enumerate(LONGEST)}
+    later = sorted(
+        chained[1:], key=lambda i: rank.get(getattr(i, "originalname", i.name), len(rank))
+    )
+    items[:] = chained[:1] + free + later

@@ -175,18 +175,20 @@ def test_staged_folder_replaces_whole_or_not_at_all(tmp_path):
 
 
 def test_peak_memory_counts_a_child_process_beside_the_parent():
-    """A worker holding 300 MiB while the stage waits on it: the stage's own high-water mark
+    """A worker holding 1 GiB while the stage waits on it: the stage's own high-water mark
     misses it, the process tree's sum does not."""
     import subprocess
     import sys
 
     from pipeline.infra.memory import PeakMemory, tree_bytes
 
-    hold = "b = bytearray(300 * 2**20); b[::4096] = b'x' * len(b[::4096]); import time; time.sleep(1.5)"
+    # 1 GiB, so that the child stands out of what other processes' shared pages move this
+    # process's proportional size by (the suite runs on two workers).
+    hold = "b = bytearray(2**30); b[::4096] = b'x' * len(b[::4096]); import time; time.sleep(1.5)"
     alone = tree_bytes()
     with PeakMemory(interval_s=0.1) as memory:
         subprocess.run([sys.executable, "-c", hold], check=True)
-    assert memory.peak_bytes - alone > 290 * 2**20
+    assert memory.peak_bytes - alone > 0.75 * 2**30
     assert memory.peak_gib == memory.peak_bytes / 2**30
     with PeakMemory(interval_s=0.1) as quiet:
         pass

@@ -480,22 +480,30 @@ def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize(
-    ("args", "expected"),
+    ("option", "value", "expected"),
     [
-        (("RUN=cbm-causal-s9",), "no explained run 'cbm-causal-s9'; the explained runs are cbm-"),
-        (("FLIGHT=4",), "no explained flight 4; the flights are 10000"),
-        (("WHATIF=Loop@1:2",), "no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"),
-        (("WHATIF=Lag@50:2",), "starts after the flight's end (20 s)"),
+        ("RUN", "cbm-causal-s9", "no explained run 'cbm-causal-s9'; the explained runs are cbm-"),
+        ("FLIGHT", "4", "no explained flight 4; the flights are 10000"),
+        ("WHATIF", "Loop@1:2", "no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"),
+        ("WHATIF", "Lag@50:2", "starts after the flight's end (20 s)"),
     ],
 )
-def test_bad_debrief_requests_are_one_line_errors(project, smoke, args, expected):
-    done = make(project, "debrief", *args)
-    assert done.returncode != 0
+def test_bad_debrief_requests_are_one_line_errors(
+    project, smoke, in_process, option, value, expected
+):
+    """Through the stage's command line in this process; the last case through Make as well,
+    whose RUN=, FLIGHT= and WHATIF= become the stage's --run, --flight and --whatif."""
+    done = in_process("debrief", "--profile", "smoke", f"--{option.lower()}", value, cwd=project)
+    assert done.returncode == 1
     lines = [x for x in done.stderr.splitlines() if x.startswith("debrief: error: ")]
     assert len(lines) == 1 and expected in lines[0], done.stderr[-800:]
-    assert "Traceback" not in done.stderr
+    if value == "Lag@50:2":
+        done = make(project, "debrief", f"{option}={value}")
+        assert done.returncode != 0
+        lines = [x for x in done.stderr.splitlines() if x.startswith("debrief: error: ")]
+        assert len(lines) == 1 and expected in lines[0], done.stderr[-800:]
+        assert "Traceback" not in done.stderr
 
 
 @pytest.mark.slow

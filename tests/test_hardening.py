@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import VENV, copy_project, make, rerecord, wall_clock_aside
+from conftest import VENV, copy_chain, make, rerecord
 
-from pipeline.flying.backbone import Backbone
-from pipeline.infra.provenance import check_upstream, digest
+from pipeline.infra.provenance import check_upstream, digest, read_profile
 from pipeline.profiles import get_profile
+from pipeline.reporting.reproduction import digests
 
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")
@@ -26,11 +26,7 @@ ROOT = Path(__file__).parents[1]
 _DEFAULT_SIGINT = {"preexec_fn": lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)}
 
 
-def _copy(project: Path, dest: Path) -> Path:
-    """A copy of the project with its smoke data (file times kept: Make sees it up to date)."""
-    copy = copy_project(dest / "ccw")
-    shutil.copytree(project / "data" / "smoke", copy / "data" / "smoke")
-    return copy
+_copy = copy_chain
 
 
 def _files(data: Path) -> dict[str, bytes]:
@@ -95,8 +91,10 @@ def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path
     config.write_text(original)  # undone: nothing to redo
     assert planned() == []
     smoke = 'Profile(\n        name="smoke",'
+    edited = original.replace(smoke, smoke + "\n        report=ReportConfig(alpha=0.1),", 1)
+    imports = "from pipeline.overrides import"
     config.write_text(
-        original.replace(smoke, smoke + "\n        report=ReportConfig(alpha=0.1),", 1)
+        edited.replace(imports, f"from pipeline.config import ReportConfig\n{imports}", 1)
     )
     assert planned() == ["report"]
     config.write_text(original)
@@ -134,16 +132,11 @@ def test_the_command_a_corrupt_input_names_repairs_it(project, tmp_path, file, r
     repaired = make(copy, *command.split()[1:])  # exactly what the message says
     assert repaired.returncode == 0, repaired.stderr[-2000:]
     assert f"pipeline.stages {maker} " in repaired.stdout
-    clean = project / "data" / "smoke" / file
-    if file.endswith(".parquet"):  # as the clean run's, wall-clock seconds aside
-        mine, theirs = (wall_clock_aside(pd.read_parquet(p)) for p in (data / file, clean))
-        pd.testing.assert_frame_equal(mine, theirs, check_exact=True)
-    else:  # a zip holds its write times: compare the policy it holds
-        mine, theirs = (Backbone.load(p, SMOKE.expert) for p in (data / file, clean))
-        for (w, b), (w0, b0) in zip(mine.layers, theirs.layers, strict=True):
-            np.testing.assert_array_equal(w, w0)
-            np.testing.assert_array_equal(b, b0)
-        np.testing.assert_array_equal(mine.head_weight, theirs.head_weight)
+    # The stage rerun on the same inputs: every table and model of the chain (wall-clock
+    # columns and a zip's write times aside) is the clean run's, its own outputs included.
+    assert digests(data) == digests(project / "data" / "smoke")
+    if maker == "evaluate":  # and its record is the repaired folder's
+        assert make(copy, "verify").returncode == 0
 
 
 def test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_repairs_it(
@@ -166,14 +159,12 @@ def test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_r
     listed = make(copy, "verify")
     assert listed.returncode != 0 and "verify: expert: 3 files as recorded" in listed.stdout
     assert "verify: evaluate: 3 files as recorded, 1 not" in listed.stdout
-    repaired = make(copy, "evaluate")
-    assert repaired.returncode == 0 and "pipeline.stages evaluate " in repaired.stdout
-    assert make(copy, "verify").returncode == 0
+    # `make evaluate` repairing the eval folder is the corrupt-input matrix's evaluate case.
 
 
-def _stage(copy: Path, stage: str, *extra: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "pipeline.stages", stage, "--profile", "smoke", *extra]
-    return subprocess.run(cmd, cwd=copy, capture_output=True, text=True, timeout=600)
+def _stage(in_process, copy: Path, stage: str, *extra: str):
+    """The stage on the smoke profile in the copy, run in this process (conftest.in_process)."""
+    return in_process(stage, "--profile", "smoke", *extra, cwd=copy)
 
 
 def _frame_edit(path: Path, edit) -> None:
@@ -190,7 +181,7 @@ def _frame_edit(path: Path, edit) -> None:
     ],
 )
 def test_a_bad_setting_in_a_stages_record_is_one_line_and_changes_nothing(
-    project, tmp_path, value, words
+    project, tmp_path, value, words, in_process
 ):
     import json
 
@@ -201,7 +192,7 @@ def test_a_bad_setting_in_a_stages_record_is_one_line_and_changes_nothing(
     content["profile"]["env"]["episode_s"] = value
     record.write_text(json.dumps(content))
     before = _files(data)
-    done = _stage(copy, "rollouts")
+    done = _stage(in_process, copy, "rollouts")
     assert done.returncode == 1
     line = _error_line(done)
     assert (
@@ -243,13 +234,15 @@ def test_a_bad_setting_in_a_stages_record_is_one_line_and_changes_nothing(
         ("expert/eval.parquet", "evaluate", lambda df: df.iloc[:0], "has no rows"),
     ],
 )
-def test_values_that_used_to_pass_are_refused(project, tmp_path, file, stage, edit, words):
+def test_values_that_used_to_pass_are_refused(
+    project, tmp_path, file, stage, edit, words, in_process
+):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     _frame_edit(data / file, edit)
     rerecord(data, data / file)
     before = _files(data)
-    done = _stage(copy, stage)
+    done = _stage(in_process, copy, stage)
     assert done.returncode == 1
     line = _error_line(done)
     assert f"data/smoke/{file}" in line and words in line, line
@@ -257,7 +250,7 @@ def test_values_that_used_to_pass_are_refused(project, tmp_path, file, stage, ed
 
 
 @pytest.mark.parametrize("how", ["copied", "truncated", "pickle", "random"])
-def test_evaluate_checks_each_model_file(project, tmp_path, how):
+def test_evaluate_checks_each_model_file(project, tmp_path, how, in_process):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     target = data / "ccwnet" / "cbm-causal-s0" / "model.pt"
@@ -288,7 +281,7 @@ def test_evaluate_checks_each_model_file(project, tmp_path, how):
         words = "refused, since loading them could run code"
     rerecord(data, target)
     before = _files(data)
-    done = _stage(copy, "evaluate")
+    done = _stage(in_process, copy, "evaluate")
     assert done.returncode == 1
     line = _error_line(done)
     assert "cbm-causal-s0/model.pt" in line and words in line, line
@@ -336,10 +329,10 @@ def test_another_profiles_folder_is_refused_without_a_remake_hint_and_left_curre
     )
 
 
-def test_bad_data_folders_and_disks_get_one_line(project, tmp_path):
+def test_bad_data_folders_and_disks_get_one_line(project, tmp_path, in_process):
     copy = _copy(project, tmp_path)
     (copy / "afile").write_text("")
-    done = _stage(copy, "labels", "--data", "afile")
+    done = _stage(in_process, copy, "labels", "--data", "afile")
     assert done.returncode == 2 and "--data afile: is a file, not a folder" in done.stderr
     # A disk that refuses writes (full, read-only): one line, earlier outputs untouched.
     script = (
@@ -472,18 +465,37 @@ def test_an_interrupt_while_starting_is_one_line(project, tmp_path):
     assert text.strip().splitlines()[-1].startswith("ccwnet: interrupted")
 
 
-def _tables(data: Path) -> dict[str, pd.DataFrame]:
-    out = {}
-    for path in sorted(data.rglob("*.parquet")):
-        rel = str(path.relative_to(data))
-        if rel.startswith("timings"):
+def _group(group: int) -> list[int]:
+    """The live (not zombie) processes of a process group."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
             continue
-        out[rel] = wall_clock_aside(pd.read_parquet(path))
+        if int(fields[3]) == group and fields[0] != "Z":
+            out.append(int(stat.parent.name))
     return out
 
 
-def test_make_all_recovers_from_interrupts_and_kills_at_random_moments(project, tmp_path):
-    copy = copy_project(tmp_path / "ccw")
+def _wait_until_gone(group: int, seconds: float = 30.0) -> None:
+    """Return once no live process of the process group is left (or after `seconds`)."""
+    deadline = time.monotonic() + seconds
+    while _group(group) and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+SET = ("rollouts.n_workers=1", "report.alpha=0.1")
+"""The recovery run's settings: one that changes no result, one that changes the report alone."""
+
+
+def test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own(project, tmp_path):
+    """`make all SET=...` interrupted and killed at random moments, then run to the end: every
+    stage runs in data/smoke+<what changed>, with every table and model of the clean chain's
+    but the report's, which says what was changed; the smoke data stay untouched."""
+    copy = _copy(project, tmp_path)
+    smoke, clean = copy / "data" / "smoke", project / "data" / "smoke"
+    before = {p: p.stat().st_mtime_ns for p in smoke.rglob("*") if p.is_file()}
     rng = np.random.default_rng(2026)
     cmd = [
         "make",
@@ -494,6 +506,7 @@ def test_make_all_recovers_from_interrupts_and_kills_at_random_moments(project, 
         f"{VENV}/.installed",
         "PROFILE=smoke",
         "all",
+        f"SET={' '.join(SET)}",
     ]
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
         proc = subprocess.Popen(
@@ -508,26 +521,38 @@ def test_make_all_recovers_from_interrupts_and_kills_at_random_moments(project, 
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, sig)
             proc.wait(timeout=120)
-        time.sleep(0.5)  # a killed group's last processes go
+        _wait_until_gone(proc.pid)  # a killed group's last processes go
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
-    data, clean = copy / "data" / "smoke", project / "data" / "smoke"
-    mine, theirs = _tables(data), _tables(clean)
+    other = copy / "data" / "smoke+rollouts.n_workers-1+report.alpha-0.1"
+    assert f"--data {other.relative_to(copy)}" in done.stdout
+    assert {p: p.stat().st_mtime_ns for p in smoke.rglob("*") if p.is_file()} == before
+    mine, theirs = digests(other), digests(clean)
     assert sorted(mine) == sorted(theirs)
-    for name, df in theirs.items():
-        pd.testing.assert_frame_equal(mine[name], df, check_exact=True, obj=name)
-    assert not [p for p in data.rglob(".*")], "a temporary file or staging folder was left"
-    check_upstream(SMOKE, data, "report")  # every record still matches its files
+    assert {k: v for k, v in mine.items() if not k.startswith("report/")} == {
+        k: v for k, v in theirs.items() if not k.startswith("report/")
+    }
+    assert not [p for p in other.rglob(".*")], "a temporary file or staging folder was left"
+    flown = read_profile(other / "report" / "config.json", "report")
+    assert flown.overrides == SET and flown.rollouts.n_workers == 1 and flown.report.alpha == 0.1
+    check_upstream(flown, other, "report")  # every record still matches its files
+    text = (other / "report" / "REPORT.md").read_text()
+    changed = ", ".join(f"`{s}`" for s in SET)
+    assert f"Settings changed from profile `smoke` for this run (`SET=`): {changed}" in text, text[
+        :2000
+    ]
+    assert "the 90% t interval" in text
+    assert make(copy, "-q", "report", f"SET={' '.join(SET)}").returncode == 0  # current
 
 
-def test_inputs_made_from_other_upstream_outputs_are_refused(project, tmp_path):
+def test_inputs_made_from_other_upstream_outputs_are_refused(project, tmp_path, in_process):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     record = data / "rollouts.json"
     content = json.loads(record.read_text())
     content["inputs"]["expert"] = "0123456789ab"  # flown by another expert than today's
     record.write_text(json.dumps(content))
-    done = _stage(copy, "labels")
+    done = _stage(in_process, copy, "labels")
     assert done.returncode == 1
     assert _error_line(done) == (
         "labels: error: data/smoke/rollouts.json: was made from other expert outputs than those "
@@ -535,7 +560,7 @@ def test_inputs_made_from_other_upstream_outputs_are_refused(project, tmp_path):
     )
 
 
-def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
+def test_rollouts_of_another_latent_width_are_refused(project, tmp_path, in_process):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     last = f"z_{SMOKE.latent_width - 1}"
@@ -548,7 +573,7 @@ def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
         )
     )
     rerecord(data, inputs)
-    done = _stage(copy, "evaluate")
+    done = _stage(in_process, copy, "evaluate")
     assert done.returncode == 1
     assert _error_line(done) == (
         f"evaluate: error: data/smoke/rollouts.parquet: holds latents of width "
@@ -557,7 +582,7 @@ def test_rollouts_of_another_latent_width_are_refused(project, tmp_path):
     )
 
 
-def test_donors_matched_on_other_labels_or_rows_are_refused(project, tmp_path):
+def test_donors_matched_on_other_labels_or_rows_are_refused(project, tmp_path, in_process):
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     inputs = data / "donors" / "inputs.json"
@@ -566,7 +591,7 @@ def test_donors_matched_on_other_labels_or_rows_are_refused(project, tmp_path):
     inputs.write_text(json.dumps(content))
     rerecord(data, inputs)
     for stage in ("ccwnet", "evaluate"):
-        done = _stage(copy, stage)
+        done = _stage(in_process, copy, stage)
         assert done.returncode == 1
         assert _error_line(done) == (
             f"{stage}: error: data/smoke/donors/donors.parquet: was matched on other labels than "
@@ -580,7 +605,7 @@ def test_donors_matched_on_other_labels_or_rows_are_refused(project, tmp_path):
     n_val = int(
         (pd.read_parquet(project / "data" / "smoke" / "labels.parquet")["split"] == "val").sum()
     )
-    done = _stage(copy, "ccwnet")
+    done = _stage(in_process, copy, "ccwnet")
     assert done.returncode == 1
     assert _error_line(done) == (
         f"ccwnet: error: data/smoke/donors/donors.parquet: has {n_val - 1} val queries, the val "

@@ -81,9 +81,9 @@ def test_code_hashes_resolve_names_a_package_only_gathers():
     assert {"ccwnet.mediation", "ccwnet.model", "ccwnet.cohort"} <= code["ccwnet"]
     assert "ccwnet" not in code["ccwnet"]  # its __init__ only gathers names
     assert "aircraft" in code["expert"]  # an __init__ with code of its own (the registration)
-    assert provenance._defining("ccwnet", "TrainConfig") == "ccwnet.config"
-    assert provenance._defining("pipeline.reporting", "figures") == "pipeline.reporting.figures"
-    assert provenance._defining("aircraft", "Cone") == "aircraft"
+    assert codehash._defining("ccwnet", "TrainConfig") == "ccwnet.config"
+    assert codehash._defining("pipeline.reporting", "figures") == "pipeline.reporting.figures"
+    assert codehash._defining("aircraft", "Cone") == "aircraft"
 
 
 def test_refresh_writes_only_what_changed(tmp_path):

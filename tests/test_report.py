@@ -233,4 +233,7 @@ def test_mkl_branch_is_read_from_mkls_verbose_banner():
     )
     assert mkl_branch(avx2) == "AVX2"
     assert mkl_branch(avx512) == "AVX-512"
+    # an AMD EPYC: MKL names no instruction set, only its generic branch's processors
+    generic = head + "Intel(R) Architecture processors, Lnx 2.45GHz lp64 gnu_thread"
+    assert mkl_branch(generic) == "Intel(R) Architecture"
     assert mkl_branch("MKL_VERBOSE something else") == "unknown"

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import make, rerecord
+from conftest import copy_chain, make, rerecord
 
 from aircraft.hand_plans import HAND_PLANS
 from aircraft.teacher import Teacher
@@ -32,20 +32,6 @@ from pipeline.tables.rollouts import read_rollouts, rollout_schema
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")
 ROOT = Path(__file__).parents[1]
-
-
-def _stage(module: str, data: Path, *extra: str) -> subprocess.CompletedProcess:
-    cmd = [
-        sys.executable,
-        "-m",
-        f"pipeline.stages.{module}",
-        "--profile",
-        "smoke",
-        "--data",
-        str(data),
-        *extra,
-    ]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
 
 
 def _one_line_error(exc: pytest.ExceptionInfo) -> str:
@@ -87,7 +73,9 @@ def _touch(data: Path, *groups) -> None:
             os.utime(path, ns=(t + k * 10**9, t + k * 10**9))
 
 
-def test_stages_are_file_targets(project, smoke):
+def test_stages_are_file_targets(project, tmp_path):
+    project = copy_chain(project, tmp_path)
+    smoke = project / "data" / "smoke"
     report = "data/smoke/report/REPORT.md"
     assert make(project, "-q", report).returncode == 0  # everything is up to date
     _touch(smoke, [smoke / "labels.parquet"])  # touching the labels...
@@ -98,19 +86,11 @@ def test_stages_are_file_targets(project, smoke):
         assert earlier not in plan  # ... and nothing before
     _touch(smoke, [smoke / "rollouts.parquet"])
     assert "stages labels " in make(project, "-n", "all").stdout
-    # Put the chain back in order for the other tests.
-    _touch(
-        smoke,
-        [smoke / "labels.parquet"],
-        smoke.glob("donors/*"),
-        smoke.glob("ccwnet/**/*"),
-        smoke.glob("eval/*"),
-        smoke.glob("report/*"),
-    )
-    assert make(project, "-q", report).returncode == 0
 
 
-def test_report_alone_redraws_from_the_files(project, smoke, tmp_path):
+def test_report_alone_redraws_from_the_files(project, tmp_path):
+    project = copy_chain(project, tmp_path)
+    smoke = project / "data" / "smoke"
     before = (smoke / "report" / "summary.parquet").read_bytes()
     shutil.rmtree(smoke / "report")
     plan = make(project, "-n", "all").stdout.splitlines()
@@ -201,33 +181,6 @@ def test_rollouts_schema_and_consistency(smoke):
     assert not np.allclose(df["a_pitch"], df["y_pitch"])  # action noise was flown
 
 
-def test_same_seed_same_file(smoke, tmp_path):
-    shutil.copytree(smoke / "expert", tmp_path / "expert")
-    assert _stage("rollouts", tmp_path).returncode == 0
-    a = pd.read_parquet(smoke / "rollouts.parquet")
-    b = pd.read_parquet(tmp_path / "rollouts.parquet")
-    pd.testing.assert_frame_equal(a, b)
-
-
-def test_same_seed_same_expert(smoke, tmp_path):
-    """The whole expert stage again: the same weights, training table and held-out flights."""
-    done = _stage("expert", tmp_path)
-    assert done.returncode == 0, done.stderr
-    a = Backbone.load(smoke / "expert" / "policy.zip", SMOKE.expert)
-    b = Backbone.load(tmp_path / "expert" / "policy.zip", SMOKE.expert)
-    for (wa, ba), (wb, bb) in zip(a.layers, b.layers, strict=True):
-        np.testing.assert_array_equal(wa, wb)
-        np.testing.assert_array_equal(ba, bb)
-    for name, schema in (("eval", EVAL_SCHEMA), ("training", TRAINING_SCHEMA)):
-        mine, again = (
-            read_table(d / "expert" / f"{name}.parquet", schema) for d in (smoke, tmp_path)
-        )
-        pd.testing.assert_frame_equal(
-            mine.drop(columns="seconds", errors="ignore"),
-            again.drop(columns="seconds", errors="ignore"),
-        )
-
-
 def test_interrupted_rollouts_leave_no_file(smoke, tmp_path, monkeypatch):
     shutil.copytree(smoke / "expert", tmp_path / "expert")
     calls = []
@@ -246,8 +199,8 @@ def test_interrupted_rollouts_leave_no_file(smoke, tmp_path, monkeypatch):
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
-def test_missing_expert_names_its_target(tmp_path):
-    done = _stage("rollouts", tmp_path)
+def test_missing_expert_names_its_target(tmp_path, in_process):
+    done = in_process("rollouts", "--profile", "smoke", "--data", str(tmp_path), cwd=ROOT)
     assert done.returncode == 1
     last = done.stderr.strip().splitlines()[-1]
     assert (
@@ -290,8 +243,8 @@ def test_ccwnet_runs(smoke):
         assert (folder / "model.pt").is_file() and (folder / "config.json").is_file()
 
 
-def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_path):
-    """donors.parquet against labels.parquet by hand, and the stage rerun on the same inputs."""
+def test_donors_sit_in_the_flipped_group(smoke):
+    """donors.parquet against labels.parquet by hand."""
     from pipeline.concepts import TREATMENT_COLUMNS
     from pipeline.tables.donors import donor_columns, donors_schema, read_donors
     from pipeline.tables.splits import load_split
@@ -319,17 +272,8 @@ def test_donors_sit_in_the_flipped_group_and_come_out_the_same_again(smoke, tmp_
     splits = load_split(smoke)
     donors = read_donors(smoke, splits, pool)
     assert len(donors.val.single[0]) == len(splits["val"]) == (table["split"] == "val").sum()
-    data = tmp_path / "smoke"
-    shutil.copytree(
-        smoke, data, ignore=shutil.ignore_patterns("donors", "ccwnet", "eval", "report")
-    )
-    assert _stage("donors", data).returncode == 0
-    for name in ("donors", "overlap"):
-        pd.testing.assert_frame_equal(
-            pd.read_parquet(smoke / "donors" / f"{name}.parquet"),
-            pd.read_parquet(data / "donors" / f"{name}.parquet"),
-            check_exact=True,
-        )
+    # The stage rerun on the same inputs gives the same tables: tests/test_hardening.py's
+    # corrupt-input matrix remakes every stage and compares every table and model.
 
 
 @pytest.mark.parametrize(
@@ -401,17 +345,6 @@ def test_evaluate_agrees_with_the_stages_before_it(smoke):
     mine = stage[(stage["policy"] == "expert") & (stage["plan"] == "generated")]
     mine = mine.set_index("seed")["in_cone"]
     pd.testing.assert_series_equal(expert.sort_index(), mine.sort_index(), check_names=False)
-
-
-def test_evaluate_same_inputs_same_outputs(smoke, tmp_path):
-    data = tmp_path / "smoke"
-    shutil.copytree(smoke, data, ignore=shutil.ignore_patterns("eval", "report"))
-    done = _stage("evaluate", data)
-    assert done.returncode == 0, done.stderr[-2000:]
-    for name in ("metrics", "closed_loop", "flights"):
-        a = pd.read_parquet(smoke / "eval" / f"{name}.parquet")
-        b = pd.read_parquet(data / "eval" / f"{name}.parquet")
-        pd.testing.assert_frame_equal(a, b, check_exact=True)
 
 
 def test_flights_explain_every_step_of_the_closed_loop(smoke):
@@ -643,45 +576,26 @@ def test_make_venv_needs_python_3_11(tmp_path):
     assert len(lines) == 1 and "needs Python 3.11" in lines[0]
 
 
-def test_set_runs_the_chain_in_a_folder_of_its_own_and_the_report_says_so(project, smoke):
-    """make report SET=...: every stage in data/smoke+report.alpha-0.1, the smoke data untouched."""
-    from pipeline.infra.provenance import read_profile
-
-    before = {p: p.stat().st_mtime_ns for p in smoke.rglob("*") if p.is_file()}
-    done = make(project, "report", "SET=report.alpha=0.1")
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    other = project / "data" / "smoke+report.alpha-0.1"
-    assert f"--data {other.relative_to(project)}" in done.stdout
-    assert {p: p.stat().st_mtime_ns for p in smoke.rglob("*") if p.is_file()} == before
-    text = (other / "report" / "REPORT.md").read_text()
-    assert "Settings changed from profile `smoke` for this run (`SET=`): `report.alpha=0.1`" in text
-    assert "the 90% t interval" in text
-    recorded = read_profile(other / "report" / "config.json", "report")
-    assert recorded.overrides == ("report.alpha=0.1",) and recorded.report.alpha == 0.1
-    assert make(project, "-q", "report", "SET=report.alpha=0.1").returncode == 0  # current
-    refused = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipeline.stages",
-            "report",
-            "--profile",
-            "smoke",
-            "--set",
-            "report.alpha=0.1",
-            "--data",
-            "data/smoke",
-        ],
+def test_a_set_run_never_writes_into_its_profiles_own_folder(project, in_process):
+    """`--set` data go to data/<profile>+<what changed> (a whole chain there, interrupted and
+    recovered: tests/test_hardening.py); naming the profile's own folder is refused."""
+    refused = in_process(
+        "report",
+        "--profile",
+        "smoke",
+        "--set",
+        "report.alpha=0.1",
+        "--data",
+        "data/smoke",
         cwd=project,
-        capture_output=True,
-        text=True,
-        timeout=120,
     )
     assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1
     assert "never into the smoke profile's data/smoke" in refused.stderr
 
 
-def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smoke, tmp_path):
+def test_make_list_shows_the_stages_and_what_each_data_folder_holds(
+    project, smoke, tmp_path, monkeypatch, capsys
+):
     from pipeline.reporting.listing import listing
 
     root = tmp_path / "data"
@@ -718,21 +632,19 @@ def test_make_list_shows_the_stages_and_what_each_data_folder_holds(project, smo
     assert "No data yet" in listing(tmp_path / "empty")
     listed = make(project, "list")
     assert listed.returncode == 0 and "data/smoke/ (make ... PROFILE=smoke)" in listed.stdout
-    helped = subprocess.run(
-        [sys.executable, "-m", "pipeline.stages", "--help"],
-        cwd=project,
-        capture_output=True,
-        text=True,
-    )
-    assert helped.returncode == 0 and "usage: python -m pipeline.stages <stage>" in helped.stdout
-    assert "data/smoke/" in helped.stdout
-    wrong = subprocess.run(
-        [sys.executable, "-m", "pipeline.stages", "--hepl"],
-        cwd=project,
-        capture_output=True,
-        text=True,
-    )
-    assert wrong.returncode == 2 and "no stage '--hepl'; the stages:" in wrong.stderr
+    # `python -m pipeline.stages --help` (run from an installed wheel: tests/test_packaging.py)
+    from pipeline.stages.__main__ import main
+
+    monkeypatch.chdir(project)
+    monkeypatch.setattr(sys, "argv", ["pipeline.stages", "--help"])
+    capsys.readouterr()
+    main()
+    helped = capsys.readouterr().out
+    assert "usage: python -m pipeline.stages <stage>" in helped and "data/smoke/" in helped
+    monkeypatch.setattr(sys, "argv", ["pipeline.stages", "--hepl"])
+    with pytest.raises(SystemExit) as wrong:
+        main()
+    assert wrong.value.code == 2 and "no stage '--hepl'; the stages:" in capsys.readouterr().err
 
 
 def test_check_reproduction_names_the_first_artifact_and_round_that_differ(smoke, tmp_path, capsys):

@@ -117,10 +117,16 @@ _MKL_PROBE = "import torch; torch.ones(64, 64) @ torch.ones(64, 64)"
 def mkl_branch(verbose_line: str) -> str:
     """The instruction set MKL reports in its MKL_VERBOSE banner ("... for Intel(R) 64
     architecture Intel(R) Advanced Vector Extensions 2 (Intel(R) AVX2) enabled processors, ..."):
-    the last parenthesised name before "enabled processors" or "with support", e.g. "AVX2"."""
+    the last parenthesised name before "enabled processors" or "with support", e.g. "AVX2", or
+    where there is none, the processors its generic branch names ("Intel(R) Architecture")."""
     head = re.split(r" enabled processors| with support", verbose_line, maxsplit=1)[0]
     names = re.findall(r"\(Intel\(R\) ([^()]+)\)", head)
-    return names[-1] if names else "unknown"
+    if names:
+        return names[-1]
+    # Where MKL takes no instruction-set branch of its own (an AMD EPYC: "... for Intel(R) 64
+    # architecture Intel(R) Architecture processors, ..."), the processors it names.
+    generic = re.search(r"architecture (.+?) processors", verbose_line)
+    return generic.group(1) if generic else "unknown"
 
 
 def machine() -> dict[str, str]:

@@ -48,7 +48,7 @@ def load_split(data: Path) -> dict[str, Dataset]:
             del frame
             pa.default_memory_pool().release_unused()  # the part's buffers, back to the system
     # Row-major, as the matrices: a frame's to_numpy() is column-major, whose rows a minibatch
-    # gathers 6x slower.
+    # gathers slowly.
     flags = lambda cols, split: torch.from_numpy(  # noqa: E731
         np.ascontiguousarray(labels.loc[rows[split], list(cols)].to_numpy(bool))
     )
@@ -62,5 +62,5 @@ def load_split(data: Path) -> dict[str, Dataset]:
 
 _COLUMNS_PER_READ = 64
 """Columns of rollouts.parquet read at once: the splits are written a part at a time, so that
-loading holds the splits and one part, not the table twice over (whole, it peaked at 3.7 GB at
-the paper profile and kept 2.1 GB, for 0.7 GB of splits)."""
+loading holds the splits and one part, not the table twice over (docs/results.md, "Measured
+design choices")."""
