@@ -24,9 +24,9 @@ import torch
 
 from ccwnet import HEADS, Cohort, ConceptSpec, Dataset, TrainConfig
 from ccwnet.donors import Donors
-from ccwnet.mediation import DonorPool
 from ccwnet.model import EPS, Stack
 from ccwnet.optim import clip_per_member
+from ccwnet.references import DonorPool
 from ccwnet.step import alignment_loss
 from pipeline.profiles import get_profile
 

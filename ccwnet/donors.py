@@ -14,7 +14,7 @@ from typing import NamedTuple
 import torch
 
 from ccwnet.dataset import Dataset
-from ccwnet.mediation import DonorPool, ReferenceSet, draw_pool
+from ccwnet.references import DonorPool, ReferenceSet, draw_pool
 
 __all__ = ["Donors", "build_donors", "matching_set"]
 

@@ -10,15 +10,9 @@ import torch
 
 from ccwnet.config import TrainConfig
 from ccwnet.dataset import Dataset
-from ccwnet.mediation import (
-    DonorPool,
-    References,
-    ReferenceSet,
-    draw_pool,
-    effects_from_features,
-    split_decoder,
-)
+from ccwnet.mediation import effects_from_features, split_decoder
 from ccwnet.model import CCWNet
+from ccwnet.references import DonorPool, References, ReferenceSet, draw_pool
 from ccwnet.spec import ConceptSpec
 
 __all__ = [

@@ -11,8 +11,8 @@ from ccwnet.config import TrainConfig
 from ccwnet.dataset import Dataset
 from ccwnet.explain import Explanation, explain, final_references, held_out_metrics
 from ccwnet.files import load_model
-from ccwnet.mediation import References
 from ccwnet.model import CCWNet
+from ccwnet.references import References
 
 __all__ = ["Wrapper"]
 

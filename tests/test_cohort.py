@@ -516,7 +516,7 @@ def test_validation_alignment_is_the_held_out_estimate_through_the_members_own_w
     explain's, with fold 0's rows (concept vectors from the member) as references and the
     member's own decoder: what the held-out alignment measures, not the lag's."""
     from ccwnet.explain import explain
-    from ccwnet.mediation import References, ReferenceSet
+    from ccwnet.references import References, ReferenceSet
 
     train, val = _data(600, 0), _data(200, 1)
     cfg = TrainConfig(

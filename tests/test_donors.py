@@ -5,13 +5,8 @@ import torch
 
 from ccwnet import Cohort, ConceptSpec, Dataset, TrainConfig
 from ccwnet.donors import build_donors
-from ccwnet.mediation import (
-    draw_pool,
-    effects_from_pool,
-    indirect_from_features,
-    split_decoder,
-    treatment_codes,
-)
+from ccwnet.mediation import effects_from_pool, indirect_from_features, split_decoder
+from ccwnet.references import draw_pool, treatment_codes
 
 SPEC = ConceptSpec(pairs=(("Lead", "Lag"), ("Climb", "Dive")))
 

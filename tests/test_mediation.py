@@ -4,13 +4,8 @@ import pytest
 import torch
 
 from ccwnet import ConceptSpec
-from ccwnet.mediation import (
-    DIAGNOSTICS,
-    ReferenceSet,
-    interventional_effects,
-    summarize,
-    treatment_codes,
-)
+from ccwnet.mediation import interventional_effects
+from ccwnet.references import DIAGNOSTICS, ReferenceSet, summarize, treatment_codes
 
 SPEC = ConceptSpec(pairs=(("A", "a"), ("B", "b")))
 D = 2  # concept dimension
@@ -161,7 +156,8 @@ def test_empty_group_is_a_clear_error():
 
 
 def test_pooled_fast_path_agrees_with_direct_draws(data):
-    from ccwnet.mediation import draw_pool, effects_from_pool
+    from ccwnet.mediation import effects_from_pool
+    from ccwnet.references import draw_pool
 
     ref, (C, T, M) = data
     reference = ReferenceSet.build(*ref)
@@ -188,7 +184,8 @@ def test_pooled_fast_path_agrees_with_direct_draws(data):
 def test_intervening_on_a_pair_moves_the_action_by_the_known_effect(data):
     """Flying the swap: Y_obs - Y_{p<-flipped} is pair p's known effect; swapping a pair to the
     concept it already has changes the action only by the donors' noise."""
-    from ccwnet.mediation import References, intervene
+    from ccwnet.mediation import intervene
+    from ccwnet.references import References
 
     ref, (C, T, M) = data
     references = References(ReferenceSet.build(*ref, tau=0.05), linear)
@@ -287,7 +284,8 @@ def test_intervening_reads_only_the_drawn_donors_features(data, head):
     """The swap through a head's frozen decoder equals its hybrids built from the features of
     the whole reference set, for the same draws."""
     from ccwnet import CCWNet
-    from ccwnet.mediation import References, _draw_from, _hybrid_mean, intervene, split_decoder
+    from ccwnet.mediation import _hybrid_mean, intervene, split_decoder
+    from ccwnet.references import References, draw_from
 
     ref, (C, T, M) = data
     reference = ReferenceSet.build(*ref, tau=0.05)
@@ -307,7 +305,7 @@ def test_intervening_reads_only_the_drawn_donors_features(data, head):
         samples=16,
         generator=torch.Generator().manual_seed(4),
     )
-    donors, _ = _draw_from(
+    donors, _ = draw_from(
         reference, C[:50], treatment_codes(flipped), 16, torch.Generator().manual_seed(4)
     )
     features, combine = split_decoder(decoder, M[:50])

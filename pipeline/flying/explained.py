@@ -10,7 +10,7 @@ import torch
 from aircraft.trail_env import ACTION_NAMES
 from ccwnet import CCWNet, Dataset, Explanation, TrainConfig
 from ccwnet.explain import explain
-from ccwnet.mediation import References
+from ccwnet.references import References
 from pipeline.concepts import LABELLED_COLUMNS, SPEC, TREATMENT_COLUMNS, label
 from pipeline.config import LabelConfig
 from pipeline.flying.flights import Flight, episode_frame

@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ccwnet.mediation import References, intervene
+from ccwnet.mediation import intervene
+from ccwnet.references import References
 from pipeline.concepts import SPEC, treatment_of
 from pipeline.flying.wrapped import WrappedPolicy
 

@@ -16,7 +16,7 @@ import torch
 from ccwnet import CCWNet, Dataset, Explanation, TrainConfig, load_model
 from ccwnet.explain import explain
 from ccwnet.files import read_identity
-from ccwnet.mediation import References
+from ccwnet.references import References
 from pipeline.flying.backbone import Backbone
 from pipeline.infra.artifacts import ArtifactError, reading
 from pipeline.infra.provenance import read_record

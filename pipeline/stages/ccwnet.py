@@ -32,7 +32,7 @@ import pandas as pd
 from ccwnet import Cohort, Dataset, TrainConfig
 from ccwnet.donors import Donors
 from ccwnet.explain import held_out_metrics
-from ccwnet.mediation import NoOverlapError
+from ccwnet.references import NoOverlapError
 from pipeline.concepts import SPEC
 from pipeline.config import CCWNetConfig, Profile
 from pipeline.infra.artifacts import atomic_path, read_table, staged_folder, write_table

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from ccwnet.donors import build_donors
-from ccwnet.mediation import NoOverlapError
+from ccwnet.references import NoOverlapError
 from pipeline.config import Profile
 from pipeline.infra.artifacts import read_table, staged_folder
 from pipeline.infra.cli import StageError, stage_main

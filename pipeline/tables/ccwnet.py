@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ccwnet import HEADS
-from ccwnet.mediation import DIAGNOSTICS
+from ccwnet.references import DIAGNOSTICS
 from pipeline.concepts import SPEC
 from pipeline.config import REGIMES
 from pipeline.infra.artifacts import Column, Schema

@@ -20,7 +20,7 @@ import torch
 
 from ccwnet import Dataset
 from ccwnet.donors import Donors
-from ccwnet.mediation import DIAGNOSTICS, DonorPool
+from ccwnet.references import DIAGNOSTICS, DonorPool
 from pipeline.concepts import SPEC
 from pipeline.infra.artifacts import (
     ArtifactError,
