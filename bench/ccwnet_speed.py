@@ -133,9 +133,7 @@ def step_parts(cohort: Cohort, repeats: int) -> dict[str, float]:
     def update():
         clipped = [g.clone() for g in grads]
         clip_per_member(clipped, cfg.grad_clip)
-        for p, g in zip(params, clipped, strict=True):
-            p.grad = g
-        cohort.optimizer.step()
+        cohort.optimizer.step(params, clipped)
 
     out = {name: _timed(fn, repeats) for name, fn in rows.items()}
     out["forward"] = _timed(forward, repeats)

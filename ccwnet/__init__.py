@@ -10,14 +10,20 @@ accuracies. `save_model` / `Wrapper.load` keep a run. examples/wrap_a_policy.py 
 the parts (matching, mediation, donors, the stacked model) are in the submodules.
 """
 
-from ccwnet.cohort import Cohort
-from ccwnet.config import TrainConfig
-from ccwnet.dataset import Dataset
-from ccwnet.explain import Explanation
-from ccwnet.files import load_model, save_model
-from ccwnet.model import HEADS, CCWNet
-from ccwnet.spec import ConceptSpec
-from ccwnet.wrapper import Wrapper
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ccwnet.cohort import Cohort
+    from ccwnet.config import HEADS, TrainConfig
+    from ccwnet.dataset import Dataset
+    from ccwnet.explain import Explanation
+    from ccwnet.files import load_model, save_model
+    from ccwnet.model import CCWNet
+    from ccwnet.spec import ConceptSpec
+    from ccwnet.wrapper import Wrapper
 
 __all__ = [
     "HEADS",
@@ -31,3 +37,30 @@ __all__ = [
     "load_model",
     "save_model",
 ]
+
+_WHERE = {
+    "HEADS": "ccwnet.config",
+    "CCWNet": "ccwnet.model",
+    "Cohort": "ccwnet.cohort",
+    "ConceptSpec": "ccwnet.spec",
+    "Dataset": "ccwnet.dataset",
+    "Explanation": "ccwnet.explain",
+    "TrainConfig": "ccwnet.config",
+    "Wrapper": "ccwnet.wrapper",
+    "load_model": "ccwnet.files",
+    "save_model": "ccwnet.files",
+}
+"""The module of each public name, imported when the name is first asked for: what reads the
+settings alone (TrainConfig, ConceptSpec) does not load torch and the trainer."""
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'ccwnet' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_WHERE[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

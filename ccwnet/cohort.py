@@ -179,15 +179,14 @@ class Cohort:
         self,
         params: dict[str, torch.Tensor],
         members: torch.Tensor | None = None,
-        source: torch.optim.Adam | None = None,
+        source: optim.Adam | None = None,
     ) -> None:
         """The members' weights (copies, leaves of autograd) and their Adam: fresh, or the
         moments of `members` of the optimizer `source`."""
         self.params = {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
-        lr = self.cfg.learning_rate
         fresh = source is None
         self.optimizer = (
-            optim.adam(self.params, lr) if fresh else optim.select(source, self.params, members)
+            optim.Adam(self.params, self.cfg.learning_rate) if fresh else source.select(members)
         )
 
     def __len__(self) -> int:
@@ -467,7 +466,7 @@ class Cohort:
             "lambda_cls": cfg.lambda_cls,
             "max_norm": cfg.grad_clip,
         }
-        state = optim.moments(self.optimizer)
+        state = (self.optimizer.exp_avg, self.optimizer.exp_avg_sq)
         for i in range(0, n, cfg.batch_size):
             # A seed's members read the same rows: each stream's are gathered from the (large)
             # tables once, then copied per member from the (cached) gathered ones.
@@ -481,7 +480,7 @@ class Cohort:
             batch = Batch(z, t, y, labelled, ie, on)
             # The compiled step has the full batch's shapes; the epoch's last, shorter, runs eagerly.
             if compiled is not None and width == cfg.batch_size:
-                step_size, bias2_sqrt = map(data.z.new_tensor, optim.count_step(self.optimizer))
+                step_size, bias2_sqrt = map(data.z.new_tensor, self.optimizer.count_step())
                 imitation, align = compiled(
                     self.params, state, batch, lam, step_size, bias2_sqrt, **settings
                 )

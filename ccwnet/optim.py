@@ -1,23 +1,15 @@
 """Each member's own optimisation in a stacked model (members on axis 0 of every weight):
-gradients clipped by the member's own norm, and Adam, which is elementwise, so that
-torch.optim.Adam over the stacked weights is every member's own Adam."""
+gradients clipped by the member's own norm, and Adam, which is elementwise, so that Adam over
+the stacked weights is every member's own Adam."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import torch
+from torch.optim.adam import adam
 
-__all__ = [
-    "BETAS",
-    "EPS",
-    "adam",
-    "adam_update_",
-    "clip_per_member",
-    "count_step",
-    "moments",
-    "select",
-]
+__all__ = ["BETAS", "EPS", "Adam", "adam_update_", "clip_per_member"]
 
 BETAS = (0.9, 0.999)
 """Adam's moment decays (torch.optim.Adam's defaults)."""
@@ -35,50 +27,61 @@ def clip_per_member(grads: Sequence[torch.Tensor], max_norm: float) -> torch.Ten
     return norms
 
 
-def adam(params: dict[str, torch.Tensor], lr: float) -> torch.optim.Adam:
-    """torch.optim.Adam over the stacked weights, its state made at step 0 (so that a compiled
-    step can update its moments from the first step on), with the single-tensor arithmetic
-    (foreach=False) on every device."""
-    opt = torch.optim.Adam(list(params.values()), lr=lr, betas=BETAS, eps=EPS, foreach=False)
-    for p in params.values():
-        opt.state[p] = {
-            "step": torch.tensor(0.0),
-            "exp_avg": torch.zeros_like(p),
-            "exp_avg_sq": torch.zeros_like(p),
-        }
-    return opt
+class Adam:
+    """Adam over stacked weights: its moments (members on axis 0, as the weights) and step
+    counts, updated by torch.optim.adam.adam, the function torch.optim.Adam.step runs (its
+    single-tensor arithmetic on every device), called without the optimizer class, whose
+    per-step hooks and first-use import of torch._dynamo cost more than a small model's step."""
 
+    def __init__(self, params: dict[str, torch.Tensor], lr: float) -> None:
+        self.lr = lr
+        self.exp_avg = [torch.zeros_like(p) for p in params.values()]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in params.values()]
+        self.steps = [torch.tensor(0.0) for _ in params]
+        """Steps taken, one 0-d tensor per weight (as torch.optim.Adam keeps them)."""
 
-def select(
-    opt: torch.optim.Adam, params: dict[str, torch.Tensor], members: torch.Tensor
-) -> torch.optim.Adam:
-    """An Adam over `params` (the weights of some members of opt's, in its order) holding those
-    members' moments (copies) at opt's step count."""
-    new = adam(params, opt.param_groups[0]["lr"])
-    for old, p in zip(opt.param_groups[0]["params"], params.values(), strict=True):
-        state = opt.state[old]
-        new.state[p] = {
-            "step": state["step"].clone(),
-            "exp_avg": state["exp_avg"][members].clone(),
-            "exp_avg_sq": state["exp_avg_sq"][members].clone(),
-        }
-    return new
+    @torch.no_grad()
+    def step(self, params: Sequence[torch.Tensor], grads: Sequence[torch.Tensor]) -> None:
+        """torch.optim.Adam's update of every weight by its gradient, in place."""
+        adam(
+            list(params),
+            list(grads),
+            self.exp_avg,
+            self.exp_avg_sq,
+            [],
+            self.steps,
+            foreach=False,
+            capturable=False,
+            differentiable=False,
+            fused=None,
+            grad_scale=None,
+            found_inf=None,
+            has_complex=False,
+            amsgrad=False,
+            beta1=BETAS[0],
+            beta2=BETAS[1],
+            lr=self.lr,
+            weight_decay=0.0,
+            eps=EPS,
+            maximize=False,
+        )
 
+    def select(self, members: torch.Tensor) -> Adam:
+        """The moments of some members (copies), at the same step counts."""
+        new = Adam({}, self.lr)
+        new.exp_avg = [v[members].clone() for v in self.exp_avg]
+        new.exp_avg_sq = [v[members].clone() for v in self.exp_avg_sq]
+        new.steps = [s.clone() for s in self.steps]
+        return new
 
-def moments(opt: torch.optim.Adam) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    """Adam's first and second moments, in the order of its weights."""
-    params = opt.param_groups[0]["params"]
-    return [opt.state[p]["exp_avg"] for p in params], [opt.state[p]["exp_avg_sq"] for p in params]
-
-
-def count_step(opt: torch.optim.Adam) -> tuple[float, float]:
-    """Count one step of opt taken outside it (adam_update_); its step size lr / (1 - beta1^t)
-    and bias correction sqrt(1 - beta2^t), as torch.optim.Adam computes them."""
-    for p in opt.param_groups[0]["params"]:
-        opt.state[p]["step"] += 1
-    step = float(opt.state[opt.param_groups[0]["params"][0]]["step"])
-    beta1, beta2 = BETAS
-    return opt.param_groups[0]["lr"] / (1 - beta1**step), (1 - beta2**step) ** 0.5
+    def count_step(self) -> tuple[float, float]:
+        """Count one step taken outside `step` (adam_update_); its step size lr / (1 - beta1^t)
+        and bias correction sqrt(1 - beta2^t), as torch.optim.Adam computes them."""
+        for s in self.steps:
+            s += 1
+        t = float(self.steps[0])
+        beta1, beta2 = BETAS
+        return self.lr / (1 - beta1**t), (1 - beta2**t) ** 0.5
 
 
 def adam_update_(
@@ -89,7 +92,7 @@ def adam_update_(
     bias2_sqrt: torch.Tensor,
 ) -> None:
     """torch.optim.Adam's single-tensor update, in place, for a compiled step: torch.compile
-    cannot take torch.optim.Adam into one graph with torch.func.grad's gradients, so the graph
+    cannot take the optimizer into one graph with torch.func.grad's gradients, so the graph
     holds its arithmetic (tested equal to it), step size and bias correction as 0-d inputs."""
     beta1, beta2 = BETAS
     for p, g, exp_avg, exp_avg_sq in zip(params, grads, *state, strict=True):

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["ConceptSpec"]
 
@@ -73,17 +75,23 @@ class ConceptSpec:
 
     def active_mask(self, treatment: torch.Tensor) -> torch.Tensor:
         """(B, P) booleans -> (B, J) booleans: which concept block of each pair is active."""
+        import torch  # on first use: the settings read this class without loading torch
+
         first = treatment.bool()
         return torch.stack((first, ~first), dim=-1).reshape(len(first), self.num_concepts)
 
     def active_blocks(self, treatment: torch.Tensor) -> torch.Tensor:
         """(.., P) booleans -> (.., P) block indices: each pair's active concept (its first
         block where the treatment is true, else its second)."""
+        import torch  # on first use: the settings read this class without loading torch
+
         first = torch.as_tensor(self.first_blocks, device=treatment.device)
         return first + (~treatment.bool()).long()
 
     def to_active(self, per_pair: torch.Tensor, treatment: torch.Tensor) -> torch.Tensor:
         """(B, P, ...) values per pair -> (B, J, ...): on each pair's active block, 0 on the other."""
+        import torch  # on first use: the settings read this class without loading torch
+
         mask = self.active_mask(treatment)
         mask = mask.view(*mask.shape, *([1] * (per_pair.dim() - 2)))
         return torch.where(mask, per_pair[:, self.block_pairs], 0.0)

@@ -15,7 +15,7 @@ import torch
 
 from ccwnet.explain import cosine
 from ccwnet.model import Stack
-from ccwnet.optim import adam_update_, clip_per_member
+from ccwnet.optim import Adam, adam_update_, clip_per_member
 from ccwnet.spec import ConceptSpec
 
 __all__ = [
@@ -133,7 +133,7 @@ def step_loss(
 
 def train_step(
     params: dict[str, torch.Tensor],
-    optimizer: torch.optim.Adam,
+    optimizer: Adam,
     batch: Batch,
     lam: torch.Tensor,
     *,
@@ -148,11 +148,7 @@ def train_step(
     grads = torch.autograd.grad(loss, list(params.values()))
     if max_norm > 0.0:
         clip_per_member(grads, max_norm)
-    for p, g in zip(params.values(), grads, strict=True):
-        p.grad = g
-    optimizer.step()
-    for p in params.values():
-        p.grad = None
+    optimizer.step(params.values(), grads)
     return imitation.detach(), alignment.detach()
 
 

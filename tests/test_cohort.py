@@ -545,11 +545,13 @@ def test_validation_alignment_is_the_held_out_estimate_through_the_members_own_w
     assert abs(float(lag.cos[lag.active].mean()) - row["val_alignment"]) > 1e-3  # the lag shows
 
 
-def test_the_compiled_steps_written_out_adam_is_torch_optim_adams():
-    """adam_update_ (the compiled step's Adam, step size and bias correction as 0-d tensors,
-    ccwnet.optim.count_step counting the steps) against torch.optim.Adam on the same gradients
-    for 20 steps, float64: an error in its bias corrections would pass the compiled-versus-eager
-    test, whose few steps barely reach them. A member's moments, selected, go on as its own."""
+@pytest.mark.parametrize("written_out", [False, True])
+def test_the_cohorts_adam_is_torch_optim_adams(written_out):
+    """ccwnet.optim.Adam (its step, torch.optim.adam.adam, bit for bit; or the compiled step's
+    written-out update, step size and bias correction as 0-d tensors, to rounding) against
+    torch.optim.Adam on the same gradients for 20 steps, float64, the second half from one
+    member's moments alone (a fork): an error in the bias corrections or the selection would
+    pass the compiled-versus-eager and cohort-versus-alone tests, which share them."""
     from ccwnet import optim
 
     g = torch.Generator().manual_seed(0)
@@ -560,12 +562,12 @@ def test_the_compiled_steps_written_out_adam_is_torch_optim_adams():
     ours = {k: v.clone() for k, v in start.items()}
     theirs = [torch.nn.Parameter(v.clone()) for v in start.values()]
     reference = torch.optim.Adam(theirs, lr=0.01)
-    mine = optim.adam(ours, 0.01)
+    mine = optim.Adam(ours, 0.01)
     for step in range(20):
         if step == 10:  # the second half from member 1's moments alone, in fresh optimizers
             one = torch.tensor([1])
             ours = {k: v[one].clone() for k, v in ours.items()}
-            mine = optim.select(mine, ours, one)
+            mine = mine.select(one)
             states = [reference.state[p] for p in theirs]
             theirs = [torch.nn.Parameter(p.detach()[one].clone()) for p in theirs]
             reference = torch.optim.Adam(theirs, lr=0.01)
@@ -581,15 +583,21 @@ def test_the_compiled_steps_written_out_adam_is_torch_optim_adams():
         for p, gr in zip(theirs, grads.values(), strict=True):
             p.grad = gr.clone()
         reference.step()
-        step_size, bias2_sqrt = map(start["a"].new_tensor, optim.count_step(mine))
-        with torch.no_grad():
-            optim.adam_update_(
-                list(ours.values()),
-                list(grads.values()),
-                optim.moments(mine),
-                step_size,
-                bias2_sqrt,
-            )
-    assert all(float(st["step"]) == 20 for st in mine.state.values())
+        if written_out:
+            step_size, bias2_sqrt = map(start["a"].new_tensor, mine.count_step())
+            with torch.no_grad():
+                optim.adam_update_(
+                    list(ours.values()),
+                    list(grads.values()),
+                    (mine.exp_avg, mine.exp_avg_sq),
+                    step_size,
+                    bias2_sqrt,
+                )
+        else:
+            mine.step(ours.values(), grads.values())
+    assert all(float(s) == 20 for s in mine.steps)
     for got, want in zip(ours.values(), theirs, strict=True):
-        torch.testing.assert_close(got, want.detach(), rtol=1e-12, atol=1e-14)
+        if written_out:
+            torch.testing.assert_close(got, want.detach(), rtol=1e-12, atol=1e-14)
+        else:
+            assert torch.equal(got, want.detach())

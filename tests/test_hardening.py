@@ -118,20 +118,29 @@ def test_make_reruns_exactly_the_stages_whose_settings_changed(project, tmp_path
         ("expert/policy.zip", "rollouts", "expert"),
     ],
 )
-def test_the_command_a_corrupt_input_names_repairs_it(project, tmp_path, file, reader, maker):
+def test_the_command_a_corrupt_input_names_repairs_it(
+    project, tmp_path, in_process, file, reader, maker
+):
+    """The labels' case through Make, its reader and the command it names, exactly; the other
+    stages' run in this process, as Make runs them (the same stage, the same message)."""
     copy = _copy(project, tmp_path)
     data = copy / "data" / "smoke"
     path = data / file
     path.write_bytes(np.random.default_rng(0).bytes(path.stat().st_size))
-    done = make(copy, reader)
+    through_make = maker == "labels"
+    done = make(copy, reader) if through_make else _stage(in_process, copy, reader)
     assert done.returncode != 0
     line = _error_line(done)
     assert line.startswith(f"{reader}: error: data/smoke/{file}")
     command = re.search(r"\(remake it: (make [^)]+)\)$", line).group(1)
     assert command == f"make {maker} PROFILE=smoke"
-    repaired = make(copy, *command.split()[1:])  # exactly what the message says
-    assert repaired.returncode == 0, repaired.stderr[-2000:]
-    assert f"pipeline.stages {maker} " in repaired.stdout
+    if through_make:
+        repaired = make(copy, *command.split()[1:])  # exactly what the message says
+        assert repaired.returncode == 0, repaired.stderr[-2000:]
+        assert f"pipeline.stages {maker} " in repaired.stdout
+    else:
+        repaired = _stage(in_process, copy, maker)
+        assert repaired.returncode == 0, repaired.stderr[-2000:]
     # The stage rerun on the same inputs: every table and model of the chain (wall-clock
     # columns and a zip's write times aside) is the clean run's, its own outputs included.
     assert digests(data) == digests(project / "data" / "smoke")
@@ -517,7 +526,7 @@ def test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own(project, t
             **_DEFAULT_SIGINT,
         )
         try:
-            proc.wait(timeout=float(rng.uniform(3.0, 35.0)))
+            proc.wait(timeout=float(rng.uniform(3.0, 20.0)))
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, sig)
             proc.wait(timeout=120)

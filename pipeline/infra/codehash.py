@@ -67,9 +67,41 @@ def _reexports_of(package: str, path: str, _mtime: int, _size: int) -> dict[str,
             source = _absolute(package, node)
             for alias in node.names:
                 found[alias.asname or alias.name] = _defining(source, alias.name)
-        elif not (isinstance(node, ast.Import) or _is_all(node) or _is_docstring(node)):
+        elif (lazy := _lazy_names(node)) is not None:
+            found.update({name: _defining(module, name) for name, module in lazy.items()})
+        elif not (
+            isinstance(node, ast.Import)
+            or _is_all(node)
+            or _is_docstring(node)
+            or _is_type_checking(node)
+            or _is_lazy_hook(node)
+        ):
             return None
     return found
+
+
+def _lazy_names(node: ast.stmt) -> dict[str, str] | None:
+    """A lazily gathering __init__'s `_WHERE = {"Name": "package.module", ...}`: each name and
+    the module it is imported from when first asked for (ccwnet/__init__.py)."""
+    if not (
+        isinstance(node, ast.Assign) and [getattr(t, "id", "") for t in node.targets] == ["_WHERE"]
+    ):
+        return None
+    if not isinstance(node.value, ast.Dict):
+        return None
+    pairs = list(zip(node.value.keys, node.value.values, strict=True))
+    if not all(isinstance(k, ast.Constant) and isinstance(v, ast.Constant) for k, v in pairs):
+        return None
+    return {k.value: v.value for k, v in pairs}
+
+
+def _is_type_checking(node: ast.stmt) -> bool:
+    return isinstance(node, ast.If) and getattr(node.test, "id", "") == "TYPE_CHECKING"
+
+
+def _is_lazy_hook(node: ast.stmt) -> bool:
+    """The module-level `__getattr__` and `__dir__` that import _WHERE's names on first use."""
+    return isinstance(node, ast.FunctionDef) and node.name in ("__getattr__", "__dir__")
 
 
 def _is_all(node: ast.stmt) -> bool:
