@@ -233,7 +233,7 @@ class Cohort:
     ) -> Cohort:
         """A cohort whose member i goes on from member sources[i] of this one (weights, Adam
         moments, minibatch order, draws, history) with configs[i] (its lambda_align may
-        differ). Before alignment, training never reads lambda_align, so one warm-up serves
+        differ, and whether its steps are compiled). Before alignment, training never reads lambda_align, so one warm-up serves
         both regimes: what each member would have given from scratch, at its warm-up's cost."""
         if self.reference is not None:
             raise ValueError("alignment has started: the state is no longer a warm-up's")
@@ -244,10 +244,11 @@ class Cohort:
                 raise ValueError(f"member {m} has seed {self.configs[m].seed}, not {cfg.seed}")
         new = copy.copy(self)
         new.cfg, new.configs = _shared(configs), list(configs)
-        if replace(new.cfg, seed=0, lambda_align=0.0) != replace(
-            self.cfg, seed=0, lambda_align=0.0
+        # compile changes how a step runs, never what it computes (to rounding)
+        if replace(new.cfg, seed=0, lambda_align=0.0, compile=False) != replace(
+            self.cfg, seed=0, lambda_align=0.0, compile=False
         ):
-            raise ValueError("a fork changes only seed and lambda_align")
+            raise ValueError("a fork changes only seed, lambda_align and compile")
         idx = torch.as_tensor(list(sources), device=self.cfg.device)
         new._set_params({k: v[idx] for k, v in self.params.items()}, idx, self.optimizer)
         copies = {

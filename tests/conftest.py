@@ -150,12 +150,17 @@ def smoke(project) -> Path:
     return project / "data" / "smoke"
 
 
+CHAIN_AT_THE_END = ("test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own",)
+"""Tests that read the chain only at their end (`request.getfixturevalue`): run first, beside
+the chain's build."""
+
+
 def _uses_the_chain(item: pytest.Item) -> bool:
-    return "project" in getattr(item, "fixturenames", ())
+    named = getattr(item, "originalname", item.name) in CHAIN_AT_THE_END
+    return named or "project" in getattr(item, "fixturenames", ())
 
 
 LONGEST = (
-    "test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own",
     "test_the_command_a_corrupt_input_names_repairs_it",
     "test_the_docs_smoke_example_runs_and_a_second_request_keeps_the_firsts_what_ifs",
     "test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_repairs_it",
@@ -165,15 +170,23 @@ workers do not end on them one after the other (a scheduling hint, never a resul
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Each test that needs the chain marked `chain` (by the fixtures it uses); one of them
-    first (whoever runs it builds the chain), then every test that needs no chain, so that the
-    other worker is busy while the chain builds, then the rest, the longest first."""
+    """Each test that needs the chain marked `chain`; the one that builds the chain first and
+    the one that runs a chain of its own beside it at the middle (one per worker), every test
+    that needs no chain before the chain's other tests, the longest of those first."""
     chained = [i for i in items if _uses_the_chain(i)]
     for item in chained:
         item.add_marker(pytest.mark.chain)
     free = [i for i in items if not _uses_the_chain(i)]
-    rank = {name: k for k, name in enumerate(LONGEST)}
+    name = lambda i: getattr(i, "originalname", i.name)  # noqa: E731
+    beside = [i for i in chained if name(i) in CHAIN_AT_THE_END]
+    builds = [i for i in chained if i not in beside][:1]
+    rank = {n: k for k, n in enumerate(LONGEST)}
     later = sorted(
-        chained[1:], key=lambda i: rank.get(getattr(i, "originalname", i.name), len(rank))
+        (i for i in chained if i not in beside and i not in builds),
+        key=lambda i: rank.get(name(i), len(rank)),
     )
-    items[:] = chained[:1] + free + later
+    rest = free + later
+    # pytest-xdist's worksteal hands the first half to one worker, the second to the other:
+    # the chain's build heads the first, the test that runs a chain of its own the second.
+    half = (len(rest) + len(builds) + len(beside)) // 2 - len(builds)
+    items[:] = builds + rest[:half] + beside + rest[half:]

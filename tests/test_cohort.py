@@ -490,11 +490,13 @@ def test_the_compiled_step_trains_as_the_eager_one():
         pool_size=16,
         keep="best",
     )
+    # One warm-up (eager) forked twice: the compiled graph of the aligning step, which holds
+    # both a baseline and a causal group, against the eager step from the same state.
+    warm = Cohort(SPEC, [replace(base, lambda_align=0.0)], train, val)
+    warm.fit(until=base.warmup_epochs)
     runs = []
     for compiled in (False, True):
         cfg = replace(base, compile=compiled)
-        warm = Cohort(SPEC, [replace(cfg, lambda_align=0.0)], train, val)
-        warm.fit(until=cfg.warmup_epochs)
         cohort = warm.fork([replace(cfg, lambda_align=lam) for lam in (0.0, 0.1)], [0, 0])
         cohort.fit()
         runs.append(cohort)

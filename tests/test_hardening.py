@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import VENV, copy_chain, make, rerecord
+from conftest import VENV, copy_chain, copy_project, make, rerecord
 
 from pipeline.infra.provenance import check_upstream, digest, read_profile
 from pipeline.profiles import get_profile
@@ -498,13 +498,12 @@ SET = ("rollouts.n_workers=1", "report.alpha=0.1")
 """The recovery run's settings: one that changes no result, one that changes the report alone."""
 
 
-def test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own(project, tmp_path):
-    """`make all SET=...` interrupted and killed at random moments, then run to the end: every
-    stage runs in data/smoke+<what changed>, with every table and model of the clean chain's
-    but the report's, which says what was changed; the smoke data stay untouched."""
-    copy = _copy(project, tmp_path)
-    smoke, clean = copy / "data" / "smoke", project / "data" / "smoke"
-    before = {p: p.stat().st_mtime_ns for p in smoke.rglob("*") if p.is_file()}
+def test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own(request, tmp_path):
+    """`make all SET=...` in a fresh copy, interrupted and killed at random moments, then run
+    to the end: every stage runs in data/smoke+<what changed>, with every table and model of
+    the clean chain's but the report's, which says what was changed; nothing goes to
+    data/smoke. (It runs beside the shared chain's build and reads that chain at the end.)"""
+    copy = copy_project(tmp_path / "ccw")
     rng = np.random.default_rng(2026)
     cmd = [
         "make",
@@ -535,7 +534,8 @@ def test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own(project, t
     assert done.returncode == 0, done.stderr[-3000:]
     other = copy / "data" / "smoke+rollouts.n_workers-1+report.alpha-0.1"
     assert f"--data {other.relative_to(copy)}" in done.stdout
-    assert {p: p.stat().st_mtime_ns for p in smoke.rglob("*") if p.is_file()} == before
+    assert not (copy / "data" / "smoke").exists(), "a SET run wrote into the profile's folder"
+    clean = request.getfixturevalue("project") / "data" / "smoke"
     mine, theirs = digests(other), digests(clean)
     assert sorted(mine) == sorted(theirs)
     assert {k: v for k, v in mine.items() if not k.startswith("report/")} == {

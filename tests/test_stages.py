@@ -88,7 +88,7 @@ def test_stages_are_file_targets(project, tmp_path):
     assert "stages labels " in make(project, "-n", "all").stdout
 
 
-def test_report_alone_redraws_from_the_files(project, tmp_path):
+def test_report_alone_redraws_from_the_files(project, tmp_path, in_process):
     project = copy_chain(project, tmp_path)
     smoke = project / "data" / "smoke"
     before = (smoke / "report" / "summary.parquet").read_bytes()
@@ -96,7 +96,7 @@ def test_report_alone_redraws_from_the_files(project, tmp_path):
     plan = make(project, "-n", "all").stdout.splitlines()
     assert any(line.endswith("stages report --profile smoke --data data/smoke") for line in plan)
     assert not any("stages evaluate" in line for line in plan)
-    assert make(project, "report").returncode == 0
+    assert in_process("report", "--profile", "smoke", cwd=project).returncode == 0  # what Make runs
     assert (
         smoke / "report" / "summary.parquet"
     ).read_bytes() == before  # same inputs, same numbers
