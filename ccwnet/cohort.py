@@ -233,8 +233,9 @@ class Cohort:
     ) -> Cohort:
         """A cohort whose member i goes on from member sources[i] of this one (weights, Adam
         moments, minibatch order, draws, history) with configs[i] (its lambda_align may
-        differ, and whether its steps are compiled). Before alignment, training never reads lambda_align, so one warm-up serves
-        both regimes: what each member would have given from scratch, at its warm-up's cost."""
+        differ, and whether its steps are compiled). Before alignment, training never reads
+        lambda_align, so one warm-up serves both regimes: what each member would have given
+        from scratch, at its warm-up's cost."""
         if self.reference is not None:
             raise ValueError("alignment has started: the state is no longer a warm-up's")
         if len(configs) != len(sources):
