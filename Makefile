@@ -63,7 +63,7 @@ ifneq ($(filter $(PIPELINE_GOALS),$(MAKECMDGOALS)),)
 ifneq ($(wildcard $(PY)),)
 STAMPED := $(shell CCW_SET=$(call quote,$(SET)) $(PY) -m pipeline.infra.provenance --profile $(PROFILE) --data $(DATA) 2>&1 || echo FAILED)
 ifneq ($(filter FAILED,$(STAMPED)),)
-$(error provenance stamps could not be written: $(filter-out FAILED,$(STAMPED)))
+$(error $(filter-out FAILED,$(STAMPED)))
 endif
 endif
 endif
@@ -95,7 +95,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 all: $(REPORT) ## The whole pipeline on PROFILE: expert -> rollouts -> labels -> donors -> ccwnet -> evaluate -> report
-	@$(PY) -m pipeline.infra.verify --profile $(PROFILE) --data $(DATA) --quiet
+	@$(PY) -m pipeline.reporting.verify --profile $(PROFILE) --data $(DATA) --quiet
 	@$(call STAGE,report) --show
 
 list: | $(VENV)/.installed ## The stages, and per data folder: its stages' state, runs, held-out flights and debriefs
@@ -105,7 +105,7 @@ check-reproduction: | $(VENV)/.installed ## Which artifacts of PROFILE equal the
 	@$(PY) -m pipeline.reporting.reproduction --profile $(PROFILE) --data $(DATA)
 
 verify: | $(VENV)/.installed ## Check every artifact of PROFILE against the SHA-256 its stage's record holds
-	@$(PY) -m pipeline.infra.verify --profile $(PROFILE) --data $(DATA)
+	@$(PY) -m pipeline.reporting.verify --profile $(PROFILE) --data $(DATA)
 
 # A stamp the refresh above could not write yet (no venv when Make started).
 $(DATA)/provenance/%.json: | $(VENV)/.installed
@@ -162,5 +162,6 @@ teacher-eval: $(VENV)/.installed ## Teacher and planner over 20 held-out flights
 	$(PY) -m pipeline.reporting.teacher_eval --episodes 20
 	$(PY) -m pipeline.reporting.teacher_eval --episodes 20 --env-set chase_autothrottle=false
 
-clean: ## Remove the artifacts of PROFILE (data/<PROFILE>/ only; with SET, that run's folder only)
+clean: ## Remove the artifacts of PROFILE (data/<PROFILE>/ only; with SET, that run's folder only), unless a run is writing there
+	@if [ -x $(PY) ]; then $(PY) -m pipeline.infra.lock --doing "make clean" $(call quote,$(DATA)); fi
 	rm -rf -- $(DATA)/

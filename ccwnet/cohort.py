@@ -31,7 +31,7 @@ import torch
 
 from ccwnet import optim
 from ccwnet.clock import Clock
-from ccwnet.config import TrainConfig
+from ccwnet.config import TrainConfig, checkpoint_name
 from ccwnet.dataset import Dataset
 from ccwnet.donors import Donors, build_donors
 from ccwnet.explain import cosine, fit_metrics
@@ -397,10 +397,10 @@ class Cohort:
             if self.progress is not None:
                 self.progress(epoch, [h[-1] for h in self.histories])
             last = epoch + 1 == cfg.epochs
-            if (epoch + 1) % cfg.checkpoint_every == 0 or last:
+            if cfg.saves_checkpoint(epoch + 1):
                 for m, folder in enumerate(self.checkpoint_dirs):
                     if folder is not None:
-                        self.save(m, folder / f"epoch{epoch + 1:03d}.pt")
+                        self.save(m, folder / checkpoint_name(epoch + 1))
             if last:
                 self._select()
         return self.histories

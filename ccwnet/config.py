@@ -8,12 +8,17 @@ from annotated_types import Ge, Gt, Interval
 
 from fieldrules import Free, NonEmpty, settings
 
-__all__ = ["HEADS", "KEEP", "TrainConfig"]
+__all__ = ["HEADS", "KEEP", "TrainConfig", "checkpoint_name"]
 
 HEADS = ("cbm", "capsule", "attention")
 """The policy heads CCW-Net wraps a latent with (appendix F)."""
 KEEP = ("last", "best")
 """The values of TrainConfig.keep."""
+
+
+def checkpoint_name(epochs_done: int) -> str:
+    """The file name of a run's checkpoint after this many epochs."""
+    return f"epoch{epochs_done:03d}.pt"
 
 
 @settings
@@ -98,6 +103,15 @@ class TrainConfig:
     chunk_rows: Annotated[int, Ge(1)] = 8192
     """Rows per pass of the per-epoch estimates (targets, validation); each pass holds about
     members x chunk_rows x samples x the head's block features, so this bounds their memory."""
+
+    def saves_checkpoint(self, epochs_done: int) -> bool:
+        """Whether a run saves a checkpoint when it has trained this many epochs."""
+        return epochs_done % self.checkpoint_every == 0 or epochs_done == self.epochs
+
+    @property
+    def checkpoint_epochs(self) -> tuple[int, ...]:
+        """The epochs (counted from 1) after which a run saves a checkpoint."""
+        return tuple(e for e in range(1, self.epochs + 1) if self.saves_checkpoint(e))
 
     def __post_init__(self) -> None:
         if not self.warmup_epochs < self.epochs:

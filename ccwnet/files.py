@@ -3,6 +3,7 @@ plain data only, so that loading one can never run code."""
 
 from __future__ import annotations
 
+import io
 import json
 import pickle
 from dataclasses import asdict
@@ -48,8 +49,17 @@ def save_model(
             default=float,
         )
     )
-    torch.save({**plain, "state_dict": model.state_dict()}, tmp)
-    tmp.replace(path)
+    # Serialised in memory, then written by Python: a full disk or a file-size limit is the
+    # OSError it is (ENOSPC, EFBIG), where torch's own file writer raises a RuntimeError
+    # ("inline_container.cc ... unexpected pos", "basic_ios::clear: iostream error").
+    buffer = io.BytesIO()
+    torch.save({**plain, "state_dict": model.state_dict()}, buffer)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(buffer.getbuffer())
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 _ARCHIVE_MAGIC = b"PK\x03\x04"

@@ -1,5 +1,7 @@
 """Artifact I/O: schema checks with one-line errors, atomic writes, row-group writing."""
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -193,3 +195,19 @@ def test_peak_memory_counts_a_child_process_beside_the_parent():
     with PeakMemory(interval_s=0.1) as quiet:
         pass
     assert quiet.peak_bytes < alone + 100 * 2**20
+
+
+def test_a_repeated_row_key_is_refused_on_read_and_write(tmp_path):
+    keyed = Schema("keyed", SCHEMA.columns, target="demo-target", key=("episode", "why"))
+    frame = _frame(4)
+    frame.loc[3, "episode"] = 1  # (1, 'a') twice
+    path = tmp_path / "k.parquet"
+    frame.to_parquet(path)
+    expected = "holds the row episode = 1, why = 'a' more than once (the key of a row)"
+    with pytest.raises(ArtifactError, match=re.escape(expected)):
+        read_table(path, keyed)
+    with pytest.raises(ArtifactError, match="more than once"):
+        write_table(frame, tmp_path / "w.parquet", keyed)
+    assert not (tmp_path / "w.parquet").exists()
+    assert len(read_table(path, keyed, columns=["episode", "x"])) == 4  # the key not read
+    assert len(read_table(path, SCHEMA)) == 4  # no key, no check

@@ -114,7 +114,9 @@ def test_what_ifs_parse_and_refuse_bad_input():
             parse_whatifs(text)
     assert WhatIf("Dive", 110, 20).clipped(120.0) == WhatIf("Dive", 110, 10)
     assert w.clipped(120.0) is w
-    with pytest.raises(ValueError, match="starts after the flight's end"):
+    with pytest.raises(
+        ValueError, match="starts at or after the flight's end: the flight is 120 s"
+    ):
         WhatIf("Dive", 130, 5).clipped(120.0)
     assert w.seed(10000) == WhatIf.parse("Lag@40:10").seed(10000) != w.seed(10001)
 
@@ -449,7 +451,9 @@ def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed):
     held = label_events(list(joint), 10, get_profile("smoke").debrief.hold_s)
     assert text.count("→") == sum("→" in what for _, what in held) and "![track](track.png)" in text
     assert text.index("## Summary") < text.index("## The flight") < text.index("## What if")
-    assert "- **The end.** The flight " in text and "Dive@12:20 (to Dive@12:8)" in text
+    # Clipped at the end of the flight as flown (it may end before its time limit).
+    clipped = WhatIf("Dive", 12, 20).clipped(len(mine) / 10).label
+    assert "- **The end.** The flight " in text and f"Dive@12:20 (to {clipped})" in text
 
 
 @pytest.mark.slow
@@ -459,12 +463,13 @@ def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed):
     run, seed = folder.parents[1].name, int(folder.parent.name)
     assert "clipped" in out
     whatifs = read_table(folder / "whatif.parquet", WHATIF_SCHEMA)
-    assert list(dict.fromkeys(whatifs["whatif"])) == ["Lag@5:3", "Dive@12:8"]
     flights = read_table(smoke / "eval" / "flights.parquet", FLIGHTS_SCHEMA)
     mine = flights[
         (flights["head"] + "-" + flights["regime"] + "-s" + flights["seed"].astype(str) == run)
         & (flights["flight_seed"] == seed)
     ].set_index("step")
+    clipped = WhatIf("Dive", 12, 20).clipped(len(mine) / 10).label
+    assert list(dict.fromkeys(whatifs["whatif"])) == ["Lag@5:3", clipped]
     cols = ["chase_pos_n", "chase_pos_e", "chase_pos_d", "a_pitch", "a_roll"]
     for label, g in whatifs.groupby("whatif"):
         start = round(WhatIf.parse(label).start_s * 10)
@@ -486,7 +491,7 @@ def test_what_if_flights_are_the_factual_flight_until_their_window(debriefed):
         ("RUN", "cbm-causal-s9", "no explained run 'cbm-causal-s9'; the explained runs are cbm-"),
         ("FLIGHT", "4", "no explained flight 4; the flights are 10000"),
         ("WHATIF", "Loop@1:2", "no concept 'Loop'; the concepts are Lead, Lag, Climb, Dive"),
-        ("WHATIF", "Lag@50:2", "starts after the flight's end (20 s)"),
+        ("WHATIF", "Lag@50:2", "starts at or after the flight's end: the flight is "),
     ],
 )
 def test_bad_debrief_requests_are_one_line_errors(

@@ -4,6 +4,7 @@ inputs, interrupts and kills, each on a copy of the smoke chain."""
 import json
 import os
 import re
+import resource
 import shutil
 import signal
 import subprocess
@@ -16,6 +17,8 @@ import pandas as pd
 import pytest
 from conftest import VENV, copy_chain, copy_project, make, rerecord
 
+from pipeline.infra.graph import STAGES
+from pipeline.infra.lock import LOCK_NAME
 from pipeline.infra.provenance import check_upstream, digest, read_profile
 from pipeline.profiles import get_profile
 from pipeline.reporting.reproduction import digests
@@ -29,10 +32,19 @@ _DEFAULT_SIGINT = {"preexec_fn": lambda: signal.signal(signal.SIGINT, signal.SIG
 _copy = copy_chain
 
 
+def _data_files(data: Path) -> list[Path]:
+    """The files of a data folder, its lock aside (every writer, refused or not, rewrites who
+    holds it: docs/architecture.md)."""
+    return [p for p in sorted(data.rglob("*")) if p.is_file() and p.name != LOCK_NAME]
+
+
+def _dot_files(data: Path) -> list[Path]:
+    """What interrupted writes leave: temporary files and staging folders (the lock aside)."""
+    return [p for p in data.rglob(".*") if p.name != LOCK_NAME]
+
+
 def _files(data: Path) -> dict[str, bytes]:
-    return {
-        str(p.relative_to(data)): p.read_bytes() for p in sorted(data.rglob("*")) if p.is_file()
-    }
+    return {str(p.relative_to(data)): p.read_bytes() for p in _data_files(data)}
 
 
 def _error_line(done: subprocess.CompletedProcess) -> str:
@@ -167,7 +179,7 @@ def test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_r
     ), line
     listed = make(copy, "verify")
     assert listed.returncode != 0 and "verify: expert: 3 files as recorded" in listed.stdout
-    assert "verify: evaluate: 3 files as recorded, 1 not" in listed.stdout
+    assert "verify: evaluate: 3 files as recorded, 1 problem" in listed.stdout
     # `make evaluate` repairing the eval folder is the corrupt-input matrix's evaluate case.
 
 
@@ -300,9 +312,7 @@ def test_evaluate_checks_each_model_file(project, tmp_path, how, in_process):
 
 def _times(data: Path) -> dict[str, tuple[int, bytes]]:
     return {
-        str(p.relative_to(data)): (p.stat().st_mtime_ns, p.read_bytes())
-        for p in sorted(data.rglob("*"))
-        if p.is_file()
+        str(p.relative_to(data)): (p.stat().st_mtime_ns, p.read_bytes()) for p in _data_files(data)
     }
 
 
@@ -363,6 +373,31 @@ def test_bad_data_folders_and_disks_get_one_line(project, tmp_path, in_process):
     assert {k: v for k, v in after.items() if not k.startswith("provenance")} == {
         k: v for k, v in before.items() if not k.startswith("provenance")
     }
+
+
+@pytest.mark.parametrize("stage", [*STAGES, "debrief"])
+def test_a_file_size_limit_in_any_stage_is_one_line_and_changes_nothing(project, tmp_path, stage):
+    """A disk that takes no more (here RLIMIT_FSIZE: every write past 4 KiB fails with EFBIG,
+    in the stage and its workers), torch's model files included."""
+    copy = _copy(project, tmp_path)
+    data = copy / "data" / "smoke"
+    before = _files(data)
+    limit = 4096  # below every stage's first output; the stamps are current: none is written
+    done = subprocess.run(
+        [sys.executable, "-m", "pipeline.stages", stage, "--profile", "smoke"],
+        cwd=copy,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)),
+    )
+    assert done.returncode == 1
+    line = _error_line(done)
+    assert line.startswith(f"{stage}: error: ") and line.endswith(
+        "File too large (a file would pass the file-size limit, ulimit -f); earlier outputs "
+        "are untouched"
+    ), done.stderr[-2000:]
+    assert _files(data) == before
 
 
 # ---------------------------------------------------- interrupts, kills
@@ -454,7 +489,7 @@ def test_an_interrupt_is_one_line_and_leaves_nothing_behind(project, tmp_path, s
     assert {k: v for k, v in after.items() if not k.startswith("provenance")} == {
         k: v for k, v in before.items() if not k.startswith("provenance")
     }
-    assert not [p for p in data.rglob(".*")], "a temporary file or staging folder was left"
+    assert not _dot_files(data), "a temporary file or staging folder was left"
 
 
 def test_an_interrupt_while_starting_is_one_line(project, tmp_path):
@@ -541,7 +576,7 @@ def test_make_all_with_set_recovers_from_kills_in_a_folder_of_its_own(request, t
     assert {k: v for k, v in mine.items() if not k.startswith("report/")} == {
         k: v for k, v in theirs.items() if not k.startswith("report/")
     }
-    assert not [p for p in other.rglob(".*")], "a temporary file or staging folder was left"
+    assert not _dot_files(other), "a temporary file or staging folder was left"
     flown = read_profile(other / "report" / "config.json", "report")
     assert flown.overrides == SET and flown.rollouts.n_workers == 1 and flown.report.alpha == 0.1
     check_upstream(flown, other, "report")  # every record still matches its files

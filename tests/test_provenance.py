@@ -3,6 +3,7 @@ how each artifact was made, and the refusal of inputs made under another profile
 
 import json
 import shutil
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -151,3 +152,70 @@ def test_profile_names_agree_with_the_makefile():
     makefile = (Path(__file__).parents[1] / "Makefile").read_text()
     line = next(x for x in makefile.splitlines() if x.startswith("PROFILES :="))
     assert line.split(":=")[1].split() == list(PROFILES)
+
+
+def _verify(data: Path, capsys) -> tuple[int, str, str]:
+    """make verify on data, in this process: its exit status, stdout and stderr."""
+    from pipeline.reporting import verify
+
+    capsys.readouterr()
+    try:
+        verify.main(["--profile", "smoke", "--data", str(data)])
+        code = 0
+    except SystemExit as done:
+        code = 1 if isinstance(done.code, str) else done.code or 0
+        if isinstance(done.code, str):
+            print(done.code, file=sys.stderr)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_verify_holds_each_record_to_what_its_stage_leaves(smoke, tmp_path, capsys):
+    """Against a missing, an extra and an edited file, a record written over a partial folder,
+    and an empty folder; `make list` and `--show` say "edited" too."""
+    from conftest import rerecord
+
+    from pipeline.reporting.listing import _folder_lines
+    from pipeline.tables.layout import declared
+
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data)
+    code, out, _ = _verify(data, capsys)
+    n = sum(len(declared(SMOKE, s).required) for s in STAGES) + 1  # the report's h5.png
+    assert code == 0 and f"all {n} files of the made stages are as their records say" in out
+    # The race issue 42 saw: a run's model gone, and the record written without it.
+    model = data / "ccwnet" / "attention-causal-s0" / "model.pt"
+    model.unlink()
+    rerecord(data, model)
+    (data / "eval" / "notes.txt").write_text("mine\n")  # a stray file in a stage's folder
+    labels = data / "labels.parquet"
+    labels.write_bytes(labels.read_bytes()[:-1] + b"\0")  # edited, its record left alone
+    history = data / "ccwnet" / "cbm-causal-s0" / "history.parquet"
+    history.unlink()  # missing, though its record lists it
+    code, out, err = _verify(data, capsys)
+    assert code == 1 and "verify: ccwnet: 26 files as recorded, 2 problems" in out, out
+    lines = err.strip().splitlines()
+    remake = "(remake it: python -m pipeline.stages {} --profile smoke --data " + str(data) + ")"
+    assert lines == [
+        f"verify: error: {labels}: is not the file labels wrote (its SHA-256 differs from "
+        f"{data / 'labels.json'}) {remake.format('labels')}",
+        f"verify: error: {history}: not found, though config.json lists it {remake.format('ccwnet')}",
+        f"verify: error: {model}: ccwnet leaves it, but ccwnet/config.json does not list it "
+        f"(and it is not there) {remake.format('ccwnet')}",
+        f"verify: error: {data / 'eval' / 'notes.txt'}: not part of evaluate: eval/config.json "
+        f"does not list it {remake.format('evaluate')}",
+    ], err
+    states = "\n".join(_folder_lines(data, "smoke", ()))
+    assert "labels    out of date" in states or "labels    current" in states
+    assert "; edited since: labels.parquet (make verify names them all)" in states, states
+    assert "; missing since: ccwnet/cbm-causal-s0/history.parquet" in states, states
+    # A file the record lists that the stage never writes.
+    rerecord(data, data / "eval" / "notes.txt")
+    code, _, err = _verify(data, capsys)
+    assert "notes.txt: listed in eval/config.json, but evaluate never writes it" in err
+    # Nothing made, or no folder at all: a failure, not "all 0 files".
+    for empty in (tmp_path / "empty", tmp_path / "absent"):
+        (tmp_path / "empty").mkdir(exist_ok=True)
+        code, out, err = _verify(empty, capsys)
+        assert code == 1 and f"verify: error: {empty}: nothing made yet (make it: " in err
+    assert not (tmp_path / "absent").exists()

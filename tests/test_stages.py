@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -679,6 +680,17 @@ def test_check_reproduction_names_the_first_artifact_and_round_that_differ(smoke
     assert reproduction.content_digest(table) == before
     frame.assign(x=[1.0, 2.0 + 1e-12]).to_parquet(table)
     assert reproduction.content_digest(table) != before
+    # An unreadable record is named as such, not taken for a stage never made.
+    data = tmp_path / "smoke"
+    shutil.copytree(smoke, data)
+    (data / "labels.json").write_text("{")
+    ref.write_text(json.dumps({"digests": written["digests"]}))
+    with pytest.raises(SystemExit):
+        reproduction.main(["--profile", "smoke", "--data", str(data), "--reference", str(ref)])
+    out = capsys.readouterr().out
+    assert "2 not checked: the record of labels is unreadable: " in out, out
+    assert "labels.json: not a complete provenance record (JSONDecodeError)" in out
+    assert "not made here" not in out
 
 
 def test_the_recorded_smoke_digests_name_every_artifact_of_the_smoke_chain(smoke):
@@ -694,3 +706,24 @@ def test_the_recorded_smoke_digests_name_every_artifact_of_the_smoke_chain(smoke
     print(
         f"smoke chain: {same} of {len(recorded)} artifacts as recorded in reproduction/smoke.json"
     )
+
+
+def test_remake_hints_paste_into_a_shell_and_name_make_only_in_the_checkout(
+    tmp_path, monkeypatch, in_process
+):
+    from pipeline.infra.cli import remake_command
+
+    smoke = get_profile("smoke")
+    monkeypatch.chdir(ROOT)
+    assert remake_command("labels", smoke, Path("data/smoke")) == "make labels PROFILE=smoke"
+    spaced = tmp_path / "my data; rm x"
+    hint = remake_command("labels", smoke, spaced)
+    assert hint == f"python -m pipeline.stages labels --profile smoke --data '{spaced}'"
+    assert shlex.split(hint)[-1] == str(spaced)
+    monkeypatch.chdir(tmp_path)  # outside the checkout: no Makefile here
+    assert remake_command("labels", smoke, Path("data/smoke")) == (
+        "python -m pipeline.stages labels --profile smoke --data data/smoke"
+    )
+    # Messages name the program as it is run, not `__main__.py`.
+    done = in_process("labels", "--profile", "smoke", "--bogus", cwd=tmp_path)
+    assert done.returncode == 2 and "pipeline.stages labels: error: unrecognized" in done.stderr

@@ -94,7 +94,10 @@ class WhatIf:
     def clipped(self, flight_s: float) -> WhatIf:
         """The what-if cut to a flight of flight_s seconds (ValueError if it starts after)."""
         if self.start_s >= flight_s:
-            raise ValueError(f"what-if {self.label} starts after the flight's end ({flight_s:g} s)")
+            raise ValueError(
+                f"what-if {self.label} starts at or after the flight's end: the flight is "
+                f"{flight_s:g} s long, so a what-if must start before {flight_s:g} s"
+            )
         if self.end_s <= flight_s:
             return self
         return WhatIf(self.concept, self.start_s, flight_s - self.start_s)

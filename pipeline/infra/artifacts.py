@@ -94,6 +94,8 @@ class Schema:
     target: str = ""
     nonempty: bool = False
     """Whether a table without rows is malformed (a table every later stage needs rows of)."""
+    key: tuple[str, ...] = ()
+    """The columns whose values together name one row: a repeated key is malformed."""
 
     @property
     def names(self) -> list[str]:
@@ -123,11 +125,25 @@ class Schema:
             problem = _column_problem(df[col.name], col)
             if problem:
                 raise ArtifactError(path, f"column '{col.name}' {problem}", self.target)
+        if self.key and len(df):
+            repeated = df.duplicated(list(self.key))
+            if bool(repeated.any()):
+                first = df.loc[repeated, list(self.key)].iloc[0]
+                named = ", ".join(f"{k} = {_plain(v)!r}" for k, v in first.items())
+                raise ArtifactError(
+                    path, f"holds the row {named} more than once (the key of a row)", self.target
+                )
 
     def select(self, names: Sequence[str]) -> Schema:
         """The schema of just these columns."""
         cols = tuple(c for c in self.columns if c.name in set(names))
-        return Schema(self.name, cols, self.target, self.nonempty)
+        key = self.key if set(self.key) <= set(names) else ()
+        return Schema(self.name, cols, self.target, self.nonempty, key)
+
+
+def _plain(value: object) -> object:
+    """A numpy scalar as the Python value it holds (for a message)."""
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def _column_problem(series: pd.Series, col: Column) -> str:

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import contextlib
 import errno
 import os
+import re
+import shlex
 import shutil
 import signal
 import sys
@@ -14,12 +17,15 @@ import time
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import NoReturn
 
 import pandas as pd
+from tqdm import tqdm
 
 from pipeline.config import Profile
 from pipeline.infra.artifacts import ArtifactError, Column, Schema, leftovers, replaced, write_table
 from pipeline.infra.graph import STAGES
+from pipeline.infra.lock import FolderInUse, writing
 from pipeline.infra.memory import PeakMemory
 from pipeline.infra.provenance import check_upstream, invalidate, refresh
 from pipeline.profiles import profile_from
@@ -27,6 +33,7 @@ from pipeline.profiles import profile_from
 __all__ = [
     "TIMING_SCHEMA",
     "StageError",
+    "in_checkout",
     "parse_stage_args",
     "remake_command",
     "run_stage",
@@ -41,12 +48,14 @@ class StageError(Exception):
 
 
 def parse_stage_args(
+    name: str,
     description: str,
     argv: list[str] | None,
     extra: Callable[[argparse.ArgumentParser], None] | None = None,
 ) -> tuple[Profile, Path, argparse.Namespace]:
-    """The stage's profile, its data folder (default data/<profile>) and any extra arguments."""
-    parser = argparse.ArgumentParser(description=description)
+    """The stage's profile, its data folder (default data/<profile>) and any extra arguments;
+    its messages name it as `pipeline.stages <name>`, as it is run."""
+    parser = argparse.ArgumentParser(prog=f"pipeline.stages {name}", description=description)
     parser.add_argument("--profile", default="default", help="smoke, default or paper")
     parser.add_argument("--data", type=Path, default=None, help="data folder (data/<profile>)")
     set_option(parser)
@@ -87,21 +96,43 @@ def show_option(parser: argparse.ArgumentParser) -> None:
 
 
 def remake_command(stage: str, profile: Profile, data: Path) -> str:
-    """The command that (re)makes a stage's outputs in data."""
-    if data.resolve() == (Path.cwd() / "data" / profile.name).resolve():
+    """The command that (re)makes a stage's outputs in data: `make` from the checkout's root for
+    the profile's own folder, else the stage's own command line (quoted for a shell)."""
+    if in_checkout() and data.resolve() == (Path.cwd() / "data" / profile.name).resolve():
         return f"make {stage} {profile.make_args()}"
-    return f"python -m pipeline.stages {stage} {profile.stage_args()} --data {data}"
+    where = shlex.quote(str(data))
+    if stage == "all":
+        args = f"{profile.stage_args()} --data {where}"
+        return f"each stage in turn, python -m pipeline.stages <stage> {args}"
+    return f"python -m pipeline.stages {stage} {profile.stage_args()} --data {where}"
+
+
+def in_checkout() -> bool:
+    """Whether this process runs at the root of the project's checkout (where `make` works)."""
+    here = Path.cwd()
+    return (here / "Makefile").is_file() and (here / "pipeline" / "stages").is_dir()
+
+
+_DISK_HINTS = {
+    errno.ENOSPC: "the disk is full",
+    errno.EFBIG: "a file would pass the file-size limit, ulimit -f",
+    errno.EROFS: "the disk is read-only",
+    errno.EACCES: "no permission",
+    errno.EDQUOT: "over the disk quota",
+}
 
 
 def _disk_problem(err: OSError) -> str:
-    hint = {
-        errno.ENOSPC: "the disk is full",
-        errno.EROFS: "the disk is read-only",
-        errno.EACCES: "no permission",
-        errno.EDQUOT: "over the disk quota",
-    }.get(err.errno)
+    """One line for a failed read or write: the file where known, what the system said and,
+    for the usual causes, what it means. pyarrow's errors carry their errno in the text."""
+    number = err.errno
+    if number is None:
+        found = re.search(r"\[errno (\d+)\]", str(err))
+        number = int(found.group(1)) if found else None
     what = f"{err.filename}: " if err.filename else ""
-    return f"{what}{err.strerror or err}" + (f" ({hint})" if hint else "")
+    said = err.strerror or (os.strerror(number) if number else str(err))
+    hint = _DISK_HINTS.get(number)
+    return f"{what}{said}" + (f" ({hint})" if hint else "")
 
 
 def _interrupted(name: str, since: int) -> str:
@@ -115,47 +146,76 @@ def _interrupted(name: str, since: int) -> str:
 
 
 def run_stage(
-    name: str, body: Callable[[], None], profile: Profile, data: Path, writes: bool = True
+    name: str,
+    body: Callable[[], None],
+    profile: Profile,
+    data: Path,
+    writes: bool = True,
+    locked: bool | None = None,
 ) -> None:
     """Run a stage's body; known failures, Ctrl-C and SIGTERM end it with one line and a
     non-zero exit, its earlier outputs untouched.
 
-    A writing run first refuses inputs made under another profile or changed since they were
-    made; an error about a file marks the stage that makes it out of date, so that the command
-    it names remakes it. A successful run removes what interrupted runs of its own outputs left
-    and records its wall-clock time in <data>/timings/<name>.parquet.
+    A run that writes into the folder (`locked`, by default `writes`) holds the folder's lock
+    throughout, or is refused in one line while another process holds it. A stage's writing run
+    first refuses inputs made under another profile or changed since they were made; an error
+    about a file marks the stage that makes it out of date, so that the command it names
+    remakes it. A successful run removes what interrupted runs of its own outputs left and
+    records its wall-clock time in <data>/timings/<name>.parquet.
     """
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # a kill is an interrupt
     start, since = time.perf_counter(), len(replaced())
+    locked = writes if locked is None else locked
     try:
-        with PeakMemory() as memory:
+        # Everything that writes, the removal of what killed runs left included, is inside the
+        # lock: a staging folder is removed only while no other live run can hold one.
+        with writing(data, name) if locked else contextlib.nullcontext():
+            with PeakMemory() as memory:
+                if writes:
+                    check_upstream(profile, data, name)
+                    refresh(profile, data, [name])
+                    since = len(replaced())  # a refreshed stamp is not an output
+                body()
             if writes:
-                check_upstream(profile, data, name)
-                refresh(profile, data, [name])
-                since = len(replaced())  # a refreshed stamp is not an output
-            body()
-        if writes:
-            for out in STAGES[name].outputs:
-                for left in leftovers(data / out):
-                    left.unlink() if left.is_file() else shutil.rmtree(left, True)
-            row = {
-                "stage": name,
-                "seconds": time.perf_counter() - start,
-                "peak_gib": memory.peak_gib,
-                "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-            }
-            write_table(pd.DataFrame([row]), data / "timings" / f"{name}.parquet", TIMING_SCHEMA)
+                _finish(name, data, time.perf_counter() - start, memory.peak_gib)
     except ArtifactError as err:
         if err.target in STAGES:
             invalidate(data, err.target)
-            sys.exit(f"{name}: error: {err.line(remake_command(err.target, profile, data))}")
-        sys.exit(f"{name}: error: {err.line()}")
-    except StageError as err:
-        sys.exit(f"{name}: error: {err}")
+            _fail(f"{name}: error: {err.line(remake_command(err.target, profile, data))}")
+        _fail(f"{name}: error: {err.line()}")
+    except (StageError, FolderInUse) as err:
+        _fail(f"{name}: error: {err}")
     except OSError as err:
-        sys.exit(f"{name}: error: {_disk_problem(err)}; earlier outputs are untouched")
+        _fail(f"{name}: error: {_disk_problem(err)}; earlier outputs are untouched")
     except KeyboardInterrupt:
+        _close_bars()
         _leave_interrupted(_interrupted(name, since))
+
+
+def _finish(name: str, data: Path, seconds: float, peak_gib: float) -> None:
+    """After a successful run: remove what interrupted runs of its outputs left, record its time."""
+    for out in STAGES[name].outputs:
+        for left in leftovers(data / out):
+            left.unlink() if left.is_file() else shutil.rmtree(left, True)
+    row = {
+        "stage": name,
+        "seconds": seconds,
+        "peak_gib": peak_gib,
+        "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+    write_table(pd.DataFrame([row]), data / "timings" / f"{name}.parquet", TIMING_SCHEMA)
+
+
+def _close_bars() -> None:
+    """Close the progress bars a failure left open (a bar closes itself on its garbage
+    collection, after the error's line otherwise), so that the error's line is the last."""
+    for bar in list(getattr(tqdm, "_instances", ())):
+        bar.close()
+
+
+def _fail(line: str) -> NoReturn:
+    _close_bars()
+    sys.exit(line)
 
 
 def _leave_interrupted(message: str) -> None:
@@ -186,7 +246,7 @@ def stage_main(
     argv: list[str] | None = None,
 ) -> None:
     """A stage's command line: `run(profile, data)`, or with --show `show(profile, data)`."""
-    profile, data, args = parse_stage_args(description, argv, show_option)
+    profile, data, args = parse_stage_args(name, description, argv, show_option)
     if args.show:
         run_stage(name, lambda: show(profile, data), profile, data, writes=False)
     else:

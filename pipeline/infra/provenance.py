@@ -31,6 +31,7 @@ from pipeline.config import Profile
 from pipeline.infra.artifacts import ArtifactError, atomic_path, reading, require
 from pipeline.infra.codehash import code_hashes
 from pipeline.infra.graph import STAGES, Stage, stage_settings
+from pipeline.infra.lock import FolderInUse, writing
 from pipeline.overrides import from_dict
 from pipeline.profiles import profile_from
 
@@ -260,7 +261,8 @@ def output_problems(data: Path, stage: str, record: dict[str, Any]) -> list[Arti
 
 
 def status(profile: Profile, data: Path, stage: str) -> str:
-    """One line: the stamp the stage's outputs were made with, and whether it is current."""
+    """One line: the stamp the stage's outputs were made with, whether it is current, and any
+    output that is missing or edited since (each hashed against the record)."""
     record = read_record(data, stage)
     made, now = record["stamp"], stamp(profile, stage)
     if made["id"] == now["id"]:
@@ -272,6 +274,12 @@ def status(profile: Profile, data: Path, stage: str) -> str:
             if made[key] != now[key]
         ] or ["libraries"]
         state = f"out of date: {' and '.join(what)} changed since"
+    changed = output_problems(data, stage, record)
+    if changed:
+        names = [p.path.relative_to(data).as_posix() for p in changed]
+        kinds = sorted({"missing" if not p.path.is_file() else "edited" for p in changed})
+        shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+        state += f"; {' or '.join(kinds)} since: {shown} (make verify names them all)"
     return (
         f"{stage}: made {record['made_utc']} under profile '{made['profile']}', stamp "
         f"{made['id']} (settings {made['settings_id']}, code {made['code_id']}); {state}"
@@ -300,12 +308,17 @@ def main(argv: list[str] | None = None) -> None:
         return
     data = args.data or Path("data") / profile.name
     try:
-        check_folder(profile, data)
-        refresh(profile, data, args.stage or list(STAGES))
+        with writing(data, "make's stamp refresh"):
+            check_folder(profile, data)
+            refresh(profile, data, args.stage or list(STAGES))
+    except FolderInUse as err:
+        sys.exit(f"provenance: error: {err}")
     except ArtifactError as err:
-        sys.exit(f"provenance: error: {err.line()}")
+        sys.exit(f"provenance: error: the stamps could not be written: {err.line()}")
     except OSError as err:
-        sys.exit(f"provenance: error: {err.filename}: {err.strerror}")
+        sys.exit(
+            f"provenance: error: the stamps could not be written: {err.filename}: {err.strerror}"
+        )
 
 
 def read_profile(

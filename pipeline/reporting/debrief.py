@@ -255,7 +255,8 @@ def _maneuver_at(plan, t_s: float) -> str:
 def whatif_changes(
     factual: pd.DataFrame, whatif: WhatIf, f: pd.DataFrame, swapped: tuple[int, int], hz: int
 ) -> list[str]:
-    k0, k1 = round(whatif.start_s * hz), min(round(whatif.end_s * hz), len(factual) - 1, len(f) - 1)
+    last = min(len(factual), len(f)) - 1  # the what-if's flight may end before the flown one
+    k0, k1 = min(round(whatif.start_s * hz), last), min(round(whatif.end_s * hz), last)
     win = slice(k0, k1)
 
     def cells(g: pd.DataFrame) -> list[str]:

@@ -13,18 +13,7 @@ from pipeline.infra.cli import StageError
 from pipeline.reporting import figures
 from pipeline.reporting.summary import TABLE3, Inputs
 
-__all__ = ["FIGURES", "draw"]
-
-
-FIGURES = {
-    "alignment.png": "Causal alignment per concept, before (baseline) and after (causal) the causal loss",
-    "deltas.png": "Change in MSE, alignment and concept accuracy due to the causal loss",
-    "training.png": "Training curves of alignment, MSE and both accuracies, warm-up marked",
-    "phi_mu.png": "Interaction share φ_μ per head and regime",
-    "track.png": "3-D track of both aircraft, the chase coloured by its active concepts",
-    "timeline.png": "The same flight over time: geometry and cone, concept scores, alignment",
-    "h5.png": "H5: explanations against interventions flown in closed loop, per head and regime",
-}
+__all__ = ["draw"]
 
 
 def _track_flight(inputs: Inputs, cfg: ReportConfig) -> int:

@@ -17,6 +17,7 @@ import pandas as pd
 
 from pipeline.infra.artifacts import ArtifactError
 from pipeline.infra.graph import STAGES
+from pipeline.infra.lock import holder
 from pipeline.infra.provenance import status
 from pipeline.profiles import PROFILES, profile_from
 
@@ -109,6 +110,9 @@ def _folder_lines(folder: Path, base: str, overrides: tuple[str, ...]) -> list[s
     except ValueError as err:
         return [f"{folder}/: profile {base} with {', '.join(overrides)}: {err}"]
     lines = [f"{folder}/ (make ... {profile.make_args()})"]
+    using = holder(folder)
+    if using is not None:
+        lines.append(f"  in use by {using.line()}")
     for stage in STAGES:
         try:
             state = status(profile, folder, stage).split("; ", 1)[1]

@@ -14,11 +14,11 @@ from pipeline.concepts import JOINT_LABELS, joint_name
 from pipeline.config import Profile
 from pipeline.infra.graph import STAGES
 from pipeline.infra.provenance import stamp, status
-from pipeline.reporting.drawing import FIGURES
 from pipeline.reporting.stats import MIN_TEST_N, Estimate, mean_ci, paired
 from pipeline.reporting.summary import H5_METRICS, TABLE3, TABLE4, Inputs, estimate, unsafe_share
 from pipeline.reporting.verdicts import p_label, verdicts
 from pipeline.tables.expert import EXPERT_BASELINES
+from pipeline.tables.layout import FIGURES
 
 __all__ = ["HEADLINE", "headline", "provenance_lines", "render"]
 

@@ -23,9 +23,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pipeline.config import Profile
 from pipeline.infra.artifacts import ArtifactError, atomic_path
+from pipeline.infra.cli import remake_command
 from pipeline.infra.graph import STAGES
 from pipeline.infra.provenance import read_record
+from pipeline.profiles import profile_from
 
 __all__ = ["content_digest", "digests", "main"]
 
@@ -98,6 +101,24 @@ def digests(data: Path) -> dict[str, str]:
             if rel == "expert/training.parquet":  # one digest per round: where training parts
                 out.update(_round_digests(data / rel, rel))
     return out
+
+
+def unreadable_records(data: Path, profile: Profile) -> dict[str, str]:
+    """The stages whose record is there but cannot be read, each with the error's line."""
+    found = {}
+    for stage, spec in STAGES.items():
+        if (data / spec.record).is_file():
+            try:
+                read_record(data, stage)
+            except ArtifactError as err:
+                found[stage] = err.line(remake_command(stage, profile, data))
+    return found
+
+
+def _stage_of(rel: str) -> str | None:
+    """The stage whose outputs hold an artifact (a digest's name)."""
+    top = rel.split("/", 1)[0].split("[", 1)[0]
+    return next((name for name, spec in STAGES.items() if top in spec.outputs), None)
 
 
 def _round_digests(path: Path, rel: str) -> dict[str, str]:
@@ -175,6 +196,10 @@ def main(argv: list[str] | None = None) -> None:
         "--write", action="store_true", help="record this run's digests as the reference"
     )
     args = parser.parse_args(argv)
+    try:
+        profile = profile_from(args.profile, [])
+    except ValueError as err:
+        parser.exit(2, f"check-reproduction: error: {err}\n")
     data = args.data or Path("data") / args.profile
     reference = args.reference or ROOT / "reproduction" / f"{args.profile}.json"
     mine = digests(data)
@@ -213,9 +238,16 @@ def main(argv: list[str] | None = None) -> None:
             f"check-reproduction: the reference's machine: {_describe(record.get('machine'))}; "
             f"this machine: {_describe(machine())}"
         )
+    broken = unreadable_records(data, profile)
+    for stage, line in broken.items():
+        of = [r for r in missing if _stage_of(r) == stage]
+        print(
+            f"check-reproduction: {len(of)} not checked: the record of {stage} is unreadable: {line}"
+        )
+    missing = [r for r in missing if _stage_of(r) not in broken]
     if missing:
         print(f"check-reproduction: not made here: {', '.join(missing)}")
-    if differ or missing:
+    if differ or missing or broken:
         sys.exit(1)
 
 

@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 
 from ccwnet import Cohort, Dataset, TrainConfig
+from ccwnet.config import checkpoint_name
 from ccwnet.donors import Donors
 from ccwnet.explain import held_out_metrics
 from ccwnet.references import NoOverlapError
@@ -43,6 +44,7 @@ from pipeline.infra.progress import UnitBar, advance
 from pipeline.infra.provenance import read_record, status, write_record
 from pipeline.tables.ccwnet import RUNS_SCHEMA, history_schema
 from pipeline.tables.donors import splits_and_donors
+from pipeline.tables.layout import warmup_folder
 from pipeline.tables.shared import RunKey
 
 __all__ = ["main"]
@@ -97,7 +99,7 @@ def _train_cohort(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
     staged, index, head, runs, identity = job
     seeds = sorted({cfg.seed for _, cfg in runs})
     warm_cfgs = [dataclasses.replace(runs[0][1], seed=s, lambda_align=0.0) for s in seeds]
-    warm_dirs = [staged / "warmup" / f"{head}-s{s}" / "checkpoints" for s in seeds]
+    warm_dirs = [staged / warmup_folder(head, s) for s in seeds]
     warm_epochs = warm_cfgs[0].warmup_epochs
     start = time.perf_counter()
     warm = Cohort(
@@ -111,7 +113,7 @@ def _train_cohort(inputs: Inputs, job: Job) -> list[dict[str, Any]]:
     )
     warm.fit(until=warm_epochs)
     for m, folder in enumerate(warm_dirs):  # where both regimes go on from
-        warm.save(m, folder / f"epoch{warm_epochs:03d}.pt")
+        warm.save(m, folder / checkpoint_name(warm_epochs))
     cohort = warm.fork(
         [cfg for _, cfg in runs],
         [seeds.index(cfg.seed) for _, cfg in runs],

@@ -133,7 +133,10 @@ def run(
     steps = mine[mine["flight_seed"] == seed].sort_values("step").reset_index(drop=True)
     try:
         asked = parse_whatifs(whatif_text)
-        whatifs = [w.clipped(flown.env.episode_s) for w in asked]
+        # A flight ends at its time limit or earlier (the chase lost the lead, left the cone):
+        # a what-if is cut at the end of the flight as flown, not at episode_s.
+        flight_s = len(steps) / flown.env.agent_hz
+        whatifs = [w.clipped(flight_s) for w in asked]
         clipped = [
             f"{a.label} (to {w.label})" for w, a in zip(whatifs, asked, strict=True) if w != a
         ]
@@ -231,13 +234,18 @@ def _flight(text: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> None:
-    profile, data, args = parse_stage_args(__doc__.splitlines()[0], argv, _arguments)
+    profile, data, args = parse_stage_args("debrief", __doc__.splitlines()[0], argv, _arguments)
     cfg = profile.debrief
     name = args.run if args.run is not None else cfg.run
     flight = _flight(args.flight) if args.flight is not None else cfg.flight
     whatif = args.whatif if args.whatif is not None else cfg.whatif
     run_stage(
-        "debrief", lambda: run(profile, data, name, flight, whatif), profile, data, writes=False
+        "debrief",
+        lambda: run(profile, data, name, flight, whatif),
+        profile,
+        data,
+        writes=False,
+        locked=True,
     )
 
 

@@ -49,6 +49,7 @@ RUNS_SCHEMA = Schema(
     ),
     target="ccwnet",
     nonempty=True,
+    key=("head", "regime", "seed"),
 )
 
 

@@ -57,6 +57,7 @@ METRICS_SCHEMA = Schema(
     ),
     target="evaluate",
     nonempty=True,
+    key=("head", "regime", "seed"),
 )
 CLOSED_LOOP_SCHEMA = Schema(
     "eval/closed_loop",
@@ -67,6 +68,7 @@ CLOSED_LOOP_SCHEMA = Schema(
     ),
     target="evaluate",
     nonempty=True,
+    key=("head", "regime", "seed", "flight_seed"),
 )
 POSITION_COLUMNS = tuple(f"{who}_pos_{a}" for who in ("lead", "chase") for a in "ned")
 FLIGHTS_SCHEMA = Schema(
@@ -112,6 +114,7 @@ FLIGHTS_SCHEMA = Schema(
         Column("phi_mu", "float64", "interaction share of the step"),
     ),
     target="evaluate",
+    key=("head", "regime", "seed", "flight_seed", "step"),
 )
 
 INTERVENTIONS_SCHEMA = Schema(

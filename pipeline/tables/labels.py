@@ -31,6 +31,7 @@ LABEL_SCHEMA = Schema(
     ),
     target="labels",
     nonempty=True,
+    key=("episode", "step"),
 )
 BALANCE_SCHEMA = Schema(
     "label_balance",

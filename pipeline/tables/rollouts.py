@@ -51,7 +51,9 @@ def rollout_schema(latent_dim: int) -> Schema:
             values=("", *EPISODE_ENDS),
         ),
     ]
-    return Schema("rollouts", tuple(cols), target="rollouts", nonempty=True)
+    return Schema(
+        "rollouts", tuple(cols), target="rollouts", nonempty=True, key=("episode", "step")
+    )
 
 
 def latent_width(path: Path | str) -> int:
