@@ -32,6 +32,7 @@ __all__ = [
     "Observation",
     "TrailConfig",
     "TrailEnv",
+    "observe",
     "state_index",
 ]
 
@@ -222,6 +223,64 @@ class TrailConfig:
 
 
 LEAD_GAINS = ControlGains(k_phi=1.0, p_max_rps=0.5, nz_min=-0.5, nz_max=5.0)
+
+
+def observe(
+    lead: AircraftState,
+    chase: AircraftState,
+    rng_ft: float,
+    aspect: float,
+    prev_aspect: float,
+    targets: tuple[float, float],
+    config: TrailConfig,
+) -> np.ndarray:
+    """The observation (OBSERVATIONS, float32) of two aircraft states: what the env returns
+    after a step, and what any other state (a counterfactual's) is observed as.
+
+    rng_ft and aspect (deg) are the geometry's (aircraft.geometry's range_ft and aspect_deg of
+    the two states), prev_aspect the aspect one agent step before, targets the chase's (load
+    factor, roll rate) targets.
+    """
+    L, C = lead, chase
+    nz_cmd, p_cmd = targets
+    body_from_ned = C.body_to_frame.T
+    rel_pos = body_from_ned @ (L.pos - C.pos)
+    rel_vel = body_from_ned @ (L.vel - C.vel)
+    rng = max(rng_ft, 1e-6)
+    range_rate = float((L.pos - C.pos) @ (L.vel - C.vel)) / rng
+    aspect_rate = (aspect - prev_aspect) * config.agent_hz
+    e_lead = L.alt_ft + L.vt_fps**2 / (2 * G_FPS2)
+    e_chase = C.alt_ft + C.vt_fps**2 / (2 * G_FPS2)
+    gamma = float(flight_path_rad(C.vel, max(C.vt_fps, 1e-6)))
+    cone = config.cone
+    quantities = (  # in OBSERVATIONS order and units
+        rel_pos[0],
+        rel_pos[1],
+        rel_pos[2],
+        rel_vel[0],
+        rel_vel[1],
+        rel_vel[2],
+        rng_ft - cone.center_range_ft,
+        aspect - cone.center_aspect_deg,
+        range_rate,
+        aspect_rate,
+        math.sin(C.euler[0]),
+        math.cos(C.euler[0]),
+        C.nz - 1.0,
+        C.p_rps,
+        C.alpha_rad,
+        C.vt_fps - _SPEED_REF_FPS,
+        gamma,
+        C.alt_ft - _ALTITUDE_REF_FT,
+        e_lead - e_chase,
+        L.vt_fps - C.vt_fps,
+        L.euler[0],
+        L.nz - 1.0,
+        L.p_rps,
+        nz_cmd - 1.0,
+        p_cmd,
+    )
+    return (np.array(quantities, dtype=np.float64) / _OBS_SCALES).astype(np.float32)
 
 
 class TrailEnv(gym.Env):
@@ -477,45 +536,15 @@ class TrailEnv(gym.Env):
         self._safety_values = self._safety()
 
     def _observation(self) -> np.ndarray:
-        L, C = self.lead_state, self.chase_state
-        body_from_ned = C.body_to_frame.T
-        rel_pos = body_from_ned @ (L.pos - C.pos)
-        rel_vel = body_from_ned @ (L.vel - C.vel)
-        rng = max(self._range, 1e-6)
-        range_rate = float((L.pos - C.pos) @ (L.vel - C.vel)) / rng
-        aspect_rate = (self._aspect - self._prev_aspect) * self.agent_hz
-        e_lead = L.alt_ft + L.vt_fps**2 / (2 * G_FPS2)
-        e_chase = C.alt_ft + C.vt_fps**2 / (2 * G_FPS2)
-        gamma = float(flight_path_rad(C.vel, max(C.vt_fps, 1e-6)))
-        cone = self.config.cone
-        quantities = (  # in OBSERVATIONS order and units
-            rel_pos[0],
-            rel_pos[1],
-            rel_pos[2],
-            rel_vel[0],
-            rel_vel[1],
-            rel_vel[2],
-            rng - cone.center_range_ft,
-            self._aspect - cone.center_aspect_deg,
-            range_rate,
-            aspect_rate,
-            math.sin(C.euler[0]),
-            math.cos(C.euler[0]),
-            C.nz - 1.0,
-            C.p_rps,
-            C.alpha_rad,
-            C.vt_fps - _SPEED_REF_FPS,
-            gamma,
-            C.alt_ft - _ALTITUDE_REF_FT,
-            e_lead - e_chase,
-            L.vt_fps - C.vt_fps,
-            L.euler[0],
-            L.nz - 1.0,
-            L.p_rps,
-            self.nz_cmd - 1.0,
-            self.p_cmd,
+        return observe(
+            self.lead_state,
+            self.chase_state,
+            self._range,
+            self._aspect,
+            self._prev_aspect,
+            (self.nz_cmd, self.p_cmd),
+            self.config,
         )
-        return (np.array(quantities, dtype=np.float64) / _OBS_SCALES).astype(np.float32)
 
     def _safety(self) -> np.ndarray:
         cfg, C = self.config, self.chase_state
