@@ -13,7 +13,7 @@ import shlex
 from dataclasses import field
 from typing import Annotated, Literal
 
-from annotated_types import Ge, Gt, Interval, Predicate, Unit
+from annotated_types import Ge, Gt, Interval, Le, Predicate, Unit
 
 from aircraft.lead import PlanConfig
 from aircraft.planner import COACHES, PlannerConfig
@@ -348,6 +348,18 @@ class EvaluateConfig:
     """H5: how long each case's intervention is flown, s; its outcome is read at the end."""
     intervention_seed: Annotated[int, Ge(0)] = 0
     """H5: seed of the cases' draw."""
+    counterfactual_steps: Annotated[int, Ge(0)] = 2000
+    """H6: test steps (complete rows, drawn without replacement) whose concept counterfactuals
+    the frozen expert answers, each edited once per pair (eval/counterfactuals.parquet); 0 =
+    none."""
+    counterfactual_margin_deg: Annotated[float, Gt(0), Unit("deg")] = 1.0
+    """H6: how far past its label's boundary an edit lands (pursuit angle; flight-path angle
+    past the Climb/Dive deadband)."""
+    counterfactual_max_turn_deg: Annotated[float, Gt(0), Le(180), Unit("deg")] = 45.0
+    """H6: the largest rotation of the chase's velocity and attitude an edit may make; a step
+    that needs more is skipped (and counted)."""
+    counterfactual_seed: Annotated[int, Ge(0)] = 0
+    """H6: seed of the steps' draw and of the matching estimate's donor draws."""
 
 
 @settings

@@ -50,7 +50,9 @@ def _smoke() -> Profile:
         # The smoke rollouts climb for a few dozen steps only: a narrow deadband keeps every
         # treatment group in both folds while still leaving some steps unlabelled.
         labels=LabelConfig(climb_deadband_deg=0.05),
-        evaluate=EvaluateConfig(interventions=8, intervention_window_s=2.0),
+        evaluate=EvaluateConfig(
+            interventions=8, intervention_window_s=2.0, counterfactual_steps=300
+        ),
         ccwnet=CCWNetConfig(
             seeds=(0,),
             train=TrainConfig(

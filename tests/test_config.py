@@ -50,6 +50,7 @@ def test_every_table_column_is_documented_in_data_readme():
     from pipeline.tables.debrief import WHATIF_SCHEMA
     from pipeline.tables.evaluate import (
         CLOSED_LOOP_SCHEMA,
+        COUNTERFACTUALS_SCHEMA,
         FLIGHTS_SCHEMA,
         INTERVENTIONS_SCHEMA,
         METRICS_SCHEMA,
@@ -78,6 +79,7 @@ def test_every_table_column_is_documented_in_data_readme():
         TIMING_SCHEMA,
         INTERVENTIONS_SCHEMA,
         WHATIF_SCHEMA,
+        COUNTERFACTUALS_SCHEMA,
     )
     for schema in schemas:
         for name in schema.names:

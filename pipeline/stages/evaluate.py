@@ -17,6 +17,11 @@ H5 (beyond the paper): for the same runs, `evaluate.interventions` cases (flight
 pair), the same for every run, each flown as a what-if from t0 for the window with the pair
 swapped to its other concept, scored against the explanation at t0 and the factual flight
 (`pipeline.flying.interventions`) -> eval/interventions.parquet.
+
+H6's truth (beyond the paper): `evaluate.counterfactual_steps` test steps, each pair flipped by
+a rotation of the chase's velocity and attitude, observed by the env's own code and answered
+by the frozen expert, beside three estimates of that answer from the logged rows
+(`pipeline.flying.concept_truth`) -> eval/counterfactuals.parquet.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from ccwnet.donors import Donors
 from ccwnet.explain import final_references, held_out_metrics
 from pipeline.config import Profile
 from pipeline.flying.backbone import Backbone
+from pipeline.flying.concept_truth import counterfactual_table, truth_table
 from pipeline.flying.explained import explain_frame, flight_frame
 from pipeline.flying.flights import Flight, FlightPool, Pilot, Sortie
 from pipeline.flying.interventions import (
@@ -54,6 +60,7 @@ from pipeline.tables.ccwnet import RUNS_SCHEMA
 from pipeline.tables.donors import splits_and_donors
 from pipeline.tables.evaluate import (
     CLOSED_LOOP_SCHEMA,
+    COUNTERFACTUALS_SCHEMA,
     FLIGHTS_SCHEMA,
     INTERVENTIONS_SCHEMA,
     METRICS_SCHEMA,
@@ -251,8 +258,13 @@ def run(profile: Profile, data: Path) -> None:
     loop, kept = closed_loop(resolved, data, runs, seeds)
     metrics, flights = offline(data, runs, kept, seeds, resolved)
     cases = interventions(resolved, data, runs, kept, flights, seeds)
+    expert = Backbone.load(
+        data / "expert" / "policy.zip", resolved.expert, resolved.rollouts.latent_layers
+    )
+    truths = counterfactual_table(resolved, data, expert)
     with staged_folder(data / "eval") as out:
         write_table(loop, out / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
+        write_table(truths, out / "counterfactuals.parquet", COUNTERFACTUALS_SCHEMA)
         write_table(flights, out / "flights.parquet", FLIGHTS_SCHEMA)
         write_table(cases, out / "interventions.parquet", INTERVENTIONS_SCHEMA)
         write_table(metrics, out / "metrics.parquet", METRICS_SCHEMA)
@@ -263,6 +275,7 @@ def run(profile: Profile, data: Path) -> None:
     )
     print(in_cone_table(loop))
     print(h5_table(cases))
+    print(truth_table(truths))
 
 
 def h5_table(cases: pd.DataFrame) -> str:
@@ -285,6 +298,9 @@ def show(profile: Profile, data: Path) -> None:
     print(status(profile, data, "evaluate"))
     print(in_cone_table(read_table(data / "eval" / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)))
     print(h5_table(read_table(data / "eval" / "interventions.parquet", INTERVENTIONS_SCHEMA)))
+    print(
+        truth_table(read_table(data / "eval" / "counterfactuals.parquet", COUNTERFACTUALS_SCHEMA))
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from aircraft.trail_env import ACTION_NAMES
+from aircraft.trail_env import ACTION_NAMES, OBSERVATION_NAMES, STATE_NAMES
 from ccwnet import HEADS
 from ccwnet.references import DIAGNOSTICS
 from pipeline.concepts import SPEC
@@ -11,7 +11,9 @@ from pipeline.infra.artifacts import Column, Schema
 from pipeline.tables.shared import EXPERT_RUN, FLIGHT_COLUMNS
 
 __all__ = [
+    "CF_SKIPS",
     "CLOSED_LOOP_SCHEMA",
+    "COUNTERFACTUALS_SCHEMA",
     "FLIGHTS_SCHEMA",
     "INTERVENTIONS_SCHEMA",
     "METRICS_SCHEMA",
@@ -187,4 +189,67 @@ INTERVENTIONS_SCHEMA = Schema(
         Column("already_steps", "int64", "of them, steps the geometry already labelled to_concept"),
     ),
     target="evaluate",
+)
+
+CF_SKIPS = (
+    "beyond_rotation_limit",
+    "lead_along_line_of_sight",
+    "window_narrower_than_margin",
+    "within_margin_of_level",
+    "vertical_velocity",
+    "label_did_not_flip",
+)
+"""Why a step has no counterfactual for a pair (counted in eval/counterfactuals.parquet's
+`skipped`, never dropped): the rotation that would flip it passes the limit; Lead/Lag with
+the lead flying along the line of sight (no across direction); a Lead window narrower than
+twice the margin; Climb/Dive within the margin of level flight, or a vertical velocity; the
+rule's own labels of the edited state not flipped."""
+
+COUNTERFACTUALS_SCHEMA = Schema(
+    "eval/counterfactuals",
+    (
+        Column("episode", "int64", "episode index (as in rollouts.parquet), a test-split episode"),
+        Column("step", "int64", "agent step within the episode"),
+        Column("pair", "string", "the concept pair flipped", values=SPEC.pair_names),
+        Column(
+            "concept", "string", "the pair's concept at the step, as labelled", values=SPEC.names
+        ),
+        Column(
+            "skipped",
+            "string",
+            "'' for a counterfactual made, else why none was (pipeline.flying.counterfactuals)",
+            values=("", *CF_SKIPS),
+        ),
+        Column("turn_deg", "float64", "the rotation of the chase's velocity and attitude", True),
+        Column("other_moved", "bool", "the edit moved the other pair's label too"),
+        *(
+            Column(f"cf_chase_{s}", "float64", f"the edited chase state, {s}", True)
+            for s in STATE_NAMES
+        ),
+        *(
+            Column(f"cf_x_{n}", "float32", f"the edited state as the env observes it, {n}", True)
+            for n in OBSERVATION_NAMES
+        ),
+        *(Column(f"y_{a}", "float32", f"the expert's action as logged, {a}") for a in ACTION_NAMES),
+        *(
+            Column(f"cf_y_{a}", "float32", f"the expert's action on cf_x, {a}", True)
+            for a in ACTION_NAMES
+        ),
+        *(
+            Column(
+                f"truth_{a}",
+                "float64",
+                f"the expert's action on the step's observation minus on cf_x, {a}",
+                True,
+            )
+            for a in ACTION_NAMES
+        ),
+        *(
+            Column(f"{e}_{a}", "float64", f"the {e} estimate of truth_{a} from logged rows", True)
+            for e in ("ie", "naive", "reg")
+            for a in ACTION_NAMES
+        ),
+    ),
+    target="evaluate",
+    key=("episode", "step", "pair"),
 )

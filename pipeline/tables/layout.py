@@ -35,6 +35,7 @@ _FIXED = {
     "ccwnet": ("ccwnet/runs.parquet",),
     "evaluate": (
         "eval/closed_loop.parquet",
+        "eval/counterfactuals.parquet",
         "eval/flights.parquet",
         "eval/interventions.parquet",
         "eval/metrics.parquet",
