@@ -49,6 +49,8 @@ def test_every_table_column_is_documented_in_data_readme():
     from pipeline.tables.ccwnet import RUNS_SCHEMA, history_schema
     from pipeline.tables.debrief import WHATIF_SCHEMA
     from pipeline.tables.evaluate import (
+        CF_EXPLAINED_SCHEMA,
+        CF_SENSITIVITY_SCHEMA,
         CLOSED_LOOP_SCHEMA,
         COUNTERFACTUALS_SCHEMA,
         FLIGHTS_SCHEMA,
@@ -80,6 +82,8 @@ def test_every_table_column_is_documented_in_data_readme():
         INTERVENTIONS_SCHEMA,
         WHATIF_SCHEMA,
         COUNTERFACTUALS_SCHEMA,
+        CF_EXPLAINED_SCHEMA,
+        CF_SENSITIVITY_SCHEMA,
     )
     for schema in schemas:
         for name in schema.names:

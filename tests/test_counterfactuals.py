@@ -187,3 +187,51 @@ def test_matching_and_regression_recover_a_known_effect_where_the_naive_contrast
     error = {k: np.abs(v - truth).mean() for k, v in got.items()}
     assert error["reg"] < 0.02 and error["ie"] < error["naive"] / 2, error
     assert np.nanmean(cosines(got["ie"], truth)) > 0.8 > np.nanmean(cosines(got["naive"], truth))
+
+
+def test_leaving_a_confounder_out_of_the_matching_shows_the_bias_it_should():
+    """A confounder x0 drives both the treatment and the action: matched on it, the estimate
+    finds the effect; with x0 left out, it absorbs x0's own effect on the action."""
+    from pipeline.flying.expert_effects import matched
+
+    rng = np.random.default_rng(1)
+    n, tau = 8000, np.array([0.25, 0.1])
+    x = rng.normal(size=(n, 2)).astype(np.float32)
+    treated = rng.random(n) < 1 / (1 + np.exp(-3.0 * x[:, 0]))
+    y = np.outer(x[:, 0], [1.0, 0.5]) + np.outer(treated, tau) + 0.01 * rng.normal(size=(n, 2))
+    treatment = np.stack([treated, rng.random(n) < 0.5], axis=1)
+    pool = Pool(x[:5000], treatment[:5000], y[:5000])
+    query = slice(5000, None)
+    truth = np.where(treated[query, None], tau, -tau)
+    settings = (1.5, 0.25, 32, 0)
+    full = matched(pool, x[query], treatment[query], y[query], 0, settings)
+    blind = pool._replace(x=np.ascontiguousarray(pool.x[:, 1:]))
+    left_out = matched(blind, x[query][:, 1:], treatment[query], y[query], 0, settings)
+    err_full, err_blind = np.abs(full - truth).mean(), np.abs(left_out - truth).mean()
+    assert err_blind > 4 * err_full and err_blind > 0.5, (err_full, err_blind)
+
+
+def test_h6_reaches_the_metrics_the_report_and_the_debrief(smoke):
+    from pipeline.infra.artifacts import read_table
+    from pipeline.tables.evaluate import (
+        CF_EXPLAINED_SCHEMA,
+        CF_SENSITIVITY_SCHEMA,
+        COUNTERFACTUALS_SCHEMA,
+        METRICS_SCHEMA,
+    )
+
+    truths = read_table(smoke / "eval" / "counterfactuals.parquet", COUNTERFACTUALS_SCHEMA)
+    made = truths[truths["skipped"] == ""]
+    explained = read_table(smoke / "eval" / "cf_explained.parquet", CF_EXPLAINED_SCHEMA)
+    metrics = read_table(smoke / "eval" / "metrics.parquet", METRICS_SCHEMA)
+    assert len(explained) == len(made) * len(metrics)
+    for run in metrics.itertuples():
+        mine = explained[(explained["head"] == run.head) & (explained["regime"] == run.regime)]
+        assert run.cf_agreement == pytest.approx(mine["cos_da"].mean())
+    leaning = read_table(smoke / "eval" / "cf_sensitivity.parquet", CF_SENSITIVITY_SCHEMA)
+    assert set(leaning["variant"]) >= {"all", "without_rel_pos_x", "with_lead_theta"}
+    assert (leaning.loc[leaning["variant"] == "all", "shift"] == 0).all()
+    text = (smoke / "report" / "REPORT.md").read_text()
+    assert "## H6: explanations against the expert's own counterfactuals" in text
+    assert "- **H6** (beyond the paper)" in text and "![h6](h6.png)" in text
+    assert "Matching beats the naive contrast" in text or "Matching does **not** beat" in text

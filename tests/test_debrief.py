@@ -451,6 +451,12 @@ def test_events_sit_where_the_labels_change_and_the_cone_is_left(debriefed):
     held = label_events(list(joint), 10, get_profile("smoke").debrief.hold_s)
     assert text.count("→") == sum("→" in what for _, what in held) and "![track](track.png)" in text
     assert text.index("## Summary") < text.index("## The flight") < text.index("## What if")
+    # Each concept's push beside the expert's own counterfactual at that step (or why none).
+    pushes = [line for line in text.splitlines() if line.startswith("  - **")]
+    assert pushes and all(
+        "the expert's own counterfactual" in line or "no counterfactual of the expert's" in line
+        for line in pushes
+    ), pushes
     # Clipped at the end of the flight as flown (it may end before its time limit).
     clipped = WhatIf("Dive", 12, 20).clipped(len(mine) / 10).label
     assert "- **The end.** The flight " in text and f"Dive@12:20 (to {clipped})" in text

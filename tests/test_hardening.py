@@ -22,6 +22,7 @@ from pipeline.infra.lock import LOCK_NAME
 from pipeline.infra.provenance import check_upstream, digest, read_profile
 from pipeline.profiles import get_profile
 from pipeline.reporting.reproduction import digests
+from pipeline.tables.layout import declared
 
 pytestmark = pytest.mark.slow
 SMOKE = get_profile("smoke")
@@ -179,7 +180,8 @@ def test_make_all_catches_a_file_changed_after_its_stage_and_the_named_command_r
     ), line
     listed = make(copy, "verify")
     assert listed.returncode != 0 and "verify: expert: 3 files as recorded" in listed.stdout
-    assert "verify: evaluate: 3 files as recorded, 1 problem" in listed.stdout
+    others = len(declared(SMOKE, "evaluate").required) - 1
+    assert f"verify: evaluate: {others} files as recorded, 1 problem" in listed.stdout
     # `make evaluate` repairing the eval folder is the corrupt-input matrix's evaluate case.
 
 

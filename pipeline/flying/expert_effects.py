@@ -23,7 +23,7 @@ import torch
 
 from ccwnet.references import ReferenceSet, treatment_codes
 
-__all__ = ["ESTIMATORS", "Pool", "cosines", "estimates", "sign_agreement"]
+__all__ = ["ESTIMATORS", "Pool", "cosines", "estimates", "matched", "sign_agreement"]
 
 ESTIMATORS = ("ie", "naive", "reg")
 """The estimates of a concept's effect, as the columns' prefixes name them."""
@@ -84,6 +84,19 @@ def _regression(pool: Pool, x: np.ndarray, codes: np.ndarray, bit: int) -> np.nd
     return out
 
 
+def matched(
+    pool: Pool,
+    x: np.ndarray,
+    treatment: np.ndarray,
+    y: np.ndarray,
+    pair: int,
+    matching: tuple[float, float, int, int],
+) -> np.ndarray:
+    """The matching estimate alone (`ie`), (n, A)."""
+    codes = treatment_codes(torch.from_numpy(treatment)).numpy()
+    return y.astype(np.float64) - _matching(pool, x, codes, 1 << pair, *matching)
+
+
 def estimates(
     pool: Pool,
     x: np.ndarray,
@@ -99,7 +112,7 @@ def estimates(
     means = _group_means(pool)
     y = y.astype(np.float64)
     return {
-        "ie": y - _matching(pool, x, codes, bit, *matching),
+        "ie": matched(pool, x, treatment, y, pair, matching),
         "naive": np.stack([means[int(c)] - means[int(c ^ bit)] for c in codes]),
         "reg": y - _regression(pool, x, codes, bit),
     }

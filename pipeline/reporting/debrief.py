@@ -14,6 +14,8 @@ import pandas as pd
 from aircraft.geometry import Cone
 from aircraft.trail_env import ACTION_NAMES, TrailConfig
 from pipeline.concepts import LABELLED_COLUMNS, SPEC, TREATMENT_COLUMNS, joint_name
+from pipeline.flying.concept_truth import ExpertAnswers
+from pipeline.flying.expert_effects import cosines
 from pipeline.flying.whatif import WhatIf
 from pipeline.reporting.pilot import Stick, excursions, figure, plan_lines, runs, state_words
 from pipeline.tables.shared import RunKey
@@ -64,7 +66,23 @@ def active_names(row: pd.Series) -> list[str]:
     return [SPEC.names[2 * p + (0 if row[c] else 1)] for p, c in enumerate(TREATMENT_COLUMNS)]
 
 
-def _concept_line(row: pd.Series, name: str, stick: Stick) -> str:
+def _expert_words(i: int, name: str, da: np.ndarray, answers: ExpertAnswers | None) -> str:
+    """Whether the frozen expert's own counterfactual at step i agrees with the concept's push."""
+    if answers is None:
+        return ""
+    truth, skipped = answers(i, SPEC.names.index(name) // 2)
+    if truth is None:
+        return f"; no counterfactual of the expert's here ({skipped.replace('_', ' ')})"
+    cos = float(cosines(da[None], truth[None])[0])
+    if math.isnan(cos):
+        return "; the expert's own counterfactual barely moves its stick"
+    word = "agrees" if cos >= 0.5 else "partly agrees" if cos > 0.0 else "disagrees"
+    return f"; the expert's own counterfactual {word} (cos {cos:+.2f})"
+
+
+def _concept_line(
+    row: pd.Series, name: str, stick: Stick, i: int = 0, answers: ExpertAnswers | None = None
+) -> str:
     pair = SPEC.pair_names[SPEC.names.index(name) // 2]
     score = row[f"score_{pair}"]
     first, second = pair.split("_")
@@ -76,7 +94,9 @@ def _concept_line(row: pd.Series, name: str, stick: Stick) -> str:
     da = np.array([row[f"da_{name}_{a}"] for a in ACTION_NAMES])
     push = stick.push(da)
     does = f"asks {push} per step" if push else "barely moves the stick"
-    return f"**{name}** ({held}): {does}; {_agreement(row, name)}"
+    return (
+        f"**{name}** ({held}): {does}; {_agreement(row, name)}{_expert_words(i, name, da, answers)}"
+    )
 
 
 def joint_names(steps: pd.DataFrame) -> list[str]:
@@ -150,19 +170,27 @@ def events(steps: pd.DataFrame, cone: Cone, hz: int, hold_s: float) -> list[tupl
 
 
 def narrate(
-    steps: pd.DataFrame, states: pd.DataFrame, env: TrailConfig, hold_s: float, end: str
+    steps: pd.DataFrame,
+    states: pd.DataFrame,
+    env: TrailConfig,
+    hold_s: float,
+    end: str,
+    answers: ExpertAnswers | None = None,
 ) -> list[str]:
-    """The flight in a pilot's words, one Markdown item per event (see `events`), the end last."""
+    """The flight in a pilot's words, one Markdown item per event (see `events`), the end last;
+    with `answers`, each concept's push beside the expert's own counterfactual there."""
     stick, lines, last = Stick.of(env), [], -1
     for i, what in events(steps, env.cone, env.agent_hz, hold_s):
         row = steps.iloc[i]
         lines.append(f"- **t = {row['t_s']:.1f} s**, {what}: {state_words(states.iloc[i], row)}.")
         if i != last:  # a second event at the same step: its concepts are already told
-            lines += [f"  - {_concept_line(row, n, stick)}" for n in active_names(row)]
+            lines += [f"  - {_concept_line(row, n, stick, i, answers)}" for n in active_names(row)]
         last = i
     lines.append(f"- **t = {steps['t_s'].iloc[-1]:.1f} s**, the end: {end}")
+    final = len(steps) - 1
     lines += [
-        f"  - {_concept_line(steps.iloc[-1], n, stick)}" for n in active_names(steps.iloc[-1])
+        f"  - {_concept_line(steps.iloc[final], n, stick, final, answers)}"
+        for n in active_names(steps.iloc[final])
     ]
     return lines
 
@@ -288,8 +316,10 @@ def debrief_markdown(
     end: str,
     table: list[str],
     clipped: list[str],
+    answers: ExpertAnswers | None = None,
 ) -> str:
-    """The whole debrief of one flight: summary, events, what-ifs."""
+    """The whole debrief of one flight: summary, events (with `answers`, each beside the
+    expert's own counterfactual), what-ifs."""
     parts = [
         f"# Debrief: {key.name}, held-out flight {seed}",
         "",
@@ -307,10 +337,13 @@ def debrief_markdown(
         f"are told as one flicker. The wrapper's score is > 0 for a pair's first concept. A "
         f"concept's push is its local effect on the stick: the change it asks, per "
         f"{1 / env.agent_hz:g} s step, of the load-factor command (g; pull > 0) and the roll-rate "
-        f"command (°/s); the interventional effect is what the data say the concept does. The "
-        f"replay is `flight.acmi` (Tacview), with every label change marked.",
+        f"command (°/s); the interventional effect is what the data say the concept does, and "
+        f"the expert's own counterfactual what the frozen expert does when the pair is flipped "
+        f"at that step (its velocity and attitude turned until the geometry's label changes: "
+        f'docs/definitions.md, "Concept counterfactuals"). The replay is `flight.acmi` '
+        f"(Tacview), with every label change marked.",
         "",
-        *narrate(steps, states, env, hold_s, end),
+        *narrate(steps, states, env, hold_s, end, answers),
         "",
     ]
     if table:

@@ -46,6 +46,9 @@ def draw(inputs: Inputs, summary: pd.DataFrame, cfg: ReportConfig, out: Path) ->
     figures.save(figures.phi_mu(inputs.metrics, alpha), out / "phi_mu.png")
     if not inputs.cases.empty:
         figures.save(figures.h5(inputs.cases, alpha), out / "h5.png")
+    if not inputs.explained.empty:
+        concepts = [c for c in SPEC.names if (inputs.explained["concept"] == c).any()]
+        figures.save(figures.h6(inputs.explained, concepts), out / "h6.png")
     seed = _track_flight(inputs, cfg)
     shown = inputs.flights[
         (inputs.flights["regime"] == "causal") & (inputs.flights["flight_seed"] == seed)

@@ -161,6 +161,44 @@ def h5(cases: pd.DataFrame, alpha: float) -> plt.Figure:
     return fig
 
 
+def h6(explained: pd.DataFrame, concepts: list[str]) -> plt.Figure:
+    """H6: per concept, the distribution over counterfactuals of cos(Δâ_j, Δa_true) for each
+    head, baseline beside causal (boxes: quartiles; whiskers: 1.5 IQR; a line at the mean)."""
+    heads = list(dict.fromkeys(explained["head"]))
+    fig, axes = plt.subplots(
+        1, len(concepts), figsize=(3.8 * len(concepts), 3.4), sharey=True, squeeze=False
+    )
+    for ax, concept in zip(axes[0], concepts, strict=True):
+        part = explained[explained["concept"] == concept]
+        for k, regime in enumerate(("baseline", "causal")):
+            values = [
+                part.loc[(part["head"] == h) & (part["regime"] == regime), "cos_da"].dropna()
+                for h in heads
+            ]
+            pos = np.arange(len(heads)) + (k - 0.5) * 0.38
+            boxes = ax.boxplot(
+                [v.to_numpy() if len(v) else [np.nan] for v in values],
+                positions=pos,
+                widths=0.34,
+                patch_artist=True,
+                showmeans=True,
+                meanline=True,
+                showfliers=False,
+            )
+            for box in boxes["boxes"]:
+                box.set_facecolor(REGIME_COLOURS[regime])
+                box.set_alpha(0.6)
+            ax.plot([], [], color=REGIME_COLOURS[regime], lw=6, alpha=0.6, label=regime)
+        ax.set_xticks(np.arange(len(heads)), heads)
+        ax.axhline(0.0, color="black", lw=0.6)
+        ax.set_title(concept, fontsize=10)
+    axes[0, 0].set_ylabel("cos(Δâ_j, Δa_true)")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("H6: do explanations agree with the expert's own counterfactuals?")
+    fig.tight_layout()
+    return fig
+
+
 def track(flights: dict[str, pd.DataFrame], suptitle: str) -> plt.Figure:
     """3-D tracks of both aircraft, one panel per policy; the chase coloured by its active
     concepts (the wrapper's own scores), cone violations marked."""

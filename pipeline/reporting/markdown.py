@@ -10,12 +10,21 @@ import pandas as pd
 
 from aircraft.hand_plans import GENERATED
 from aircraft.trail_env import TIME_LIMIT
-from pipeline.concepts import JOINT_LABELS, joint_name
+from pipeline.concepts import JOINT_LABELS, SPEC, joint_name
 from pipeline.config import Profile
+from pipeline.flying.expert_effects import ESTIMATORS
 from pipeline.infra.graph import STAGES
 from pipeline.infra.provenance import stamp, status
 from pipeline.reporting.stats import MIN_TEST_N, Estimate, mean_ci, paired
-from pipeline.reporting.summary import H5_METRICS, TABLE3, TABLE4, Inputs, estimate, unsafe_share
+from pipeline.reporting.summary import (
+    H5_METRICS,
+    H6_METRICS,
+    TABLE3,
+    TABLE4,
+    Inputs,
+    estimate,
+    unsafe_share,
+)
 from pipeline.reporting.verdicts import p_label, verdicts
 from pipeline.tables.expert import EXPERT_BASELINES
 from pipeline.tables.layout import FIGURES
@@ -192,6 +201,122 @@ def _md_h5(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
     ]
 
 
+_ESTIMATOR_LABELS = {
+    "ie": "matching (IE)",
+    "naive": "naive contrast",
+    "reg": "regression adjustment",
+}
+
+
+def _md_h6_estimators(summary: pd.DataFrame, concepts: list[str]) -> tuple[str, str]:
+    """The estimates against the truth per concept, and a sentence on matching vs naive."""
+    rows, better = [], []
+    for estimator in ESTIMATORS:
+        cells = []
+        for c in concepts:
+            cos = estimate(summary, "h6_estimators", "expert", estimator, f"cos_{c}")
+            sign = estimate(summary, "h6_estimators", "expert", estimator, f"sign_{c}")
+            cells.append(f"{_cell(cos, 3)} / {sign.mean:.2f}")
+        rows.append([_ESTIMATOR_LABELS[estimator], *cells])
+    for c in concepts:
+        ie = estimate(summary, "h6_estimators", "expert", "ie", f"cos_{c}")
+        naive = estimate(summary, "h6_estimators", "expert", "naive", f"cos_{c}")
+        better.append(ie.mean > naive.mean)
+    n = [str(estimate(summary, "h6_estimators", "expert", "ie", f"cos_{c}").n) for c in concepts]
+    table = _table(
+        ["estimate", *(f"{c} (n = {k})" for c, k in zip(concepts, n, strict=True))], rows
+    )
+    won = [c for c, b in zip(concepts, better, strict=True) if b]
+    lost = [c for c, b in zip(concepts, better, strict=True) if not b]
+    if not lost:
+        verdict = "Matching beats the naive contrast on every concept."
+    else:
+        verdict = f"Matching does **not** beat the naive contrast on {', '.join(lost)}" + (
+            f" (it does on {', '.join(won)})." if won else "."
+        )
+    return table, verdict
+
+
+def _md_h6_leaning(leaning: pd.DataFrame) -> str:
+    """Per concept: the matching estimate's agreement with all covariates, the three whose
+    removal moves it most, and what adding the unused one does."""
+    rows = []
+    for concept, g in leaning.groupby("concept", sort=False):
+        base = g.loc[g["variant"] == "all", "cos_mean"].iloc[0]
+        out = g[g["variant"].str.startswith("without_")]
+        top = out.loc[out["shift"].abs().sort_values(ascending=False).index[:3]]
+        added = g[g["variant"].str.startswith("with_")].iloc[0]
+        rows.append(
+            [
+                concept,
+                f"{base:.3f}",
+                "; ".join(f"{r.covariate} {r.shift:+.3f}" for r in top.itertuples()),
+                f"{added['covariate']} {added['shift']:+.3f}",
+            ]
+        )
+    header = ["concept", "cos, all covariates", "largest moves, one left out", "one added"]
+    return _table(header, rows)
+
+
+def _md_h6(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
+    truths = inputs.truths
+    made = truths[truths["skipped"] == ""]
+    if made.empty or not (summary["table"] == "h6_estimators").any():
+        return []
+    ev = inputs.evaluated.evaluate
+    metrics = set(summary.loc[summary["table"] == "h6_estimators", "metric"])
+    concepts = [c for c in SPEC.names if f"cos_{c}" in metrics]
+    estimators, verdict = _md_h6_estimators(summary, concepts)
+    skipped = truths.loc[truths["skipped"] != "", "skipped"].value_counts()
+    reasons = ", ".join(f"{k} {v}" for k, v in skipped.items()) or "none"
+    rows = []
+    for head in dict.fromkeys(summary.loc[summary["table"] == "h6", "head"]):
+        for row in ("baseline", "causal", "delta"):
+            cells = []
+            for metric, _, digits in H6_METRICS:
+                est = estimate(summary, "h6", head, row, metric)
+                cells.append(
+                    _cell(est, digits, signed=row == "delta")
+                    + (f" ({p_label(est)})" if row == "delta" else "")
+                )
+            rows.append([head, "Δ" if row == "delta" else row, *cells])
+    runs = _table(["head", "regime", *(label for _, label, _ in H6_METRICS)], rows)
+    alpha = inputs.evaluated.report.alpha
+    return [
+        "## H6: explanations against the expert's own counterfactuals (beyond the paper)",
+        "",
+        f"{len(truths) // 2} test steps, each pair flipped by the smallest rotation of the chase's "
+        f"velocity and attitude that changes its label by the labelling rule, "
+        f'{ev.counterfactual_margin_deg:g}° past the boundary (docs/definitions.md, "Concept '
+        f'counterfactuals"); {len(made)} counterfactuals made, skipped: {reasons}; '
+        f"{made['other_moved'].mean():.0%} of them move the other pair's label too. The frozen "
+        f"expert's answer, Δa_true = a(x) - a(x_cf), is the truth every estimate is held to.",
+        "",
+        f"The estimates of Δa_true from the logged rows alone, per concept the step had: mean "
+        f"cos ± {1 - alpha:.0%} interval / share of action channels whose sign agrees. {verdict}",
+        "",
+        estimators,
+        "",
+        "What matching leans on that it could miss: its agreement with the truth (mean cos) "
+        "with every covariate the stage matches on, and how far it moves with each left out "
+        "in turn (the three largest moves), or with a covariate it does not use added (the "
+        'lead\'s pitch attitude): the empirical answer to "what if a confounder were missing".',
+        "",
+        _md_h6_leaning(inputs.leaning),
+        "",
+        f"Each run's explanations against the truth, means over seeds ± {1 - alpha:.0%} "
+        f"interval, Δ = causal - baseline paired by seed: cos(Δâ_j, Δa_true) for the concept the "
+        f"pair had; cos(IE_j, Δa_true), the run's own alignment target; and the response cos, "
+        f"the wrapper's own action change on x_cf against the expert's (its fidelity off the "
+        f"logged distribution).",
+        "",
+        runs,
+        "",
+        "![h6](h6.png)",
+        "",
+    ]
+
+
 def _md_context(inputs: Inputs) -> str:
     lines = [
         "Planner, teacher and expert on the held-out flights (expert/eval.parquet): "
@@ -325,6 +450,7 @@ def render(
         "![training](training.png)",
         "",
         *_md_h5(summary, inputs),
+        *_md_h6(summary, inputs),
         "## Context",
         "",
         _md_context(inputs),

@@ -8,14 +8,16 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from aircraft.trail_env import SAFETY_ENDS
+from aircraft.trail_env import ACTION_NAMES, SAFETY_ENDS
 from pipeline.concepts import SPEC
 from pipeline.config import Profile
+from pipeline.flying.expert_effects import ESTIMATORS, cosines, sign_agreement
 from pipeline.reporting.stats import Estimate, mean_ci, paired
 from pipeline.tables.report import SUMMARY_SCHEMA
 
 __all__ = [
     "H5_METRICS",
+    "H6_METRICS",
     "TABLE3",
     "TABLE4",
     "Inputs",
@@ -23,6 +25,7 @@ __all__ = [
     "estimate",
     "explained_table",
     "h5_table",
+    "h6_table",
     "summarize",
     "table3",
     "table4",
@@ -70,6 +73,12 @@ class Inputs(NamedTuple):
     """The profile as the evaluate stage ran it (eval/config.json): the task the flights flew."""
     cases: pd.DataFrame
     """H5's intervention cases (eval/interventions.parquet)."""
+    truths: pd.DataFrame
+    """H6's concept counterfactuals (eval/counterfactuals.parquet)."""
+    explained: pd.DataFrame
+    """Every run's explanation of each counterfactual (eval/cf_explained.parquet)."""
+    leaning: pd.DataFrame
+    """The matching estimate as its covariates change (eval/cf_sensitivity.parquet)."""
 
 
 def _row(table: str, head: str, row: str, metric: str, est: Estimate) -> dict:
@@ -86,21 +95,59 @@ def _row(table: str, head: str, row: str, metric: str, est: Estimate) -> dict:
     }
 
 
-def table3(metrics: pd.DataFrame, alpha: float) -> pd.DataFrame:
-    """Per head: baseline and causal means over seeds, and the paired causal - baseline delta."""
+def _by_seed(metrics: pd.DataFrame, table: str, columns: list[str], alpha: float) -> pd.DataFrame:
+    """Per head and metrics column: baseline and causal means over seeds, and the paired
+    causal - baseline delta."""
     rows = []
     for head in dict.fromkeys(metrics["head"]):
         part = metrics[metrics["head"] == head]
         both = part[part["regime"] == "baseline"].merge(
             part[part["regime"] == "causal"], on="seed", suffixes=("_b", "_c")
         )
-        for metric, _, _ in TABLE3:
+        for metric in columns:
             for regime in ("baseline", "causal"):
-                values = part.loc[part["regime"] == regime, metric]
-                rows.append(_row("table3", head, regime, metric, mean_ci(values, alpha)))
-            est = paired(both[f"{metric}_c"], both[f"{metric}_b"], alpha)
-            rows.append(_row("table3", head, "delta", metric, est))
-    return pd.DataFrame(rows)
+                values = part.loc[part["regime"] == regime, metric].dropna()
+                rows.append(_row(table, head, regime, metric, mean_ci(values, alpha)))
+            pairs = both[[f"{metric}_c", f"{metric}_b"]].dropna()
+            est = paired(pairs[f"{metric}_c"], pairs[f"{metric}_b"], alpha)
+            rows.append(_row(table, head, "delta", metric, est))
+    return pd.DataFrame(rows, columns=SUMMARY_SCHEMA.names)
+
+
+def table3(metrics: pd.DataFrame, alpha: float) -> pd.DataFrame:
+    """Per head: baseline and causal means over seeds, and the paired causal - baseline delta."""
+    return _by_seed(metrics, "table3", [m for m, _, _ in TABLE3], alpha)
+
+
+H6_METRICS = (
+    ("cf_agreement", "cos(Δâ_j, Δa_true)", 3),
+    ("cf_target_agreement", "cos(IE_j, Δa_true)", 3),
+    ("cf_response_agreement", "response cos", 3),
+)
+"""H6's metrics (eval/metrics.parquet columns), their labels and digits."""
+
+
+def h6_table(metrics: pd.DataFrame, truths: pd.DataFrame, alpha: float) -> pd.DataFrame:
+    """H6: each run's explanations against the expert's counterfactuals (per head, by seed),
+    and each estimate of the expert's answer against it (per concept, over counterfactuals:
+    head `expert`, row the estimator, metric cos_<concept> or sign_<concept>)."""
+    made = truths[truths["skipped"] == ""]
+    if made.empty:
+        return pd.DataFrame(columns=SUMMARY_SCHEMA.names)
+    rows = [_by_seed(metrics, "h6", [m for m, _, _ in H6_METRICS], alpha)]
+    truth = made[[f"truth_{a}" for a in ACTION_NAMES]].to_numpy()
+    for estimator in ESTIMATORS:
+        guess = made[[f"{estimator}_{a}" for a in ACTION_NAMES]].to_numpy()
+        per_row = pd.DataFrame(
+            {"cos": cosines(guess, truth), "sign": sign_agreement(guess, truth)}
+        ).assign(concept=made["concept"].to_numpy())
+        found = []
+        for concept, g in per_row.groupby("concept", sort=False):
+            for kind in ("cos", "sign"):
+                est = mean_ci(g[kind].dropna(), alpha)
+                found.append(_row("h6_estimators", "expert", estimator, f"{kind}_{concept}", est))
+        rows.append(pd.DataFrame(found, columns=SUMMARY_SCHEMA.names))
+    return pd.concat(rows, ignore_index=True)
 
 
 def table4(metrics: pd.DataFrame, alpha: float) -> pd.DataFrame:
@@ -211,6 +258,7 @@ def summarize(inputs: Inputs, alpha: float) -> pd.DataFrame:
             closed_loop_table(inputs.loop, alpha),
             explained_table(inputs.flights, alpha),
             h5_table(inputs.cases, alpha),
+            h6_table(inputs.metrics, inputs.truths, alpha),
         ],
         ignore_index=True,
     )

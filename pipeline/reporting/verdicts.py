@@ -8,7 +8,7 @@ from pipeline.config import ReportConfig
 from pipeline.reporting.stats import MIN_TEST_N, Estimate, stars
 from pipeline.reporting.summary import estimate, unsafe_share
 
-__all__ = ["h5_verdict", "p_label", "verdicts"]
+__all__ = ["h5_verdict", "h6_verdict", "p_label", "verdicts"]
 
 
 def p_label(est: Estimate) -> str:
@@ -90,8 +90,8 @@ def verdicts(summary: pd.DataFrame, loop: pd.DataFrame, cfg: ReportConfig) -> li
         f"**H4** concept accuracies drop by at most {cfg.accuracy_tolerance} against "
         f"the baseline: **{_overall(ok)}**. {'; '.join(cells)}."
     )
-    h5 = h5_verdict(summary, cfg)
-    return lines + ([h5] if h5 else [])
+    extra = [h5_verdict(summary, cfg), h6_verdict(summary, cfg)]
+    return lines + [line for line in extra if line]
 
 
 def h5_verdict(summary: pd.DataFrame, cfg: ReportConfig) -> str:
@@ -116,6 +116,26 @@ def h5_verdict(summary: pd.DataFrame, cfg: ReportConfig) -> str:
         f"intervention on a concept does in flight better than the baseline's (action: "
         f"cos(dy, -Δâ_j) at t0; outcome: the flown consequence has the concept's sign): "
         f"**{_overall(ok)}** at the action level. {'; '.join(cells)}."
+    )
+
+
+def h6_verdict(summary: pd.DataFrame, cfg: ReportConfig) -> str:
+    """H6 (beyond the paper): the causal regime's explanations agree with the expert's own
+    counterfactuals more than the baseline's (cos(Δâ_j, Δa_true), paired by seed)."""
+    part = summary[(summary["table"] == "h6") & (summary["row"] == "delta")]
+    heads = list(dict.fromkeys(part["head"]))
+    if not heads:
+        return ""
+    ok, cells = [], []
+    for head in heads:
+        d = estimate(summary, "h6", head, "delta", "cf_agreement")
+        ok.append(d.mean > 0 and d.tested and d.p < cfg.alpha)
+        causal = estimate(summary, "h6", head, "causal", "cf_agreement")
+        cells.append(f"{head} {causal.mean:.3f}, Δ {d.mean:+.3f} ({p_label(d)})")
+    return (
+        f"**H6** (beyond the paper) the causal regime's explanations agree with the frozen "
+        f"expert's own concept counterfactuals more than the baseline's (mean cos(Δâ_j, "
+        f"Δa_true), paired by seed): **{_overall(ok)}**. {'; '.join(cells)}."
     )
 
 

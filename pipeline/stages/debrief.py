@@ -38,8 +38,9 @@ from fieldrules import check_value
 from pipeline.concepts import SPEC
 from pipeline.config import DebriefConfig, LabelConfig, Profile
 from pipeline.flying.backbone import Backbone
+from pipeline.flying.concept_truth import ExpertAnswers
 from pipeline.flying.explained import explain_frame, flight_frame, track_flight
-from pipeline.flying.flights import Flight, Sortie, fly
+from pipeline.flying.flights import Flight, Sortie, episode_frame, fly
 from pipeline.flying.whatif import InterveningPilot, WhatIf, parse_whatifs
 from pipeline.flying.wrapped import WrappedPolicy, load_run
 from pipeline.infra.artifacts import read_table, staged_folder, write_table
@@ -201,8 +202,19 @@ def run(
             )
             windows = {w.label: (w.start_s, w.end_s) for w in whatifs}
             figures.save(figures.whatif(steps, frames, windows, flown.env.cone), out / "whatif.png")
+        answers = ExpertAnswers(episode_frame(flight), flown, backbone)
         text = debrief_markdown(
-            key, seed, steps, states, plan, flown.env, profile.debrief.hold_s, end, table, clipped
+            key,
+            seed,
+            steps,
+            states,
+            plan,
+            flown.env,
+            profile.debrief.hold_s,
+            end,
+            table,
+            clipped,
+            answers,
         )
         (out / "debrief.md").write_text(text)
     print(f"debrief: {folder}/ (flight.acmi, debrief.md{', whatif.parquet' if frames else ''})")

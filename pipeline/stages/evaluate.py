@@ -40,7 +40,15 @@ from ccwnet.donors import Donors
 from ccwnet.explain import final_references, held_out_metrics
 from pipeline.config import Profile
 from pipeline.flying.backbone import Backbone
-from pipeline.flying.concept_truth import counterfactual_table, truth_table
+from pipeline.flying.concept_truth import (
+    RUN_H6,
+    RunInputs,
+    counterfactual_table,
+    run_inputs,
+    score_run,
+    sensitivity_table,
+    truth_table,
+)
 from pipeline.flying.explained import explain_frame, flight_frame
 from pipeline.flying.flights import Flight, FlightPool, Pilot, Sortie
 from pipeline.flying.interventions import (
@@ -59,6 +67,8 @@ from pipeline.infra.provenance import read_profile, status, write_record
 from pipeline.tables.ccwnet import RUNS_SCHEMA
 from pipeline.tables.donors import splits_and_donors
 from pipeline.tables.evaluate import (
+    CF_EXPLAINED_SCHEMA,
+    CF_SENSITIVITY_SCHEMA,
     CLOSED_LOOP_SCHEMA,
     COUNTERFACTUALS_SCHEMA,
     FLIGHTS_SCHEMA,
@@ -114,37 +124,49 @@ def closed_loop(
 
 def _evaluate_run(
     inputs: tuple[dict[str, Dataset], Donors],
-    job: tuple[Path, pd.DataFrame | None, np.ndarray | None],
-) -> tuple[dict, pd.DataFrame | None]:
-    """One run's test metrics, and the explanations of its kept flights (None if none).
+    job: tuple[Path, pd.DataFrame | None, np.ndarray | None, RunInputs | None],
+) -> tuple[dict, pd.DataFrame | None, pd.DataFrame | None]:
+    """One run's test metrics (H6's among them), the explanations of its kept flights (None if
+    none) and its explanation of each concept counterfactual (None if none).
 
-    job: the run's model file, the kept flights' steps (flight_frame) and their latents.
+    job: the run's model file, the kept flights' steps (flight_frame) and their latents, and the
+    counterfactuals to score it on.
     """
     torch.set_num_threads(1)
     splits, donors = inputs
-    path, frame, z = job
+    path, frame, z, truths = job
     model, cfg = load_model(path)
     references = final_references(model, cfg, splits["train"])  # for the test rows and flights
     metrics = held_out_metrics(model, cfg, splits["train"], splits["test"], references, donors.test)
+    scored = None
+    if truths is not None:
+        h6, scored = score_run(model, cfg, references, truths)
+        metrics.update(h6)
     if frame is None:
-        return metrics, None
-    return metrics, explain_frame(model, cfg, frame, z, references)
+        return metrics, None, scored
+    return metrics, explain_frame(model, cfg, frame, z, references), scored
 
 
 def offline(
-    data: Path, runs: pd.DataFrame, kept: Kept, seeds: list[int], profile: Profile
-) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """One row of test metrics per run, and the per-step explanations of the kept flights."""
+    data: Path,
+    runs: pd.DataFrame,
+    kept: Kept,
+    seeds: list[int],
+    profile: Profile,
+    truths: RunInputs | None,
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """One row of test metrics per run, the per-step explanations of the kept flights, and every
+    run's explanation of each concept counterfactual."""
     keys, jobs = run_keys(runs), []
     for key, path in zip(keys, runs["path"], strict=True):
         model = require(data / path / "model.pt", "ccwnet")
         flights = [kept[(key, seed)] for seed in seeds if (key, seed) in kept]
         if not flights:
-            jobs.append((model, None, None))
+            jobs.append((model, None, None, truths))
             continue
         frame = pd.concat([flight_frame(f, profile.labels) for f in flights], ignore_index=True)
-        jobs.append((model, frame, np.concatenate([f.trace["z"] for f in flights])))
-    rows, explained = [], []
+        jobs.append((model, frame, np.concatenate([f.trace["z"] for f in flights]), truths))
+    rows, explained, scored = [], [], []
     results = fan_out(
         _evaluate_run,
         jobs,
@@ -154,12 +176,19 @@ def offline(
         make_state=splits_and_donors,
         args=(data, profile.ccwnet.train.pool_size),
     )
-    for key, (metrics, frame) in zip(keys, results, strict=True):
-        rows.append({**key._asdict(), **metrics})
+    for key, (metrics, frame, cf) in zip(keys, results, strict=True):
+        rows.append({**{k: np.nan for k in RUN_H6}, **key._asdict(), **metrics})
         if frame is not None:
             explained.append(frame.assign(**key._asdict()))
+        if cf is not None:
+            scored.append(cf.assign(**key._asdict()))
     flights = pd.concat(explained, ignore_index=True) if explained else FLIGHTS_SCHEMA.empty()
-    return pd.DataFrame(rows)[METRICS_SCHEMA.names], flights[FLIGHTS_SCHEMA.names]
+    cf = pd.concat(scored, ignore_index=True) if scored else CF_EXPLAINED_SCHEMA.empty()
+    return (
+        pd.DataFrame(rows)[METRICS_SCHEMA.names],
+        flights[FLIGHTS_SCHEMA.names],
+        cf[CF_EXPLAINED_SCHEMA.names],
+    )
 
 
 _CASES_PER_JOB = 25
@@ -256,15 +285,20 @@ def run(profile: Profile, data: Path) -> None:
     connect(profile.evaluate.workers)
     resolved, seeds = resolve(profile, data)
     loop, kept = closed_loop(resolved, data, runs, seeds)
-    metrics, flights = offline(data, runs, kept, seeds, resolved)
-    cases = interventions(resolved, data, runs, kept, flights, seeds)
     expert = Backbone.load(
         data / "expert" / "policy.zip", resolved.expert, resolved.rollouts.latent_layers
     )
     truths = counterfactual_table(resolved, data, expert)
+    leaning = sensitivity_table(resolved, data, truths)
+    metrics, flights, explained = offline(
+        data, runs, kept, seeds, resolved, run_inputs(truths, data, expert)
+    )
+    cases = interventions(resolved, data, runs, kept, flights, seeds)
     with staged_folder(data / "eval") as out:
         write_table(loop, out / "closed_loop.parquet", CLOSED_LOOP_SCHEMA)
         write_table(truths, out / "counterfactuals.parquet", COUNTERFACTUALS_SCHEMA)
+        write_table(explained, out / "cf_explained.parquet", CF_EXPLAINED_SCHEMA)
+        write_table(leaning, out / "cf_sensitivity.parquet", CF_SENSITIVITY_SCHEMA)
         write_table(flights, out / "flights.parquet", FLIGHTS_SCHEMA)
         write_table(cases, out / "interventions.parquet", INTERVENTIONS_SCHEMA)
         write_table(metrics, out / "metrics.parquet", METRICS_SCHEMA)

@@ -24,7 +24,10 @@ from pipeline.reporting.markdown import headline, render
 from pipeline.reporting.summary import Inputs, summarize
 from pipeline.tables.ccwnet import RUNS_SCHEMA, history_schema
 from pipeline.tables.evaluate import (
+    CF_EXPLAINED_SCHEMA,
+    CF_SENSITIVITY_SCHEMA,
     CLOSED_LOOP_SCHEMA,
+    COUNTERFACTUALS_SCHEMA,
     FLIGHTS_SCHEMA,
     INTERVENTIONS_SCHEMA,
     METRICS_SCHEMA,
@@ -56,6 +59,9 @@ def load_inputs(data: Path) -> Inputs:
         pd.concat(timings, ignore_index=True) if timings else TIMING_SCHEMA.empty(),
         read_profile(data / "eval" / "config.json", "evaluate"),
         read_table(data / "eval" / "interventions.parquet", INTERVENTIONS_SCHEMA),
+        read_table(data / "eval" / "counterfactuals.parquet", COUNTERFACTUALS_SCHEMA),
+        read_table(data / "eval" / "cf_explained.parquet", CF_EXPLAINED_SCHEMA),
+        read_table(data / "eval" / "cf_sensitivity.parquet", CF_SENSITIVITY_SCHEMA),
     )
 
 

@@ -11,6 +11,8 @@ from pipeline.infra.artifacts import Column, Schema
 from pipeline.tables.shared import EXPERT_RUN, FLIGHT_COLUMNS
 
 __all__ = [
+    "CF_EXPLAINED_SCHEMA",
+    "CF_SENSITIVITY_SCHEMA",
     "CF_SKIPS",
     "CLOSED_LOOP_SCHEMA",
     "COUNTERFACTUALS_SCHEMA",
@@ -56,6 +58,24 @@ METRICS_SCHEMA = Schema(
         ),
         Column("phi_mu", "float64", "test mean interaction share"),
         *(Column(d, "float64", f"overlap diagnostic {d}", True) for d in DIAGNOSTICS),
+        Column(
+            "cf_agreement",
+            "float64",
+            "H6: mean cos(Da_j, Δa_true) over the concept counterfactuals made",
+            True,
+        ),
+        Column(
+            "cf_target_agreement",
+            "float64",
+            "H6: mean cos(IE_j, Δa_true): the run's alignment targets against the expert",
+            True,
+        ),
+        Column(
+            "cf_response_agreement",
+            "float64",
+            "H6: mean cos of the wrapper's own response to cf_x with Δa_true",
+            True,
+        ),
     ),
     target="evaluate",
     nonempty=True,
@@ -252,4 +272,47 @@ COUNTERFACTUALS_SCHEMA = Schema(
     ),
     target="evaluate",
     key=("episode", "step", "pair"),
+)
+
+CF_EXPLAINED_SCHEMA = Schema(
+    "eval/cf_explained",
+    (
+        *RUN_KEY_COLUMNS,
+        Column("episode", "int64", "the counterfactual's test step (eval/counterfactuals.parquet)"),
+        Column("step", "int64", "agent step within the episode"),
+        Column("pair", "string", "the concept pair flipped", values=SPEC.pair_names),
+        Column(
+            "concept", "string", "the concept the pair had: the one explained", values=SPEC.names
+        ),
+        Column(
+            "cos_da",
+            "float64",
+            "cos(Da_j, Δa_true): the run's explanation against the expert",
+            True,
+        ),
+        Column("cos_ie", "float64", "cos(IE_j, Δa_true): its IE_j target against the expert", True),
+        Column(
+            "cos_response",
+            "float64",
+            "cos(wrapper's action minus its action on cf_x, Δa_true): its own response",
+            True,
+        ),
+    ),
+    target="evaluate",
+    key=("head", "regime", "seed", "episode", "step", "pair"),
+)
+
+CF_SENSITIVITY_SCHEMA = Schema(
+    "eval/cf_sensitivity",
+    (
+        Column("variant", "string", "all, without_<covariate> or with_<covariate>"),
+        Column("covariate", "string", "the covariate left out or added ('' for all)"),
+        Column("concept", "string", "the concept the step's pair had", values=SPEC.names),
+        Column("cos_mean", "float64", "mean cos(matching estimate, Δa_true)", True),
+        Column("cos_sd", "float64", "its standard deviation over the counterfactuals", True),
+        Column("n", "int64", "counterfactuals with a defined cosine"),
+        Column("shift", "float64", "cos_mean minus the variant `all`'s", True),
+    ),
+    target="evaluate",
+    key=("variant", "concept"),
 )

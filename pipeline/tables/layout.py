@@ -21,11 +21,13 @@ FIGURES = {
     "track.png": "3-D track of both aircraft, the chase coloured by its active concepts",
     "timeline.png": "The same flight over time: geometry and cone, concept scores, alignment",
     "h5.png": "H5: explanations against interventions flown in closed loop, per head and regime",
+    "h6.png": "H6: explanations against the expert's own counterfactuals, per concept, baseline beside causal",
 }
 """The report's figures (report/<name>) and their captions."""
 
-_DRAWN_WHEN_FLOWN = frozenset({"h5.png"})
-"""Figures drawn only when their data exist (H5's: when any intervention case was flown)."""
+_DRAWN_WHEN_FLOWN = frozenset({"h5.png", "h6.png"})
+"""Figures drawn only when their data exist (H5's: when any intervention case was flown; H6's:
+when any concept counterfactual was made)."""
 
 _FIXED = {
     "expert": ("expert/policy.zip", "expert/training.parquet", "expert/eval.parquet"),
@@ -34,6 +36,8 @@ _FIXED = {
     "donors": ("donors/donors.parquet", "donors/overlap.parquet", "donors/inputs.json"),
     "ccwnet": ("ccwnet/runs.parquet",),
     "evaluate": (
+        "eval/cf_explained.parquet",
+        "eval/cf_sensitivity.parquet",
         "eval/closed_loop.parquet",
         "eval/counterfactuals.parquet",
         "eval/flights.parquet",
