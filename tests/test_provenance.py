@@ -181,7 +181,8 @@ def test_verify_holds_each_record_to_what_its_stage_leaves(smoke, tmp_path, caps
     data = tmp_path / "smoke"
     shutil.copytree(smoke, data)
     code, out, _ = _verify(data, capsys)
-    n = sum(len(declared(SMOKE, s).required) for s in STAGES) + 1  # the report's h5.png
+    drawn = sum((data / rel).is_file() for s in STAGES for rel in declared(SMOKE, s).optional)
+    n = sum(len(declared(SMOKE, s).required) for s in STAGES) + drawn  # h5.png, h6.png
     assert code == 0 and f"all {n} files of the made stages are as their records say" in out
     # The race issue 42 saw: a run's model gone, and the record written without it.
     model = data / "ccwnet" / "attention-causal-s0" / "model.pt"
