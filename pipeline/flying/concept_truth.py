@@ -253,7 +253,7 @@ def sensitivity_table(profile: Profile, data: Path, table: pd.DataFrame) -> pd.D
     made = table[table["skipped"] == ""].reset_index(drop=True)
     if made.empty:
         return CF_SENSITIVITY_SCHEMA.empty()
-    extra = f"lead_{SENSITIVITY_ADDED.split('_', 1)[1]}"
+    extra = SENSITIVITY_ADDED
     rollouts = read_rollouts(
         data / "rollouts.parquet", ["episode", "step", *X_COLUMNS, *Y_COLUMNS, extra]
     )
