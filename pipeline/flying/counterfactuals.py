@@ -84,7 +84,9 @@ def with_prev_aspect(rows: pd.DataFrame) -> pd.DataFrame:
     """rows (whole episodes, in step order) with `prev_aspect_deg`: the aspect one step before
     (the step's own at step 0, as the env starts)."""
     before = rows.groupby("episode", sort=False)["aspect_deg"].shift(1)
-    return rows.assign(prev_aspect_deg=before.fillna(rows["aspect_deg"]))
+    # One concatenation: a table read column by column is one block per column, and adding a
+    # column to it one insert at a time is what pandas warns about.
+    return pd.concat([rows, before.fillna(rows["aspect_deg"]).rename("prev_aspect_deg")], axis=1)
 
 
 def states_of(rows: pd.DataFrame) -> list[Step]:
