@@ -65,11 +65,13 @@ def draw_steps(labels: pd.DataFrame, n: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(rows, size=take, replace=False))
 
 
-def pool_of(rollouts: pd.DataFrame, labels: pd.DataFrame) -> Pool:
-    """The complete training rows, as the estimates learn from them."""
+def pool_of(
+    rollouts: pd.DataFrame, labels: pd.DataFrame, covariates: tuple[str, ...] = X_COLUMNS
+) -> Pool:
+    """The complete training rows, as the estimates learn from them (matched on covariates)."""
     mine = (labels[list(LABELLED_COLUMNS)].all(axis=1) & (labels["split"] == "train")).to_numpy()
     return Pool(
-        rollouts.loc[mine, list(X_COLUMNS)].to_numpy(np.float32),
+        rollouts.loc[mine, list(covariates)].to_numpy(np.float32),
         labels.loc[mine, list(TREATMENT_COLUMNS)].to_numpy(bool),
         rollouts.loc[mine, list(Y_COLUMNS)].to_numpy(np.float64),
     )
@@ -258,16 +260,14 @@ def sensitivity_table(profile: Profile, data: Path, table: pd.DataFrame) -> pd.D
         data / "rollouts.parquet", ["episode", "step", *X_COLUMNS, *Y_COLUMNS, extra]
     )
     labels = read_table(data / "labels.parquet", LABEL_SCHEMA)
-    wide = [*X_COLUMNS, extra]
-    pool = pool_of(rollouts, labels)
-    mine = (labels[list(LABELLED_COLUMNS)].all(axis=1) & (labels["split"] == "train")).to_numpy()
-    pool = pool._replace(x=rollouts.loc[mine, wide].to_numpy(np.float32))
+    wide = (*X_COLUMNS, extra)
+    pool = pool_of(rollouts, labels, wide)
     found = made[["episode", "step"]].merge(
         rollouts.merge(labels[["episode", "step", *TREATMENT_COLUMNS]], on=["episode", "step"]),
         on=["episode", "step"],
         how="left",
     )
-    x, y = found[wide].to_numpy(np.float32), found[list(Y_COLUMNS)].to_numpy(np.float64)
+    x, y = found[list(wide)].to_numpy(np.float32), found[list(Y_COLUMNS)].to_numpy(np.float64)
     treatment = found[list(TREATMENT_COLUMNS)].to_numpy(bool)
     truth = made[[f"truth_{a}" for a in ACTION_NAMES]].to_numpy()
     pair = np.array([SPEC.pair_names.index(p) for p in made["pair"]])

@@ -66,9 +66,13 @@ def _matching(
     return out
 
 
-def _group_means(pool: Pool) -> dict[int, np.ndarray]:
+def _group_means(pool: Pool) -> np.ndarray:
+    """(groups, A): each treatment group's mean action (NaN for a group without rows)."""
     codes = treatment_codes(torch.from_numpy(pool.treatment)).numpy()
-    return {int(g): pool.y[codes == g].mean(axis=0) for g in np.unique(codes)}
+    out = np.full((2 ** pool.treatment.shape[1], pool.y.shape[1]), np.nan)
+    for g in np.unique(codes):
+        out[g] = pool.y[codes == g].mean(axis=0)
+    return out
 
 
 def _regression(pool: Pool, x: np.ndarray, codes: np.ndarray, bit: int) -> np.ndarray:
@@ -113,7 +117,7 @@ def estimates(
     y = y.astype(np.float64)
     return {
         "ie": matched(pool, x, treatment, y, pair, matching),
-        "naive": np.stack([means[int(c)] - means[int(c ^ bit)] for c in codes]),
+        "naive": means[codes] - means[codes ^ bit],
         "reg": y - _regression(pool, x, codes, bit),
     }
 

@@ -159,6 +159,18 @@ def _md_explained(summary: pd.DataFrame) -> str:
     return _table(["head", "regime", "steps", "Acc-LL", "Acc-CD", "alignment", "φ_μ"], rows)
 
 
+def _regime_cells(
+    summary: pd.DataFrame, table: str, head: str, row: str, metrics: tuple
+) -> list[str]:
+    """One row's cells of a (metric, label, digits) table: the delta row signed, with its p."""
+    cells = []
+    for metric, _, digits in metrics:
+        est = estimate(summary, table, head, row, metric)
+        delta = row == "delta"
+        cells.append(_cell(est, digits, signed=delta) + (f" ({p_label(est)})" if delta else ""))
+    return cells
+
+
 def _md_h5(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
     cases = inputs.cases
     if cases.empty:
@@ -167,15 +179,15 @@ def _md_h5(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
     rows = []
     for head in dict.fromkeys(cases["head"]):
         for row in ("baseline", "causal", "delta"):
-            cells = []
-            for metric, _, digits in H5_METRICS:
-                est = estimate(summary, "h5", head, row, metric)
-                cells.append(
-                    _cell(est, digits, signed=row == "delta")
-                    + (f" ({p_label(est)})" if row == "delta" else "")
-                )
             n = estimate(summary, "h5", head, row, "cos_da").n
-            rows.append([head, "Δ" if row == "delta" else row, str(n), *cells])
+            rows.append(
+                [
+                    head,
+                    "Δ" if row == "delta" else row,
+                    str(n),
+                    *_regime_cells(summary, "h5", head, row, H5_METRICS),
+                ]
+            )
     table = _table(["head", "regime", "cases", *(label for _, label, _ in H5_METRICS)], rows)
     ended = int(cases["outcome_agrees"].isna().sum())
     return [
@@ -272,13 +284,7 @@ def _md_h6(summary: pd.DataFrame, inputs: Inputs) -> list[str]:
     rows = []
     for head in dict.fromkeys(summary.loc[summary["table"] == "h6", "head"]):
         for row in ("baseline", "causal", "delta"):
-            cells = []
-            for metric, _, digits in H6_METRICS:
-                est = estimate(summary, "h6", head, row, metric)
-                cells.append(
-                    _cell(est, digits, signed=row == "delta")
-                    + (f" ({p_label(est)})" if row == "delta" else "")
-                )
+            cells = _regime_cells(summary, "h6", head, row, H6_METRICS)
             rows.append([head, "Δ" if row == "delta" else row, *cells])
     runs = _table(["head", "regime", *(label for _, label, _ in H6_METRICS)], rows)
     alpha = inputs.evaluated.report.alpha
